@@ -1,0 +1,90 @@
+"""The ``terrainflight`` command line (typer).
+
+Exit codes: 0 success, 2 bad input (one line naming the file, field or
+waypoint, no traceback), 1 failure of the method (with a diagnosis).
+Each command is a thin wrapper around a ``run_*`` function of the module that
+owns the capability, so examples, tests and the CLI share one code path.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, TypeVar
+
+import typer
+
+from terrainflight import __version__
+from terrainflight.errors import TerrainflightError
+
+app = typer.Typer(
+    name="terrainflight",
+    help="Terrain-following trajectory optimization, NMPC tracking and closed-loop simulation for multirotors.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+T = TypeVar("T")
+
+
+def fail(message: str, code: int = 2) -> None:
+    """Print one error line to stderr and exit with ``code``."""
+    typer.echo(f"terrainflight: error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def guarded(fn: Callable[[], T]) -> T:
+    """Run ``fn``; turn terrainflight errors into one line and an exit code."""
+    try:
+        return fn()
+    except TerrainflightError as exc:
+        fail(str(exc), exc.exit_code)
+    except KeyboardInterrupt:
+        fail("interrupted", 130)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"terrainflight {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    """terrainflight: plan, fly and report terrain-following missions."""
+
+
+MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file.", show_default=False)]
+
+
+@app.command()
+def check(mission: MissionArg) -> None:
+    """Validate a mission file and print a summary of it."""
+    from terrainflight.config import load_mission
+
+    m = guarded(lambda: load_mission(mission))
+    vp = m.vehicle_params()
+    alt = m.altitude
+    window = f"{alt.min_m}..{alt.max_m if alt.max_m is not None else 'inf'}"
+    src = m.dem_path() or f"synthetic:{m.terrain.synthetic.kind}"  # type: ignore[union-attr]
+    typer.echo(f"{mission}: valid mission {m.name!r}")
+    typer.echo(f"  terrain   {src}")
+    typer.echo(f"  waypoints {len(m.waypoints.points)} ({m.waypoints.crs})")
+    typer.echo(f"  altitude  desired {alt.desired_m} m, window {window} m above terrain")
+    typer.echo(f"  vehicle   {vp.name}, {vp.airframe.mass_kg} kg")
+
+
+def main() -> None:
+    """Entry point of the console script."""
+    app(prog_name="terrainflight")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

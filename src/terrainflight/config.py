@@ -1,0 +1,356 @@
+"""The mission file: pydantic models and a YAML loader with clear errors.
+
+A mission file is YAML; see ``docs/mission.md`` and ``examples/`` for complete
+files. :func:`load_mission` validates it and raises :class:`InputError` with one
+line naming the file and the field path (``planner.weights.time``) on any
+unknown key, wrong type or inconsistent value.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from terrainflight.errors import InputError
+from terrainflight.vehicle import VehicleParams, resolve_vehicle
+
+_STRICT = ConfigDict(frozen=True, extra="forbid")
+
+
+class _Section(BaseModel):
+    model_config = _STRICT
+
+
+# --------------------------------------------------------------------------- #
+# terrain
+# --------------------------------------------------------------------------- #
+class SyntheticTerrain(_Section):
+    """A generated terrain for tests and the paper's scenarios (local metres)."""
+
+    kind: Literal["flat", "slope", "hills", "wall"] = Field(description="terrain shape")
+    size_m: tuple[float, float] = Field((200.0, 200.0), description="extent east, north [m]")
+    resolution_m: float = Field(1.0, gt=0, description="grid spacing [m]")
+    base_m: float = Field(0.0, description="base elevation [m]")
+    slope_deg: float = Field(10.0, gt=-80, lt=80, description="slope toward +x (kind=slope) [deg]")
+    height_m: float = Field(7.0, description="wall or hill height [m]")
+    width_m: float = Field(0.9, gt=0, description="wall thickness along x [m]")
+    position_m: float = Field(0.0, description="wall centre x, local frame [m]")
+    hills: int = Field(5, ge=1, description="number of Gaussian hills (kind=hills)")
+    hill_sigma_m: float = Field(20.0, gt=0, description="hill standard deviation [m]")
+    seed: int = Field(0, description="random seed for the hills layout")
+
+    @model_validator(mode="after")
+    def _extent(self) -> SyntheticTerrain:
+        if min(self.size_m) <= 4 * self.resolution_m:
+            raise ValueError("size_m must span more than four grid cells")
+        return self
+
+
+class FootprintConfig(_Section):
+    """Vehicle footprint for clearance (beyond the paper's point vehicle)."""
+
+    enabled: bool = Field(True, description="measure height above the footprint clearance surface")
+    radius_m: float | None = Field(None, gt=0, description="footprint radius; default: vehicle radius [m]")
+    margin_m: float = Field(0.5, ge=0, description="extra horizontal safety margin [m]")
+
+
+class TerrainConfig(_Section):
+    """Where the terrain comes from and how it is prepared."""
+
+    dem: Path | None = Field(None, description="DEM raster, any GDAL format; relative to the mission file")
+    synthetic: SyntheticTerrain | None = Field(None, description="generated terrain instead of a DEM")
+    crop_margin_m: float = Field(60.0, ge=0, description="margin around the waypoints when cropping [m]")
+    resolution_m: float | None = Field(None, gt=0, description="resample to this planning resolution [m]")
+    max_fill_cells: int = Field(16, ge=0, description="largest nodata hole filled from neighbours [cells]")
+    smoothing: float = Field(0.0, ge=0, description="B-spline smoothing factor (0 = interpolate)")
+    footprint: FootprintConfig = Field(FootprintConfig(), description="footprint clearance settings")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> TerrainConfig:
+        if (self.dem is None) == (self.synthetic is None):
+            raise ValueError("give exactly one of 'dem' or 'synthetic'")
+        return self
+
+
+# --------------------------------------------------------------------------- #
+# waypoints and altitude
+# --------------------------------------------------------------------------- #
+class WaypointsConfig(_Section):
+    """Horizontal waypoints and the CRS they are given in."""
+
+    crs: str = Field("local", description="'local' (m east/north of DEM centre), 'dem', or an EPSG code")
+    points: list[tuple[float, float]] = Field(
+        description="waypoints (x, y) or (lon, lat) for EPSG:4326; at least two"
+    )
+
+    @field_validator("points")
+    @classmethod
+    def _enough(cls, pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if len(pts) < 2:
+            raise ValueError(f"at least 2 waypoints are needed, got {len(pts)}")
+        for i, (a, b) in enumerate(pts):
+            if not (math.isfinite(a) and math.isfinite(b)):
+                raise ValueError(f"waypoint {i} is not finite")
+        for i in range(1, len(pts)):
+            if pts[i] == pts[i - 1]:
+                raise ValueError(f"waypoints {i - 1} and {i} coincide")
+        return pts
+
+    @field_validator("crs")
+    @classmethod
+    def _crs(cls, crs: str) -> str:
+        c = crs.strip()
+        if c.lower() in ("local", "dem"):
+            return c.lower()
+        if c.upper().startswith("EPSG:") and c[5:].isdigit():
+            return c.upper()
+        raise ValueError(f"unknown CRS {crs!r}; use 'local', 'dem' or 'EPSG:<code>'")
+
+
+class AltitudeConfig(_Section):
+    """Height window above terrain (Eq. 11-12)."""
+
+    desired_m: float = Field(3.0, gt=0, description="desired height above terrain h_des [m]")
+    min_m: float = Field(2.5, gt=0, description="minimum height above terrain h- [m]")
+    max_m: float | None = Field(3.5, description="maximum height above terrain h+ [m]; null for none")
+
+    @model_validator(mode="after")
+    def _window(self) -> AltitudeConfig:
+        if self.min_m > self.desired_m:
+            raise ValueError(f"min_m ({self.min_m}) is above desired_m ({self.desired_m})")
+        if self.max_m is not None:
+            if self.max_m <= self.min_m:
+                raise ValueError(f"min_m ({self.min_m}) is not below max_m ({self.max_m})")
+            if self.desired_m > self.max_m:
+                raise ValueError(f"desired_m ({self.desired_m}) is above max_m ({self.max_m})")
+        return self
+
+
+# --------------------------------------------------------------------------- #
+# planner
+# --------------------------------------------------------------------------- #
+class PlannerWeights(_Section):
+    """Cost weights (Eq. 11, 14, 15)."""
+
+    terrain: float = Field(10.0, ge=0, description="k_TF on (z - h_des - h_terrain)^2 [1/(m^2 s)]")
+    time: float = Field(1.0, ge=0, description="k_time on total time [1/s]")
+    accel: float = Field(1.0, ge=0, description="k_a on |a|^2 [s^3/m^2]")
+    yaw: float = Field(1.0, ge=0, description="k_psi on (yaw - yaw_des)^2 [1/(rad^2 s)]")
+
+
+class PlannerConfig(_Section):
+    """Trajectory optimizer settings (Sec. 3)."""
+
+    nodes_per_segment: int | Literal["auto"] = Field(
+        "auto", description="collocation nodes N per waypoint segment, or 'auto'"
+    )
+    nodes_per_metre: float = Field(0.5, gt=0, description="node density used by 'auto' [1/m]")
+    min_nodes: int = Field(10, ge=2, description="fewest nodes per segment with 'auto'")
+    max_nodes: int = Field(200, ge=2, description="most nodes per segment with 'auto'")
+    waypoint_tolerance_m: float = Field(0.5, gt=0, description="sigma_w of Eq. 10 [m]")
+    cruise_speed_mps: float | None = Field(
+        None, gt=0, description="initial-guess speed; default 80 % of the limit [m/s]"
+    )
+    weights: PlannerWeights = Field(PlannerWeights(), description="cost weights")
+    solver: Literal["ipopt", "fatrop"] = Field("ipopt", description="NLP solver")
+    max_iter: int = Field(500, ge=1, description="solver iteration limit")
+    tol: float = Field(1e-6, gt=0, description="solver convergence tolerance")
+    soft_max_height: Literal["auto", "never", "always"] = Field(
+        "auto", description="make h+ soft: 'auto' retries with slack when infeasible"
+    )
+    soft_penalty: float = Field(1000.0, gt=0, description="exact penalty on h+ slack [1/m]")
+
+    @field_validator("nodes_per_segment")
+    @classmethod
+    def _nodes(cls, n: int | str) -> int | str:
+        if isinstance(n, int) and n < 2:
+            raise ValueError(f"nodes_per_segment must be at least 2, got {n}")
+        return n
+
+    @model_validator(mode="after")
+    def _range(self) -> PlannerConfig:
+        if self.min_nodes > self.max_nodes:
+            raise ValueError(f"min_nodes ({self.min_nodes}) exceeds max_nodes ({self.max_nodes})")
+        return self
+
+
+# --------------------------------------------------------------------------- #
+# controller, wind, simulation
+# --------------------------------------------------------------------------- #
+class MpcWeights(_Section):
+    """Diagonal weights of Eq. 22."""
+
+    position: tuple[float, float, float] = Field((80.0, 80.0, 120.0), description="Q on x, y, z [1/m^2]")
+    velocity: tuple[float, float, float] = Field((20.0, 20.0, 30.0), description="Q on vx, vy, vz [s^2/m^2]")
+    attitude: tuple[float, float] = Field((5.0, 5.0), description="Q on roll, pitch [1/rad^2]")
+    thrust: float = Field(1.0, ge=0, description="R on thrust [s^4/m^2]")
+    attitude_cmd: tuple[float, float] = Field((20.0, 20.0), description="R on roll, pitch commands [1/rad^2]")
+    terminal_scale: float = Field(1.0, gt=0, description="scale of the terminal weight [-]")
+
+
+class ControllerConfig(_Section):
+    """NMPC and EKF settings (Sec. 4)."""
+
+    rate_hz: float = Field(50.0, gt=0, le=500, description="control rate [Hz]")
+    dt_s: float = Field(0.1, gt=0, description="prediction step [s]")
+    horizon: int = Field(20, ge=2, le=200, description="prediction steps N")
+    qp_solver: Literal["hpipm", "qpoases"] = Field("hpipm", description="QP solver of the RTI")
+    weights: MpcWeights = Field(MpcWeights(), description="cost weights")
+    use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
+    hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
+
+
+class WindConfig(_Section):
+    """Wind acting on the simulated vehicle."""
+
+    mean_mps: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="mean wind, ENU [m/s]")
+    turbulence: Literal["none", "light", "moderate", "severe"] = Field("none", description="Dryden intensity")
+    gusts: list[dict[str, float]] = Field(
+        default_factory=list, description="discrete gusts {t_s, duration_s, amplitude_mps, direction_deg}"
+    )
+    seed: int = Field(0, description="random seed")
+
+
+class SimulationConfig(_Section):
+    """Closed-loop simulation settings (Sec. 5.4)."""
+
+    plant_rate_hz: float = Field(400.0, ge=100, description="plant integration rate [Hz]")
+    estimate_rate_hz: float = Field(100.0, gt=0, description="autopilot state-estimate rate [Hz]")
+    position_noise_m: float = Field(0.005, ge=0, description="estimate position noise std [m]")
+    velocity_noise_mps: float = Field(0.01, ge=0, description="estimate velocity noise std [m/s]")
+    attitude_noise_rad: float = Field(0.002, ge=0, description="estimate attitude noise std [rad]")
+    estimate_delay_s: float = Field(0.0, ge=0, description="estimate latency [s]")
+    takeoff_height_m: float | None = Field(
+        None, gt=0, description="take-off height above terrain; default desired_m [m]"
+    )
+    max_duration_s: float = Field(600.0, gt=0, description="abort after this simulated time [s]")
+    seed: int = Field(0, description="random seed")
+
+
+class Mission(_Section):
+    """A whole mission file."""
+
+    name: str = Field("mission", description="mission name, used in reports")
+    terrain: TerrainConfig
+    waypoints: WaypointsConfig
+    altitude: AltitudeConfig = AltitudeConfig()
+    planner: PlannerConfig = PlannerConfig()
+    vehicle: str | dict[str, Any] = Field(
+        "friends-hexacopter", description="preset name or parameter mapping"
+    )
+    controller: ControllerConfig = ControllerConfig()
+    wind: WindConfig = WindConfig()
+    simulation: SimulationConfig = SimulationConfig()
+    source: Path | None = Field(None, description="file the mission was loaded from (set by the loader)")
+
+    @field_validator("vehicle")
+    @classmethod
+    def _vehicle(cls, v: str | dict[str, Any]) -> str | dict[str, Any]:
+        resolve_vehicle(v)  # raises ValueError naming the field
+        return v
+
+    def vehicle_params(self) -> VehicleParams:
+        """The resolved vehicle parameters."""
+        return resolve_vehicle(self.vehicle)
+
+    def base_dir(self) -> Path:
+        """Folder that relative paths in the mission are taken from."""
+        return self.source.parent if self.source is not None else Path.cwd()
+
+    def dem_path(self) -> Path | None:
+        """Absolute path of the DEM, or None for a synthetic terrain."""
+        if self.terrain.dem is None:
+            return None
+        dem = Path(self.terrain.dem).expanduser()
+        return dem if dem.is_absolute() else (self.base_dir() / dem)
+
+
+def _loc(loc: tuple[int | str, ...]) -> str:
+    parts: list[str] = []
+    for item in loc:
+        if isinstance(item, int):
+            parts.append(f"[{item}]")
+        elif item in ("function-after", "function-before") or "[" in str(item):
+            continue
+        else:
+            parts.append(("." if parts else "") + str(item))
+    return "".join(parts) or "(top level)"
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    """One line naming the file and the field path of the first error."""
+    err = exc.errors()[0]
+    where = _loc(tuple(err["loc"]))
+    msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key"
+    more = len(exc.errors()) - 1
+    tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
+    return f"{source}: {where}: {msg}{tail}"
+
+
+def mission_from_dict(data: Mapping[str, Any], source: Path | None = None) -> Mission:
+    """Validate a mission mapping.
+
+    Raises
+    ------
+    InputError
+        Naming ``source`` and the field path.
+    """
+    name = str(source) if source is not None else "mission"
+    if not isinstance(data, Mapping):
+        raise InputError(f"{name}: expected a mapping at the top level, got {type(data).__name__}")
+    if "source" in data:
+        raise InputError(f"{name}: source: unknown key")
+    try:
+        return Mission.model_validate({**data, "source": source})
+    except ValidationError as exc:
+        raise InputError(format_validation_error(exc, name)) from None
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Load and validate a mission YAML file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The mission file.
+
+    Returns
+    -------
+    Mission
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, invalid YAML, or invalid content; the
+        message names the file and the field.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: mission file not found") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read mission file ({exc.__class__.__name__})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputError(f"{path}: not valid YAML{where}") from None
+    if data is None:
+        raise InputError(f"{path}: mission file is empty")
+    return mission_from_dict(data, source=path.resolve())
