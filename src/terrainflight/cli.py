@@ -81,6 +81,17 @@ def check(mission: MissionArg) -> None:
     typer.echo(f"  vehicle   {vp.name}, {vp.airframe.mass_kg} kg")
 
 
+# --- plan command (owned by planner.py) ---
+
+# --- fly and demo command (owned by mission.py) ---
+
+# --- report command (owned by report.py) ---
+
+# --- export command (owned by export.py) ---
+
+# --- identify command (owned by sysid.py) ---
+
+
 def main() -> None:
     """Entry point of the console script."""
     app(prog_name="terrainflight")
