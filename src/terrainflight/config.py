@@ -198,6 +198,34 @@ class MpcWeights(_Section):
     thrust: float = Field(1.0, ge=0, description="R on thrust [s^4/m^2]")
     attitude_cmd: tuple[float, float] = Field((20.0, 20.0), description="R on roll, pitch commands [1/rad^2]")
     terminal_scale: float = Field(1.0, gt=0, description="scale of the terminal weight [-]")
+    terminal: Literal["riccati", "scaled_q"] = Field(
+        "riccati", description="terminal weight: discrete Riccati solution at hover, or terminal_scale * Q"
+    )
+    slack_l1: float = Field(100.0, ge=0, description="linear penalty on soft state-bound violation [-]")
+    slack_l2: float = Field(1000.0, gt=0, description="quadratic penalty on soft state-bound violation [-]")
+
+
+class EkfConfig(_Section):
+    """External-force EKF settings (Sec. 4.1): noise densities, gating, limits."""
+
+    accel_noise: float = Field(0.5, gt=0, description="velocity process noise density [m/s^2/sqrt(Hz)]")
+    position_noise: float = Field(0.02, gt=0, description="position process noise density [m/sqrt(s)]")
+    attitude_noise: float = Field(0.05, gt=0, description="attitude process noise density [rad/sqrt(s)]")
+    rate_noise: float = Field(2.0, gt=0, description="angular-rate process noise density [rad/s^1.5]")
+    force_noise: float = Field(4.0, gt=0, description="external-force random-walk density [N/sqrt(s)]")
+    meas_position_std: float = Field(0.01, gt=0, description="position measurement std [m]")
+    meas_velocity_std: float = Field(0.02, gt=0, description="velocity measurement std [m/s]")
+    meas_attitude_std: float = Field(0.01, gt=0, description="attitude measurement std [rad]")
+    init_force_std: float = Field(3.0, gt=0, description="initial external-force std [N]")
+    gate_chi2: float = Field(
+        30.0, gt=0, description="innovation gate on the squared Mahalanobis distance (9 dof) [-]"
+    )
+    max_rejections: int = Field(
+        25, ge=1, description="consecutive gated measurements before the filter re-initializes"
+    )
+    force_max_n: float = Field(30.0, gt=0, description="clamp of each external-force component [N]")
+    speed_max_mps: float = Field(30.0, gt=0, description="clamp of each velocity component [m/s]")
+    rate_max_rps: float = Field(10.0, gt=0, description="clamp of each Euler-angle rate [rad/s]")
 
 
 class ControllerConfig(_Section):
@@ -210,6 +238,14 @@ class ControllerConfig(_Section):
     weights: MpcWeights = Field(MpcWeights(), description="cost weights")
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
     hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
+    qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
+    hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = Field(
+        "robust", description="HPIPM interior-point preset"
+    )
+    max_consecutive_failures: int = Field(
+        5, ge=1, description="failed QPs in a row before the NMPC re-initializes and commands hover"
+    )
+    ekf: EkfConfig = Field(EkfConfig(), description="external-force EKF settings")
 
 
 class WindConfig(_Section):
