@@ -36,6 +36,10 @@ class _Section(BaseModel):
 # --------------------------------------------------------------------------- #
 # terrain
 # --------------------------------------------------------------------------- #
+WALL_RESOLUTION_M = 0.25
+"""Default grid spacing of a synthetic wall [m]: four nodes across each 1 m flank."""
+
+
 class SyntheticTerrain(_Section):
     """A generated terrain for tests and the paper's scenarios (local metres)."""
 
@@ -50,6 +54,17 @@ class SyntheticTerrain(_Section):
     hills: int = Field(5, ge=1, description="number of Gaussian hills (kind=hills)")
     hill_sigma_m: float = Field(20.0, gt=0, description="hill standard deviation [m]")
     seed: int = Field(0, description="random seed for the hills layout")
+    edge_m: float = Field(
+        1.0, ge=0, description="width of the smooth flanks outside the wall box (kind=wall) [m]"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _wall_resolution(cls, data: Any) -> Any:
+        # a wall needs a fine grid to resolve its flanks (see docs/terrain.md)
+        if isinstance(data, Mapping) and data.get("kind") == "wall" and "resolution_m" not in data:
+            return {**data, "resolution_m": WALL_RESOLUTION_M}
+        return data
 
     @model_validator(mode="after")
     def _extent(self) -> SyntheticTerrain:
@@ -75,6 +90,9 @@ class TerrainConfig(_Section):
     resolution_m: float | None = Field(None, gt=0, description="resample to this planning resolution [m]")
     max_fill_cells: int = Field(16, ge=0, description="largest nodata hole filled from neighbours [cells]")
     smoothing: float = Field(0.0, ge=0, description="B-spline smoothing factor (0 = interpolate)")
+    corridor_halfwidth_m: float = Field(
+        10.0, ge=0, description="half-width around each waypoint segment that must have data [m]"
+    )
     footprint: FootprintConfig = Field(FootprintConfig(), description="footprint clearance settings")
 
     @model_validator(mode="after")
