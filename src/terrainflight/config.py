@@ -19,12 +19,13 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
 
 from terrainflight.errors import InputError
-from terrainflight.vehicle import VehicleParams, resolve_vehicle
+from terrainflight.vehicle import VehicleParams, load_vehicle_file, resolve_vehicle
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -302,7 +303,8 @@ class Mission(_Section):
     altitude: AltitudeConfig = AltitudeConfig()
     planner: PlannerConfig = PlannerConfig()
     vehicle: str | dict[str, Any] = Field(
-        "friends-hexacopter", description="preset name or parameter mapping"
+        "friends-hexacopter",
+        description="preset name, parameter mapping, or {file: VEHICLE.yaml} (relative to the mission file)",
     )
     controller: ControllerConfig = ControllerConfig()
     wind: WindConfig = WindConfig()
@@ -311,12 +313,23 @@ class Mission(_Section):
 
     @field_validator("vehicle")
     @classmethod
-    def _vehicle(cls, v: str | dict[str, Any]) -> str | dict[str, Any]:
+    def _vehicle(cls, v: str | dict[str, Any], info: ValidationInfo) -> str | dict[str, Any]:
+        if isinstance(v, dict) and "file" in v:
+            # a vehicle file (e.g. from `terrainflight identify`); loaded now when the loader
+            # says where the mission lives, otherwise by vehicle_params()
+            if set(v) != {"file"} or not isinstance(v["file"], str):
+                raise ValueError("with 'file', give only the path of a vehicle YAML file")
+            base = (info.context or {}).get("base_dir")
+            if base is not None:
+                load_vehicle_file(_vehicle_path(v["file"], base))  # InputError is a ValueError
+            return v
         resolve_vehicle(v)  # raises ValueError naming the field
         return v
 
     def vehicle_params(self) -> VehicleParams:
-        """The resolved vehicle parameters."""
+        """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
+        if isinstance(self.vehicle, dict) and "file" in self.vehicle:
+            return load_vehicle_file(_vehicle_path(self.vehicle["file"], self.base_dir()))
         return resolve_vehicle(self.vehicle)
 
     def base_dir(self) -> Path:
@@ -329,6 +342,11 @@ class Mission(_Section):
             return None
         dem = Path(self.terrain.dem).expanduser()
         return dem if dem.is_absolute() else (self.base_dir() / dem)
+
+
+def _vehicle_path(file: str, base_dir: Path) -> Path:
+    path = Path(file).expanduser()
+    return path if path.is_absolute() else Path(base_dir) / path
 
 
 def _loc(loc: tuple[int | str, ...]) -> str:
@@ -369,7 +387,8 @@ def mission_from_dict(data: Mapping[str, Any], source: Path | None = None) -> Mi
     if "source" in data:
         raise InputError(f"{name}: source: unknown key")
     try:
-        return Mission.model_validate({**data, "source": source})
+        base_dir = source.parent if source is not None else Path.cwd()
+        return Mission.model_validate({**data, "source": source}, context={"base_dir": base_dir})
     except ValidationError as exc:
         raise InputError(format_validation_error(exc, name)) from None
 
