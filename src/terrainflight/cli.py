@@ -89,7 +89,50 @@ def check(mission: MissionArg) -> None:
 
 # --- export command (owned by export.py) ---
 
+
 # --- identify command (owned by sysid.py) ---
+@app.command()
+def identify(
+    log: Annotated[Path, typer.Argument(help="PX4 ULog (.ulg) or CSV log (t, roll_cmd, ..., yaw).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Vehicle parameter YAML to write.")],
+    window: Annotated[
+        str | None, typer.Option(help="Fitting window START:END [s since log start]; default automatic.")
+    ] = None,
+    delay: Annotated[bool, typer.Option("--delay/--no-delay", help="Also fit a pure input delay.")] = False,
+    preset: Annotated[
+        str, typer.Option(help="Vehicle preset kept for unidentified axes.")
+    ] = "friends-hexacopter",
+    rate: Annotated[
+        float | None, typer.Option(help="Resampling rate [Hz]; default the attitude rate.")
+    ] = None,
+    plot: Annotated[Path | None, typer.Option(help="Plot PNG; default <out>_fit.png beside --out.")] = None,
+    no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the fit as JSON on stdout.")] = False,
+) -> None:
+    """Identify the attitude inner-loop models (Eq. 3 and 4) from a flight log."""
+    import json
+
+    from terrainflight import sysid
+
+    def run() -> sysid.Identification:
+        opts = sysid.IdentifyOptions(fit_delay=delay, rate_hz=rate)
+        return sysid.run_identify(
+            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot
+        )
+
+    result = guarded(run)
+    notes = [f"terrainflight: note: {line}" for line in result.kept_from_preset()]
+    if json_out:
+        typer.echo(json.dumps(result.to_json(), indent=2))
+        for line in notes:
+            typer.echo(line, err=True)
+        return
+    typer.echo(f"{log}: identified ({result.status})")
+    for line in result.summary_lines():
+        typer.echo(line)
+    for line in notes:
+        typer.echo(line)
+    typer.echo(f"wrote {out}")
 
 
 def main() -> None:

@@ -325,6 +325,28 @@ class Identification:
                 lines.append(f"{name} second order (planner_attitude): {ax.reason_second}; preset value kept")
         return lines
 
+    def summary_lines(self) -> list[str]:
+        """A short human-readable table of the fits, one line per axis and model."""
+        a, b = self.window_s
+        lines = [f"window {a:.2f}-{b:.2f} s ({len(self.log.t)} samples at {1 / self.log.dt:.1f} Hz)"]
+        for name in AXES:
+            ax = self.axes[name]
+            if ax.first_order is None or ax.second_order is None:
+                lines.append(f"  {name:<5}  not fitted: {ax.reason_first}")
+                continue
+            f1, f2 = ax.first_order, ax.second_order
+            p1, p2 = f1.params, f2.params
+            lines.append(
+                f"  {name:<5}  1st  K {p1['K']:.3f}  tau {p1['tau']:.3f} s  delay {p1['delay']:.3f} s"
+                f"  VAF {f1.vaf:.3f} (val {f1.vaf_validation:.3f}){'' if ax.identified_first else '  [not used]'}"
+            )
+            lines.append(
+                f"  {'':<5}  2nd  K {p2['K']:.3f}  omega {p2['omega']:.2f} rad/s  xi {p2['xi']:.3f}"
+                f"  delay {p2['delay']:.3f} s  VAF {f2.vaf:.3f} (val {f2.vaf_validation:.3f})"
+                f"{'' if ax.identified_second else '  [not used]'}"
+            )
+        return lines
+
     def vehicle_spec(self) -> dict[str, Any]:
         """The mission-file ``vehicle`` mapping: preset plus identified inner loops."""
         base = PRESETS[self.preset]
