@@ -86,8 +86,44 @@ def check(mission: MissionArg) -> None:
 # --- fly and demo command (owned by mission.py) ---
 
 # --- report command (owned by report.py) ---
+FolderArg = Annotated[
+    Path, typer.Argument(help="Result folder (plan.json, trajectory.csv, ...).", show_default=False)
+]
+
+
+@app.command()
+def report(folder: FolderArg) -> None:
+    """Write the figures (PNG) and the self-contained report.html of a result folder."""
+    from terrainflight.report import build_report
+
+    path = guarded(lambda: build_report(folder))
+    typer.echo(f"report: {path}")
+
 
 # --- export command (owned by export.py) ---
+@app.command()
+def export(
+    folder: FolderArg,
+    fmt: Annotated[
+        str | None, typer.Option("--format", "-f", help="qgc, wpl, kml, geojson or csv.", show_default=False)
+    ] = None,
+    rate: Annotated[float, typer.Option("--rate", help="Sample rate of the csv export [Hz].")] = 10.0,
+    tolerance: Annotated[float, typer.Option("--tolerance", help="3-D path thinning tolerance [m].")] = 0.25,
+    source: Annotated[str, typer.Option("--source", help="What csv samples: plan or flight.")] = "plan",
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Output file [default: DIR/trajectory.<ext>].")
+    ] = None,
+) -> None:
+    """Export a result folder for QGroundControl, MAVLink tools, Google Earth, GIS or a spreadsheet."""
+    from terrainflight.export import FORMATS, run_export
+
+    if fmt is None:
+        fail(f"export: --format is required (one of {', '.join(FORMATS)})")
+    res = guarded(
+        lambda: run_export(folder, str(fmt), out=out, rate_hz=rate, tolerance_m=tolerance, source=source)
+    )
+    extra = f", max deviation {res.max_deviation_m:.3f} m" if res.max_deviation_m is not None else ""
+    typer.echo(f"{res.format}: {res.path} ({res.points} points{extra})")
 
 
 # --- identify command (owned by sysid.py) ---

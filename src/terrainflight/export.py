@@ -1,0 +1,1049 @@
+"""Read a result folder and export it to the formats other tools read.
+
+A result folder holds what ``terrainflight plan`` and ``fly`` write (see
+ARCHITECTURE.md, "Contracts"): ``plan.json`` + ``trajectory.csv`` (+
+``terrain.npz``) and, after a flight, ``flight.json`` + ``flight.csv``.
+:func:`load_results` reads it into a :class:`Results` object that the exports
+here and the figures in :mod:`terrainflight.report` share.
+
+Formats (:func:`run_export`):
+
+* ``qgc`` -- a QGroundControl plan file (``.plan``, JSON): take-off, the
+  trajectory thinned to a 3-D tolerance as ``MAV_CMD_NAV_WAYPOINT`` items with
+  altitudes AMSL in ``MAV_FRAME_GLOBAL`` (QGC altitude mode "Absolute"), land.
+* ``wpl`` -- the same mission as a MAVLink waypoint list (``QGC WPL 110``).
+* ``kml`` / ``geojson`` -- planned path, waypoints and (after a flight) the
+  flown path in WGS84 for Google Earth and GIS tools.
+* ``csv`` -- the planned (or flown) trajectory resampled at a chosen rate,
+  with longitude, latitude and altitude AMSL.
+
+Coordinates: the local frame is ENU metres with CRS coordinates = local +
+``plan.json`` ``origin``; :class:`Georef` maps it to WGS84 longitude/latitude
+with pyproj and back. Heights are the DEM's own vertical datum, which for the
+USGS/national DEMs in use is orthometric (mean sea level); they are written
+unchanged as "AMSL" (no geoid model is applied, so GeoJSON's strict
+ellipsoidal-height reading would be off by the local geoid undulation).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import itertools
+import json
+import math
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError
+from scipy.interpolate import RegularGridInterpolator
+
+from terrainflight.errors import InputError
+
+# --------------------------------------------------------------------------- #
+# file names of the result folder (ARCHITECTURE.md contracts)
+# --------------------------------------------------------------------------- #
+PLAN_JSON = "plan.json"
+TRAJECTORY_CSV = "trajectory.csv"
+TERRAIN_NPZ = "terrain.npz"
+FLIGHT_JSON = "flight.json"
+FLIGHT_CSV = "flight.csv"
+
+TRAJECTORY_REQUIRED = ("t", "x", "y", "z")
+FLIGHT_REQUIRED = ("t", "x", "y", "z")
+
+Format = Literal["qgc", "wpl", "kml", "geojson", "csv"]
+FORMATS: tuple[str, ...] = ("qgc", "wpl", "kml", "geojson", "csv")
+SUFFIX = {"qgc": ".plan", "wpl": ".waypoints", "kml": ".kml", "geojson": ".geojson", "csv": ".csv"}
+
+# MAVLink numbers used in the mission exports (common.xml)
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_CHANGE_SPEED = 178
+MAV_FRAME_GLOBAL = 0  # WGS84 lat/lon, altitude above mean sea level
+MAV_FRAME_MISSION = 2  # not a coordinate frame: a mission command
+MAV_AUTOPILOT_PX4 = 12
+MAV_TYPE_HEXAROTOR = 13
+#: QGroundControl's altitude mode "Absolute" (AMSL, MAV_FRAME_GLOBAL); the same number in
+#: QGC's older ``AltMode`` and newer ``AltitudeFrame`` enumerations.
+QGC_ALTITUDE_MODE_ABSOLUTE = 2
+KML_NS = "http://www.opengis.net/kml/2.2"
+
+
+# --------------------------------------------------------------------------- #
+# georeference
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class Georef:
+    """Map between the local ENU frame and WGS84 (EPSG:4326).
+
+    Parameters
+    ----------
+    crs : str
+        Metric CRS of the local frame, e.g. ``"EPSG:26911"``.
+    origin_x, origin_y : float
+        CRS coordinates of the local origin [m]: CRS = local + origin.
+    """
+
+    crs: str
+    origin_x: float
+    origin_y: float
+    _fwd: Transformer = field(init=False, repr=False, compare=False)
+    _inv: Transformer = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        try:
+            src = CRS.from_user_input(self.crs)
+        except CRSError:
+            raise InputError(f"{PLAN_JSON}: crs: unknown CRS {self.crs!r}") from None
+        if not src.is_projected:
+            raise InputError(f"{PLAN_JSON}: crs: {self.crs!r} is not a projected (metric) CRS")
+        object.__setattr__(self, "_fwd", Transformer.from_crs(src, "EPSG:4326", always_xy=True))
+        object.__setattr__(self, "_inv", Transformer.from_crs("EPSG:4326", src, always_xy=True))
+
+    def to_wgs84(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Longitude, latitude [deg] of local ``(x, y)`` [m] (any matching shapes)."""
+        ex = np.asarray(x, dtype=float) + self.origin_x
+        ny = np.asarray(y, dtype=float) + self.origin_y
+        lon, lat = self._fwd.transform(ex, ny)
+        return np.asarray(lon, dtype=float), np.asarray(lat, dtype=float)
+
+    def from_wgs84(self, lon: np.ndarray | float, lat: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Local ``(x, y)`` [m] of longitude, latitude [deg]."""
+        ex, ny = self._inv.transform(np.asarray(lon, dtype=float), np.asarray(lat, dtype=float))
+        return np.asarray(ex, dtype=float) - self.origin_x, np.asarray(ny, dtype=float) - self.origin_y
+
+    def from_crs(self, crs: str, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local ``(x, y)`` [m] of coordinates ``(a, b)`` in another CRS (lon, lat for EPSG:4326)."""
+        t = Transformer.from_crs(CRS.from_user_input(crs), CRS.from_user_input(self.crs), always_xy=True)
+        ex, ny = t.transform(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+        return np.asarray(ex, dtype=float) - self.origin_x, np.asarray(ny, dtype=float) - self.origin_y
+
+
+# --------------------------------------------------------------------------- #
+# the result folder
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class TerrainGrid:
+    """The local terrain grid written beside ``plan.json`` (``terrain.npz``).
+
+    Parameters
+    ----------
+    x : numpy.ndarray, shape (nx,)
+        East node coordinates [m], increasing.
+    y : numpy.ndarray, shape (ny,)
+        North node coordinates [m], increasing.
+    z : numpy.ndarray, shape (ny, nx)
+        Terrain elevation [m], ``z[j, i]`` at ``(x[i], y[j])``.
+    clearance_z : numpy.ndarray, shape (ny, nx)
+        Footprint clearance surface the planner keeps its height above [m].
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    clearance_z: np.ndarray
+
+    @functools.cached_property
+    def _interpolators(self) -> dict[str, RegularGridInterpolator]:
+        return {
+            name: RegularGridInterpolator(
+                (self.y, self.x), g, method="linear", bounds_error=False, fill_value=None
+            )
+            for name, g in (("z", self.z), ("clearance_z", self.clearance_z))
+        }
+
+    def _interp(self, name: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        f = self._interpolators[name]
+        xx = np.clip(np.asarray(x, dtype=float), self.x[0], self.x[-1])
+        yy = np.clip(np.asarray(y, dtype=float), self.y[0], self.y[-1])
+        return f(np.stack([yy.ravel(), xx.ravel()], axis=-1)).reshape(xx.shape)
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear terrain height [m] at local ``(x, y)`` [m], clamped to the grid."""
+        return self._interp("z", x, y)
+
+    def clearance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear clearance-surface height [m] at local ``(x, y)`` [m]."""
+        return self._interp("clearance_z", x, y)
+
+
+@dataclass(frozen=True)
+class Results:
+    """Everything in one result folder.
+
+    Attributes
+    ----------
+    folder : Path
+        The folder.
+    plan : dict
+        ``plan.json``.
+    trajectory : dict of str to numpy.ndarray
+        ``trajectory.csv`` columns, each shape (n,).
+    terrain : TerrainGrid or None
+        ``terrain.npz`` if present.
+    flight : dict or None
+        ``flight.json`` if present.
+    flight_log : dict of str to numpy.ndarray or None
+        ``flight.csv`` columns if present (``phase`` as strings).
+    """
+
+    folder: Path
+    plan: dict[str, Any]
+    trajectory: dict[str, np.ndarray]
+    terrain: TerrainGrid | None = None
+    flight: dict[str, Any] | None = None
+    flight_log: dict[str, np.ndarray] | None = None
+
+    @property
+    def has_flight(self) -> bool:
+        """Whether a flight was recorded in the folder."""
+        return self.flight is not None and self.flight_log is not None
+
+    @property
+    def mission(self) -> dict[str, Any]:
+        """The validated mission stored in ``plan.json`` (empty if absent)."""
+        m = self.plan.get("mission")
+        return m if isinstance(m, dict) else {}
+
+    @property
+    def name(self) -> str:
+        """Mission name, or the folder name."""
+        return str(self.mission.get("name") or self.folder.name)
+
+    @property
+    def georef(self) -> Georef | None:
+        """Local frame to WGS84, or None when the plan has no CRS (synthetic terrain)."""
+        crs = self.plan.get("crs")
+        if not crs:
+            return None
+        origin = self.plan.get("origin") or {}
+        try:
+            ox, oy = float(origin["x"]), float(origin["y"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{self.folder / PLAN_JSON}: origin: needs numbers 'x' and 'y'") from None
+        return Georef(str(crs), ox, oy)
+
+    def require_georef(self) -> Georef:
+        """:attr:`georef`, or an :class:`InputError` saying why a geographic export is impossible."""
+        g = self.georef
+        if g is None:
+            raise InputError(
+                f"{self.folder / PLAN_JSON}: crs is empty (synthetic terrain?); "
+                "geographic exports need a georeferenced DEM"
+            )
+        return g
+
+    def altitude_window(self) -> tuple[float | None, float | None, float | None]:
+        """``(min_m, desired_m, max_m)`` above terrain from the mission (None if unknown)."""
+        alt = self.plan.get("altitude") or self.mission.get("altitude") or {}
+
+        def num(key: str) -> float | None:
+            v = alt.get(key)
+            return float(v) if isinstance(v, int | float) else None
+
+        return num("min_m"), num("desired_m"), num("max_m")
+
+    def waypoint_tolerance_m(self) -> float | None:
+        """The planner's waypoint tolerance sigma_w [m], if known."""
+        v = self.plan.get("waypoint_tolerance_m")
+        if not isinstance(v, int | float):
+            v = (self.mission.get("planner") or {}).get("waypoint_tolerance_m")
+        return float(v) if isinstance(v, int | float) else None
+
+    def waypoints_local(self) -> np.ndarray:
+        """Horizontal waypoints in the local frame [m], shape (n, 2).
+
+        Taken from ``plan.json`` ``waypoints_local_m`` (or ``waypoints``) when
+        the planner wrote them (``[[x, y], ...]`` or ``[{"x":.., "y":..}, ...]``,
+        local metres),
+        otherwise converted from the mission's waypoints and their CRS.
+        """
+        src = f"{self.folder / PLAN_JSON}"
+        wp = self.plan.get("waypoints_local_m", self.plan.get("waypoints"))
+        if isinstance(wp, Mapping):
+            wp = wp.get("local") or wp.get("points")
+        if isinstance(wp, list) and wp:
+            try:
+                pts = [
+                    (float(p["x"]), float(p["y"])) if isinstance(p, Mapping) else (float(p[0]), float(p[1]))
+                    for p in wp
+                ]
+            except (KeyError, IndexError, TypeError, ValueError):
+                raise InputError(f"{src}: waypoints: expected [[x, y], ...] in local metres") from None
+            return np.asarray(pts, dtype=float)
+        mw = self.mission.get("waypoints") or {}
+        points = mw.get("points")
+        if not points:
+            raise InputError(f"{src}: no waypoints (neither 'waypoints' nor 'mission.waypoints.points')")
+        arr = np.asarray(points, dtype=float)
+        crs = str(mw.get("crs", "local")).strip()
+        if crs.lower() == "local":
+            return arr
+        g = self.require_georef()
+        if crs.lower() == "dem":
+            return arr - np.array([g.origin_x, g.origin_y])
+        x, y = g.from_crs(crs, arr[:, 0], arr[:, 1])
+        return np.stack([x, y], axis=1)
+
+    def waypoint_indices(self, columns: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """Index of the trajectory sample nearest to each waypoint, shape (n,), non-decreasing."""
+        cols = self.trajectory if columns is None else columns
+        wps = self.waypoints_local()
+        xy = np.stack([cols["x"], cols["y"]], axis=1)
+        out: list[int] = []
+        start = 0
+        for w in wps:
+            d = np.hypot(*(xy[start:] - w).T)
+            k = start + int(np.argmin(d))
+            out.append(k)
+            start = k
+        return np.asarray(out, dtype=int)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON (line {exc.lineno})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object at the top level")
+    return data
+
+
+def read_csv_columns(path: Path, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Read a CSV file with a header into columns.
+
+    Numeric columns become float arrays; columns with any non-numeric cell
+    (such as ``phase``) stay string arrays.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, no rows, ragged rows, or a missing required column
+        (the message names the file and the column).
+    """
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    if len(rows) < 2:
+        raise InputError(f"{path}: no data rows")
+    header = [h.strip() for h in rows[0]]
+    body = [r for r in rows[1:] if r]
+    for i, r in enumerate(body):
+        if len(r) != len(header):
+            raise InputError(f"{path}: row {i + 2} has {len(r)} values, header has {len(header)}")
+    for name in required:
+        if name not in header:
+            raise InputError(f"{path}: missing column {name!r}")
+    cols: dict[str, np.ndarray] = {}
+    for j, name in enumerate(header):
+        raw = [r[j] for r in body]
+        try:
+            cols[name] = np.array([float(v) if v.strip() != "" else math.nan for v in raw], dtype=float)
+        except ValueError:
+            cols[name] = np.array([v.strip() for v in raw], dtype=object)
+    for name in required:
+        if cols[name].dtype == object:
+            raise InputError(f"{path}: column {name!r} is not numeric")
+    return cols
+
+
+def _read_terrain(path: Path) -> TerrainGrid:
+    try:
+        with np.load(path) as npz:
+            x, y, z = (np.asarray(npz[k], dtype=float) for k in ("x", "y", "z"))
+            cz = np.asarray(npz["clearance_z"], dtype=float) if "clearance_z" in npz.files else z
+    except KeyError as exc:
+        raise InputError(f"{path}: missing array {exc.args[0]!r}") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    if z.shape != (y.size, x.size) or cz.shape != z.shape:
+        raise InputError(f"{path}: z has shape {z.shape}, expected (len(y), len(x)) = ({y.size}, {x.size})")
+    return TerrainGrid(x=x, y=y, z=z, clearance_z=cz)
+
+
+def load_results(folder: str | Path, need_flight: bool = False) -> Results:
+    """Read a result folder.
+
+    Parameters
+    ----------
+    folder : str or Path
+        Folder written by ``terrainflight plan`` / ``fly``.
+    need_flight : bool, optional
+        Require ``flight.json`` and ``flight.csv``.
+
+    Returns
+    -------
+    Results
+
+    Raises
+    ------
+    InputError
+        Not a folder, no ``plan.json``/``trajectory.csv`` (or no flight when
+        ``need_flight``), or a malformed file; one line naming it.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"{folder}: folder not found")
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder")
+    plan_path, traj_path = folder / PLAN_JSON, folder / TRAJECTORY_CSV
+    if not plan_path.is_file():
+        raise InputError(
+            f"{folder}: no results here ({PLAN_JSON} not found; run 'terrainflight plan' or 'fly')"
+        )
+    if not traj_path.is_file():
+        raise InputError(f"{folder}: {TRAJECTORY_CSV} not found beside {PLAN_JSON}")
+    plan = _read_json(plan_path)
+    traj = read_csv_columns(traj_path, TRAJECTORY_REQUIRED)
+    terrain = _read_terrain(folder / TERRAIN_NPZ) if (folder / TERRAIN_NPZ).is_file() else None
+    flight = flight_log = None
+    fj, fc = folder / FLIGHT_JSON, folder / FLIGHT_CSV
+    if fj.is_file() or fc.is_file():
+        if not (fj.is_file() and fc.is_file()):
+            missing = FLIGHT_CSV if fj.is_file() else FLIGHT_JSON
+            raise InputError(
+                f"{folder}: {missing} not found (a flight needs both {FLIGHT_JSON} and {FLIGHT_CSV})"
+            )
+        flight = _read_json(fj)
+        flight_log = read_csv_columns(fc, FLIGHT_REQUIRED)
+    elif need_flight:
+        raise InputError(f"{folder}: no flight here ({FLIGHT_JSON} not found; run 'terrainflight fly')")
+    return Results(
+        folder=folder, plan=plan, trajectory=traj, terrain=terrain, flight=flight, flight_log=flight_log
+    )
+
+
+# --------------------------------------------------------------------------- #
+# path thinning
+# --------------------------------------------------------------------------- #
+def thin_path(
+    points: np.ndarray,
+    tolerance_m: float,
+    keep: Iterable[int] = (),
+    accept: Callable[[int, int], bool] | None = None,
+) -> np.ndarray:
+    """Douglas-Peucker thinning of a 3-D polyline.
+
+    Every dropped point lies within ``tolerance_m`` of the straight segment
+    between the kept points around it.
+
+    Parameters
+    ----------
+    points : numpy.ndarray, shape (n, 3)
+        The path [m].
+    tolerance_m : float
+        Largest allowed distance of a dropped point from the thinned path [m].
+    keep : iterable of int, optional
+        Indices that must stay (e.g. the mission's waypoints).
+    accept : callable, optional
+        ``accept(i, j)`` may veto the straight segment from point ``i`` to
+        ``j`` (e.g. because it comes too close to the terrain); the span is
+        then split at its farthest point.
+
+    Returns
+    -------
+    numpy.ndarray of int
+        Sorted indices of the kept points; always includes the first and last.
+    """
+    pts = np.asarray(points, dtype=float)
+    n = len(pts)
+    if n <= 2:
+        return np.arange(n)
+    if not tolerance_m > 0:
+        raise InputError(f"--tolerance must be positive, got {tolerance_m}")
+    kept = np.zeros(n, dtype=bool)
+    kept[[0, n - 1]] = True
+    for k in keep:
+        kept[int(k)] = True
+    anchors = np.flatnonzero(kept)
+    stack = list(itertools.pairwise(anchors))
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        a, b = pts[i], pts[j]
+        ab = b - a
+        L2 = float(ab @ ab)
+        seg = pts[i + 1 : j] - a
+        if L2 > 0:
+            s = np.clip(seg @ ab / L2, 0.0, 1.0)
+            d = np.linalg.norm(seg - s[:, None] * ab, axis=1)
+        else:
+            d = np.linalg.norm(seg, axis=1)
+        m = int(np.argmax(d))
+        if d[m] > tolerance_m or (accept is not None and not accept(int(i), int(j))):
+            k = i + 1 + m
+            kept[k] = True
+            stack.append((i, k))
+            stack.append((k, j))
+    return np.flatnonzero(kept)
+
+
+def _path_deviation(points: np.ndarray, idx: np.ndarray) -> float:
+    """Largest distance of any point from the thinned polyline through ``points[idx]`` [m]."""
+    worst = 0.0
+    for i, j in itertools.pairwise(idx):
+        if j - i < 2:
+            continue
+        a, ab = points[i], points[j] - points[i]
+        L2 = float(ab @ ab)
+        seg = points[i + 1 : j] - a
+        s = np.clip(seg @ ab / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(seg))
+        worst = max(worst, float(np.max(np.linalg.norm(seg - s[:, None] * ab, axis=1))))
+    return worst
+
+
+def _clearance_guard(results: Results, pts: np.ndarray) -> Callable[[int, int], bool] | None:
+    """A segment veto: a straight leg must not pass lower above the clearance surface than the
+    path itself does over that stretch (nor below h-); None without a terrain grid."""
+    terrain = results.terrain
+    if terrain is None:
+        return None
+    h_min = results.altitude_window()[0]
+    own = pts[:, 2] - terrain.clearance(pts[:, 0], pts[:, 1])
+
+    def accept(i: int, j: int) -> bool:
+        length = float(np.linalg.norm(pts[j, :2] - pts[i, :2]))
+        n = max(int(length / 0.5), 2) + 1
+        s = np.linspace(0.0, 1.0, n)
+        leg = pts[i] + s[:, None] * (pts[j] - pts[i])
+        agl = leg[:, 2] - terrain.clearance(leg[:, 0], leg[:, 1])
+        floor = float(np.min(own[i : j + 1]))
+        if h_min is not None:
+            floor = min(floor, h_min)
+        return bool(np.min(agl) >= floor - 1e-3)
+
+    return accept
+
+
+# --------------------------------------------------------------------------- #
+# mission (QGC plan / WPL)
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class MissionItem:
+    """One MAVLink mission item in global coordinates.
+
+    Parameters
+    ----------
+    command : int
+        MAV_CMD number.
+    frame : int
+        MAV_FRAME number.
+    params : tuple of float
+        param1..param4 (NaN for "unchanged").
+    lat, lon : float
+        Latitude, longitude [deg] (0 for commands without a position).
+    alt : float
+        Altitude [m] in ``frame`` (AMSL for MAV_FRAME_GLOBAL).
+    """
+
+    command: int
+    frame: int
+    params: tuple[float, float, float, float]
+    lat: float = 0.0
+    lon: float = 0.0
+    alt: float = 0.0
+
+    @property
+    def has_position(self) -> bool:
+        """Whether the item carries a coordinate."""
+        return self.frame != MAV_FRAME_MISSION
+
+
+@dataclass(frozen=True)
+class MissionExport:
+    """A mission built from a plan: home, items and how the path was thinned."""
+
+    home: tuple[float, float, float]
+    items: list[MissionItem]
+    cruise_speed_mps: float
+    kept: np.ndarray
+    max_deviation_m: float
+
+
+def _heading_deg(yaw_enu: np.ndarray) -> np.ndarray:
+    """Compass heading [deg, 0..360, clockwise from north] of ENU yaw [rad, from east]."""
+    return np.mod(90.0 - np.degrees(yaw_enu), 360.0)
+
+
+def build_mission(results: Results, tolerance_m: float) -> MissionExport:
+    """Turn the planned trajectory into mission items (take-off, thinned waypoints, land).
+
+    Parameters
+    ----------
+    results : Results
+        A result folder with a georeferenced plan.
+    tolerance_m : float
+        Douglas-Peucker tolerance in 3-D [m]; the mission waypoints are always
+        kept, and a straight leg is split where it would pass lower above the
+        clearance surface than the plan does (when ``terrain.npz`` is present).
+
+    Returns
+    -------
+    MissionExport
+    """
+    g = results.require_georef()
+    tr = results.trajectory
+    pts = np.stack([tr["x"], tr["y"], tr["z"]], axis=1)
+    wp_idx = results.waypoint_indices()
+    idx = thin_path(pts, tolerance_m, keep=wp_idx, accept=_clearance_guard(results, pts))
+    lon, lat = g.to_wgs84(pts[idx, 0], pts[idx, 1])
+    yaw = tr.get("yaw")
+    heading = _heading_deg(yaw[idx]) if yaw is not None else np.full(len(idx), math.nan)
+    sigma = results.waypoint_tolerance_m() or tolerance_m
+    if "terrain_z" in tr:
+        ground0, ground1 = float(tr["terrain_z"][0]), float(tr["terrain_z"][-1])
+    elif results.terrain is not None:
+        ground0 = float(results.terrain.height(pts[0, 0], pts[0, 1]))
+        ground1 = float(results.terrain.height(pts[-1, 0], pts[-1, 1]))
+    else:
+        ground0 = ground1 = math.nan
+    if not math.isfinite(ground0):
+        raise InputError(f"{results.folder / TRAJECTORY_CSV}: no 'terrain_z' column and no {TERRAIN_NPZ}")
+    vh = np.hypot(tr["vx"], tr["vy"]) if "vx" in tr and "vy" in tr else None
+    if vh is not None and np.any(vh > 0.05):
+        cruise = float(np.mean(vh[vh > 0.05]))
+    else:
+        t = tr["t"]
+        length = float(np.sum(np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)))
+        cruise = length / max(float(t[-1] - t[0]), 1e-9)
+    cruise = round(cruise, 2)
+
+    items: list[MissionItem] = [
+        MissionItem(
+            MAV_CMD_NAV_TAKEOFF,
+            MAV_FRAME_GLOBAL,
+            (0.0, 0.0, 0.0, float(heading[0])),
+            float(lat[0]),
+            float(lon[0]),
+            float(pts[0, 2]),
+        ),
+        MissionItem(MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_MISSION, (1.0, cruise, -1.0, 0.0)),
+    ]
+    for k in range(len(idx)):
+        items.append(
+            MissionItem(
+                MAV_CMD_NAV_WAYPOINT,
+                MAV_FRAME_GLOBAL,
+                (0.0, sigma, 0.0, float(heading[k])),
+                float(lat[k]),
+                float(lon[k]),
+                float(pts[idx[k], 2]),
+            )
+        )
+    items.append(
+        MissionItem(
+            MAV_CMD_NAV_LAND,
+            MAV_FRAME_GLOBAL,
+            (0.0, 0.0, 0.0, float(heading[-1])),
+            float(lat[-1]),
+            float(lon[-1]),
+            ground1,
+        )
+    )
+    return MissionExport(
+        home=(float(lat[0]), float(lon[0]), ground0),
+        items=items,
+        cruise_speed_mps=cruise,
+        kept=idx,
+        max_deviation_m=_path_deviation(pts, idx),
+    )
+
+
+def _json_num(v: float) -> float | None:
+    return None if not math.isfinite(v) else v
+
+
+def qgc_plan(mission: MissionExport) -> dict[str, Any]:
+    """QGroundControl ``.plan`` document (file format version 1, mission version 2)."""
+    items = []
+    for n, it in enumerate(mission.items, start=1):
+        params = [_json_num(p) for p in it.params]
+        entry: dict[str, Any] = {
+            "autoContinue": True,
+            "command": it.command,
+            "doJumpId": n,
+            "frame": it.frame,
+            "type": "SimpleItem",
+        }
+        if it.has_position:
+            entry["params"] = [*params, it.lat, it.lon, it.alt]
+            entry["Altitude"] = it.alt
+            entry["AltitudeMode"] = QGC_ALTITUDE_MODE_ABSOLUTE
+            entry["AMSLAltAboveTerrain"] = None
+        else:
+            entry["params"] = [*params, 0, 0, 0]
+        items.append(dict(sorted(entry.items())))
+    return {
+        "fileType": "Plan",
+        "geoFence": {"circles": [], "polygons": [], "version": 2},
+        "groundStation": "QGroundControl",
+        "mission": {
+            "cruiseSpeed": mission.cruise_speed_mps,
+            "firmwareType": MAV_AUTOPILOT_PX4,
+            "globalPlanAltitudeMode": QGC_ALTITUDE_MODE_ABSOLUTE,
+            "hoverSpeed": mission.cruise_speed_mps,
+            "items": items,
+            "plannedHomePosition": list(mission.home),
+            "vehicleType": MAV_TYPE_HEXAROTOR,
+            "version": 2,
+        },
+        "rallyPoints": {"points": [], "version": 2},
+        "version": 1,
+    }
+
+
+def _wpl_num(v: float) -> str:
+    if not math.isfinite(v):
+        return "nan"
+    return repr(float(v))
+
+
+def wpl_text(mission: MissionExport) -> str:
+    """MAVLink waypoint list ``QGC WPL 110``: line 0 is home, then the items (tab-separated)."""
+    lines = ["QGC WPL 110"]
+    lat, lon, alt = mission.home
+    rows = [(1, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0, 0.0), lat, lon, alt)]
+    for it in mission.items:
+        rows.append((0, it.frame, it.command, it.params, it.lat, it.lon, it.alt))
+    for seq, (cur, frame, cmd, p, la, lo, al) in enumerate(rows):
+        fields = [
+            str(seq),
+            str(cur),
+            str(frame),
+            str(cmd),
+            *(_wpl_num(v) for v in p),
+            _wpl_num(la),
+            _wpl_num(lo),
+            _wpl_num(al),
+            "1",
+        ]
+        lines.append("\t".join(fields))
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- #
+# KML / GeoJSON
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class GeoPath:
+    """A thinned path in WGS84: longitude, latitude [deg], altitude AMSL [m], each shape (n,)."""
+
+    name: str
+    lon: np.ndarray
+    lat: np.ndarray
+    alt: np.ndarray
+
+
+def _geo_path(results: Results, cols: Mapping[str, np.ndarray], name: str, tolerance_m: float) -> GeoPath:
+    g = results.require_georef()
+    pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts = pts[ok]
+    idx = thin_path(pts, tolerance_m)
+    lon, lat = g.to_wgs84(pts[idx, 0], pts[idx, 1])
+    return GeoPath(name, lon, lat, pts[idx, 2])
+
+
+def _geo_waypoints(results: Results) -> list[dict[str, float]]:
+    g = results.require_georef()
+    tr = results.trajectory
+    wps = results.waypoints_local()
+    idx = results.waypoint_indices()
+    lon, lat = g.to_wgs84(wps[:, 0], wps[:, 1])
+    out = []
+    for i, k in enumerate(idx):
+        out.append(
+            {
+                "index": i,
+                "lon": float(lon[i]),
+                "lat": float(lat[i]),
+                "alt": float(tr["z"][k]),
+                "t": float(tr["t"][k]),
+                "agl": float(tr["agl"][k]) if "agl" in tr else math.nan,
+            }
+        )
+    return out
+
+
+def _paths(results: Results, tolerance_m: float) -> list[GeoPath]:
+    paths = [_geo_path(results, results.trajectory, "planned path", tolerance_m)]
+    if results.flight_log is not None:
+        paths.append(_geo_path(results, results.flight_log, "flown path", tolerance_m))
+    return paths
+
+
+def kml_document(results: Results, tolerance_m: float) -> ET.ElementTree:
+    """KML 2.2 document: planned (and flown) path as absolute-altitude lines, waypoints as points."""
+    ET.register_namespace("", KML_NS)
+    q = f"{{{KML_NS}}}"
+    kml = ET.Element(f"{q}kml")
+    doc = ET.SubElement(kml, f"{q}Document")
+    ET.SubElement(doc, f"{q}name").text = f"terrainflight: {results.name}"
+    ET.SubElement(
+        doc, f"{q}description"
+    ).text = "Altitudes are metres in the DEM's vertical datum (mean sea level), altitudeMode absolute."
+    colours = {"planned path": "ff0000ff", "flown path": "ffff7f00"}  # aabbggrr
+    for style, colour in colours.items():
+        st = ET.SubElement(doc, f"{q}Style", id=style.replace(" ", "_"))
+        ls = ET.SubElement(st, f"{q}LineStyle")
+        ET.SubElement(ls, f"{q}color").text = colour
+        ET.SubElement(ls, f"{q}width").text = "3"
+    for p in _paths(results, tolerance_m):
+        pm = ET.SubElement(doc, f"{q}Placemark")
+        ET.SubElement(pm, f"{q}name").text = p.name
+        ET.SubElement(pm, f"{q}styleUrl").text = "#" + p.name.replace(" ", "_")
+        line = ET.SubElement(pm, f"{q}LineString")
+        ET.SubElement(line, f"{q}altitudeMode").text = "absolute"
+        ET.SubElement(line, f"{q}coordinates").text = " ".join(
+            f"{lo!r},{la!r},{al:.3f}"
+            for lo, la, al in zip(p.lon.tolist(), p.lat.tolist(), p.alt.tolist(), strict=True)
+        )
+    folder = ET.SubElement(doc, f"{q}Folder")
+    ET.SubElement(folder, f"{q}name").text = "waypoints"
+    for w in _geo_waypoints(results):
+        pm = ET.SubElement(folder, f"{q}Placemark")
+        ET.SubElement(pm, f"{q}name").text = f"WP{w['index']}"
+        ET.SubElement(pm, f"{q}description").text = f"t = {w['t']:.2f} s, {w['agl']:.2f} m above terrain"
+        pt = ET.SubElement(pm, f"{q}Point")
+        ET.SubElement(pt, f"{q}altitudeMode").text = "absolute"
+        ET.SubElement(pt, f"{q}coordinates").text = f"{w['lon']!r},{w['lat']!r},{w['alt']:.3f}"
+    ET.indent(kml)
+    return ET.ElementTree(kml)
+
+
+def geojson_document(results: Results, tolerance_m: float) -> dict[str, Any]:
+    """GeoJSON FeatureCollection (RFC 7946 axis order lon, lat, altitude)."""
+    feats: list[dict[str, Any]] = []
+    for p in _paths(results, tolerance_m):
+        feats.append(
+            {
+                "type": "Feature",
+                "properties": {
+                    "name": p.name,
+                    "points": len(p.lon),
+                    "altitude": "m, DEM vertical datum (MSL)",
+                },
+                "geometry": {
+                    "type": "LineString",
+                    "coordinates": [
+                        [lo, la, round(al, 3)]
+                        for lo, la, al in zip(p.lon.tolist(), p.lat.tolist(), p.alt.tolist(), strict=True)
+                    ],
+                },
+            }
+        )
+    tol = results.waypoint_tolerance_m()
+    for w in _geo_waypoints(results):
+        feats.append(
+            {
+                "type": "Feature",
+                "properties": {
+                    "name": f"WP{w['index']}",
+                    "index": w["index"],
+                    "t_s": w["t"],
+                    "agl_m": _json_num(w["agl"]),
+                    "tolerance_m": tol,
+                },
+                "geometry": {"type": "Point", "coordinates": [w["lon"], w["lat"], round(w["alt"], 3)]},
+            }
+        )
+    return {"type": "FeatureCollection", "name": f"terrainflight: {results.name}", "features": feats}
+
+
+# --------------------------------------------------------------------------- #
+# CSV resampling
+# --------------------------------------------------------------------------- #
+def resample(cols: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, np.ndarray]:
+    """Linearly resample numeric columns on a uniform time grid.
+
+    Parameters
+    ----------
+    cols : mapping of str to numpy.ndarray
+        Columns with ``t`` [s] increasing; angles ``roll``, ``pitch``, ``yaw``
+        [rad] are unwrapped before interpolation and wrapped to (-pi, pi] after.
+    rate_hz : float
+        Output rate [Hz].
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        Same numeric columns at ``t = t0, t0 + 1/rate, ...`` (the last sample at
+        or before the end time).
+    """
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise InputError(f"--rate must be a positive number of Hz, got {rate_hz}")
+    t = np.asarray(cols["t"], dtype=float)
+    if np.any(np.diff(t) <= 0):
+        raise InputError("column 't' is not strictly increasing")
+    n = math.floor((t[-1] - t[0]) * rate_hz + 1e-9) + 1
+    tn = t[0] + np.arange(n) / rate_hz
+    out: dict[str, np.ndarray] = {"t": tn}
+    for name, v in cols.items():
+        if name == "t" or v.dtype == object:
+            continue
+        if name in ("roll", "pitch", "yaw"):
+            u = np.interp(tn, t, np.unwrap(v))
+            out[name] = np.angle(np.exp(1j * u))
+        else:
+            out[name] = np.interp(tn, t, v)
+    return out
+
+
+def csv_table(
+    results: Results, rate_hz: float, source: Literal["plan", "flight"] = "plan"
+) -> dict[str, np.ndarray]:
+    """The trajectory (or flight) resampled at ``rate_hz``, with lon, lat, alt_amsl when georeferenced."""
+    if source == "flight":
+        if results.flight_log is None:
+            raise InputError(f"{results.folder}: no flight here ({FLIGHT_CSV} not found)")
+        cols = results.flight_log
+    else:
+        cols = results.trajectory
+    table = resample(cols, rate_hz)
+    g = results.georef
+    if g is not None:
+        lon, lat = g.to_wgs84(table["x"], table["y"])
+        head = {k: table[k] for k in ("t", "x", "y", "z")}
+        head.update(lon=lon, lat=lat, alt_amsl=table["z"])
+        if "yaw" in table:
+            head["heading_deg"] = _heading_deg(table["yaw"])
+        head.update({k: v for k, v in table.items() if k not in head})
+        table = head
+    return table
+
+
+# --------------------------------------------------------------------------- #
+# writing
+# --------------------------------------------------------------------------- #
+def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = False) -> Path:
+    """Write a file through a temporary file in the same folder and rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(
+            fd, "wb" if binary else "w", **({} if binary else {"newline": "", "encoding": "utf-8"})
+        ) as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write_csv_table(table: Mapping[str, np.ndarray]) -> Callable[[Any], None]:
+    names = list(table)
+
+    def write(fh: Any) -> None:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(names)
+        for row in zip(*(table[k].tolist() for k in names), strict=True):
+            w.writerow([f"{v:.12g}" if isinstance(v, float) else v for v in row])
+
+    return write
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :func:`run_export` wrote."""
+
+    path: Path
+    format: str
+    points: int
+    max_deviation_m: float | None = None
+
+
+def default_export_path(folder: Path, fmt: str, rate_hz: float = 10.0) -> Path:
+    """Where an export goes unless told otherwise: ``DIR/trajectory.<ext>``."""
+    if fmt == "csv":
+        return folder / f"trajectory_{rate_hz:g}hz.csv"
+    return folder / f"trajectory{SUFFIX[fmt]}"
+
+
+def run_export(
+    folder: str | Path,
+    fmt: str,
+    out: str | Path | None = None,
+    rate_hz: float = 10.0,
+    tolerance_m: float = 0.25,
+    source: str = "plan",
+) -> ExportResult:
+    """Export a result folder to one format.
+
+    Parameters
+    ----------
+    folder : str or Path
+        Result folder (``plan.json``, ``trajectory.csv``, ...).
+    fmt : str
+        One of :data:`FORMATS`.
+    out : str or Path, optional
+        Output file; default :func:`default_export_path`.
+    rate_hz : float, optional
+        Sample rate of the ``csv`` export [Hz].
+    tolerance_m : float, optional
+        3-D thinning tolerance of the ``qgc``/``wpl``/``kml``/``geojson`` paths [m].
+    source : {"plan", "flight"}, optional
+        What the ``csv`` export samples.
+
+    Returns
+    -------
+    ExportResult
+
+    Raises
+    ------
+    InputError
+        Unknown format or option value, no results in the folder, no CRS for a
+        geographic format.
+    """
+    fmt = str(fmt).strip().lower()
+    if fmt not in FORMATS:
+        raise InputError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if source not in ("plan", "flight"):
+        raise InputError(f"unknown --source {source!r}; choose 'plan' or 'flight'")
+    if not (tolerance_m > 0 and math.isfinite(tolerance_m)):
+        raise InputError(f"--tolerance must be a positive number of metres, got {tolerance_m}")
+    results = load_results(folder)
+    path = Path(out) if out is not None else default_export_path(results.folder, fmt, rate_hz)
+    if fmt in ("qgc", "wpl"):
+        mission = build_mission(results, tolerance_m)
+        if fmt == "qgc":
+            doc = qgc_plan(mission)
+            atomic_write(path, lambda fh: fh.write(json.dumps(doc, indent=4, allow_nan=False) + "\n"))
+        else:
+            text = wpl_text(mission)
+            atomic_write(path, lambda fh: fh.write(text))
+        return ExportResult(path, fmt, len(mission.kept), mission.max_deviation_m)
+    if fmt == "kml":
+        tree = kml_document(results, tolerance_m)
+        atomic_write(path, lambda fh: tree.write(fh, encoding="utf-8", xml_declaration=True), binary=True)
+        n = len(
+            tree.getroot()
+            .find(
+                f"{{{KML_NS}}}Document/{{{KML_NS}}}Placemark/{{{KML_NS}}}LineString/{{{KML_NS}}}coordinates"
+            )
+            .text.split()
+        )  # type: ignore[union-attr]
+        return ExportResult(path, fmt, n)
+    if fmt == "geojson":
+        gj = geojson_document(results, tolerance_m)
+        atomic_write(path, lambda fh: fh.write(json.dumps(gj, allow_nan=False) + "\n"))
+        return ExportResult(path, fmt, len(gj["features"]))
+    table = csv_table(results, rate_hz, source)  # type: ignore[arg-type]
+    atomic_write(path, _write_csv_table(table))
+    return ExportResult(path, fmt, len(table["t"]))
