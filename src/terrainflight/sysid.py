@@ -124,7 +124,7 @@ class IdentifyOptions:
     max_rel_std: float = 1.0
     takeoff_margin_s: float = 2.5
     landing_margin_s: float = 1.0
-    min_window_s: float = 5.0
+    min_window_s: float = 3.0
     rate_hz: float | None = None
 
     def __post_init__(self) -> None:
@@ -1073,6 +1073,8 @@ def _gate(fit: ModelFit, options: IdentifyOptions) -> str:
             f"model explains {max(fit.explained, -9.99):.2f} of the error left by attitude = command "
             f"(needs {options.min_explained:.2f}): the lag is not observable, the setpoint follows the attitude"
         )
+    if "xi" in fit.at_bound and fit.params["xi"] >= _BOUNDS["xi"][1] * 0.999:
+        return "xi at its upper bound: the response is first-order-like, Eq. 4 cannot be identified from it"
     if fit.at_bound:
         return f"{', '.join(fit.at_bound)} at the search bound (model structure does not fit)"
     loose = [k for k, v in fit.params.items() if k != "delay" and fit.std[k] > options.max_rel_std * abs(v)]
@@ -1196,14 +1198,21 @@ def plot_fit(result: Identification, path: str | Path) -> Path:
         ax, fit = axs[i], result.axes[name]
         ax.plot(log.t, np.degrees(log.cmd[:, i]), color="0.6", lw=0.8, label="command")
         ax.plot(log.t, np.degrees(log.att[:, i]), color="k", lw=1.2, label="measured")
-        for f, style, lab in ((fit.first_order, "C0", "1st order"), (fit.second_order, "C3", "2nd order")):
+        models = (
+            (fit.first_order, fit.identified_first, "C0", "1st order"),
+            (fit.second_order, fit.identified_second, "C3", "2nd order"),
+        )
+        for f, used, style, lab in models:
             if f is not None:
-                ax.plot(log.t, np.degrees(f.simulated), color=style, lw=1.0, label=f"{lab}, VAF {f.vaf:.3f}")
+                tail = "" if used else " (not used)"
+                ax.plot(
+                    log.t, np.degrees(f.simulated), color=style, lw=1.0, label=f"{lab}, VAF {f.vaf:.3f}{tail}"
+                )
         if fit.first_order is None:
             ax.text(0.01, 0.9, "not identified (too little excitation)", transform=ax.transAxes)
         ax.set_ylabel(f"{name} [deg]")
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8, ncol=4)
+        ax.legend(loc="upper right", fontsize=8, ncol=4, framealpha=0.6)
     n_val = round(len(log.t) * (1.0 - result.options.validation_fraction))
     if 0 < n_val < len(log.t):
         for ax in axs:
