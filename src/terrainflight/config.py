@@ -267,15 +267,38 @@ class ControllerConfig(_Section):
     ekf: EkfConfig = Field(EkfConfig(), description="external-force EKF settings")
 
 
+class GustConfig(_Section):
+    """A discrete "1 - cosine" gust (see :mod:`terrainflight.wind`)."""
+
+    t_s: float = Field(ge=0, description="start time of the gust [s]")
+    duration_s: float = Field(gt=0, description="duration; the peak is at mid-gust [s]")
+    amplitude_mps: float = Field(description="peak air speed added [m/s]")
+    direction_deg: float = Field(
+        0.0, description="direction the air moves toward, counter-clockwise from east [deg]"
+    )
+    elevation_deg: float = Field(0.0, ge=-90, le=90, description="upward tilt of the gust direction [deg]")
+
+
 class WindConfig(_Section):
     """Wind acting on the simulated vehicle."""
 
     mean_mps: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="mean wind, ENU [m/s]")
     turbulence: Literal["none", "light", "moderate", "severe"] = Field("none", description="Dryden intensity")
-    gusts: list[dict[str, float]] = Field(
+    gusts: list[GustConfig] = Field(
         default_factory=list, description="discrete gusts {t_s, duration_s, amplitude_mps, direction_deg}"
     )
     seed: int = Field(0, description="random seed")
+    w20_mps: float | None = Field(
+        None,
+        gt=0,
+        description="wind speed at 20 ft that sets the Dryden intensity; overrides 'turbulence' [m/s]",
+    )
+    reference_height_m: float | None = Field(
+        None, gt=0, description="height for the Dryden scale lengths; default the desired height [m]"
+    )
+    min_advection_mps: float = Field(
+        1.0, gt=0, description="smallest speed carrying the frozen turbulence field past the vehicle [m/s]"
+    )
 
 
 class SimulationConfig(_Section):
@@ -287,6 +310,17 @@ class SimulationConfig(_Section):
     velocity_noise_mps: float = Field(0.01, ge=0, description="estimate velocity noise std [m/s]")
     attitude_noise_rad: float = Field(0.002, ge=0, description="estimate attitude noise std [rad]")
     estimate_delay_s: float = Field(0.0, ge=0, description="estimate latency [s]")
+    position_bias_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="estimate position bias [m]"
+    )
+    velocity_bias_mps: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="estimate velocity bias [m/s]"
+    )
+    attitude_bias_rad: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="estimate roll, pitch, yaw bias [rad]"
+    )
+    gyro_noise_rps: float = Field(0.0, ge=0, description="noise std of the rates the autopilot reads [rad/s]")
+    collision: bool = Field(True, description="end the run as crashed when the vehicle hits the terrain")
     takeoff_height_m: float | None = Field(
         None, gt=0, description="take-off height above terrain; default desired_m [m]"
     )

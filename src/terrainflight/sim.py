@@ -1,0 +1,1190 @@
+"""Closed-loop simulation: 6-DOF hexarotor plant, PX4-like autopilot, wind, state estimate.
+
+The plant is :func:`vehicle.hexarotor_model` integrated with one RK4 step per
+plant period (400 Hz by default, :class:`~terrainflight.config.SimulationConfig`),
+evaluated through CasADi's zero-copy function buffer (a few microseconds per
+step). Every plant step the autopilot's inner loops (attitude, rate, mixer)
+run; at the estimate rate a noisy, biased, delayed :class:`StateEstimate` is
+made from the true state and the autopilot's mode logic and position loop run
+on it; at the control rate (50 Hz) an offboard controller is asked for a
+setpoint and one row is logged.
+
+A flight is a sequence of phases (:class:`Takeoff`, :class:`Offboard`,
+:class:`Hold`, :class:`Land`) run by :meth:`Simulator.run_phase`; the
+resulting :class:`FlightLog` carries the :class:`ExitStatus` and writes
+``flight.json`` and ``flight.csv`` (ARCHITECTURE.md).
+
+Ground contact: the vehicle rests on the footprint clearance surface of the
+terrain (:meth:`Terrain.clearance_height`). Touching it while idle, landed,
+taking off or landing, slowly and nearly level, is contact; anything else
+(height above the clearance surface below zero in flight) ends the run as
+``crashed``.
+
+What the controller sees: only :class:`StateEstimate` (never the true state or
+the wind). The true external force -- what the wind adds to the plant's
+acceleration through rotor drag relative to the air, plus any extra force,
+measured against still air -- is logged as ``fx_true..`` for comparison with
+an EKF's estimate; it is computed by evaluating the plant model twice, not by
+a second copy of the dynamics.
+
+Example
+-------
+>>> sim = Simulator(params, terrain, wind, config)                 # doctest: +SKIP
+>>> sim.run_phase("takeoff", Takeoff(height_m=3.0))                 # doctest: +SKIP
+>>> sim.run_phase("track", Offboard(mpc, until=lambda s: s.t > 60))  # doctest: +SKIP
+>>> sim.run_phase("land", Land())                                   # doctest: +SKIP
+>>> log = sim.finish(); log.write("out/")                           # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+
+from terrainflight.autopilot import (
+    Autopilot,
+    AutopilotGains,
+    Mode,
+    OffboardSetpoint,
+    PositionController,
+    StateEstimate,
+)
+from terrainflight.config import SimulationConfig
+from terrainflight.terrain import Terrain
+from terrainflight.vehicle import (
+    HEXA_STATE,
+    VehicleParams,
+    euler_to_quat,
+    hexarotor_model,
+    hover_state,
+    quat_to_euler,
+    rk4_step,
+)
+from terrainflight.wind import Wind
+
+S = HEXA_STATE
+_P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
+
+
+class ExitStatus(StrEnum):
+    """Why a simulated flight ended."""
+
+    COMPLETE = "complete"
+    """every phase ran to its end."""
+    CRASHED = "crashed"
+    """the vehicle hit the terrain."""
+    ABORTED = "aborted"
+    """stopped by the caller or a phase could not start (e.g. no setpoint at hand-over)."""
+    TIMEOUT = "timeout"
+    """a phase or the whole flight exceeded its time limit."""
+    UNSTABLE = "unstable"
+    """the state became non-finite or the vehicle turned over."""
+
+
+class OffboardController(Protocol):
+    """What the simulator asks for offboard setpoints at the control rate.
+
+    Called with the time [s] and the :class:`StateEstimate` (never the true
+    state); returns an :class:`OffboardSetpoint`, or None to send nothing (the
+    autopilot falls back to position hold once the last setpoint is older than
+    its timeout).
+    """
+
+    def __call__(self, t: float, est: StateEstimate) -> OffboardSetpoint | None: ...
+
+
+@dataclass(frozen=True)
+class AttitudeCommand:
+    """What the autopilot's inner loops currently track.
+
+    Parameters
+    ----------
+    thrust_mps2 : float
+        Collective thrust per unit mass [m/s^2].
+    eta : numpy.ndarray, shape (3,)
+        Roll, pitch, yaw setpoint [rad].
+    mode : Mode
+    """
+
+    thrust_mps2: float
+    eta: np.ndarray
+    mode: Mode
+
+
+@dataclass(frozen=True)
+class LogInfo:
+    """Diagnostics an observer (e.g. an EKF running in every phase) adds to a log row."""
+
+    reference: np.ndarray | None = None
+    force_estimate: np.ndarray | None = None
+    extra: Mapping[str, float] = field(default_factory=dict)
+
+
+Observer = Callable[[float, StateEstimate, AttitudeCommand], LogInfo | None]
+"""Called at every control step in every phase with ``(t, estimate, command)``."""
+
+
+# --------------------------------------------------------------------------- #
+# Phases
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class Takeoff:
+    """Arm and climb vertically under the autopilot to ``height_m`` above the terrain."""
+
+    height_m: float
+    max_duration_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class Offboard:
+    """Fly on an offboard controller's setpoints.
+
+    Ends when ``until(sim)`` returns True or after ``duration_s``; exceeding
+    ``max_duration_s`` ends the flight as ``timeout``. The controller is
+    queried for the whole phase even after an offboard loss (the autopilot
+    then holds position).
+    """
+
+    controller: OffboardController
+    until: Callable[[Simulator], bool] | None = None
+    duration_s: float | None = None
+    max_duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.until is None and self.duration_s is None and self.max_duration_s is None:
+            raise ValueError("Offboard phase needs until, duration_s or max_duration_s")
+
+
+@dataclass(frozen=True)
+class Hold:
+    """Hold ``position`` (default: the current one) for ``duration_s``."""
+
+    duration_s: float
+    position: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Land:
+    """Descend at ``xy`` (default: here) until touchdown and disarm."""
+
+    xy: tuple[float, float] | None = None
+    max_duration_s: float = 120.0
+
+
+Phase = Takeoff | Offboard | Hold | Land
+
+
+@dataclass
+class PhaseRecord:
+    """One phase of a flight: name, kind, start, end [s], status and reason."""
+
+    name: str
+    kind: str
+    start: float
+    end: float = math.nan
+    status: str = "running"
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "start": self.start,
+            "end": self.end,
+            "status": self.status,
+            "reason": self.reason,
+        }
+
+
+# --------------------------------------------------------------------------- #
+# Log
+# --------------------------------------------------------------------------- #
+LOG_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("t", "s", "time"),
+    ("x", "m", "true position east"),
+    ("y", "m", "true position north"),
+    ("z", "m", "true height (terrain datum)"),
+    ("vx", "m/s", "true velocity east"),
+    ("vy", "m/s", "true velocity north"),
+    ("vz", "m/s", "true velocity up"),
+    ("roll", "rad", "true roll"),
+    ("pitch", "rad", "true pitch"),
+    ("yaw", "rad", "true yaw"),
+    ("p_rate", "rad/s", "true body roll rate"),
+    ("q_rate", "rad/s", "true body pitch rate"),
+    ("r_rate", "rad/s", "true body yaw rate"),
+    ("x_est", "m", "estimated position east"),
+    ("y_est", "m", "estimated position north"),
+    ("z_est", "m", "estimated height"),
+    ("vx_est", "m/s", "estimated velocity east"),
+    ("vy_est", "m/s", "estimated velocity north"),
+    ("vz_est", "m/s", "estimated velocity up"),
+    ("roll_est", "rad", "estimated roll"),
+    ("pitch_est", "rad", "estimated pitch"),
+    ("yaw_est", "rad", "estimated yaw"),
+    ("x_ref", "m", "reference east (from the controller)"),
+    ("y_ref", "m", "reference north"),
+    ("z_ref", "m", "reference height"),
+    ("thrust_cmd", "m/s^2", "collective thrust setpoint per unit mass"),
+    ("roll_cmd", "rad", "roll setpoint"),
+    ("pitch_cmd", "rad", "pitch setpoint"),
+    ("yaw_cmd", "rad", "yaw setpoint"),
+    ("fx_est", "N", "estimated external force east (from the controller)"),
+    ("fy_est", "N", "estimated external force north"),
+    ("fz_est", "N", "estimated external force up"),
+    ("fx_true", "N", "true external force east (wind through drag + extra force)"),
+    ("fy_true", "N", "true external force north"),
+    ("fz_true", "N", "true external force up"),
+    ("wind_x", "m/s", "air velocity east"),
+    ("wind_y", "m/s", "air velocity north"),
+    ("wind_z", "m/s", "air velocity up"),
+    ("terrain_z", "m", "terrain height under the vehicle"),
+    ("clearance_z", "m", "footprint clearance height under the vehicle"),
+    ("agl", "m", "height above the footprint clearance surface"),
+    ("airborne", "-", "1 in the air, 0 on the ground"),
+    ("solve_time_ms", "ms", "controller time for this setpoint"),
+    ("controller_ok", "-", "1 setpoint ok, 0 controller fallback, empty no setpoint"),
+    ("rotor_min", "rad/s", "slowest rotor"),
+    ("rotor_max", "rad/s", "fastest rotor"),
+)
+"""Numeric columns of ``flight.csv``: name, unit, meaning (``phase`` and ``mode`` are text)."""
+
+_COL = {name: i for i, (name, _, _) in enumerate(LOG_COLUMNS)}
+_TEXT_COLUMNS = ("phase", "mode")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _finite(a: np.ndarray) -> np.ndarray:
+    return a[np.isfinite(a)]
+
+
+def _stat(values: np.ndarray, fn: Callable[[np.ndarray], float]) -> float | None:
+    v = _finite(np.asarray(values, float))
+    return float(fn(v)) if v.size else None
+
+
+class FlightLog:
+    """Everything recorded about one simulated flight.
+
+    Attributes
+    ----------
+    data : dict of str to numpy.ndarray
+        Numeric columns (:data:`LOG_COLUMNS` plus controller extras), one entry per control step.
+    phase, mode : list of str
+        Phase name and autopilot mode per row.
+    phases : list of PhaseRecord
+    events : list of dict
+        Mode changes, offboard losses, the crash (``t``, ``kind``, ``detail``).
+    exit_status : ExitStatus
+    reason : str
+        One-line diagnosis of why the flight ended.
+    meta : dict
+        Rates, wall time, real-time factor, wind, vehicle.
+    """
+
+    def __init__(
+        self,
+        data: dict[str, np.ndarray],
+        phase: list[str],
+        mode: list[str],
+        phases: list[PhaseRecord],
+        events: list[dict[str, Any]],
+        exit_status: ExitStatus,
+        reason: str,
+        meta: dict[str, Any],
+    ) -> None:
+        self.data = data
+        self.phase = phase
+        self.mode = mode
+        self.phases = phases
+        self.events = events
+        self.exit_status = exit_status
+        self.reason = reason
+        self.meta = meta
+
+    def __len__(self) -> int:
+        return len(self.phase)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[name]
+
+    @property
+    def columns(self) -> list[str]:
+        """All column names in CSV order."""
+        return ["t", *_TEXT_COLUMNS, *[c for c in self.data if c != "t"]]
+
+    def rows_in(self, phases: Sequence[str] | None) -> np.ndarray:
+        """Boolean mask of the rows whose phase is in ``phases`` (all rows for None)."""
+        if phases is None:
+            return np.ones(len(self), dtype=bool)
+        wanted = set(phases)
+        return np.array([p in wanted for p in self.phase], dtype=bool)
+
+    def tracking_error(self) -> np.ndarray:
+        """Distance from the true position to the reference [m] per row (NaN without reference)."""
+        d = np.column_stack([self.data[a] - self.data[f"{a}_ref"] for a in ("x", "y", "z")])
+        return np.linalg.norm(d, axis=1)
+
+    def summary(
+        self,
+        desired_agl_m: float | None = None,
+        tracking_phases: Sequence[str] | None = None,
+        agl_phases: Sequence[str] | None = None,
+    ) -> dict[str, Any]:
+        """The content of ``flight.json``.
+
+        Parameters
+        ----------
+        desired_agl_m : float, optional
+            Desired height above terrain for ``agl.rms_error_m`` [m].
+        tracking_phases : sequence of str, optional
+            Phases whose rows enter the tracking statistics (default: all rows with a reference).
+        agl_phases : sequence of str, optional
+            Phases whose rows enter the height statistics (default: all airborne rows).
+        """
+        d = self.data
+        err = self.tracking_error()
+        track_rows = self.rows_in(tracking_phases) & np.isfinite(err)
+        agl_rows = self.rows_in(agl_phases) & (d["airborne"] > 0.5)
+        agl = d["agl"][agl_rows]
+        agl_rms = None
+        if desired_agl_m is not None and np.isfinite(agl).any():
+            agl_rms = float(np.sqrt(np.mean((_finite(agl) - desired_agl_m) ** 2)))
+        solve = _finite(d["solve_time_ms"])
+        f_err = np.linalg.norm(
+            np.column_stack([d[f"f{a}_est"] - d[f"f{a}_true"] for a in ("x", "y", "z")]), axis=1
+        )
+        f_err = _finite(f_err)
+        ok = _finite(d["controller_ok"])
+        last = {k: float(d[k][-1]) if len(self) else None for k in ("x", "y", "z")}
+        return {
+            "exit_status": self.exit_status.value,
+            "reason": self.reason,
+            "phases": [p.as_dict() for p in self.phases],
+            "tracking": {
+                "rms_m": float(np.sqrt(np.mean(err[track_rows] ** 2))) if track_rows.any() else None,
+                "max_m": float(np.max(err[track_rows])) if track_rows.any() else None,
+                "samples": int(track_rows.sum()),
+            },
+            "agl": {
+                "min_m": _stat(agl, np.min),
+                "max_m": _stat(agl, np.max),
+                "rms_error_m": agl_rms,
+                "desired_m": desired_agl_m,
+            },
+            "mpc": {
+                "solve_time_ms": {
+                    "p50": float(np.percentile(solve, 50)) if solve.size else None,
+                    "p99": float(np.percentile(solve, 99)) if solve.size else None,
+                    "max": float(np.max(solve)) if solve.size else None,
+                },
+                "failures": int(np.sum(ok < 0.5)),
+                "setpoints": int(ok.size),
+            },
+            "ekf": {
+                "force_rms_error_n": float(np.sqrt(np.mean(f_err**2))) if f_err.size else None,
+                "samples": int(f_err.size),
+            },
+            "sim": {k: self.meta[k] for k in self.meta if k not in ("wind", "vehicle")},
+            "wind": self.meta.get("wind"),
+            "vehicle": self.meta.get("vehicle"),
+            "final_position_m": last,
+            "events": self.events,
+        }
+
+    def write(
+        self, out_dir: str | Path, summary: Mapping[str, Any] | None = None, **summary_kwargs: Any
+    ) -> tuple[Path, Path]:
+        """Write ``flight.json`` and ``flight.csv`` into ``out_dir`` (created), atomically.
+
+        Parameters
+        ----------
+        out_dir : str or Path
+        summary : mapping, optional
+            Extra top-level keys merged into ``flight.json`` (e.g. the mission's own figures).
+        **summary_kwargs
+            Passed to :meth:`summary`.
+
+        Returns
+        -------
+        (Path, Path)
+            The JSON and CSV files.
+        """
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        content = self.summary(**summary_kwargs)
+        if summary:
+            content.update(summary)
+        json_path, csv_path = out / "flight.json", out / "flight.csv"
+        _atomic_write(json_path, json.dumps(content, indent=2, default=_json_default) + "\n")
+        cols = self.columns
+        numeric = [c for c in cols if c not in _TEXT_COLUMNS]
+        arr = np.column_stack([self.data[c] for c in numeric]) if len(self) else np.zeros((0, len(numeric)))
+        lines = [",".join(cols)]
+        for i in range(len(self)):
+            vals = {c: arr[i, j] for j, c in enumerate(numeric)}
+            cells = []
+            for c in cols:
+                if c == "phase":
+                    cells.append(self.phase[i])
+                elif c == "mode":
+                    cells.append(self.mode[i])
+                else:
+                    v = vals[c]
+                    cells.append("" if not math.isfinite(v) else f"{v:.6g}")
+            lines.append(",".join(cells))
+        _atomic_write(csv_path, "\n".join(lines) + "\n")
+        return json_path, csv_path
+
+    @classmethod
+    def read(cls, out_dir: str | Path) -> FlightLog:
+        """Load a log written by :meth:`write` (``flight.csv`` + ``flight.json``)."""
+        out = Path(out_dir)
+        meta_json = json.loads((out / "flight.json").read_text())
+        with (out / "flight.csv").open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        header, body = rows[0], rows[1:]
+        data: dict[str, np.ndarray] = {}
+        phase = [r[header.index("phase")] for r in body]
+        mode = [r[header.index("mode")] for r in body]
+        for j, c in enumerate(header):
+            if c in _TEXT_COLUMNS:
+                continue
+            data[c] = np.array([float(r[j]) if r[j] != "" else math.nan for r in body])
+        phases = [PhaseRecord(**p) for p in meta_json.get("phases", [])]
+        meta = dict(meta_json.get("sim", {}))
+        meta["wind"] = meta_json.get("wind")
+        meta["vehicle"] = meta_json.get("vehicle")
+        return cls(
+            data,
+            phase,
+            mode,
+            phases,
+            meta_json.get("events", []),
+            ExitStatus(meta_json["exit_status"]),
+            meta_json.get("reason", ""),
+            meta,
+        )
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# --------------------------------------------------------------------------- #
+# Plant and estimate
+# --------------------------------------------------------------------------- #
+class _Buffered:
+    """A CasADi function evaluated in place on NumPy arrays (no per-call conversion)."""
+
+    def __init__(self, f: ca.Function) -> None:
+        self._f = f
+        self._buf, self._eval = f.buffer()
+        self.args = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
+        self.res = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self) -> np.ndarray:
+        self._eval()
+        return self.res[0]
+
+
+class Plant:
+    """The 6-DOF hexarotor integrated with RK4 at a fixed step.
+
+    Parameters
+    ----------
+    params : VehicleParams
+    dt_s : float
+        Integration step [s].
+    """
+
+    def __init__(self, params: VehicleParams, dt_s: float) -> None:
+        self.params = params
+        self.dt_s = dt_s
+        ode = hexarotor_model(params)
+        self._step = _Buffered(rk4_step(ode, dt_s))
+        self._ode = _Buffered(ode)
+        self.x = self._step.args[0]
+        """The state (HEXA_STATE), updated in place; shape (19,)."""
+        self.u = self._step.args[1]
+        """Rotor speed commands [rad/s]; shape (6,)."""
+        self.p = self._step.args[2]
+        """Parameters (HEXA_PARAM): wind [m/s], extra force [N]; shape (6,)."""
+
+    def step(self) -> None:
+        """Advance ``x`` by one step with the current ``u`` and ``p``."""
+        self.x[:] = self._step()
+
+    def external_force(self) -> np.ndarray:
+        """Force [N] the wind and the extra force add at the current state, against still air; shape (3,)."""
+        a = self._ode.args
+        a[0][:] = self.x
+        a[1][:] = self.u
+        a[2][:] = self.p
+        with_wind = self._ode()[_V].copy()
+        a[2][:] = 0.0
+        still = self._ode()[_V]
+        return self.params.airframe.mass_kg * (with_wind - still)
+
+
+def _level(q: np.ndarray) -> np.ndarray:
+    return euler_to_quat(np.array([0.0, 0.0, quat_to_euler(q)[2]]))
+
+
+# --------------------------------------------------------------------------- #
+# Simulator
+# --------------------------------------------------------------------------- #
+class Simulator:
+    """Plant + autopilot + wind + estimate, scheduled at their own rates.
+
+    Parameters
+    ----------
+    params : VehicleParams
+    terrain : Terrain or None
+        Ground and obstacles; None for open air (no contact, no collision).
+    wind : Wind or None
+        Air velocity over time; None for still air.
+    config : SimulationConfig, optional
+        Rates, estimate errors, time limit, seed.
+    control_rate_hz : float
+        Rate of offboard setpoints and log rows [Hz]; must divide the plant rate.
+    start_xy : (float, float)
+        Where the vehicle stands on the ground at t = 0 [m] (ignored with ``start_state``).
+    start_yaw : float
+        Initial heading [rad].
+    start_state : numpy.ndarray, optional
+        Airborne initial state (HEXA_STATE); the autopilot starts in ``hold`` there.
+    gains : AutopilotGains, optional
+    observer : Observer, optional
+        Called at every control step of every phase (e.g. an EKF that must run
+        before hand-over); its :class:`LogInfo` fills log columns.
+    extra_force : callable, optional
+        ``f(t) -> (3,)`` additional external force on the plant, ENU [N].
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        terrain: Terrain | None = None,
+        wind: Wind | None = None,
+        config: SimulationConfig | None = None,
+        *,
+        control_rate_hz: float = 50.0,
+        start_xy: tuple[float, float] = (0.0, 0.0),
+        start_yaw: float = 0.0,
+        start_state: np.ndarray | None = None,
+        gains: AutopilotGains | None = None,
+        observer: Observer | None = None,
+        extra_force: Callable[[float], np.ndarray] | None = None,
+    ) -> None:
+        cfg = config or SimulationConfig()
+        self.config = cfg
+        self.params = params
+        self.terrain = terrain
+        self.wind = wind or Wind.calm()
+        self.dt = 1.0 / cfg.plant_rate_hz
+        self._est_div = self._divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
+        self._ctrl_div = self._divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
+        self.control_rate_hz = control_rate_hz
+        self.plant = Plant(params, self.dt)
+        self.autopilot = Autopilot(params, gains)
+        self.observer = observer
+        self.extra_force = extra_force
+        self._rng = np.random.default_rng(cfg.seed)
+        self._n_max = math.ceil(cfg.max_duration_s / self.dt) + 1
+        self._wind_table = self.wind.table(self.dt, self._n_max + 1)
+        self._delay_steps = round(cfg.estimate_delay_s / self.dt)
+        self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + 1)
+        self._pos_bias = np.asarray(cfg.position_bias_m, float)
+        self._vel_bias = np.asarray(cfg.velocity_bias_mps, float)
+        self._att_bias = np.asarray(cfg.attitude_bias_rad, float)
+        self._q_bias = euler_to_quat(self._att_bias)
+        # initial state
+        if start_state is not None:
+            self.plant.x[:] = np.asarray(start_state, float)
+            self.on_ground = False
+        else:
+            gz = self._clearance(*start_xy) if terrain is not None else 0.0
+            x0 = hover_state(S, np.array([start_xy[0], start_xy[1], gz]), start_yaw, params)
+            x0[_R] = 0.0
+            self.plant.x[:] = x0
+            self.on_ground = True
+        self.k = 0
+        self.estimate = self._make_estimate(0.0)
+        if start_state is not None:
+            self.autopilot.position.integral[:] = 0.0
+            self.autopilot._set_mode(0.0, Mode.HOLD, "started airborne")
+            self.autopilot.hold(0.0, self.estimate, reason="started airborne")
+        # bookkeeping
+        self._rows: list[list[float]] = []
+        self._row_phase: list[str] = []
+        self._row_mode: list[str] = []
+        self._extras: list[dict[str, float]] = []
+        self.phases: list[PhaseRecord] = []
+        self.events: list[dict[str, Any]] = []
+        self.status: ExitStatus | None = None
+        self.reason = ""
+        self.wall_time_s = 0.0
+        self.controller_time_s = 0.0
+        self._n_events_seen = 0
+        self._current_phase = "init"
+        self._last_sp: OffboardSetpoint | None = None
+        self._last_sp_k = -1
+        self._last_info: LogInfo | None = None
+
+    @staticmethod
+    def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
+        div = plant_hz / rate_hz
+        if rate_hz <= 0 or abs(div - round(div)) > 1e-9 or round(div) < 1:
+            raise ValueError(f"{name} ({rate_hz} Hz) must divide the plant rate ({plant_hz} Hz)")
+        return round(div)
+
+    # -- views ------------------------------------------------------------------ #
+    @property
+    def t(self) -> float:
+        """Simulated time [s]."""
+        return self.k * self.dt
+
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of the true plant state (HEXA_STATE) -- for tests and phase conditions, not for controllers."""
+        return self.plant.x.copy()
+
+    @property
+    def finished(self) -> bool:
+        """Whether the flight has ended (crash, timeout, abort)."""
+        return self.status is not None
+
+    @property
+    def phase_time(self) -> float:
+        """Time since the current phase started [s]."""
+        return self.t - self.phases[-1].start if self.phases else self.t
+
+    def _clearance(self, x: float, y: float) -> float:
+        assert self.terrain is not None
+        return float(self.terrain.clearance_height(x, y))
+
+    # -- estimate ----------------------------------------------------------------- #
+    def _make_estimate(self, t: float) -> StateEstimate:
+        cfg = self.config
+        x = self._history[0] if self._history else self.plant.x
+        rng = self._rng
+        p = x[_P] + self._pos_bias + cfg.position_noise_m * rng.standard_normal(3)
+        v = x[_V] + self._vel_bias + cfg.velocity_noise_mps * rng.standard_normal(3)
+        eta = quat_to_euler(x[_Q]) + self._att_bias + cfg.attitude_noise_rad * rng.standard_normal(3)
+        w = x[_W] + cfg.gyro_noise_rps * rng.standard_normal(3)
+        return StateEstimate(t, p, v, euler_to_quat(eta), w)
+
+    # -- phases --------------------------------------------------------------------- #
+    def run(self, phases: Sequence[tuple[str, Phase]]) -> FlightLog:
+        """Run ``phases`` in order (stopping at the first failure) and return the log."""
+        for name, phase in phases:
+            if self.finished:
+                break
+            self.run_phase(name, phase)
+        return self.finish()
+
+    def run_phase(self, name: str, phase: Phase) -> PhaseRecord:
+        """Run one phase to its end; returns its record (``status`` done/timeout/crashed/...)."""
+        rec = PhaseRecord(name, type(phase).__name__.lower(), self.t)
+        self.phases.append(rec)
+        self._current_phase = name
+        if self.finished:
+            rec.end, rec.status, rec.reason = self.t, "skipped", f"flight already {self.status}"
+            return rec
+        ap, est = self.autopilot, self.estimate
+        t0 = self.t
+        controller: OffboardController | None = None
+        until: Callable[[Simulator], bool] | None = None
+        duration: float | None = None
+        limit: float | None = None
+        if isinstance(phase, Takeoff):
+            gz = self._clearance(est.p[0], est.p[1]) if self.terrain is not None else self.plant.x[2]
+            ap.takeoff(self.t, est, gz + phase.height_m)
+            limit = phase.max_duration_s
+        elif isinstance(phase, Offboard):
+            controller, until, duration, limit = (
+                phase.controller,
+                phase.until,
+                phase.duration_s,
+                phase.max_duration_s,
+            )
+            sp = self._ask(controller, self.t, est)
+            if sp is None:
+                return self._end_phase(
+                    rec, "aborted", "controller gave no setpoint at hand-over", ExitStatus.ABORTED
+                )
+            ap.set_offboard_setpoint(self.t, sp)
+            ap.start_offboard(self.t)
+        elif isinstance(phase, Hold):
+            pos = None if phase.position is None else np.asarray(phase.position, float)
+            ap.hold(self.t, est, pos)
+            duration = phase.duration_s
+        elif isinstance(phase, Land):
+            ap.land(self.t, est, None if phase.xy is None else np.asarray(phase.xy, float))
+            limit = phase.max_duration_s
+        else:  # pragma: no cover - typing guards this
+            raise TypeError(f"unknown phase {phase!r}")
+        wall0 = time.perf_counter()
+        try:
+            return self._loop(rec, phase, controller, until, duration, limit, t0)
+        finally:
+            self.wall_time_s += time.perf_counter() - wall0
+
+    def _end_phase(
+        self, rec: PhaseRecord, status: str, reason: str, flight: ExitStatus | None = None
+    ) -> PhaseRecord:
+        rec.end, rec.status, rec.reason = self.t, status, reason
+        if flight is not None and self.status is None:
+            self.status, self.reason = flight, f"{rec.name}: {reason}"
+        return rec
+
+    def _ask(self, controller: OffboardController, t: float, est: StateEstimate) -> OffboardSetpoint | None:
+        c0 = time.perf_counter()
+        sp = controller(t, est)
+        self.controller_time_s += time.perf_counter() - c0
+        if sp is not None:
+            self._last_sp, self._last_sp_k = sp, self.k
+        return sp
+
+    def _loop(
+        self,
+        rec: PhaseRecord,
+        phase: Phase,
+        controller: OffboardController | None,
+        until: Callable[[Simulator], bool] | None,
+        duration: float | None,
+        limit: float | None,
+        t0: float,
+    ) -> PhaseRecord:
+        ap, plant, cfg = self.autopilot, self.plant, self.config
+        x, u, pw = plant.x, plant.u, plant.p
+        dt = self.dt
+        est_div, ctrl_div = self._est_div, self._ctrl_div
+        terrain = self.terrain
+        history = self._history
+        gyro_sigma = cfg.gyro_noise_rps
+        q_bias = self._q_bias
+        biased = bool(np.any(self._att_bias != 0))
+        first = True
+        while True:
+            k = self.k
+            t = k * dt
+            history.append(x.copy())
+            if k % est_div == 0:
+                self.estimate = self._make_estimate(t)
+                gz = None if terrain is None else self._clearance(x[0], x[1])
+                ap.update_estimate(t, self.estimate, gz)
+                self._note_events()
+            if k % ctrl_div == 0:
+                if controller is not None and not first:
+                    sp = self._ask(controller, t, self.estimate)
+                    if sp is not None:
+                        ap.set_offboard_setpoint(t, sp)
+                self._log_row(t)
+                first = False
+                # end of phase?
+                elapsed = t - t0
+                if isinstance(phase, Takeoff) and ap.takeoff_done:
+                    return self._end_phase(rec, "done", "reached take-off height")
+                if isinstance(phase, Land) and ap.mode is Mode.LANDED:
+                    return self._end_phase(rec, "done", "landed and disarmed")
+                if until is not None and until(self):
+                    return self._end_phase(rec, "done", "condition met")
+                if duration is not None and elapsed >= duration - 1e-9:
+                    return self._end_phase(rec, "done", "duration elapsed")
+                if limit is not None and elapsed >= limit - 1e-9:
+                    return self._end_phase(rec, "timeout", f"not done after {limit:g} s", ExitStatus.TIMEOUT)
+                if k >= self._n_max - 1:
+                    return self._end_phase(
+                        rec, "timeout", f"flight exceeded {cfg.max_duration_s:g} s", ExitStatus.TIMEOUT
+                    )
+            # inner loops at the plant rate
+            if biased:
+                q_meas = _quat_mul(x[_Q], q_bias)
+            else:
+                q_meas = x[_Q]
+            w_meas = x[_W] + gyro_sigma * self._rng.standard_normal(3) if gyro_sigma > 0 else x[_W]
+            u[:] = ap.rotor_commands(q_meas, w_meas, dt)
+            pw[0:3] = self._wind_table[k]
+            if self.extra_force is not None:
+                pw[3:6] = self.extra_force(t)
+            plant.step()
+            self.k = k + 1
+            if not np.isfinite(x).all() or 1 - 2 * (x[7] ** 2 + x[8] ** 2) < -0.5:
+                return self._end_phase(
+                    rec, "unstable", "state not finite or vehicle upside down", ExitStatus.UNSTABLE
+                )
+            if terrain is not None:
+                failure = self._contact()
+                if failure:
+                    self.events.append({"t": self.t, "kind": "crash", "detail": failure})
+                    self._log_row(self.t)
+                    return self._end_phase(rec, "crashed", failure, ExitStatus.CRASHED)
+
+    def _contact(self) -> str:
+        """Ground contact after a plant step; returns a crash description or ''."""
+        x = self.plant.x
+        gz = self._clearance(x[0], x[1])
+        if x[2] >= gz:
+            self.on_ground = False
+            return ""
+        mode = self.autopilot.mode
+        gentle_mode = mode in (Mode.IDLE, Mode.LANDED, Mode.LAND, Mode.TAKEOFF)
+        vz, vxy = float(x[5]), math.hypot(x[3], x[4])
+        bz = 1 - 2 * (x[7] ** 2 + x[8] ** 2)  # body z . up = cos(tilt)
+        gentle = gentle_mode and vz > -1.5 and vxy < 1.0 and bz > math.cos(math.radians(30))
+        if not gentle and self.config.collision:
+            return (
+                f"hit the terrain at ({x[0]:.2f}, {x[1]:.2f}, {x[2]:.2f}) m, {gz - x[2]:.2f} m below the "
+                f"clearance surface, speed {math.sqrt(vxy**2 + vz**2):.2f} m/s, mode {mode.value}"
+            )
+        x[2] = gz
+        x[_V] = 0.0
+        x[_W] = 0.0
+        x[_Q] = _level(x[_Q])
+        self.on_ground = True
+        return ""
+
+    def _note_events(self) -> None:
+        ev = self.autopilot.events
+        while self._n_events_seen < len(ev):
+            t, mode, reason = ev[self._n_events_seen]
+            self.events.append({"t": t, "kind": "mode", "detail": f"{mode}: {reason}"})
+            self._n_events_seen += 1
+
+    def _log_row(self, t: float) -> None:
+        x = self.plant.x
+        est = self.estimate
+        ap = self.autopilot
+        eta = quat_to_euler(x[_Q])
+        eta_est = est.eta
+        cmd = AttitudeCommand(ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float), ap.mode)
+        info = None
+        if self.observer is not None:
+            c0 = time.perf_counter()
+            info = self.observer(t, est, cmd)
+            self.controller_time_s += time.perf_counter() - c0
+        sp = self._last_sp if self._last_sp_k == self.k else None
+        ref = sp.reference if sp is not None and sp.reference is not None else None
+        f_est = sp.force_estimate if sp is not None and sp.force_estimate is not None else None
+        if info is not None:
+            ref = info.reference if ref is None else ref
+            f_est = info.force_estimate if f_est is None else f_est
+        nan3 = (math.nan, math.nan, math.nan)
+        ref3 = nan3 if ref is None else tuple(float(a) for a in ref)
+        f3 = nan3 if f_est is None else tuple(float(a) for a in f_est)
+        self.plant.p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
+        f_true = self.plant.external_force()
+        if self.terrain is not None:
+            tz = float(self.terrain.height(x[0], x[1]))
+            cz = self._clearance(x[0], x[1])
+        else:
+            tz = cz = math.nan
+        rotors = x[_R]
+        row = [
+            t,
+            *x[_P],
+            *x[_V],
+            *eta,
+            *x[_W],
+            *est.p,
+            *est.v,
+            *eta_est,
+            *ref3,
+            cmd.thrust_mps2,
+            *cmd.eta,
+            *f3,
+            *f_true,
+            *self.plant.p[0:3],
+            tz,
+            cz,
+            x[2] - cz,
+            0.0 if self.on_ground else 1.0,
+            math.nan if sp is None or sp.solve_time_s is None else 1e3 * sp.solve_time_s,
+            math.nan if sp is None else (1.0 if sp.ok else 0.0),
+            float(rotors.min()),
+            float(rotors.max()),
+        ]
+        self._rows.append(row)
+        self._row_phase.append(self._current_phase)
+        self._row_mode.append(ap.mode.value)
+        extra: dict[str, float] = {}
+        if info is not None:
+            extra.update(info.extra)
+        if sp is not None:
+            extra.update(sp.extra)
+        self._extras.append(extra)
+
+    # -- end -------------------------------------------------------------------------- #
+    def abort(self, reason: str) -> None:
+        """Stop the flight as ``aborted`` (e.g. the mission found the plan unusable)."""
+        if self.status is None:
+            self.status, self.reason = ExitStatus.ABORTED, reason
+
+    def finish(self) -> FlightLog:
+        """Close the flight and return its :class:`FlightLog`."""
+        if self.status is None:
+            self.status, self.reason = ExitStatus.COMPLETE, "all phases done"
+        arr = np.array(self._rows, dtype=float).reshape(-1, len(LOG_COLUMNS))
+        data = {name: arr[:, i].copy() for i, (name, _, _) in enumerate(LOG_COLUMNS)}
+        keys: list[str] = []
+        for e in self._extras:
+            keys.extend(k for k in e if k not in keys and k not in data)
+        for key in keys:
+            data[key] = np.array([e.get(key, math.nan) for e in self._extras], dtype=float)
+        sim_time = self.t
+        meta = {
+            "sim_time_s": sim_time,
+            "wall_time_s": self.wall_time_s,
+            "real_time_factor": sim_time / self.wall_time_s if self.wall_time_s > 0 else None,
+            "controller_time_s": self.controller_time_s,
+            "plant_autopilot_real_time_factor": (
+                sim_time / (self.wall_time_s - self.controller_time_s)
+                if self.wall_time_s - self.controller_time_s > 0
+                else None
+            ),
+            "plant_rate_hz": self.config.plant_rate_hz,
+            "estimate_rate_hz": self.config.estimate_rate_hz,
+            "control_rate_hz": self.control_rate_hz,
+            "integrator": "rk4",
+            "wind": self.wind.describe(),
+            "vehicle": self.params.name,
+        }
+        return FlightLog(
+            data,
+            list(self._row_phase),
+            list(self._row_mode),
+            list(self.phases),
+            list(self.events),
+            self.status,
+            self.reason,
+            meta,
+        )
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+# --------------------------------------------------------------------------- #
+# A simple offboard controller (no MPC)
+# --------------------------------------------------------------------------- #
+Reference = Callable[[float], tuple[np.ndarray, np.ndarray, float]]
+"""``ref(t) -> (position [m], velocity [m/s], yaw [rad])``, ENU."""
+
+
+class PositionOffboard:
+    """Offboard controller that tracks a reference with the autopilot's PID position loop.
+
+    The baseline without MPC and EKF (and the test controller): it sends
+    thrust + attitude setpoints like the MPC does, computed by
+    :class:`~terrainflight.autopilot.PositionController`.
+
+    Parameters
+    ----------
+    params : VehicleParams
+    reference : Reference or array-like
+        ``ref(t)``, or a fixed position (3,) [m] to hold.
+    gains : AutopilotGains, optional
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        reference: Reference | Sequence[float] | np.ndarray,
+        gains: AutopilotGains | None = None,
+    ) -> None:
+        self.loop = PositionController(params, gains or AutopilotGains())
+        if callable(reference):
+            self.reference: Reference = reference
+        else:
+            fixed = np.asarray(reference, float).reshape(3)
+            self.reference = lambda t: (fixed, np.zeros(3), 0.0)
+        self._t_last: float | None = None
+
+    def __call__(self, t: float, est: StateEstimate) -> OffboardSetpoint:
+        c0 = time.perf_counter()
+        p_ref, v_ref, yaw = self.reference(t)
+        dt = 0.0 if self._t_last is None else t - self._t_last
+        self._t_last = t
+        q, thrust = self.loop.update(
+            np.asarray(p_ref, float), np.asarray(v_ref, float), yaw, est.p, est.v, dt
+        )
+        eta = quat_to_euler(q)
+        return OffboardSetpoint(
+            roll=float(eta[0]),
+            pitch=float(eta[1]),
+            yaw=float(eta[2]),
+            thrust_mps2=thrust,
+            reference=np.asarray(p_ref, float),
+            solve_time_s=time.perf_counter() - c0,
+        )
+
+
+# --------------------------------------------------------------------------- #
+# Attitude step responses (for system identification)
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class StepResponse:
+    """Attitude commands and the true attitude of the autopilot + plant, on a uniform grid.
+
+    Attributes
+    ----------
+    t : numpy.ndarray, shape (n,)
+        Time [s].
+    cmd : numpy.ndarray, shape (n, 3)
+        Roll, pitch, yaw commands [rad].
+    att : numpy.ndarray, shape (n, 3)
+        True roll, pitch, yaw [rad] (yaw unwrapped).
+    """
+
+    t: np.ndarray
+    cmd: np.ndarray
+    att: np.ndarray
+
+    COLUMNS = ("t", "roll_cmd", "pitch_cmd", "yaw_cmd", "roll", "pitch", "yaw")
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """Columns by name (``t, roll_cmd, pitch_cmd, yaw_cmd, roll, pitch, yaw``)."""
+        arr = np.column_stack([self.t, self.cmd, self.att])
+        return {c: arr[:, i] for i, c in enumerate(self.COLUMNS)}
+
+    def write_csv(self, path: str | Path) -> Path:
+        """Write the columns as CSV (the format ``sysid.read_csv`` reads)."""
+        path = Path(path)
+        arr = np.column_stack([self.t, self.cmd, self.att])
+        lines = [",".join(self.COLUMNS)] + [",".join(f"{v:.9g}" for v in row) for row in arr]
+        _atomic_write(path, "\n".join(lines) + "\n")
+        return path
+
+
+def attitude_response(
+    params: VehicleParams,
+    command: Callable[[float], Sequence[float]],
+    duration_s: float,
+    *,
+    gains: AutopilotGains | None = None,
+    rate_hz: float = 100.0,
+    config: SimulationConfig | None = None,
+) -> StepResponse:
+    """Fly attitude commands open-loop in the air and record the response.
+
+    The vehicle starts in hover 100 m up in still air; ``command(t)`` gives
+    roll, pitch, yaw [rad]; the collective thrust keeps the vertical thrust at
+    the weight (``g / (cos roll cos pitch)``).
+
+    Parameters
+    ----------
+    params : VehicleParams
+    command : callable
+        ``t -> (roll, pitch, yaw)`` [rad].
+    duration_s : float
+        Length of the record [s].
+    gains : AutopilotGains, optional
+    rate_hz : float
+        Sample and setpoint rate [Hz]; must divide the plant rate.
+    config : SimulationConfig, optional
+        Plant rate and seed (estimate errors are switched off).
+    """
+    base = config or SimulationConfig()
+    cfg = base.model_copy(
+        update={
+            "position_noise_m": 0.0,
+            "velocity_noise_mps": 0.0,
+            "attitude_noise_rad": 0.0,
+            "estimate_delay_s": 0.0,
+            "max_duration_s": duration_s + 1.0,
+            "estimate_rate_hz": rate_hz,
+        }
+    )
+    x0 = hover_state(S, np.array([0.0, 0.0, 100.0]), 0.0, params)
+    sim = Simulator(params, None, None, cfg, control_rate_hz=rate_hz, start_state=x0, gains=gains)
+    g = 9.81
+
+    def ctrl(t: float, est: StateEstimate) -> OffboardSetpoint:
+        r, p, y = (float(a) for a in command(t))
+        return OffboardSetpoint(roll=r, pitch=p, yaw=y, thrust_mps2=g / max(math.cos(r) * math.cos(p), 0.5))
+
+    sim.run_phase("response", Offboard(ctrl, duration_s=duration_s))
+    log = sim.finish()
+    att = np.column_stack([log["roll"], log["pitch"], np.unwrap(log["yaw"])])
+    cmd = np.column_stack([log["roll_cmd"], log["pitch_cmd"], log["yaw_cmd"]])
+    return StepResponse(log["t"].copy(), cmd, att)
+
+
+def attitude_step_response(
+    params: VehicleParams,
+    axis: str,
+    amplitude_rad: float = 0.2,
+    *,
+    t_step_s: float = 0.5,
+    hold_s: float = 2.0,
+    gains: AutopilotGains | None = None,
+    rate_hz: float = 100.0,
+) -> StepResponse:
+    """Step of one attitude axis from 0 to ``amplitude_rad`` and back.
+
+    Parameters
+    ----------
+    axis : {"roll", "pitch", "yaw"}
+    amplitude_rad : float
+        Step size [rad].
+    t_step_s : float
+        Time of the step [s].
+    hold_s : float
+        How long the step is held before returning to zero [s]; the record
+        lasts ``t_step_s + 2 hold_s``.
+    """
+    if axis not in ("roll", "pitch", "yaw"):
+        raise ValueError(f"axis must be roll, pitch or yaw, got {axis!r}")
+    i = ("roll", "pitch", "yaw").index(axis)
+
+    def command(t: float) -> list[float]:
+        c = [0.0, 0.0, 0.0]
+        if t_step_s <= t < t_step_s + hold_s:
+            c[i] = amplitude_rad
+        return c
+
+    return attitude_response(params, command, t_step_s + 2 * hold_s, gains=gains, rate_hz=rate_hz)
