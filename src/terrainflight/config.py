@@ -231,7 +231,7 @@ class EkfConfig(_Section):
     position_noise: float = Field(0.02, gt=0, description="position process noise density [m/sqrt(s)]")
     attitude_noise: float = Field(0.05, gt=0, description="attitude process noise density [rad/sqrt(s)]")
     rate_noise: float = Field(2.0, gt=0, description="angular-rate process noise density [rad/s^1.5]")
-    force_noise: float = Field(4.0, gt=0, description="external-force random-walk density [N/sqrt(s)]")
+    force_noise: float = Field(1.0, gt=0, description="external-force random-walk density [N/sqrt(s)]")
     meas_position_std: float = Field(0.01, gt=0, description="position measurement std [m]")
     meas_velocity_std: float = Field(0.02, gt=0, description="velocity measurement std [m/s]")
     meas_attitude_std: float = Field(0.01, gt=0, description="attitude measurement std [rad]")
@@ -258,6 +258,8 @@ class ControllerConfig(_Section):
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
     hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
+    jit: bool = Field(False, description="compile the stage linearization with the system C compiler")
+    qp_tol: float = Field(1e-6, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)")
     hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = Field(
         "robust", description="HPIPM interior-point preset"
     )
