@@ -127,6 +127,21 @@ class DrydenParams:
         return phi / V * 2 * np.pi
 
 
+def _expm(M: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a small matrix: scaling and squaring of a 16-term Taylor series."""
+    norm = float(np.max(np.sum(np.abs(M), axis=1)))
+    k = max(0, math.ceil(math.log2(norm))) + 1 if norm > 0 else 0
+    A = M / 2.0**k
+    E = np.eye(M.shape[0])
+    term = np.eye(M.shape[0])
+    for i in range(1, 17):
+        term = term @ A / i
+        E = E + term
+    for _ in range(k):
+        E = E @ E
+    return E
+
+
 def _shaping_filter(axis: int, T: float) -> tuple[np.ndarray, np.ndarray]:
     """Numerator, denominator (in s) of the Dryden shaping filter, unit DC gain."""
     if axis == 0:
@@ -149,7 +164,7 @@ class _DiscreteProcess:
         P = linalg.solve_continuous_lyapunov(A, -B @ B.T)
         scale = sigma / math.sqrt(float((C @ P @ C.T)[0, 0]))
         P = P * scale**2
-        Ad = linalg.expm(A * dt)
+        Ad = _expm(A * dt)
         Q = P - Ad @ P @ Ad.T
         Q = 0.5 * (Q + Q.T)
         w, V = np.linalg.eigh(Q)
