@@ -936,6 +936,9 @@ def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = False)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
         with os.fdopen(
             fd, "wb" if binary else "w", **({} if binary else {"newline": "", "encoding": "utf-8"})
         ) as fh:

@@ -1,0 +1,196 @@
+"""The report: PNG figures and a self-contained report.html whose numbers are those of the JSON files."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import struct
+from html.parser import HTMLParser
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from resultdata import Folder, make_result_folder
+from terrainflight.cli import app
+from terrainflight.config import load_mission
+from terrainflight.errors import InputError
+from terrainflight.report import build_report, demo_mission_path, flight_figures, plan_figures
+
+PLAN_PNGS = {"plan_3d.png", "plan_topdown.png", "plan_agl.png", "plan_limits.png"}
+FLIGHT_PNGS = {
+    "flight_3d.png",
+    "flight_topdown.png",
+    "flight_agl.png",
+    "flight_tracking.png",
+    "flight_mpc.png",
+    "flight_force.png",
+}
+
+
+class _Report(HTMLParser):
+    """Collects the summary cells (by table), the embedded images and the script sizes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: dict[str, dict[str, tuple[str, str]]] = {}
+        self.images: list[str] = []
+        self.scripts: list[int] = []
+        self._table: str | None = None
+        self._cell: tuple[str, str] | None = None
+        self._text: list[str] = []
+        self._in_script = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = dict(attrs)
+        if tag == "table":
+            self._table = a.get("id") or ""
+            self.tables[self._table] = {}
+        elif tag == "td" and "data-key" in a:
+            self._cell = (a["data-key"] or "", a.get("data-value") or "")
+            self._text = []
+        elif tag == "img":
+            self.images.append(a.get("src") or "")
+        elif tag == "script":
+            self._in_script = True
+            self.scripts.append(0)
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "td" and self._cell is not None and self._table is not None:
+            key, raw = self._cell
+            self.tables[self._table][key] = (raw, "".join(self._text))
+            self._cell = None
+        elif tag == "table":
+            self._table = None
+        elif tag == "script":
+            self._in_script = False
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._text.append(data)
+        if self._in_script:
+            self.scripts[-1] += len(data)
+
+
+def _parse(path: Path) -> _Report:
+    p = _Report()
+    p.feed(path.read_text(encoding="utf-8"))
+    return p
+
+
+def _numeric_leaves(d: dict[str, Any], prefix: str = "") -> dict[str, float]:
+    """Every number in a summary JSON, by dotted key (computed here, independently of report.py)."""
+    out: dict[str, float] = {}
+    for k, v in d.items():
+        if not prefix and k in ("mission", "state_layout", "input_layout", "waypoints_local_m"):
+            continue
+        if isinstance(v, dict):
+            out.update(_numeric_leaves(v, f"{prefix}{k}."))
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            out[f"{prefix}{k}"] = float(v)
+    return out
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", head[16:24])
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Folder:
+    return make_result_folder(tmp_path_factory.mktemp("report"), with_flight=True)
+
+
+@pytest.fixture(scope="module")
+def report(folder: Folder) -> Path:
+    return build_report(folder.path)
+
+
+def test_report_files_exist(folder: Folder, report: Path) -> None:
+    assert report == folder.path / "report.html"
+    for name in PLAN_PNGS | FLIGHT_PNGS:
+        w, h = _png_size(folder.path / name)
+        assert w >= 600 and h >= 300, name
+    parsed = _parse(report)
+    assert len(parsed.images) == len(PLAN_PNGS | FLIGHT_PNGS)
+    assert all(src.startswith("data:image/png;base64,") for src in parsed.images)
+
+
+def test_report_summary_equals_json(folder: Folder, report: Path) -> None:
+    parsed = _parse(report)
+    for table, name in (("flight-summary", "flight.json"), ("plan-summary", "plan.json")):
+        data = json.loads((folder.path / name).read_text())
+        cells = parsed.tables[table]
+        leaves = _numeric_leaves(data)
+        assert leaves, name
+        for key, value in leaves.items():
+            raw, shown = cells[key]
+            assert float(raw) == value, (name, key)  # exact figure in data-value
+            assert math.isclose(float(shown), value, rel_tol=5e-4, abs_tol=1e-12), (name, key, shown)
+    flight = json.loads((folder.path / "flight.json").read_text())
+    assert parsed.tables["flight-summary"]["exit_status"][1] == flight["exit_status"]
+    assert "track" in parsed.tables["flight-summary"]["phases"][1]
+
+
+def test_report_is_self_contained_with_interactive_view(report: Path) -> None:
+    text = report.read_text(encoding="utf-8")
+    parsed = _parse(report)
+    # plotly.js inlined (several MB), no script or stylesheet fetched from elsewhere
+    assert max(parsed.scripts) > 1_000_000
+    assert "<script src=" not in text and 'rel="stylesheet"' not in text
+    assert 'id="view3d"' in text and "Scatter3d".lower() in text.lower()
+    # the mission settings are shown
+    assert "desired_m: 3.0" in text and "sagehen-demo" in text
+
+
+def test_plan_only_folder(tmp_path: Path) -> None:
+    f = make_result_folder(tmp_path / "p", with_flight=False)
+    assert {p.name for p in plan_figures(f.path)} == PLAN_PNGS
+    assert flight_figures(f.path) == []
+    parsed = _parse(build_report(f.path))
+    assert "plan-summary" in parsed.tables and "flight-summary" not in parsed.tables
+    assert not any((f.path / n).exists() for n in FLIGHT_PNGS)
+
+
+def test_cli_report(folder: Folder, tmp_path: Path) -> None:
+    r = CliRunner().invoke(app, ["report", str(folder.path)])
+    assert r.exit_code == 0 and "report.html" in r.output
+    r = CliRunner().invoke(app, ["report", str(tmp_path)])
+    assert r.exit_code == 2 and "no results here" in r.output
+    assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["report", str(tmp_path / "nope")])
+    assert r.exit_code == 2 and "folder not found" in r.output
+
+
+def test_half_written_flight_is_bad_input(folder: Folder, tmp_path: Path) -> None:
+    for name in ("plan.json", "trajectory.csv", "flight.json"):
+        (tmp_path / name).write_bytes((folder.path / name).read_bytes())
+    with pytest.raises(InputError, match=r"flight\.csv not found"):
+        build_report(tmp_path)
+
+
+def test_bundled_demo_mission_is_valid_and_small() -> None:
+    m = load_mission(demo_mission_path())
+    dem = m.dem_path()
+    assert dem is not None and dem.is_file() and dem.stat().st_size <= 1_000_000
+    assert m.waypoints.crs == "EPSG:4326" and 3 <= len(m.waypoints.points) <= 4
+    assert (m.altitude.desired_m, m.altitude.min_m, m.altitude.max_m) == (3.0, 2.5, 3.5)
+    assert m.wind.mean_mps == (4.0, 0.0, 0.0) and m.wind.turbulence == "light"
+    # the waypoints lie inside the DEM crop, 100..200 m apart, and the licence note is there
+    import rasterio
+    from pyproj import Transformer
+
+    with rasterio.open(dem) as ds:
+        b, crs = ds.bounds, ds.crs
+        assert crs.to_epsg() == 26911
+    t = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    pts = [t.transform(lon, lat) for lon, lat in m.waypoints.points]
+    for x, y in pts:
+        assert b.left + 60 < x < b.right - 60 and b.bottom + 60 < y < b.top - 60
+    for (x0, y0), (x1, y1) in itertools.pairwise(pts):
+        assert 100 <= math.hypot(x1 - x0, y1 - y0) <= 200
+    readme = (dem.parent / "README.md").read_text()
+    assert "U.S. Geological Survey" in readme and "public domain" in readme
