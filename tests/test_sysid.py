@@ -563,3 +563,25 @@ def test_unreadable_and_malformed_inputs(tmp_path, simulated_csv):
     one_line_exit_2(["identify", str(path), "--out", out, "--window", "1:2.5"], "needs at least 3.0 s")
     one_line_exit_2(["identify", str(path), "--out", str(tmp_path)], "must be a file path")
     one_line_exit_2(["identify", str(path), "--out", out, "--preset", "zeppelin"], "unknown vehicle preset")
+
+
+@pytest.mark.parametrize(
+    "omega,xi,dt",
+    [
+        (6.0, 0.3, 0.02),
+        (6.0, 1.0, 0.02),
+        (6.0, 1.0 + 1e-7, 0.02),
+        (6.0, 1.0 - 1e-7, 0.02),
+        (200.0, 10.0, 1.0),
+    ],
+)
+def test_closed_form_zoh_matches_matrix_exponential(omega, xi, dt):
+    import scipy.linalg
+
+    M = np.zeros((3, 3))
+    M[:2, :2] = [[0.0, 1.0], [-(omega**2), -2 * xi * omega]]
+    M[1, 2] = omega**2
+    E = scipy.linalg.expm(M * dt)
+    Ad, Bd = sysid._second_order_discrete(dt, omega, xi)
+    assert np.allclose(Ad, E[:2, :2], rtol=1e-10, atol=1e-12)
+    assert np.allclose(Bd, E[:2, 2], rtol=1e-10, atol=1e-12)

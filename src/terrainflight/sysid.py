@@ -48,7 +48,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import scipy.linalg
 import scipy.optimize
 import scipy.signal
 
@@ -813,13 +812,30 @@ def _first_order_parts(u: np.ndarray, y0: float, dt: float, tau: float) -> tuple
 
 
 def _second_order_discrete(dt: float, omega: float, xi: float) -> tuple[np.ndarray, np.ndarray]:
-    """ZOH transition matrix Ad (2, 2) and unit-gain input vector Bd (2,) of Eq. 4."""
+    """ZOH transition matrix Ad (2, 2) and unit-gain input vector Bd (2,) of Eq. 4.
+
+    ``Ad = expm(A dt)`` in closed form for the 2x2 companion matrix ``A``:
+    ``exp(s dt) (c I + g (A - s I))`` (the exponential folded into c and g) with ``s = -xi omega``, ``q^2 = omega^2 (xi^2 - 1)``,
+    ``c = cosh(q dt)``, ``g = sinh(q dt) / q`` (cos and sin for ``xi < 1``, a series near
+    ``xi = 1``). ``Bd = (I - Ad) x_ss`` with the unit steady state ``x_ss = (1, 0)``.
+    """
     A = np.array([[0.0, 1.0], [-(omega**2), -2.0 * xi * omega]])
-    B = np.array([0.0, omega**2])
-    M = np.zeros((3, 3))
-    M[:2, :2], M[:2, 2] = A, B
-    E = scipy.linalg.expm(M * dt)
-    return E[:2, :2], E[:2, 2]
+    s = -xi * omega
+    q2 = omega**2 * (xi**2 - 1.0)
+    z2 = q2 * dt * dt
+    if abs(z2) < 1e-6:
+        e = math.exp(s * dt)
+        c, g = e * (1.0 + z2 / 2.0 + z2 * z2 / 24.0), e * dt * (1.0 + z2 / 6.0 + z2 * z2 / 120.0)
+    elif q2 > 0:  # overdamped: both exponents negative, no overflow
+        q = math.sqrt(q2)
+        ep, em = math.exp((s + q) * dt), math.exp((s - q) * dt)
+        c, g = 0.5 * (ep + em), 0.5 * (ep - em) / q
+    else:
+        wd, e = math.sqrt(-q2), math.exp(s * dt)
+        c, g = e * math.cos(wd * dt), e * math.sin(wd * dt) / wd
+    Ad = c * np.eye(2) + g * (A - s * np.eye(2))
+    Bd = np.array([1.0 - Ad[0, 0], -Ad[1, 0]])
+    return Ad, Bd
 
 
 def _second_order_parts(
