@@ -190,6 +190,10 @@ class PlannerConfig(_Section):
         "auto", description="make h+ soft: 'auto' retries with slack when infeasible"
     )
     soft_penalty: float = Field(1000.0, gt=0, description="exact penalty on h+ slack [1/m]")
+    min_step_s: float = Field(0.01, gt=0, description="lower bound on the node step dt_k [s]")
+    max_step_s: float = Field(1.0, gt=0, description="upper bound on the node step dt_k [s]")
+    final_speed_tol_mps: float = Field(0.05, ge=0, description="|v| bound at the final node (Eq. 16) [m/s]")
+    final_rate_tol_rps: float = Field(0.05, ge=0, description="|attitude rate| bound at the final node [rad/s]")
 
     @field_validator("nodes_per_segment")
     @classmethod
@@ -202,6 +206,8 @@ class PlannerConfig(_Section):
     def _range(self) -> PlannerConfig:
         if self.min_nodes > self.max_nodes:
             raise ValueError(f"min_nodes ({self.min_nodes}) exceeds max_nodes ({self.max_nodes})")
+        if self.min_step_s >= self.max_step_s:
+            raise ValueError(f"min_step_s ({self.min_step_s}) is not below max_step_s ({self.max_step_s})")
         return self
 
 

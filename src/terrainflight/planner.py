@@ -1,0 +1,1378 @@
+"""Time-elastic-band trajectory optimizer (paper Sec. 3, Eq. 4-18).
+
+Given a :class:`~terrainflight.terrain.Terrain`, horizontal waypoints in the
+local frame and an altitude window, :class:`TrajectoryPlanner` computes an
+optimal, dynamically feasible trajectory of the planner model
+(:func:`terrainflight.vehicle.planner_model`, Eq. 4-7) that passes every
+waypoint within a tolerance and follows the terrain.
+
+Formulation
+-----------
+Nodes ``i = 0..M`` with ``M = sum(N_k)``; waypoint ``k`` sits at node
+``b_k = N_1 + ... + N_k`` (Eq. 10). Every segment ``k`` has its own node step
+``dt_k = Delta T_k / N_k`` as a decision variable (Eq. 13). The dynamics are
+collocated with backward Euler (Eq. 9)::
+
+    X_i - X_{i-1} - dt_k f(X_i, U_i) = 0
+
+and every integral cost is the matching right-end rectangle rule, so each
+cost term depends on one node only: terrain following (Eq. 11) and the
+acceleration and yaw costs (Eq. 15) with the yaw target the heading of the
+segment (unwrapped), and the time cost (Eq. 14) ``k_time sum_i dt_i``. The
+height window (Eq. 12) ``h- <= z - h_c(x, y) <= h+`` holds at every node, where
+``h_c`` is the footprint clearance surface of the terrain; Eq. 16 fixes the
+initial state (hover at the first waypoint, ``desired_m`` above the terrain)
+and bounds the final one (at rest); Eq. 17 limits the horizontal speed; Eq. 18
+are the box bounds of :class:`~terrainflight.vehicle.PlannerLimits`. The
+velocity integrator of Eq. 6 is tied to the velocity by ``v_int = v`` at every
+node, so the acceleration input is the true acceleration.
+
+Stage structure
+---------------
+Backward Euler read from the last node to the first is an explicit recursion
+``X_{i-1} = X_i - dt_k f(X_i, U_i)``, so the NLP is written as an optimal
+control problem in *reversed* time: stage ``j`` holds node ``i = M - j``, its
+state is ``(X_i, dt)``, its control ``U_i`` (plus the slack of a soft h+, and,
+at the first node after a waypoint, the node step of the previous segment),
+and the gap-closing constraint maps it onto stage ``j + 1``. Node steps are
+thus states that stay constant along a segment. The variables and
+constraints are ordered stage by stage, which is what fatrop needs; IPOPT gets
+the very same NLP.
+
+The terrain enters as a CasADi call node (``never_inline``) to the
+``Function.bspline`` of the surface, so the rest of the NLP is pure SX with
+exact first and second derivatives.
+
+The NLP is built once per problem shape (nodes per segment, solver, soft or
+hard h+) and re-solved with parameters (waypoints, yaw targets, desired
+height, weights) and numeric bounds (window, initial state), optionally
+warm-started from an earlier :class:`Plan`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import json
+import math
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+
+from terrainflight.config import AltitudeConfig, Mission, PlannerConfig
+from terrainflight.errors import InputError, MethodFailure
+from terrainflight.terrain import Surface, Terrain
+from terrainflight.vehicle import (
+    GRAVITY,
+    PLANNER_INPUT,
+    PLANNER_STATE,
+    VehicleParams,
+    planner_model,
+)
+
+S = PLANNER_STATE
+U = PLANNER_INPUT
+NX = S.size
+NU = U.size
+
+TRAJECTORY_COLUMNS = (
+    "t,x,y,z,vx,vy,vz,roll,pitch,yaw,thrust,roll_cmd,pitch_cmd,yaw_cmd,ax,ay,az,terrain_z,agl"
+).split(",")
+"""Columns of ``trajectory.csv`` (ARCHITECTURE.md)."""
+
+PlanStatus = Literal["optimal", "acceptable", "failed"]
+
+_IPOPT_OK = {"Solve_Succeeded": "optimal", "Solved_To_Acceptable_Level": "acceptable"}
+
+
+class SoftMaxHeightWarning(UserWarning):
+    """The maximum height h+ could not be held and was relaxed."""
+
+
+# --------------------------------------------------------------------------- #
+# Problem shape and the built NLP
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class _Shape:
+    """Everything that changes the NLP's structure (one build per shape)."""
+
+    nodes: tuple[int, ...]
+    solver: str
+    soft: bool
+    terrain_eval: str
+
+
+@dataclass
+class _Nlp:
+    """A built NLP with index maps into its variable and constraint vectors."""
+
+    shape: _Shape
+    solver: ca.Function
+    n_w: int
+    n_g: int
+    ix: np.ndarray  # (M+1, NX) indices of X_i in w
+    iu: np.ndarray  # (M+1, NU) indices of U_i (row 0 unused, -1)
+    idt: np.ndarray  # (M+1,) index of the node step carried by node i (-1 at node 0)
+    idtn: dict[int, int]  # node -> index of the "next segment" step control
+    isl: np.ndarray  # (M+1,) slack index (-1 when hard)
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    g_kind: np.ndarray  # (n_g,) constraint names
+    g_node: np.ndarray  # (n_g,) node of each constraint row
+    g_height: np.ndarray  # rows of the height window
+    g_initial: np.ndarray  # rows fixing X_0
+    build_time_s: float
+    bounds_nodes: np.ndarray  # waypoint nodes b_0..b_K
+    terms: ca.Function  # (w, p) -> costs by term
+    n_p: int = 0
+    callback: Any = None
+
+
+def _node_names() -> tuple[str, ...]:
+    return S.labels
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback forwarding (iteration, objective, infeasibility)."""
+
+    def __init__(self, name: str, n_w: int, n_g: int, n_p: int) -> None:
+        ca.Callback.__init__(self)
+        self._n = (n_w, n_g, n_p)
+        self.target: Callable[[int, float, float], None] | None = None
+        self.lbg: np.ndarray | None = None
+        self.ubg: np.ndarray | None = None
+        self.iteration = 0
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n_w, n_g, n_p = self._n
+        name = ca.nlpsol_out(i)
+        size = {"x": n_w, "lam_x": n_w, "g": n_g, "lam_g": n_g, "p": n_p, "lam_p": n_p, "f": 1}[name]
+        return ca.Sparsity.dense(size, 1)
+
+    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+        if self.target is not None:
+            g = np.asarray(arg[ca.nlpsol_out().index("g")]).ravel()
+            viol = 0.0
+            if self.lbg is not None and self.ubg is not None and g.size:
+                viol = float(np.max(np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)))
+            self.target(self.iteration, float(arg[ca.nlpsol_out().index("f")]), viol)
+        self.iteration += 1
+        return [ca.DM(0)]
+
+
+INTERPOLANT_MAX_NODES = 80_000
+"""Largest grid fitted with ``casadi.interpolant`` under ``terrain_eval='auto'`` (its fit is slow)."""
+
+
+class TerrainEvaluator:
+    """Clearance height below many nodes at once, callable inside SX graphs.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface to evaluate.
+    how : {'auto', 'interpolant', 'bspline'}
+        ``'interpolant'`` fits ``casadi.interpolant('bspline')`` to the
+        surface's grid: the same interpolating cubic spline as scipy's (checked
+        to 1e-12 m), evaluated by a compiled function with exact derivatives,
+        about 3x faster inside the NLP than ``'bspline'``, which wraps the
+        surface's own ``Function.bspline`` (an MX function, so each call runs
+        through the MX virtual machine). The interpolant's fit grows steeply
+        with the grid (about 1 s at 64 000 nodes), so ``'auto'`` takes it up to
+        :data:`INTERPOLANT_MAX_NODES` grid nodes and ``'bspline'`` beyond.
+
+    Notes
+    -----
+    ``Function.bspline`` cannot be expanded to SX in casadi 3.8; both variants
+    enter the SX graph as one call node of a function mapped over all nodes,
+    inputs clamped to the grid in SX.
+    """
+
+    def __init__(self, surface: Surface, how: str = "auto") -> None:
+        g = surface.grid
+        if how == "auto":
+            how = "interpolant" if g.z.size <= INTERPOLANT_MAX_NODES else "bspline"
+        self.how = how
+        self.bounds = g.bounds
+        t0 = time.perf_counter()
+        if how == "interpolant":
+            self._f = ca.interpolant("clearance", "bspline", [g.x, g.y], g.z.T.ravel(order="F"))
+        elif how == "bspline":
+            xs, ys = ca.MX.sym("x"), ca.MX.sym("y")
+            inner = surface.casadi_function("clearance_surface")
+            self._f = ca.Function(
+                "clearance", [ca.vertcat(xs, ys)], [inner(xs, ys)], ["xy"], ["h"], {"never_inline": True}
+            )
+        else:
+            raise ValueError(f"unknown terrain evaluation {how!r}; use 'auto', 'interpolant' or 'bspline'")
+        self.build_time_s = time.perf_counter() - t0
+        self._maps: dict[int, ca.Function] = {}
+
+    def __call__(self, px: ca.SX, py: ca.SX) -> ca.SX:
+        """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m]."""
+        m = int(px.numel())
+        if m not in self._maps:
+            self._maps[m] = self._f.map(m)
+        x0, y0, x1, y1 = self.bounds
+        xy = ca.vertcat(ca.fmin(ca.fmax(px, x0), x1), ca.fmin(ca.fmax(py, y0), y1))
+        return self._maps[m](xy)
+
+
+# --------------------------------------------------------------------------- #
+# Plan result
+# --------------------------------------------------------------------------- #
+@dataclass
+class Plan:
+    """Result of the trajectory optimizer.
+
+    Attributes
+    ----------
+    status : {'optimal', 'acceptable', 'failed'}
+        Outcome of the (last) solve.
+    t : numpy.ndarray, shape (n,)
+        Node times [s], ``t[0] = 0``.
+    x : numpy.ndarray, shape (n, 15)
+        States in :data:`~terrainflight.vehicle.PLANNER_STATE` layout.
+    u : numpy.ndarray, shape (n, 7)
+        Inputs in :data:`~terrainflight.vehicle.PLANNER_INPUT` layout; ``u[i]``
+        acts over ``(t[i-1], t[i]]`` (backward Euler); ``u[0] = u[1]``.
+    waypoints : numpy.ndarray, shape (K+1, 2)
+        Local waypoints [m]; the first is the start.
+    nodes_per_segment : list of int
+        Collocation nodes N_k per segment.
+    segment_durations_s : numpy.ndarray, shape (K,)
+        Delta T_k [s].
+    waypoint_errors_m : numpy.ndarray, shape (K,)
+        Horizontal distance of node ``b_k`` from waypoint ``k`` [m].
+    cost : dict
+        ``terrain``, ``time``, ``accel``, ``yaw``, ``soft_max_height``, ``total``.
+    solver : dict
+        ``name``, ``iterations``, ``solve_time_s``, ``build_time_s``,
+        ``return_status``, ``attempts``.
+    agl : dict
+        ``min_m``, ``max_m``, ``rms_error_m`` at the nodes above the clearance
+        surface, ``dense_min_m`` on a dense resampling against the raw DEM with
+        the footprint, ``dense_min_at`` where that minimum occurs.
+    altitude : dict
+        The window used: ``desired_m``, ``min_m``, ``max_m``.
+    terrain_z, clearance_z : numpy.ndarray, shape (n,)
+        Terrain and clearance surface heights below each node [m].
+    """
+
+    status: PlanStatus
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    waypoints: np.ndarray
+    nodes_per_segment: list[int]
+    segment_durations_s: np.ndarray
+    waypoint_errors_m: np.ndarray
+    cost: dict[str, float]
+    solver: dict[str, Any]
+    agl: dict[str, Any]
+    altitude: dict[str, float | None]
+    terrain_z: np.ndarray
+    clearance_z: np.ndarray
+    waypoint_tolerance_m: float = 0.5
+    warnings: list[str] = field(default_factory=list)
+    soft_max_height: dict[str, Any] | None = None
+    diagnosis: dict[str, Any] | None = None
+    crs: str | None = None
+    origin: dict[str, float | None] = field(
+        default_factory=lambda: {"x": 0.0, "y": 0.0, "lon": None, "lat": None}
+    )
+    mission: dict[str, Any] | None = None
+    terrain: Terrain | None = field(default=None, repr=False)
+
+    # -- queries ------------------------------------------------------------ #
+    @property
+    def ok(self) -> bool:
+        """Whether the plan can be flown (optimal or acceptable)."""
+        return self.status != "failed"
+
+    @property
+    def duration(self) -> float:
+        """Total time [s]."""
+        return float(self.t[-1])
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Node positions, shape (n, 3) [m]."""
+        return self.x[:, S.sl("p")]
+
+    def _weights(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tc = np.clip(np.asarray(t, float), 0.0, self.duration)
+        k = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, self.t.size - 2)
+        h = self.t[k + 1] - self.t[k]
+        w = np.where(h > 0, (tc - self.t[k]) / np.where(h > 0, h, 1.0), 0.0)
+        return k, w
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Reference state and input at time ``t`` [s] (clamped to [0, duration]).
+
+        States and inputs are interpolated linearly between the nodes; position
+        interpolated this way is exactly the backward-Euler position, whose
+        velocity is constant over each step.
+
+        Returns
+        -------
+        x : numpy.ndarray, shape (15,)
+        u : numpy.ndarray, shape (7,)
+        """
+        xs, us = self.sample_many(np.array([t], float))
+        return xs[0], us[0]
+
+    def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorized :meth:`sample`: shapes (m, 15) and (m, 7) for ``t`` (m,)."""
+        k, w = self._weights(np.atleast_1d(t))
+        w = w[:, None]
+        xs = (1 - w) * self.x[k] + w * self.x[k + 1]
+        us = (1 - w) * self.u[k] + w * self.u[k + 1]
+        return xs, us
+
+    # -- files -------------------------------------------------------------- #
+    def summary(self) -> dict[str, Any]:
+        """The content of ``plan.json``."""
+        return {
+            "status": self.status,
+            "solver": _jsonable(self.solver),
+            "total_time_s": self.duration,
+            "segment_durations_s": [float(v) for v in self.segment_durations_s],
+            "nodes_per_segment": [int(n) for n in self.nodes_per_segment],
+            "waypoints_local_m": self.waypoints.tolist(),
+            "waypoint_tolerance_m": self.waypoint_tolerance_m,
+            "waypoint_errors_m": [float(v) for v in self.waypoint_errors_m],
+            "agl": _jsonable(self.agl),
+            "altitude": _jsonable(self.altitude),
+            "cost": {k: float(v) for k, v in self.cost.items()},
+            "soft_max_height": _jsonable(self.soft_max_height),
+            "warnings": list(self.warnings),
+            "diagnosis": _jsonable(self.diagnosis),
+            "crs": self.crs,
+            "origin": _jsonable(self.origin),
+            "state_layout": list(S.labels),
+            "input_layout": list(U.labels),
+            "mission": self.mission,
+        }
+
+    def trajectory_rows(self) -> np.ndarray:
+        """The ``trajectory.csv`` table, shape (n, 19), columns :data:`TRAJECTORY_COLUMNS`."""
+        agl = self.x[:, S.idx("z")] - self.terrain_z
+        return np.column_stack(
+            [
+                self.t,
+                self.x[:, S.sl("p")],
+                self.x[:, S.sl("v")],
+                self.x[:, S.sl("eta")],
+                self.u[:, U.sl("thrust")],
+                self.u[:, U.sl("eta_cmd")],
+                self.u[:, U.sl("a")],
+                self.terrain_z,
+                agl,
+            ]
+        )
+
+    def write(self, out_dir: str | Path) -> list[Path]:
+        """Write ``plan.json``, ``trajectory.csv`` and (with a terrain) ``terrain.npz``.
+
+        Each file goes to a temporary name first and is renamed, so nothing is
+        left half-written.
+
+        Returns
+        -------
+        list of Path
+            The files written.
+        """
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        written = [out / "plan.json", out / "trajectory.csv"]
+        _atomic_write_text(written[0], json.dumps(self.summary(), indent=2, allow_nan=False) + "\n")
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow(TRAJECTORY_COLUMNS)
+        for row in self.trajectory_rows():
+            writer.writerow([repr(float(v)) for v in row])
+        _atomic_write_text(written[1], buf.getvalue())
+        if self.terrain is not None:
+            g = self.terrain.grid
+            xx, yy = np.meshgrid(g.x, g.y)
+            cz = self.terrain.clearance_height(xx, yy)
+            path = out / "terrain.npz"
+            fd, tmp = tempfile.mkstemp(dir=out, prefix=".terrain.", suffix=".npz")
+            os.close(fd)
+            np.savez_compressed(tmp, x=g.x, y=g.y, z=g.z, clearance_z=cz)
+            os.replace(tmp, path)
+            written.append(path)
+        return written
+
+    @classmethod
+    def load(cls, path: str | Path) -> Plan:
+        """Read a plan back from its folder or its ``plan.json``.
+
+        The full state is rebuilt from ``trajectory.csv``: attitude rates from
+        the backward-Euler relation ``w_i = (eta_i - eta_{i-1}) / dt`` and the
+        velocity integrator from ``v_int = v``.
+
+        Raises
+        ------
+        InputError
+            Missing or malformed files.
+        """
+        p = Path(path)
+        pj = p / "plan.json" if p.is_dir() else p
+        csv_path = pj.parent / "trajectory.csv"
+        try:
+            info = json.loads(pj.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{pj}: plan file not found") from None
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{pj}: not valid JSON (line {exc.lineno})") from None
+        try:
+            with csv_path.open() as fh:
+                header = fh.readline().strip().split(",")
+                table = np.loadtxt(fh, delimiter=",", ndmin=2)
+        except FileNotFoundError:
+            raise InputError(f"{csv_path}: trajectory file not found") from None
+        except ValueError as exc:
+            raise InputError(f"{csv_path}: malformed table ({exc})") from None
+        if header != TRAJECTORY_COLUMNS:
+            raise InputError(f"{csv_path}: columns do not match {','.join(TRAJECTORY_COLUMNS)}")
+        col = {name: table[:, j] for j, name in enumerate(header)}
+        n = table.shape[0]
+        x = np.zeros((n, NX))
+        u = np.zeros((n, NU))
+        t = col["t"]
+        for lab in ("x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw"):
+            x[:, S.idx(lab)] = col[lab]
+        x[:, S.sl("v_int")] = x[:, S.sl("v")]
+        dt = np.diff(t)
+        x[1:, S.sl("w")] = np.diff(x[:, S.sl("eta")], axis=0) / np.where(dt > 0, dt, np.inf)[:, None]
+        for lab in ("thrust", "roll_cmd", "pitch_cmd", "yaw_cmd", "ax", "ay", "az"):
+            u[:, U.idx(lab)] = col[lab]
+        terrain_z = col["terrain_z"]
+        try:
+            clearance_z = x[:, S.idx("z")] - _agl_nodes_from(info, x, terrain_z)
+            return cls(
+                status=info["status"],
+                t=t,
+                x=x,
+                u=u,
+                waypoints=np.asarray(info["waypoints_local_m"], float),
+                nodes_per_segment=list(info["nodes_per_segment"]),
+                segment_durations_s=np.asarray(info["segment_durations_s"], float),
+                waypoint_errors_m=np.asarray(info["waypoint_errors_m"], float),
+                cost=dict(info["cost"]),
+                solver=dict(info["solver"]),
+                agl=dict(info["agl"]),
+                altitude=dict(info.get("altitude", {})),
+                terrain_z=terrain_z,
+                clearance_z=clearance_z,
+                waypoint_tolerance_m=float(info.get("waypoint_tolerance_m", 0.5)),
+                warnings=list(info.get("warnings", [])),
+                soft_max_height=info.get("soft_max_height"),
+                diagnosis=info.get("diagnosis"),
+                crs=info.get("crs"),
+                origin=dict(info.get("origin", {})),
+                mission=info.get("mission"),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{pj}: missing or malformed entry ({exc})") from None
+
+
+def _agl_nodes_from(info: dict[str, Any], x: np.ndarray, terrain_z: np.ndarray) -> np.ndarray:
+    """Height above the clearance surface at the nodes, if stored, else above terrain."""
+    nodes = info.get("agl", {}).get("clearance_agl_nodes_m")
+    if nodes is not None and len(nodes) == x.shape[0]:
+        return np.asarray(nodes, float)
+    return x[:, S.idx("z")] - terrain_z
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    return obj
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- #
+# Dense clearance check
+# --------------------------------------------------------------------------- #
+def dense_clearance(
+    terrain: Terrain, positions: np.ndarray, spacing_m: float | None = None
+) -> tuple[float, np.ndarray]:
+    """Minimum height above the raw DEM along a path, footprint included.
+
+    The path between nodes is the straight segment (backward Euler moves with
+    constant velocity over each step); it is resampled every ``spacing_m``. The
+    raw grid (:attr:`Terrain.raw_grid`, else :attr:`Terrain.grid`) is dilated by
+    the footprint radius (maximum over a disk, half a cell diagonal added so
+    the dilation is conservative) and interpolated bilinearly.
+
+    Parameters
+    ----------
+    terrain : Terrain
+    positions : numpy.ndarray, shape (n, 3)
+        Node positions [m].
+    spacing_m : float, optional
+        Resampling distance; default a quarter of the grid spacing, at most 0.25 m.
+
+    Returns
+    -------
+    min_agl : float
+        Smallest height above the (dilated) raw terrain [m].
+    where : numpy.ndarray, shape (3,)
+        Position of that minimum [m].
+    """
+    from scipy.interpolate import RegularGridInterpolator
+    from scipy.ndimage import maximum_filter
+
+    grid = terrain.raw_grid if terrain.raw_grid is not None else terrain.grid
+    res = min(grid.resolution)
+    step = spacing_m if spacing_m is not None else min(0.25, res / 4)
+    seg = np.diff(positions, axis=0)
+    length = np.linalg.norm(seg[:, :2], axis=1)
+    pts = [positions[:1]]
+    for i in range(seg.shape[0]):
+        m = max(1, math.ceil(length[i] / step))
+        s = np.arange(1, m + 1)[:, None] / m
+        pts.append(positions[i] + s * seg[i])
+    p = np.vstack(pts)
+    r = float(terrain.footprint_radius_m)
+    pad = r + 2 * res
+    xm = (grid.x >= p[:, 0].min() - pad) & (grid.x <= p[:, 0].max() + pad)
+    ym = (grid.y >= p[:, 1].min() - pad) & (grid.y <= p[:, 1].max() + pad)
+    xi, yi = np.flatnonzero(xm), np.flatnonzero(ym)
+    xs = slice(max(xi[0] - 1, 0), min(xi[-1] + 2, grid.x.size)) if xi.size else slice(0, grid.x.size)
+    ys = slice(max(yi[0] - 1, 0), min(yi[-1] + 2, grid.y.size)) if yi.size else slice(0, grid.y.size)
+    gx, gy, gz = grid.x[xs], grid.y[ys], np.asarray(grid.z[ys, xs], float)
+    if np.isnan(gz).any():
+        gz = np.where(np.isnan(gz), np.nanmax(gz), gz)
+    if r > 0:
+        dx, dy = grid.resolution
+        rr = r + 0.5 * math.hypot(dx, dy)
+        nx, ny = math.ceil(rr / dx), math.ceil(rr / dy)
+        ox, oy = np.meshgrid(np.arange(-nx, nx + 1) * dx, np.arange(-ny, ny + 1) * dy)
+        disk = ox**2 + oy**2 <= rr**2
+        gz = maximum_filter(gz, footprint=disk, mode="nearest")
+    if gx.size < 2 or gy.size < 2:
+        h = np.full(p.shape[0], float(np.max(gz)))
+    else:
+        interp = RegularGridInterpolator((gy, gx), gz, bounds_error=False, fill_value=None)
+        h = interp(np.column_stack([p[:, 1], p[:, 0]]))
+    agl = p[:, 2] - h
+    k = int(np.argmin(agl))
+    return float(agl[k]), p[k]
+
+
+# --------------------------------------------------------------------------- #
+# The planner
+# --------------------------------------------------------------------------- #
+class TrajectoryPlanner:
+    """Time-elastic-band terrain-following trajectory optimizer.
+
+    Parameters
+    ----------
+    terrain : Terrain
+        Terrain in the local frame; the height window and the terrain cost are
+        measured above ``terrain.clearance``.
+    vehicle : VehicleParams
+        Vehicle; its planner model and :attr:`VehicleParams.planner_limits` are used.
+    altitude : AltitudeConfig
+        Height window h-, h+ and desired height above the clearance surface.
+    config : PlannerConfig
+        Nodes, tolerances, weights, solver.
+    progress : callable, optional
+        ``progress(iteration, objective, constraint_violation)`` called at every
+        IPOPT iteration (adds a callback to the solver; leave None for speed).
+    terrain_eval : {'auto', 'interpolant', 'bspline'}
+        How the terrain is evaluated inside the NLP (see :class:`TerrainEvaluator`).
+    """
+
+    def __init__(
+        self,
+        terrain: Terrain,
+        vehicle: VehicleParams,
+        altitude: AltitudeConfig,
+        config: PlannerConfig,
+        progress: Callable[[int, float, float], None] | None = None,
+        terrain_eval: str = "auto",
+    ) -> None:
+        self.terrain = terrain
+        self.vehicle = vehicle
+        self.altitude = altitude
+        self.config = config
+        self.progress = progress
+        self.terrain_eval = terrain_eval
+        self._f = planner_model(vehicle)
+        self._hc_sx = TerrainEvaluator(terrain.clearance, terrain_eval)
+        self._cache: dict[_Shape, _Nlp] = {}
+
+    # -- problem data ------------------------------------------------------- #
+    def nodes_per_segment(self, waypoints: np.ndarray) -> tuple[int, ...]:
+        """N_k per segment: the configured number, or 'auto' from the segment length.
+
+        'auto' takes ``ceil(length * nodes_per_metre)`` with the length the
+        larger of the horizontal distance and the climb the straight line needs
+        scaled by ``vxy_max / vz_max``, clipped to ``[min_nodes, max_nodes]``.
+        """
+        cfg = self.config
+        k = waypoints.shape[0] - 1
+        if cfg.nodes_per_segment != "auto":
+            return (int(cfg.nodes_per_segment),) * k
+        lim = self.vehicle.planner_limits
+        out = []
+        for a, b in itertools.pairwise(waypoints):
+            d = float(np.linalg.norm(b - a))
+            s = np.linspace(0.0, 1.0, max(3, int(d / 2.0) + 2))
+            line = a[None, :] + s[:, None] * (b - a)[None, :]
+            climb = float(np.sum(np.abs(np.diff(self.terrain.clearance_height(line[:, 0], line[:, 1])))))
+            length = max(d, climb * lim.vxy_max_mps / lim.vz_max_mps)
+            out.append(int(np.clip(math.ceil(length * cfg.nodes_per_metre), cfg.min_nodes, cfg.max_nodes)))
+        return tuple(out)
+
+    @staticmethod
+    def headings(waypoints: np.ndarray) -> np.ndarray:
+        """Yaw target per segment (Eq. 15b), unwrapped, shape (K,) [rad]."""
+        d = np.diff(waypoints, axis=0)
+        return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+
+    def initial_state(self, waypoints: np.ndarray) -> np.ndarray:
+        """Hover at the first waypoint, ``desired_m`` above clearance, facing segment 1."""
+        x0, y0 = waypoints[0]
+        z0 = float(self.terrain.clearance_height(x0, y0)) + self.altitude.desired_m
+        return S.pack(p=[x0, y0, z0], eta=[0.0, 0.0, self.headings(waypoints)[0]])
+
+    def _check_waypoints(self, waypoints: np.ndarray) -> None:
+        grid = self.terrain.clearance.grid
+        for i, (x, y) in enumerate(waypoints):
+            if not grid.contains(float(x), float(y)):
+                x0, y0, x1, y1 = grid.bounds
+                raise InputError(
+                    f"waypoint {i} ({x:.1f}, {y:.1f}) m lies outside the terrain "
+                    f"[{x0:.1f}, {x1:.1f}] x [{y0:.1f}, {y1:.1f}] m"
+                )
+
+    # -- NLP construction --------------------------------------------------- #
+    def _build(self, shape: _Shape) -> _Nlp:
+        t_start = time.perf_counter()
+        lim = self.vehicle.planner_limits
+        cfg = self.config
+        nodes = shape.nodes
+        K = len(nodes)
+        b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
+        M = int(b[-1])
+        seg_of = np.zeros(M + 1, int)  # segment of the step (i-1, i)
+        for k in range(K):
+            seg_of[b[k] + 1 : b[k + 1] + 1] = k
+        is_wp = np.zeros(M + 1, bool)
+        is_wp[b[1:]] = True
+        first_after = {int(b[k]) + 1 for k in range(1, K)}  # nodes that start a segment > 0
+
+        # parameters
+        p_wp = ca.SX.sym("wp", 2, K)
+        p_psi = ca.SX.sym("psi_des", K)
+        p_hdes = ca.SX.sym("h_des")
+        k_tf, k_time, k_a, k_psi, rho = (ca.SX.sym(n) for n in ("k_tf", "k_time", "k_a", "k_psi", "rho"))
+        P = ca.vertcat(ca.vec(p_wp), p_psi, p_hdes, k_tf, k_time, k_a, k_psi, rho)
+
+        # variables, node by node from the last (stage 0) to the first
+        X = [ca.SX.sym(f"x_{i}", NX) for i in range(M + 1)]
+        Uv: list[ca.SX | None] = [None] + [ca.SX.sym(f"u_{i}", NU) for i in range(1, M + 1)]
+        DT: list[ca.SX | None] = [None] + [ca.SX.sym(f"dt_{i}") for i in range(1, M + 1)]
+        SL: list[ca.SX | None] = [None] * (M + 1)
+        if shape.soft:
+            SL = [None] + [ca.SX.sym(f"s_{i}") for i in range(1, M + 1)]
+        DTN: dict[int, ca.SX] = {i: ca.SX.sym(f"dtn_{i}") for i in first_after}
+
+        w_parts: list[ca.SX] = []
+        lbx: list[np.ndarray] = []
+        ubx: list[np.ndarray] = []
+        ix = np.zeros((M + 1, NX), int)
+        iu = -np.ones((M + 1, NU), int)
+        idt = -np.ones(M + 1, int)
+        isl = -np.ones(M + 1, int)
+        idtn: dict[int, int] = {}
+        off = 0
+
+        big = np.inf
+        x_lo = S.pack(
+            p=-big,
+            v=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
+            eta=[-math.radians(lim.tilt_max_deg), -math.radians(lim.tilt_max_deg), -big],
+            w=[-math.radians(lim.roll_rate_max_dps), -math.radians(lim.pitch_rate_max_dps),
+               -math.radians(lim.yaw_rate_max_dps)],
+            v_int=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
+        )  # fmt: skip
+        x_hi = -x_lo
+        x_hi[S.sl("p")] = big
+        x_hi[S.idx("yaw")] = big
+        tilt = math.radians(lim.tilt_max_deg)
+        u_lo = U.pack(thrust=lim.thrust_min_mps2, eta_cmd=[-tilt, -tilt, -big], a=-lim.accel_max_mps2)
+        u_hi = U.pack(thrust=lim.thrust_max_mps2, eta_cmd=[tilt, tilt, big], a=lim.accel_max_mps2)
+        xf_lo, xf_hi = x_lo.copy(), x_hi.copy()
+        tol_v = cfg.final_speed_tol_mps
+        for grp in ("v", "v_int"):
+            xf_lo[S.sl(grp)], xf_hi[S.sl(grp)] = -tol_v, tol_v
+        xf_lo[S.sl("w")], xf_hi[S.sl("w")] = -cfg.final_rate_tol_rps, cfg.final_rate_tol_rps
+
+        def add(var: ca.SX, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+            nonlocal off
+            n = var.numel()
+            w_parts.append(var)
+            lbx.append(np.broadcast_to(np.asarray(lo, float), (n,)).copy())
+            ubx.append(np.broadcast_to(np.asarray(hi, float), (n,)).copy())
+            idx = np.arange(off, off + n)
+            off += n
+            return idx
+
+        nx_st: list[int] = []
+        nu_st: list[int] = []
+        ng_st: list[int] = []
+        for i in range(M, -1, -1):
+            if i == M:
+                ix[i] = add(X[i], xf_lo, xf_hi)
+            elif i == 0:
+                ix[i] = add(X[i], -big, big)
+            else:
+                ix[i] = add(X[i], x_lo, x_hi)
+            nx_i = NX
+            nu_i = 0
+            if i >= 1:
+                idt[i] = add(DT[i], cfg.min_step_s, cfg.max_step_s)[0]
+                nx_i += 1
+                iu[i] = add(Uv[i], u_lo, u_hi)
+                nu_i += NU
+                if shape.soft:
+                    isl[i] = add(SL[i], 0.0, big)[0]
+                    nu_i += 1
+                if i in DTN:
+                    idtn[i] = int(add(DTN[i], cfg.min_step_s, cfg.max_step_s)[0])
+                    nu_i += 1
+            nx_st.append(nx_i)
+            nu_st.append(nu_i)
+
+        # constraints and cost, stage by stage
+        hc = self._hc_sx
+        g_parts: list[ca.SX] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        kinds: list[str] = []
+        gnode: list[int] = []
+        height_rows: list[int] = []
+        init_rows: list[int] = []
+        J_terms = {"terrain": 0, "time": 0, "accel": 0, "yaw": 0, "soft_max_height": 0}
+        row = 0
+        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        vxy2 = lim.vxy_max_mps**2
+        sig2 = cfg.waypoint_tolerance_m**2
+
+        def con(
+            expr: ca.SX, lo: float | np.ndarray, hi: float | np.ndarray, kind: str | list[str], node: int
+        ) -> int:
+            nonlocal row
+            n = expr.numel()
+            g_parts.append(expr)
+            lbg.extend(np.broadcast_to(np.asarray(lo, float), (n,)).tolist())
+            ubg.extend(np.broadcast_to(np.asarray(hi, float), (n,)).tolist())
+            kinds.extend(kind if isinstance(kind, list) else [kind] * n)
+            gnode.extend([node] * n)
+            start = row
+            row += n
+            return start
+
+        # the terrain below all nodes in one (mapped) call node: one call instead of M
+        pxy = ca.horzcat(*[ca.vertcat(X[i][S.idx("x")], X[i][S.idx("y")]) for i in range(1, M + 1)])
+        h_all = hc(pxy[0, :], pxy[1, :])
+        for i in range(M, -1, -1):
+            ng_i = 0
+            if i >= 1:
+                xi, ui, dti = X[i], Uv[i], DT[i]
+                # gap-closing constraint to node i-1 (explicit in reversed time)
+                gap = X[i - 1] - (xi - dti * self._f(xi, ui))
+                con(gap, 0.0, 0.0, [f"dynamics[{lab}]" for lab in S.labels], i)
+                if i - 1 >= 1:
+                    nxt = DTN[i] if i in DTN else dti
+                    con(DT[i - 1] - nxt, 0.0, 0.0, "segment_step", i)
+                # path constraints of node i
+                v, vint = xi[S.sl("v")], xi[S.sl("v_int")]
+                con(vint - v, 0.0, 0.0, [f"v_int=v[{lab}]" for lab in ("vx", "vy", "vz")], i)
+                ng_i += 3
+                pz = xi[S.idx("z")]
+                hgt = pz - h_all[i - 1]
+                hrow = con(hgt - (SL[i] if shape.soft else 0), h_lo, h_hi, "height_window", i)
+                height_rows.append(hrow)
+                ng_i += 1
+                con(v[0] ** 2 + v[1] ** 2, -np.inf, vxy2, "speed_xy", i)
+                ng_i += 1
+                if is_wp[i]:
+                    k = int(np.searchsorted(b, i))
+                    d = xi[S.sl("p")][:2] - p_wp[:, k - 1]
+                    con(ca.dot(d, d), -np.inf, sig2, f"waypoint[{k}]", i)
+                    ng_i += 1
+                # cost of node i
+                k = seg_of[i]
+                a = ui[U.sl("a")]
+                J_terms["terrain"] += dti * k_tf * (hgt - p_hdes) ** 2
+                J_terms["time"] += dti * k_time
+                J_terms["accel"] += dti * k_a * ca.dot(a, a)
+                J_terms["yaw"] += dti * k_psi * (xi[S.idx("yaw")] - p_psi[k]) ** 2
+                if shape.soft:
+                    J_terms["soft_max_height"] += rho * SL[i]
+            else:
+                init_rows.append(con(X[0], 0.0, 0.0, [f"initial_state[{lab}]" for lab in S.labels], 0))
+                ng_i += NX
+            ng_st.append(ng_i)
+
+        w = ca.vertcat(*w_parts)
+        g = ca.vertcat(*g_parts)
+        J = sum(J_terms.values())
+        nlp = {"x": w, "p": P, "f": J, "g": g}
+        opts: dict[str, Any] = {}
+        callback = None
+        if shape.solver == "ipopt":
+            opts = {
+                "ipopt": {
+                    "print_level": 0,
+                    "max_iter": cfg.max_iter,
+                    "tol": cfg.tol,
+                    "acceptable_tol": max(cfg.tol * 100, 1e-4),
+                    "acceptable_iter": 10,
+                    "mu_strategy": "adaptive",
+                    "linear_solver": "mumps",
+                    "sb": "yes",
+                },
+                "print_time": False,
+            }
+            if self.progress is not None:
+                callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
+                opts["iteration_callback"] = callback
+            solver = ca.nlpsol("planner", "ipopt", nlp, opts)
+        elif shape.solver == "fatrop":
+            opts = {
+                "structure_detection": "manual",
+                "N": M,
+                "nx": nx_st,
+                "nu": nu_st,
+                "ng": ng_st,
+                "print_time": False,
+                "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-1},
+            }
+            solver = ca.nlpsol("planner", "fatrop", nlp, opts)
+        else:  # pragma: no cover - validated by config
+            raise InputError(f"planner.solver: unknown solver {shape.solver!r}")
+
+        terms = ca.Function(
+            "planner_cost_terms", [w, P], [ca.vertcat(*J_terms.values())], ["w", "p"], ["terms"]
+        )
+        return _Nlp(
+            shape=shape,
+            solver=solver,
+            n_w=int(w.numel()),
+            n_g=int(g.numel()),
+            ix=ix,
+            iu=iu,
+            idt=idt,
+            idtn=idtn,
+            isl=isl,
+            lbx=np.concatenate(lbx),
+            ubx=np.concatenate(ubx),
+            lbg=np.asarray(lbg),
+            ubg=np.asarray(ubg),
+            g_kind=np.asarray(kinds),
+            g_node=np.asarray(gnode),
+            g_height=np.asarray(height_rows, int),
+            g_initial=np.arange(init_rows[0], init_rows[0] + NX),
+            build_time_s=time.perf_counter() - t_start,
+            bounds_nodes=b,
+            terms=terms,
+            n_p=int(P.numel()),
+            callback=callback,
+        )
+
+    def nlp_for(self, nodes: tuple[int, ...], soft: bool) -> _Nlp:
+        """The NLP for this shape, built on first use and cached."""
+        shape = _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft,
+                       terrain_eval=self._hc_sx.how)  # fmt: skip
+        if shape not in self._cache:
+            self._cache[shape] = self._build(shape)
+        return self._cache[shape]
+
+    # -- initial guess ------------------------------------------------------ #
+    def initial_guess(self, nlp: _Nlp, waypoints: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """Straight segments at the desired height, durations from cruise speed, hover inputs."""
+        lim = self.vehicle.planner_limits
+        cruise = self.config.cruise_speed_mps or 0.8 * lim.vxy_max_mps
+        b = nlp.bounds_nodes
+        M = int(b[-1])
+        K = len(nlp.shape.nodes)
+        psi = self.headings(waypoints)
+        xy = np.zeros((M + 1, 2))
+        dt = np.zeros(M + 1)
+        seg = np.zeros(M + 1, int)
+        for k in range(K):
+            n = b[k + 1] - b[k]
+            s = np.arange(0, n + 1) / n
+            xy[b[k] : b[k + 1] + 1] = waypoints[k] + s[:, None] * (waypoints[k + 1] - waypoints[k])
+            d = float(np.linalg.norm(waypoints[k + 1] - waypoints[k]))
+            dt[b[k] + 1 : b[k + 1] + 1] = max(d / cruise / n, self.config.min_step_s)
+            seg[b[k] + 1 : b[k + 1] + 1] = k
+        z = self.terrain.clearance_height(xy[:, 0], xy[:, 1]) + self.altitude.desired_m
+        z[0] = x0[S.idx("z")]
+        # keep the climb rate of the guess within the vertical speed limit
+        for k in range(K):
+            lo, hi = b[k], b[k + 1]
+            need = np.max(np.abs(np.diff(z[lo : hi + 1]))) / max(lim.vz_max_mps * 0.9, 1e-6)
+            dt[lo + 1 : hi + 1] = np.clip(max(dt[hi], need), self.config.min_step_s, self.config.max_step_s)
+        p = np.column_stack([xy, z])
+        v = np.zeros((M + 1, 3))
+        v[1:] = np.diff(p, axis=0) / dt[1:, None]
+        vmax = np.array([lim.vxy_max_mps, lim.vxy_max_mps, lim.vz_max_mps]) * 0.99
+        v = np.clip(v, -vmax, vmax)
+        v[-1] = 0.0
+        acc = np.zeros((M + 1, 3))
+        acc[1:] = np.clip(np.diff(v, axis=0) / dt[1:, None], -lim.accel_max_mps2, lim.accel_max_mps2)
+        X = np.zeros((M + 1, NX))
+        X[:, S.sl("p")] = p
+        X[:, S.sl("v")] = v
+        X[:, S.sl("v_int")] = v
+        X[:, S.idx("yaw")] = psi[seg]
+        X[0] = x0
+        Uu = np.zeros((M + 1, NU))
+        Uu[:, U.idx("thrust")] = GRAVITY
+        Uu[:, U.idx("yaw_cmd")] = psi[seg] / self.vehicle.planner_attitude.K[2]
+        Uu[:, U.sl("a")] = acc
+        w0 = np.zeros(nlp.n_w)
+        w0[nlp.ix.ravel()] = X.ravel()
+        w0[nlp.iu[1:].ravel()] = Uu[1:].ravel()
+        w0[nlp.idt[1:]] = dt[1:]
+        for i, j in nlp.idtn.items():
+            w0[j] = dt[i - 1]
+        if nlp.shape.soft:
+            w0[nlp.isl[1:]] = 0.0
+        return np.clip(w0, nlp.lbx, nlp.ubx)
+
+    def _warm_from(self, nlp: _Nlp, plan: Plan) -> np.ndarray | None:
+        M = int(nlp.bounds_nodes[-1])
+        if plan.x.shape[0] != M + 1:
+            return None
+        w0 = np.zeros(nlp.n_w)
+        w0[nlp.ix.ravel()] = plan.x.ravel()
+        w0[nlp.iu[1:].ravel()] = plan.u[1:].ravel()
+        dt = np.diff(plan.t)
+        w0[nlp.idt[1:]] = dt
+        for i, j in nlp.idtn.items():
+            w0[j] = dt[i - 2]
+        return np.clip(w0, nlp.lbx, nlp.ubx)
+
+    # -- solving ------------------------------------------------------------ #
+    def _params(self, waypoints: np.ndarray, soft_penalty: float) -> np.ndarray:
+        wts = self.config.weights
+        return np.concatenate(
+            [
+                waypoints[1:].ravel(),  # column-major (2, K): x1, y1, x2, y2, ...
+                self.headings(waypoints),
+                [self.altitude.desired_m, wts.terrain, wts.time, wts.accel, wts.yaw, soft_penalty],
+            ]
+        )
+
+    def solve(
+        self,
+        waypoints: np.ndarray,
+        x0: np.ndarray | None = None,
+        warm_start: Plan | None = None,
+    ) -> Plan:
+        """Plan through ``waypoints``.
+
+        Parameters
+        ----------
+        waypoints : array-like, shape (K+1, 2)
+            Local waypoints [m]; the first is the start.
+        x0 : numpy.ndarray, shape (15,), optional
+            Initial state; default :meth:`initial_state`.
+        warm_start : Plan, optional
+            Earlier plan of the same shape to start from.
+
+        Returns
+        -------
+        Plan
+            ``status`` 'failed' when the solver did not converge; the plan then
+            holds the last iterate and ``diagnosis``.
+        """
+        wp = np.asarray(waypoints, float)
+        if wp.ndim != 2 or wp.shape[1] != 2 or wp.shape[0] < 2:
+            raise InputError(f"waypoints: expected shape (K+1, 2) with K >= 1, got {wp.shape}")
+        self._check_waypoints(wp)
+        x0 = self.initial_state(wp) if x0 is None else np.asarray(x0, float)
+        nodes = self.nodes_per_segment(wp)
+        mode = self.config.soft_max_height
+        has_max = self.altitude.max_m is not None
+        soft_first = has_max and mode == "always"
+        attempts: list[dict[str, Any]] = []
+        plan = self._attempt(wp, x0, nodes, soft_first, warm_start, attempts)
+        if not plan.ok and has_max and mode == "auto" and not soft_first:
+            plan = self._attempt(wp, x0, nodes, True, warm_start, attempts)
+        plan.solver["attempts"] = attempts
+        if plan.soft_max_height and plan.soft_max_height.get("max_excess_m", 0.0) > 1e-3:
+            s = plan.soft_max_height
+            msg = (
+                f"h+ = {self.altitude.max_m} m could not be held: relaxed at {s['nodes_exceeded']} nodes, "
+                f"by up to {s['max_excess_m']:.2f} m at node {s['worst_node']} "
+                f"(x {s['worst_at'][0]:.1f} m, y {s['worst_at'][1]:.1f} m, t {s['worst_t_s']:.1f} s)"
+            )
+            plan.warnings.append(msg)
+            warnings.warn(msg, SoftMaxHeightWarning, stacklevel=2)
+        return plan
+
+    def _attempt(
+        self,
+        wp: np.ndarray,
+        x0: np.ndarray,
+        nodes: tuple[int, ...],
+        soft: bool,
+        warm_start: Plan | None,
+        attempts: list[dict[str, Any]],
+    ) -> Plan:
+        nlp = self.nlp_for(nodes, soft)
+        built_now = not attempts or attempts[-1].get("soft") != soft
+        w0 = None
+        if warm_start is not None:
+            w0 = self._warm_from(nlp, warm_start)
+        if w0 is None:
+            w0 = self.initial_guess(nlp, wp, x0)
+        p = self._params(wp, self.config.soft_penalty)
+        lbg, ubg = nlp.lbg.copy(), nlp.ubg.copy()
+        lbg[nlp.g_initial] = x0
+        ubg[nlp.g_initial] = x0
+        if nlp.callback is not None:
+            nlp.callback.target = self.progress
+            nlp.callback.lbg, nlp.callback.ubg = lbg, ubg
+            nlp.callback.iteration = 0
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sol = nlp.solver(x0=w0, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=lbg, ubg=ubg)
+        solve_time = time.perf_counter() - t0
+        stats = nlp.solver.stats()
+        ret = str(stats.get("return_status", "unknown"))
+        if nlp.shape.solver == "ipopt":
+            status: PlanStatus = _IPOPT_OK.get(ret, "failed")  # type: ignore[assignment]
+        else:
+            status = "optimal" if stats.get("success", False) else "failed"
+        wopt = np.asarray(sol["x"]).ravel()
+        gopt = np.asarray(sol["g"]).ravel()
+        attempts.append(
+            {
+                "soft": soft,
+                "return_status": ret,
+                "iterations": int(stats.get("iter_count", -1)),
+                "solve_time_s": solve_time,
+                "build_time_s": nlp.build_time_s if built_now else 0.0,
+            }
+        )
+        return self._make_plan(nlp, wopt, gopt, p, lbg, ubg, status, ret, stats, solve_time, wp)
+
+    # -- results ------------------------------------------------------------ #
+    def _make_plan(
+        self,
+        nlp: _Nlp,
+        w: np.ndarray,
+        g: np.ndarray,
+        p: np.ndarray,
+        lbg: np.ndarray,
+        ubg: np.ndarray,
+        status: PlanStatus,
+        ret: str,
+        stats: dict[str, Any],
+        solve_time: float,
+        wp: np.ndarray,
+    ) -> Plan:
+        M = int(nlp.bounds_nodes[-1])
+        X = w[nlp.ix]
+        Uu = np.zeros((M + 1, NU))
+        Uu[1:] = w[nlp.iu[1:]]
+        Uu[0] = Uu[1]
+        dt = w[nlp.idt[1:]]
+        t = np.concatenate([[0.0], np.cumsum(dt)])
+        b = nlp.bounds_nodes
+        seg_dur = np.array([t[b[k + 1]] - t[b[k]] for k in range(len(b) - 1)])
+        wp_err = np.linalg.norm(X[b[1:], :2] - wp[1:], axis=1)
+        terrain_z = self.terrain.height(X[:, 0], X[:, 1])
+        clear_z = self.terrain.clearance_height(X[:, 0], X[:, 1])
+        agl_c = X[:, S.idx("z")] - clear_z
+        terms = np.asarray(nlp.terms(w, p)).ravel()
+        names = ("terrain", "time", "accel", "yaw", "soft_max_height")
+        cost = {n: float(v) for n, v in zip(names, terms, strict=True)}
+        cost["total"] = float(np.sum(terms))
+        dense_min, dense_at = dense_clearance(self.terrain, X[:, S.sl("p")])
+        agl = {
+            "surface": "clearance" if self.terrain.footprint_radius_m > 0 else "terrain",
+            "min_m": float(np.min(agl_c[1:])),
+            "max_m": float(np.max(agl_c[1:])),
+            "rms_error_m": float(np.sqrt(np.mean((agl_c[1:] - self.altitude.desired_m) ** 2))),
+            "min_above_terrain_m": float(np.min(X[1:, S.idx("z")] - terrain_z[1:])),
+            "dense_min_m": dense_min,
+            "dense_min_at": [float(v) for v in dense_at],
+            "footprint_radius_m": float(self.terrain.footprint_radius_m),
+            "clearance_agl_nodes_m": agl_c.tolist(),
+        }
+        soft_info = None
+        if nlp.shape.soft:
+            h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
+            excess = np.maximum(agl_c[1:] - h_hi, 0.0)
+            worst = int(np.argmax(excess)) + 1
+            soft_info = {
+                "used": True,
+                "max_excess_m": float(np.max(excess)),
+                "nodes_exceeded": int(np.sum(excess > 1e-3)),
+                "worst_node": worst,
+                "worst_at": [float(v) for v in X[worst, :3]],
+                "worst_t_s": float(t[worst]),
+                "exceeded_nodes": [int(i) + 1 for i in np.flatnonzero(excess > 1e-3)],
+            }
+        plan = Plan(
+            status=status,
+            t=t,
+            x=X,
+            u=Uu,
+            waypoints=wp.copy(),
+            nodes_per_segment=list(nlp.shape.nodes),
+            segment_durations_s=seg_dur,
+            waypoint_errors_m=wp_err,
+            cost=cost,
+            solver={
+                "name": nlp.shape.solver,
+                "iterations": int(stats.get("iter_count", -1)),
+                "solve_time_s": solve_time,
+                "build_time_s": nlp.build_time_s,
+                "return_status": ret,
+                "soft_max_height": nlp.shape.soft,
+                "variables": nlp.n_w,
+                "constraints": nlp.n_g,
+                "terrain_eval": nlp.shape.terrain_eval,
+            },
+            agl=agl,
+            altitude={
+                "desired_m": self.altitude.desired_m,
+                "min_m": self.altitude.min_m,
+                "max_m": self.altitude.max_m,
+            },
+            terrain_z=terrain_z,
+            clearance_z=clear_z,
+            waypoint_tolerance_m=self.config.waypoint_tolerance_m,
+            soft_max_height=soft_info,
+            crs=self.terrain.crs,
+            origin={
+                "x": float(self.terrain.origin[0]),
+                "y": float(self.terrain.origin[1]),
+                "lon": None if self.terrain.origin_lonlat is None else float(self.terrain.origin_lonlat[0]),
+                "lat": None if self.terrain.origin_lonlat is None else float(self.terrain.origin_lonlat[1]),
+            },
+            terrain=self.terrain,
+        )
+        if status == "failed":
+            plan.diagnosis = self._diagnose(nlp, w, g, lbg, ubg, ret, X, t)
+        return plan
+
+    def _diagnose(
+        self,
+        nlp: _Nlp,
+        w: np.ndarray,
+        g: np.ndarray,
+        lbg: np.ndarray,
+        ubg: np.ndarray,
+        ret: str,
+        X: np.ndarray,
+        t: np.ndarray,
+    ) -> dict[str, Any]:
+        """Most violated constraint of the last iterate (constraints and bounds)."""
+        viol_g = np.maximum(np.maximum(lbg - g, g - ubg), 0.0)
+        viol_x = np.maximum(np.maximum(nlp.lbx - w, w - nlp.ubx), 0.0)
+        entries: list[tuple[float, str, int]] = []
+        if viol_g.size:
+            r = int(np.argmax(viol_g))
+            entries.append((float(viol_g[r]), str(nlp.g_kind[r]), int(nlp.g_node[r])))
+        if viol_x.size and np.max(viol_x) > 0:
+            j = int(np.argmax(viol_x))
+            node, name = self._variable_name(nlp, j)
+            entries.append((float(viol_x[j]), name, node))
+        amount, name, node = max(entries) if entries else (0.0, "none", 0)
+        pos = X[node, :3]
+        return {
+            "solver_status": ret,
+            "constraint": name,
+            "node": node,
+            "t_s": float(t[node]),
+            "position_m": [float(v) for v in pos],
+            "violation": amount,
+            "max_constraint_violation": float(max(np.max(viol_g, initial=0.0), np.max(viol_x, initial=0.0))),
+            "message": (
+                f"solver {nlp.shape.solver} ended with {ret}; most violated: {name} at node {node} "
+                f"(x {pos[0]:.1f}, y {pos[1]:.1f}, z {pos[2]:.1f} m, t {t[node]:.1f} s) by {amount:.3g}"
+            ),
+        }
+
+    @staticmethod
+    def _variable_name(nlp: _Nlp, j: int) -> tuple[int, str]:
+        hit = np.argwhere(nlp.ix == j)
+        if hit.size:
+            return int(hit[0, 0]), f"bound[{S.labels[hit[0, 1]]}]"
+        hit = np.argwhere(nlp.iu == j)
+        if hit.size:
+            return int(hit[0, 0]), f"bound[{U.labels[hit[0, 1]]}]"
+        hit = np.flatnonzero(nlp.idt == j)
+        if hit.size:
+            return int(hit[0]), "bound[dt]"
+        for i, jj in nlp.idtn.items():
+            if jj == j:
+                return i, "bound[dt]"
+        hit = np.flatnonzero(nlp.isl == j)
+        return (int(hit[0]) if hit.size else 0), "bound[slack]"
+
+
+# --------------------------------------------------------------------------- #
+# Mission-level entry points (CLI, examples and tests share these)
+# --------------------------------------------------------------------------- #
+def mission_terrain(mission: Mission) -> Terrain:
+    """The terrain of a mission, through ``terrain.load_terrain`` when available.
+
+    Falls back to a synthetic terrain without footprint when the loader is not
+    there yet.
+    """
+    from terrainflight import terrain as tmod
+
+    loader = getattr(tmod, "load_terrain", None)
+    if loader is not None:
+        return loader(mission)
+    spec = mission.terrain.synthetic
+    if spec is None:
+        raise InputError(f"{mission.source or 'mission'}: terrain.dem: DEM loading is not available yet")
+    g = tmod.synthetic_grid(spec)
+    surf = Surface(g, smoothing=mission.terrain.smoothing)
+    return Terrain(grid=g, surface=surf, clearance=surf, source=f"synthetic:{spec.kind}")
+
+
+def mission_waypoints(mission: Mission, terrain: Terrain) -> np.ndarray:
+    """Local waypoints (K+1, 2) [m] of a mission on its terrain."""
+    wl = getattr(terrain, "waypoints_local", None)
+    if wl is not None:
+        return np.asarray(wl, float)
+    if mission.waypoints.crs not in ("local",):
+        raise InputError(
+            f"{mission.source or 'mission'}: waypoints.crs: {mission.waypoints.crs} needs the terrain loader"
+        )
+    return np.asarray(mission.waypoints.points, float)
+
+
+def plan_mission(
+    mission: Mission,
+    terrain: Terrain | None = None,
+    progress: Callable[[int, float, float], None] | None = None,
+) -> Plan:
+    """Plan a mission (does not raise on non-convergence; check ``plan.status``)."""
+    terrain = mission_terrain(mission) if terrain is None else terrain
+    wp = mission_waypoints(mission, terrain)
+    planner = TrajectoryPlanner(
+        terrain, mission.vehicle_params(), mission.altitude, mission.planner, progress
+    )
+    plan = planner.solve(wp)
+    plan.mission = mission.model_dump(mode="json")
+    return plan
+
+
+def write_failed_iterate(plan: Plan, out_dir: str | Path) -> Path:
+    """Save a failed plan's last iterate and diagnosis to ``out_dir/failed_iterate.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "failed_iterate.json"
+    data = {
+        "status": plan.status,
+        "diagnosis": _jsonable(plan.diagnosis),
+        "solver": _jsonable(plan.solver),
+        "nodes_per_segment": plan.nodes_per_segment,
+        "waypoints_local_m": plan.waypoints.tolist(),
+        "state_layout": list(S.labels),
+        "input_layout": list(U.labels),
+        "t": _jsonable(plan.t),
+        "x": _jsonable(plan.x),
+        "u": _jsonable(plan.u),
+    }
+    _atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    return path
+
+
+def run_plan(
+    mission: Mission,
+    out_dir: str | Path,
+    progress: Callable[[int, float, float], None] | None = None,
+) -> Plan:
+    """Plan a mission and write ``plan.json``, ``trajectory.csv``, ``terrain.npz``.
+
+    Raises
+    ------
+    MethodFailure
+        When the solver does not converge; ``failed_iterate.json`` is written
+        to ``out_dir`` first and the message carries the diagnosis.
+    """
+    plan = plan_mission(mission, progress=progress)
+    if not plan.ok:
+        path = write_failed_iterate(plan, out_dir)
+        diag = plan.diagnosis or {}
+        raise MethodFailure(
+            f"trajectory optimization failed: {diag.get('message', plan.status)}; last iterate in {path}"
+        )
+    plan.write(out_dir)
+    return plan
+
+
+__all__ = [
+    "TRAJECTORY_COLUMNS",
+    "Plan",
+    "SoftMaxHeightWarning",
+    "TerrainEvaluator",
+    "TrajectoryPlanner",
+    "dense_clearance",
+    "mission_terrain",
+    "mission_waypoints",
+    "plan_mission",
+    "run_plan",
+    "write_failed_iterate",
+]
