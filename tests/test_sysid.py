@@ -12,6 +12,8 @@ import itertools
 import json
 import math
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import casadi as ca
@@ -327,11 +329,15 @@ def test_csv_and_json_through_the_cli(simulated_csv, tmp_path):
     assert set(data) == {"roll", "pitch", "yaw", "window_s"}
     for axis in ("roll", "pitch", "yaw"):
         assert set(data[axis]) == {"first_order", "second_order"}
-        assert {"K", "tau", "delay", "vaf"} <= set(data[axis]["first_order"])
-        assert {"K", "omega", "xi", "delay", "vaf"} <= set(data[axis]["second_order"])
+        assert set(data[axis]["first_order"]) == {"K", "tau", "delay", "vaf"}
+        assert set(data[axis]["second_order"]) == {"K", "omega", "xi", "delay", "vaf"}
     assert within(data["roll"]["first_order"]["tau"], truth["roll"]["tau"])
     assert len(data["window_s"]) == 2 and data["window_s"][0] < data["window_s"][1]
     assert out.is_file() and (tmp_path / "veh" / "identified_fit.png").stat().st_size > 10_000
+    report = json.loads((tmp_path / "veh" / "identified_fit.json").read_text())
+    roll = report["roll"]["first_order"]
+    assert roll["used"] and roll["vaf_validation"] > 0.99 and roll["std"]["tau"] > 0
+    assert report["status"] in ("ok", "partial") and report["grid_hz"] == pytest.approx(50.0)
 
 
 # --------------------------------------------------------------------------- #
@@ -585,3 +591,18 @@ def test_closed_form_zoh_matches_matrix_exponential(omega, xi, dt):
     Ad, Bd = sysid._second_order_discrete(dt, omega, xi)
     assert np.allclose(Ad, E[:2, :2], rtol=1e-10, atol=1e-12)
     assert np.allclose(Bd, E[:2, 2], rtol=1e-10, atol=1e-12)
+
+
+def test_numerics_do_not_import_matplotlib():
+    code = (
+        "import sys, numpy as np\n"
+        "from terrainflight import sysid\n"
+        "t = np.arange(0, 10, 0.02); u = np.sign(np.sin(t))[:, None] * np.array([0.2, 0.1, 0.3])\n"
+        "y = np.column_stack([sysid.simulate_first_order(u[:, i], 0.0, 0.02, 1.0, 0.2) for i in range(3)])\n"
+        "log = sysid.AttitudeLog(t=t, cmd=u, att=y, airborne=np.ones(len(t), bool), source='mem')\n"
+        "r = sysid.identify(log)\n"
+        "assert abs(r.axes['roll'].first_order.params['tau'] - 0.2) < 1e-3\n"
+        "assert 'matplotlib' not in sys.modules, 'matplotlib imported'\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr

@@ -39,6 +39,7 @@ command line.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import tempfile
@@ -231,15 +232,23 @@ class ModelFit:
     at_bound: tuple[str, ...]
     simulated: np.ndarray = field(repr=False)
 
-    def summary(self) -> dict[str, float]:
-        """The JSON entry of this fit (parameters, delay, quality, deviations)."""
+    def summary(self, detail: bool = False) -> dict[str, Any]:
+        """The JSON entry of this fit: parameters, ``delay`` and ``vaf``.
+
+        With ``detail``, also ``nrmse``, ``vaf_validation``, ``nrmse_validation``,
+        ``explained``, ``at_bound`` and ``std`` (per fitted parameter).
+        """
         names = FIRST_ORDER_PARAMS if self.order == 1 else SECOND_ORDER_PARAMS
         out: dict[str, Any] = {k: _num(self.params[k]) for k in names}
         out["delay"] = _num(self.params["delay"])
         out["vaf"] = _num(self.vaf)
-        out["nrmse"] = _num(self.nrmse)
-        out["vaf_validation"] = _num(self.vaf_validation)
-        out["std"] = {k: _num(v) for k, v in self.std.items()}
+        if detail:
+            out["nrmse"] = _num(self.nrmse)
+            out["vaf_validation"] = _num(self.vaf_validation)
+            out["nrmse_validation"] = _num(self.nrmse_validation)
+            out["explained"] = _num(self.explained)
+            out["at_bound"] = list(self.at_bound)
+            out["std"] = {k: _num(v) for k, v in self.std.items()}
         return out
 
 
@@ -296,21 +305,40 @@ class Identification:
     preset: str
     options: IdentifyOptions
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, detail: bool = False) -> dict[str, Any]:
         """``{"roll": {"first_order": {...}, "second_order": {...}}, ..., "window_s": [a, b]}``.
 
-        A model that was not fitted is ``null``; every fitted entry carries ``K``,
-        ``tau`` or ``omega``/``xi``, ``delay`` and ``vaf`` (plus ``nrmse``,
-        ``vaf_validation`` and ``std``).
+        Exactly the structure of issue 6: first-order entries ``K, tau, delay, vaf``,
+        second-order entries ``K, omega, xi, delay, vaf``; a model that was not fitted
+        is ``null``. With ``detail`` (the ``*_fit.json`` report beside the vehicle
+        file) every entry also carries the quality figures and standard deviations
+        of :meth:`ModelFit.summary`, whether it was ``used`` and why not, plus
+        ``status``, ``log``, ``grid_hz``, ``preset`` and ``options`` at the top.
         """
         out: dict[str, Any] = {}
         for name in AXES:
             ax = self.axes[name]
-            out[name] = {
-                "first_order": ax.first_order.summary() if ax.first_order else None,
-                "second_order": ax.second_order.summary() if ax.second_order else None,
-            }
+            entry: dict[str, Any] = {}
+            for key, fit, used, reason in (
+                ("first_order", ax.first_order, ax.identified_first, ax.reason_first),
+                ("second_order", ax.second_order, ax.identified_second, ax.reason_second),
+            ):
+                if fit is None:
+                    entry[key] = {"used": False, "reason": reason} if detail else None
+                    continue
+                entry[key] = fit.summary(detail)
+                if detail:
+                    entry[key].update(used=used, reason=reason)
+            if detail:
+                entry["excitation_deg"] = _num(ax.excitation_deg)
+            out[name] = entry
         out["window_s"] = [round(self.window_s[0], 3), round(self.window_s[1], 3)]
+        if detail:
+            out["status"] = self.status
+            out["log"] = str(self.log.source)
+            out["grid_hz"] = _num(1.0 / self.log.dt)
+            out["preset"] = self.preset
+            out["options"] = {k: getattr(self.options, k) for k in self.options.__dataclass_fields__}
         return out
 
     def kept_from_preset(self) -> list[str]:
@@ -1255,7 +1283,10 @@ def run_identify(
     preset: str = "friends-hexacopter",
     plot: str | Path | Literal[False] | None = None,
 ) -> Identification:
-    """Read a log, identify, write the vehicle file and (by default) the plot.
+    """Read a log, identify, write the vehicle file, a detailed JSON report and (by default) the plot.
+
+    Beside ``out`` it writes ``<stem>_fit.json`` (:meth:`Identification.to_json` with
+    ``detail=True``) and ``<stem>_fit.png``.
 
     Parameters
     ----------
@@ -1283,6 +1314,9 @@ def run_identify(
     log = load_log(log_path, opt.rate_hz)
     result = identify(log, win, opt, preset)
     result.write_vehicle_file(out)
+    _atomic_write(
+        out.with_name(f"{out.stem}_fit.json"), json.dumps(result.to_json(detail=True), indent=2) + "\n"
+    )
     if plot is not False:
         plot_fit(result, plot if plot is not None else out.with_name(f"{out.stem}_fit.png"))
     return result
