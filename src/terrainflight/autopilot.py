@@ -150,9 +150,9 @@ class AutopilotGains:
     """attitude P [1/s] (MC_ROLL_P, MC_PITCH_P, MC_YAW_P)."""
     yaw_weight: float = 0.4
     """priority of yaw against roll/pitch in the attitude error, 0..1 (MC_YAW_WEIGHT)."""
-    rate_p: Vec3 = (22.0, 22.0, 10.0)
+    rate_p: Vec3 = (30.0, 30.0, 10.0)
     """rate P [1/s]."""
-    rate_i: Vec3 = (20.0, 20.0, 5.0)
+    rate_i: Vec3 = (5.0, 5.0, 5.0)
     """rate I [1/s^2]."""
     rate_d: Vec3 = (0.4, 0.4, 0.0)
     """rate D [-] (on the measured rate)."""
