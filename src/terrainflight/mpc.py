@@ -115,6 +115,12 @@ class HoverReference:
         u = PLANNER_INPUT.pack(thrust=GRAVITY, eta_cmd=[0.0, 0.0, self.yaw])
         return x, u
 
+    def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorized :meth:`sample`: shapes (m, 15) and (m, 7) for ``t`` (m,)."""
+        x, u = self.sample(0.0)
+        m = np.atleast_1d(t).size
+        return np.tile(x, (m, 1)), np.tile(u, (m, 1))
+
 
 # --------------------------------------------------------------------------- #
 # Results
@@ -273,6 +279,7 @@ class NMPC:
             [PLANNER_INPUT.idx("thrust"), PLANNER_INPUT.idx("roll_cmd"), PLANNER_INPUT.idx("pitch_cmd")]
         )
         self._planner_yaw_cmd_i = PLANNER_INPUT.idx("yaw_cmd")
+        self._node_times = np.arange(self.N + 1) * self.dt
 
     # ----------------------------------------------------------------- build
     def _xo(self, k: int) -> int:
@@ -475,6 +482,11 @@ class NMPC:
 
     # ------------------------------------------------------------ interface
     @property
+    def terminal_weight(self) -> np.ndarray:
+        """Terminal weight of Eq. 22 at heading 0, shape (9, 9) (rotated with the terminal yaw)."""
+        return self._terminal0.copy()
+
+    @property
     def reference(self) -> Reference | None:
         """The reference being tracked."""
         return self._reference
@@ -551,15 +563,17 @@ class NMPC:
             self._reference = HoverReference(tuple(self._last_x[MPC_STATE.sl("p")]), 0.0)
         ref = self._reference
         t_end = ref.duration
-        xr = np.empty((N + 1, self.nx))
-        ur = np.empty((N, MPC_INPUT.size))
-        yaw = np.empty(N + 1)
-        for k in range(N + 1):
-            xs, us = ref.sample(min(t + k * self.dt, t_end))
-            xr[k] = xs[self._planner_x_idx]
-            yaw[k] = us[self._planner_yaw_cmd_i]
-            if k < N:
-                ur[k] = us[self._planner_u_idx]
+        times = np.minimum(t + self._node_times, t_end)
+        many = getattr(ref, "sample_many", None)
+        if many is not None:  # vectorized sampling (the planner's Plan has it)
+            xs, us = many(times)
+        else:
+            pairs = [ref.sample(float(tk)) for tk in times]
+            xs, us = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+        xs, us = np.asarray(xs, dtype=float), np.asarray(us, dtype=float)
+        xr = xs[:, self._planner_x_idx]
+        ur = us[:N, self._planner_u_idx]
+        yaw = us[:, self._planner_yaw_cmd_i]
         # unwrap the yaw commands continuously, starting within pi of the current yaw
         anchor = yaw_now if yaw_now is not None and math.isfinite(yaw_now) else yaw[0]
         steps = np.diff(yaw, prepend=anchor)

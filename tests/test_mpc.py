@@ -1,0 +1,307 @@
+"""Closed-loop checks of the RTI NMPC (and the EKF feeding it) on the MPC model as plant.
+
+The plant in these tests is :func:`vehicle.mpc_model` itself, integrated with
+RK4 at the 50 Hz control rate, so any tracking error comes from the
+controller (and, in the force tests, from the estimator), not from model
+mismatch; the 6-DOF plant is the simulator's business.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from terrainflight import vehicle as V
+from terrainflight.config import ControllerConfig
+from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
+from terrainflight.mpc import NMPC, Command, HoverReference, StepStatus
+
+P = V.FRIENDS_HEXACOPTER
+LIM = P.mpc_limits
+TILT = math.radians(LIM.tilt_max_deg)
+DT = 0.02  # control period [s], 50 Hz
+PLANT = V.rk4_step(V.mpc_model(P), DT, 2)
+
+
+def _step_plant(x: np.ndarray, cmd: Command, f_true: np.ndarray) -> np.ndarray:
+    p = V.MPC_PARAM.pack(f_ext=f_true, yaw_cmd=cmd.yaw_cmd)
+    return np.asarray(PLANT(x, cmd.mpc_input(), p), dtype=float).ravel()
+
+
+def _assert_in_bounds(cmd: Command) -> None:
+    assert LIM.thrust_min_mps2 - 1e-9 <= cmd.thrust_mps2 <= LIM.thrust_max_mps2 + 1e-9
+    assert abs(cmd.roll_cmd) <= TILT + 1e-9
+    assert abs(cmd.pitch_cmd) <= TILT + 1e-9
+    assert 0.0 <= cmd.thrust_normalized <= 1.0
+
+
+@dataclass(frozen=True)
+class RolloutReference:
+    """A dynamically consistent reference: the planner model driven by smooth inputs.
+
+    Stands in for a planned trajectory (same layouts and ``sample``/``duration``
+    interface as the planner's ``Plan``); states come from an RK4 rollout of
+    :func:`vehicle.planner_model` on a 10 ms grid and are interpolated linearly.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+
+    @classmethod
+    def build(cls, duration: float = 16.0, h: float = 0.01) -> RolloutReference:
+        f = V.rk4_step(V.planner_model(P), h)
+        ts = np.arange(0.0, duration + h / 2, h)
+        xs = np.zeros((ts.size, V.PLANNER_STATE.size))
+        us = np.zeros((ts.size, V.PLANNER_INPUT.size))
+        xs[0] = V.hover_state(V.PLANNER_STATE, [0.0, 0.0, 3.0])
+        for i, t in enumerate(ts):
+            # speeds stay below ~1.5 m/s per axis, inside the MPC's soft bound of 2 m/s
+            roll = 0.045 * math.sin(0.7 * t)
+            pitch = 0.05 * math.sin(0.8 * t)
+            thrust = V.GRAVITY / (math.cos(roll) * math.cos(pitch)) + 0.4 * math.sin(0.9 * t)
+            us[i] = V.PLANNER_INPUT.pack(thrust=thrust, eta_cmd=[roll, pitch, 0.4 * math.sin(0.3 * t)])
+            if i + 1 < ts.size:
+                xs[i + 1] = np.asarray(f(xs[i], us[i]), dtype=float).ravel()
+        return cls(ts, xs, us)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        tc = min(max(t, 0.0), self.duration)
+        k = min(int(tc / (self.t[1] - self.t[0])), self.t.size - 2)
+        w = (tc - self.t[k]) / (self.t[k + 1] - self.t[k])
+        return (1 - w) * self.x[k] + w * self.x[k + 1], (1 - w) * self.u[k] + w * self.u[k + 1]
+
+
+@pytest.fixture(scope="module")
+def mpc() -> NMPC:
+    """One controller for the tests that only need the default settings (reset per test)."""
+    return NMPC(P, ControllerConfig())
+
+
+def test_hover_from_2m_offset_inputs_in_bounds(mpc: NMPC) -> None:
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 3.0), yaw=0.3))
+    x = V.MPC_STATE.pack(p=[2.0, 0.0, 3.0], eta=[0.0, 0.0, 0.3])
+    errors = []
+    for i in range(int(8.0 / DT)):
+        cmd = mpc.step(i * DT, x, np.zeros(3))
+        assert cmd.status is StepStatus.OK
+        _assert_in_bounds(cmd)
+        x = _step_plant(x, cmd, np.zeros(3))
+        errors.append(np.linalg.norm(x[V.MPC_STATE.sl("p")] - [0.0, 0.0, 3.0]))
+        # soft bounds: the speed limit may be touched, not run through
+        assert np.all(np.abs(x[V.MPC_STATE.sl("v")][:2]) <= LIM.vxy_max_mps + 0.05)
+    assert errors[-1] < 0.005
+    assert max(errors[int(5.0 / DT) :]) < 0.02
+    assert mpc.stats.qp_failures == 0
+    assert mpc.stats.solve_time_ms()["max"] > 0
+
+
+def test_offset_saturates_inputs_but_stays_feasible(mpc: NMPC) -> None:
+    """A 2 m offset in every axis asks for more than the bounds allow; the QP stays feasible."""
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 0.0)))
+    x = V.MPC_STATE.pack(p=[2.0, -2.0, 2.0], v=[2.5, 0.0, 0.0])  # above the speed bound
+    saturated = False
+    for i in range(int(6.0 / DT)):
+        cmd = mpc.step(i * DT, x, np.zeros(3))
+        assert cmd.status is StepStatus.OK
+        _assert_in_bounds(cmd)
+        saturated |= abs(cmd.roll_cmd) > TILT - 1e-3 or abs(cmd.pitch_cmd) > TILT - 1e-3
+        x = _step_plant(x, cmd, np.zeros(3))
+    assert saturated
+    assert np.linalg.norm(x[V.MPC_STATE.sl("p")]) < 0.05
+
+
+def test_tracking_rollout_reference_rms_below_2cm(mpc: NMPC) -> None:
+    """The reference runs one horizon (2 s) past the evaluated window: the rollout does not
+    end at rest, so its held end point is not a trajectory to be tracked (a plan's is)."""
+    ref = RolloutReference.build(duration=18.0)
+    mpc.reset()
+    mpc.set_reference(ref)
+    xr0, _ = ref.sample(0.0)
+    x = np.r_[xr0[V.PLANNER_STATE.sl("p")], xr0[V.PLANNER_STATE.sl("v")], xr0[V.PLANNER_STATE.sl("eta")]]
+    err = []
+    t = 0.0
+    while t < ref.duration - mpc.N * mpc.dt:
+        cmd = mpc.step(t, x, np.zeros(3))
+        _assert_in_bounds(cmd)
+        x = _step_plant(x, cmd, np.zeros(3))
+        t += DT
+        xr, _ = ref.sample(t)
+        err.append(np.linalg.norm(x[V.MPC_STATE.sl("p")] - xr[V.PLANNER_STATE.sl("p")]))
+    assert np.max(np.abs(ref.x[:, V.PLANNER_STATE.sl("v")])) < 0.9 * LIM.vxy_max_mps
+    err = np.asarray(err)
+    rms = float(np.sqrt(np.mean(err**2)))
+    travelled = np.linalg.norm(ref.x[-1, :3] - ref.x[0, :3])
+    assert travelled > 5.0  # the reference really moves
+    assert rms < 0.02, f"tracking RMS {rms:.4f} m"
+    assert mpc.stats.qp_failures == 0
+
+
+def _hover_with_force(use_ff: bool, duration: float = 10.0, seed: int = 3):
+    """Hover at the origin under a constant 3 N side force; EKF in the loop."""
+    cfg = ControllerConfig()
+    ctrl = NMPC(P, cfg, HoverReference((0.0, 0.0, 0.0)))
+    ekf = DisturbanceEKF(P, cfg.ekf)
+    rng = np.random.default_rng(seed)
+    f_true = np.array([0.0, 3.0, 0.0])
+    x = V.MPC_STATE.pack()
+    noise = np.r_[[0.005] * 3, [0.01] * 3, [0.002] * 3]
+    ekf.reset(measurement=x)
+    u_prev = None
+    f_hist, p_hist = [], []
+    for i in range(int(duration / DT)):
+        z = x + rng.normal(0.0, noise)  # MPC_STATE and EKF_MEASUREMENT share p, v, eta
+        if u_prev is not None:
+            ekf.predict(u_prev, DT)
+        ekf.update(z)
+        cmd = ctrl.step(i * DT, ekf.x, ekf.f_ext if use_ff else np.zeros(3))
+        u_prev = cmd.ekf_input()
+        x = _step_plant(x, cmd, f_true)
+        f_hist.append(ekf.f_ext)
+        p_hist.append(x[V.MPC_STATE.sl("p")].copy())
+    return np.asarray(f_hist), np.asarray(p_hist), f_true
+
+
+def test_force_estimate_and_feed_forward() -> None:
+    assert EKF_MEASUREMENT.labels == V.MPC_STATE.labels
+    f_ff, p_ff, f_true = _hover_with_force(use_ff=True)
+    t = np.arange(len(f_ff)) * DT + DT
+    rel = np.linalg.norm(f_ff - f_true, axis=1) / np.linalg.norm(f_true)
+    outside = t[rel > 0.10]
+    t_conv = float(outside[-1]) if outside.size else 0.0
+    assert t_conv < 3.0, f"force estimate leaves the 10 % band until t = {t_conv:.2f} s"
+    steady = slice(int(6.0 / DT), None)
+    err_ff = float(np.max(np.linalg.norm(p_ff[steady], axis=1)))
+    assert err_ff < 0.02
+
+    _, p_no, _ = _hover_with_force(use_ff=False)
+    err_no = float(np.mean(np.linalg.norm(p_no[steady], axis=1)))
+    assert err_no > 0.05
+    assert err_no > 5 * err_ff
+
+
+def test_nan_force_falls_back_then_recovers(mpc: NMPC, caplog: pytest.LogCaptureFixture) -> None:
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 0.0)))
+    x = V.MPC_STATE.pack(p=[0.5, 0.0, 0.0])
+    statuses = []
+    with caplog.at_level(logging.WARNING, logger="terrainflight.mpc"):
+        for i in range(int(5.0 / DT)):
+            f = np.full(3, np.nan) if 20 <= i < 23 else np.zeros(3)
+            cmd = mpc.step(i * DT, x, f)
+            statuses.append(cmd.status)
+            _assert_in_bounds(cmd)
+            x = _step_plant(x, cmd, np.zeros(3))
+    assert statuses[20:23] == [StepStatus.FALLBACK] * 3
+    assert all(s is StepStatus.OK for s in statuses[23:])
+    assert mpc.stats.fallbacks == 3 and mpc.stats.reinits == 0
+    assert sum("fallback" in r.getMessage() for r in caplog.records) == 3
+    assert np.linalg.norm(x[V.MPC_STATE.sl("p")]) < 0.01
+
+
+def test_forced_qp_failure_reinitializes_and_run_continues(caplog: pytest.LogCaptureFixture) -> None:
+    """One IPM iteration cannot converge: every QP fails, the fallback chain keeps the loop alive."""
+    cfg = ControllerConfig(qp_max_iter=1, max_consecutive_failures=4)
+    ctrl = NMPC(P, cfg, HoverReference((0.0, 0.0, 1.0)))
+    x = V.hover_state(V.MPC_STATE, [0.2, 0.0, 1.0])
+    statuses = []
+    with caplog.at_level(logging.WARNING, logger="terrainflight.mpc"):
+        for i in range(40):
+            cmd = ctrl.step(i * DT, x, np.zeros(3))
+            statuses.append(cmd.status)
+            _assert_in_bounds(cmd)
+            assert np.all(np.isfinite(cmd.mpc_input()))
+            x = _step_plant(x, cmd, np.zeros(3))
+    assert StepStatus.OK not in statuses
+    assert statuses[:4] == [StepStatus.FALLBACK] * 3 + [StepStatus.HOVER]
+    hover = [c for c, s in enumerate(statuses) if s is StepStatus.HOVER]
+    assert len(hover) == 10 and ctrl.stats.reinits == 10
+    assert ctrl.stats.fallbacks == 30 and ctrl.stats.qp_failures == 40
+    assert len([r for r in caplog.records if r.name == "terrainflight.mpc"]) == 40
+    assert np.all(np.isfinite(x))
+
+
+def test_nan_state_estimate_is_a_failure_not_a_crash(mpc: NMPC) -> None:
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 0.0)))
+    x = V.MPC_STATE.pack()
+    mpc.step(0.0, x, np.zeros(3))
+    cmd = mpc.step(DT, np.full(9, np.nan), np.zeros(3))
+    assert cmd.status is StepStatus.FALLBACK
+    assert np.all(np.isfinite(cmd.mpc_input()))
+    assert mpc.step(2 * DT, x, np.zeros(3)).status is StepStatus.OK
+
+
+def test_yaw_wraps_across_pi(mpc: NMPC) -> None:
+    """State at yaw -pi+0.1, reference at pi-0.1: a 0.2 rad turn, not a full circle."""
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 0.0), yaw=math.pi - 0.1))
+    x = V.MPC_STATE.pack(eta=[0.0, 0.0, -math.pi + 0.1])
+    cmd = mpc.step(0.0, x, np.zeros(3))
+    assert cmd.status is StepStatus.OK
+    assert abs(cmd.yaw_cmd - (math.pi - 0.1)) < 1e-9
+    yaw_pred = mpc.predicted_states()[:, V.MPC_STATE.idx("yaw")]
+    assert np.all(np.abs(yaw_pred - (-math.pi + 0.1)) < 0.25)
+    assert abs(cmd.roll_cmd) < 1e-3 and abs(cmd.pitch_cmd) < 1e-3
+
+
+def test_hover_thrust_mapping(mpc: NMPC) -> None:
+    cfg = mpc.config
+    assert mpc.normalized_thrust(V.GRAVITY) == pytest.approx(cfg.hover_thrust)
+    assert mpc.normalized_thrust(0.0) == 0.0
+    assert mpc.normalized_thrust(1e3) == 1.0
+
+
+def test_input_and_state_layouts_of_prediction(mpc: NMPC) -> None:
+    mpc.reset()
+    mpc.set_reference(HoverReference((1.0, 0.0, 0.0)))
+    x = V.MPC_STATE.pack()
+    for i in range(10):  # a few real-time iterations close the shooting gaps of the first guess
+        cmd = mpc.step(i * DT, x, np.zeros(3))
+        x = _step_plant(x, cmd, np.zeros(3))
+    mpc.step(10 * DT, x, np.zeros(3))
+    X, U = mpc.predicted_states(), mpc.predicted_inputs()
+    assert X.shape == (mpc.N + 1, V.MPC_STATE.size) and U.shape == (mpc.N, V.MPC_INPUT.size)
+    np.testing.assert_allclose(X[0], x, atol=1e-6)
+    # the prediction obeys the linearized dynamics it came from: RK4 of the model, up to RTI error
+    F = V.rk4_step(V.mpc_model(P), mpc.dt)
+    gap = max(
+        np.linalg.norm(np.asarray(F(X[k], U[k], V.MPC_PARAM.pack()), dtype=float).ravel() - X[k + 1])
+        for k in range(mpc.N)
+    )
+    assert gap < 0.01
+    assert X[-1, 0] > 0.9  # arriving at the goal x = 1 within the horizon
+
+
+def test_qpoases_agrees_with_hpipm() -> None:
+    ref = HoverReference((1.0, -0.5, 0.5))
+    cmds = {}
+    for solver in ("hpipm", "qpoases"):
+        ctrl = NMPC(P, ControllerConfig(qp_solver=solver), ref)
+        x = V.MPC_STATE.pack()
+        out = []
+        for i in range(25):
+            cmd = ctrl.step(i * DT, x, np.array([0.5, 0.0, 0.0]))
+            assert cmd.status is StepStatus.OK
+            out.append(cmd.mpc_input())
+            x = _step_plant(x, cmd, np.zeros(3))
+        cmds[solver] = np.asarray(out)
+    np.testing.assert_allclose(cmds["hpipm"], cmds["qpoases"], atol=2e-3)
+
+
+def test_terminal_weight_is_symmetric_positive_definite(mpc: NMPC) -> None:
+    p = mpc.terminal_weight
+    np.testing.assert_allclose(p, p.T, atol=1e-9)
+    assert np.linalg.eigvalsh(p).min() > 0
+    # Riccati weight exceeds the stage weight on position (cost-to-go of the whole tail)
+    assert p[0, 0] > mpc.config.weights.position[0]
