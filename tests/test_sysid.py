@@ -452,6 +452,9 @@ def test_identified_file_drives_mission_mpc_and_planner(ulog_dir, tmp_path):
     assert vp.mpc_attitude.K[1] == pytest.approx(ident.axes["pitch"].first_order.params["K"], abs=1e-4)  # type: ignore[union-attr]
     assert vp.mpc_attitude.tau[2] == FRIENDS_HEXACOPTER.mpc_attitude.tau[2]
     assert vp.airframe == FRIENDS_HEXACOPTER.airframe
+    check = CliRunner().invoke(app, ["check", str(mission)])
+    assert check.exit_code == 0, check.output + check.stderr
+    assert "identified from ekf_failure.ulg" in check.stdout
 
     # the MPC model built from the mission's parameters has the identified roll lag
     f = mpc_model(vp)

@@ -217,6 +217,8 @@ class ModelFit:
         prediction ``attitude = command`` (SSE_0) that the model removes [-].
     at_bound : tuple of str
         Parameters that ended on a search bound (a sign of a poor model).
+    converged : bool
+        Whether the least-squares solver met its tolerances (not its evaluation limit).
     simulated : ndarray, shape (n,)
         The model's response over the window with the fitted parameters [rad].
     """
@@ -230,6 +232,7 @@ class ModelFit:
     nrmse_validation: float
     explained: float
     at_bound: tuple[str, ...]
+    converged: bool
     simulated: np.ndarray = field(repr=False)
 
     def summary(self, detail: bool = False) -> dict[str, Any]:
@@ -248,6 +251,7 @@ class ModelFit:
             out["nrmse_validation"] = _num(self.nrmse_validation)
             out["explained"] = _num(self.explained)
             out["at_bound"] = list(self.at_bound)
+            out["converged"] = self.converged
             out["std"] = {k: _num(v) for k, v in self.std.items()}
         return out
 
@@ -1104,12 +1108,15 @@ def fit_model(
         nrmse_validation=nrmse_v,
         explained=_explained(y, cmd, sim),
         at_bound=at_bound,
+        converged=bool(res.status > 0),
         simulated=sim,
     )
 
 
 def _gate(fit: ModelFit, options: IdentifyOptions) -> str:
     """Why a fit's parameters should not be used ("" if they can)."""
+    if not fit.converged:
+        return "least squares stopped at its evaluation limit without converging"
     if not math.isfinite(fit.vaf) or fit.vaf < options.min_vaf:
         return f"VAF {fit.vaf:.2f} below {options.min_vaf:.2f}"
     if fit.explained < options.min_explained:
