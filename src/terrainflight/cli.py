@@ -82,6 +82,77 @@ def check(mission: MissionArg) -> None:
 
 
 # --- plan command (owned by planner.py) ---
+@app.command()
+def plan(
+    mission: MissionArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).", show_default=False)],
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the plan summary as JSON on stdout.")
+    ] = False,
+) -> None:
+    """Optimize a terrain-following trajectory: plan.json, trajectory.csv, terrain.npz and plots."""
+    import json
+    import warnings
+
+    from terrainflight.config import load_mission
+    from terrainflight.planner import run_plan
+
+    m = guarded(lambda: load_mission(mission))
+    show = not quiet and not as_json and sys.stderr.isatty()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if show:
+            from rich.console import Console
+            from rich.live import Live
+            from rich.text import Text
+
+            console = Console(stderr=True)
+            with Live(Text("planning: building the NLP ..."), console=console, transient=True) as live:
+
+                def progress(it: int, obj: float, viol: float) -> None:
+                    live.update(Text(f"planning: iteration {it:4d}  cost {obj:12.5g}  violation {viol:9.2e}"))
+
+                result = guarded(lambda: run_plan(m, out, progress=progress))
+        else:
+            result = guarded(lambda: run_plan(m, out))
+    for w in caught:
+        if w.category.__module__.startswith("terrainflight"):
+            typer.echo(f"terrainflight: warning: {w.message}", err=True)
+    figures: list[Path] = []
+    try:
+        from terrainflight.report import plan_figures
+
+        figures = plan_figures(out)
+    except ImportError:  # pragma: no cover - report module absent
+        pass
+    except Exception as exc:  # plots must not fail a good plan
+        typer.echo(f"terrainflight: warning: plots not written ({exc.__class__.__name__}: {exc})", err=True)
+    if as_json:
+        summary = result.summary()
+        summary.pop("mission", None)
+        summary.pop("nodes_clearance_agl_m", None)
+        summary["files"] = [str(p) for p in [out / "plan.json", out / "trajectory.csv", *figures]]
+        typer.echo(json.dumps(summary, indent=2))
+    elif not quiet:
+        s = result.solver
+        typer.echo(
+            f"plan {result.status}: {result.duration:.1f} s over {len(result.nodes_per_segment)} segments, "
+            f"{s['name']} {s['iterations']} iterations, build {s['build_time_s']:.2f} s, "
+            f"solve {s['solve_time_s']:.3f} s"
+        )
+        a = result.agl
+        typer.echo(
+            f"  height above {a['surface']}: {a['min_m']:.2f} .. {a['max_m']:.2f} m, "
+            f"dense minimum {a['dense_min_m']:.2f} m; waypoint errors "
+            + ", ".join(f"{e:.2f}" for e in result.waypoint_errors_m)
+            + " m"
+        )
+        typer.echo(
+            f"  wrote {out / 'plan.json'}, {out / 'trajectory.csv'}"
+            + (f", {len(figures)} figures" if figures else "")
+        )
+
 
 # --- fly and demo command (owned by mission.py) ---
 

@@ -376,6 +376,7 @@ class Plan:
             "origin": _jsonable(self.origin),
             "state_layout": list(S.labels),
             "input_layout": list(U.labels),
+            "nodes_clearance_agl_m": [float(v) for v in self.x[:, S.idx("z")] - self.clearance_z],
             "mission": self.mission,
         }
 
@@ -505,7 +506,7 @@ class Plan:
 
 def _agl_nodes_from(info: dict[str, Any], x: np.ndarray, terrain_z: np.ndarray) -> np.ndarray:
     """Height above the clearance surface at the nodes, if stored, else above terrain."""
-    nodes = info.get("agl", {}).get("clearance_agl_nodes_m")
+    nodes = info.get("nodes_clearance_agl_m")
     if nodes is not None and len(nodes) == x.shape[0]:
         return np.asarray(nodes, float)
     return x[:, S.idx("z")] - terrain_z
@@ -542,10 +543,10 @@ def dense_clearance(
     """Minimum height above the raw DEM along a path, footprint included.
 
     The path between nodes is the straight segment (backward Euler moves with
-    constant velocity over each step); it is resampled every ``spacing_m``. The
-    raw grid (:attr:`Terrain.raw_grid`, else :attr:`Terrain.grid`) is dilated by
-    the footprint radius (maximum over a disk, half a cell diagonal added so
-    the dilation is conservative) and interpolated bilinearly.
+    constant velocity over each step); it is resampled every ``spacing_m`` and
+    each sample is compared with :meth:`Terrain.max_height_within` over the
+    footprint radius: the highest of the spline surface and the bilinear raw
+    DEM anywhere within the vehicle's radius.
 
     Parameters
     ----------
@@ -558,46 +559,22 @@ def dense_clearance(
     Returns
     -------
     min_agl : float
-        Smallest height above the (dilated) raw terrain [m].
+        Smallest height above the terrain within the footprint [m].
     where : numpy.ndarray, shape (3,)
         Position of that minimum [m].
     """
-    from scipy.interpolate import RegularGridInterpolator
-    from scipy.ndimage import maximum_filter
-
     grid = terrain.raw_grid if terrain.raw_grid is not None else terrain.grid
     res = min(grid.resolution)
     step = spacing_m if spacing_m is not None else min(0.25, res / 4)
     seg = np.diff(positions, axis=0)
-    length = np.linalg.norm(seg[:, :2], axis=1)
+    length = np.linalg.norm(seg, axis=1)
     pts = [positions[:1]]
     for i in range(seg.shape[0]):
         m = max(1, math.ceil(length[i] / step))
         s = np.arange(1, m + 1)[:, None] / m
         pts.append(positions[i] + s * seg[i])
     p = np.vstack(pts)
-    r = float(terrain.footprint_radius_m)
-    pad = r + 2 * res
-    xm = (grid.x >= p[:, 0].min() - pad) & (grid.x <= p[:, 0].max() + pad)
-    ym = (grid.y >= p[:, 1].min() - pad) & (grid.y <= p[:, 1].max() + pad)
-    xi, yi = np.flatnonzero(xm), np.flatnonzero(ym)
-    xs = slice(max(xi[0] - 1, 0), min(xi[-1] + 2, grid.x.size)) if xi.size else slice(0, grid.x.size)
-    ys = slice(max(yi[0] - 1, 0), min(yi[-1] + 2, grid.y.size)) if yi.size else slice(0, grid.y.size)
-    gx, gy, gz = grid.x[xs], grid.y[ys], np.asarray(grid.z[ys, xs], float)
-    if np.isnan(gz).any():
-        gz = np.where(np.isnan(gz), np.nanmax(gz), gz)
-    if r > 0:
-        dx, dy = grid.resolution
-        rr = r + 0.5 * math.hypot(dx, dy)
-        nx, ny = math.ceil(rr / dx), math.ceil(rr / dy)
-        ox, oy = np.meshgrid(np.arange(-nx, nx + 1) * dx, np.arange(-ny, ny + 1) * dy)
-        disk = ox**2 + oy**2 <= rr**2
-        gz = maximum_filter(gz, footprint=disk, mode="nearest")
-    if gx.size < 2 or gy.size < 2:
-        h = np.full(p.shape[0], float(np.max(gz)))
-    else:
-        interp = RegularGridInterpolator((gy, gx), gz, bounds_error=False, fill_value=None)
-        h = interp(np.column_stack([p[:, 1], p[:, 0]]))
+    h = terrain.max_height_within(p[:, 0], p[:, 1])
     agl = p[:, 2] - h
     k = int(np.argmin(agl))
     return float(agl[k]), p[k]
@@ -938,30 +915,47 @@ class TrajectoryPlanner:
 
     # -- initial guess ------------------------------------------------------ #
     def initial_guess(self, nlp: _Nlp, waypoints: np.ndarray, x0: np.ndarray) -> np.ndarray:
-        """Straight segments at the desired height, durations from cruise speed, hover inputs."""
+        """Straight segments at the desired height, timed by the speed limits; hover inputs.
+
+        Along each segment the line at ``desired_m`` above the clearance surface
+        is walked at the cruise speed horizontally and 80 % of ``vz_max``
+        vertically (whichever takes longer), and the N_k nodes are spread
+        evenly in that time, so nodes gather where the terrain climbs (a wall)
+        and the guessed velocities respect the limits.
+        """
         lim = self.vehicle.planner_limits
         cruise = self.config.cruise_speed_mps or 0.8 * lim.vxy_max_mps
+        climb = 0.8 * lim.vz_max_mps
         b = nlp.bounds_nodes
         M = int(b[-1])
         K = len(nlp.shape.nodes)
         psi = self.headings(waypoints)
         xy = np.zeros((M + 1, 2))
+        z = np.zeros(M + 1)
         dt = np.zeros(M + 1)
         seg = np.zeros(M + 1, int)
+        h_des = self.altitude.desired_m
+        res = min(self.terrain.clearance.grid.resolution)
         for k in range(K):
-            n = b[k + 1] - b[k]
-            s = np.arange(0, n + 1) / n
-            xy[b[k] : b[k + 1] + 1] = waypoints[k] + s[:, None] * (waypoints[k + 1] - waypoints[k])
-            d = float(np.linalg.norm(waypoints[k + 1] - waypoints[k]))
-            dt[b[k] + 1 : b[k + 1] + 1] = max(d / cruise / n, self.config.min_step_s)
+            n = int(b[k + 1] - b[k])
+            a, e = waypoints[k], waypoints[k + 1]
+            d = float(np.linalg.norm(e - a))
+            nf = int(min(max(20 * n, math.ceil(4 * d / res)), 50_000))
+            s_f = np.linspace(0.0, 1.0, nf + 1)
+            xy_f = a + s_f[:, None] * (e - a)
+            z_f = self.terrain.clearance_height(xy_f[:, 0], xy_f[:, 1]) + h_des
+            if k == 0:
+                z_f[0] = x0[S.idx("z")]
+            tau = np.maximum(np.diff(s_f) * d / cruise, np.abs(np.diff(z_f)) / climb)
+            t_f = np.concatenate([[0.0], np.cumsum(tau)])
+            total = float(t_f[-1])
+            t_n = np.linspace(0.0, total, n + 1)
+            sl = slice(int(b[k]), int(b[k + 1]) + 1)
+            xy[sl, 0] = np.interp(t_n, t_f, xy_f[:, 0])
+            xy[sl, 1] = np.interp(t_n, t_f, xy_f[:, 1])
+            z[sl] = np.interp(t_n, t_f, z_f)
+            dt[b[k] + 1 : b[k + 1] + 1] = np.clip(total / n, self.config.min_step_s, self.config.max_step_s)
             seg[b[k] + 1 : b[k + 1] + 1] = k
-        z = self.terrain.clearance_height(xy[:, 0], xy[:, 1]) + self.altitude.desired_m
-        z[0] = x0[S.idx("z")]
-        # keep the climb rate of the guess within the vertical speed limit
-        for k in range(K):
-            lo, hi = b[k], b[k + 1]
-            need = np.max(np.abs(np.diff(z[lo : hi + 1]))) / max(lim.vz_max_mps * 0.9, 1e-6)
-            dt[lo + 1 : hi + 1] = np.clip(max(dt[hi], need), self.config.min_step_s, self.config.max_step_s)
         p = np.column_stack([xy, z])
         v = np.zeros((M + 1, 3))
         v[1:] = np.diff(p, axis=0) / dt[1:, None]
@@ -1152,7 +1146,6 @@ class TrajectoryPlanner:
             "dense_min_m": dense_min,
             "dense_min_at": [float(v) for v in dense_at],
             "footprint_radius_m": float(self.terrain.footprint_radius_m),
-            "clearance_agl_nodes_m": agl_c.tolist(),
         }
         soft_info = None
         if nlp.shape.soft:
@@ -1272,34 +1265,17 @@ class TrajectoryPlanner:
 # Mission-level entry points (CLI, examples and tests share these)
 # --------------------------------------------------------------------------- #
 def mission_terrain(mission: Mission) -> Terrain:
-    """The terrain of a mission, through ``terrain.load_terrain`` when available.
+    """The terrain of a mission (:func:`terrainflight.terrain.load_terrain`)."""
+    from terrainflight.terrain import load_terrain
 
-    Falls back to a synthetic terrain without footprint when the loader is not
-    there yet.
-    """
-    from terrainflight import terrain as tmod
-
-    loader = getattr(tmod, "load_terrain", None)
-    if loader is not None:
-        return loader(mission)
-    spec = mission.terrain.synthetic
-    if spec is None:
-        raise InputError(f"{mission.source or 'mission'}: terrain.dem: DEM loading is not available yet")
-    g = tmod.synthetic_grid(spec)
-    surf = Surface(g, smoothing=mission.terrain.smoothing)
-    return Terrain(grid=g, surface=surf, clearance=surf, source=f"synthetic:{spec.kind}")
+    return load_terrain(mission)
 
 
 def mission_waypoints(mission: Mission, terrain: Terrain) -> np.ndarray:
     """Local waypoints (K+1, 2) [m] of a mission on its terrain."""
-    wl = getattr(terrain, "waypoints_local", None)
-    if wl is not None:
-        return np.asarray(wl, float)
-    if mission.waypoints.crs not in ("local",):
-        raise InputError(
-            f"{mission.source or 'mission'}: waypoints.crs: {mission.waypoints.crs} needs the terrain loader"
-        )
-    return np.asarray(mission.waypoints.points, float)
+    if terrain.waypoints_local is not None:
+        return np.asarray(terrain.waypoints_local, float)
+    return terrain.to_local(mission.waypoints.points, mission.waypoints.crs)
 
 
 def plan_mission(
