@@ -208,6 +208,27 @@ class DisturbanceEKF:
         return False
 
     # ------------------------------------------------------------ filtering
+    def transition(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One RK4 step of the process model and its Jacobian (from CasADi).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (15,)
+            :data:`EKF_STATE`.
+        u : numpy.ndarray, shape (4,)
+            :data:`EKF_INPUT`.
+        dt : float
+            Step [s].
+
+        Returns
+        -------
+        x_next : numpy.ndarray, shape (15,)
+        F : numpy.ndarray, shape (15, 15)
+            ``d x_next / d x``.
+        """
+        x_next, F = self._predict_fn(x, u, dt)
+        return np.asarray(x_next, dtype=float).ravel(), np.asarray(F, dtype=float)
+
     def predict(self, u: np.ndarray, dt: float) -> bool:
         """Propagate the estimate over ``dt`` [s] with input ``u`` (:data:`EKF_INPUT`, shape (4,)).
 
@@ -221,9 +242,7 @@ class DisturbanceEKF:
         if not (math.isfinite(dt) and dt > 0) or u.size != EKF_INPUT.size or not np.all(np.isfinite(u)):
             self.n_predict_skipped += 1
             return False
-        x_next, F = self._predict_fn(self._x, u, dt)
-        x_next = np.asarray(x_next, dtype=float).ravel()
-        F = np.asarray(F, dtype=float)
+        x_next, F = self.transition(self._x, u, dt)
         P = F @ self._P @ F.T + np.diag(self._q_density * dt)
         return self._accept(x_next, P)
 

@@ -1,0 +1,182 @@
+"""Checks of the external-force EKF: Jacobian, convergence, robustness to bad data."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from terrainflight import vehicle as V
+from terrainflight.config import EkfConfig
+from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
+
+P = V.FRIENDS_HEXACOPTER
+S = V.EKF_STATE
+DT = 0.02
+HOVER_U = V.EKF_INPUT.pack(thrust=V.GRAVITY)
+
+
+def _measure(x: np.ndarray) -> np.ndarray:
+    return np.r_[x[S.sl("p")], x[S.sl("v")], x[S.sl("eta")]]
+
+
+def test_prediction_jacobian_matches_finite_differences() -> None:
+    ekf = DisturbanceEKF(P)
+    x = S.pack(
+        p=[1.0, -2.0, 3.0],
+        v=[0.5, -0.3, 0.2],
+        eta=[0.1, -0.15, 0.8],
+        w=[0.2, -0.1, 0.05],
+        f_ext=[1.0, -2.0, 0.5],
+    )
+    u = V.EKF_INPUT.pack(thrust=10.5, eta_cmd=[0.05, 0.1, 0.9])
+    dt = 0.05
+    _, F = ekf.transition(x, u, dt)
+    eps = 1e-6
+    fd = np.zeros_like(F)
+    for j in range(S.size):
+        e = np.zeros(S.size)
+        e[j] = eps
+        fd[:, j] = (ekf.transition(x + e, u, dt)[0] - ekf.transition(x - e, u, dt)[0]) / (2 * eps)
+    np.testing.assert_allclose(F, fd, atol=1e-7, rtol=1e-6)
+    # the force is a random walk: it enters the velocity, nothing drives it
+    f_sl = S.sl("f_ext")
+    np.testing.assert_allclose(F[f_sl, f_sl], np.eye(3), atol=1e-12)
+    v_sl = S.sl("v")
+    # (drag damps the response slightly: within 2 % of dt/m)
+    np.testing.assert_allclose(F[v_sl, f_sl], np.eye(3) * dt / P.airframe.mass_kg, atol=5e-4)
+    # the model is the vehicle's: one step matches rk4_step of ekf_model
+    ref = V.rk4_step(V.ekf_model(P), dt)(x, u)
+    np.testing.assert_allclose(ekf.transition(x, u, dt)[0], np.asarray(ref, dtype=float).ravel(), atol=1e-12)
+
+
+def test_force_converges_open_loop() -> None:
+    """Hover inputs, a 3 N force along -x from t = 1 s: estimate within 10 % in under 3 s."""
+    plant = V.rk4_step(V.ekf_model(P), DT, 2)
+    ekf = DisturbanceEKF(P)
+    rng = np.random.default_rng(7)
+    x = V.hover_state(S, [0.0, 0.0, 5.0])
+    ekf.reset(measurement=_measure(x))
+    f_true = np.array([-3.0, 0.0, 0.0])
+    noise = np.r_[[0.005] * 3, [0.01] * 3, [0.002] * 3]
+    t_inside = None
+    for i in range(int(6.0 / DT)):
+        t = (i + 1) * DT
+        if t >= 1.0:
+            x[S.sl("f_ext")] = f_true
+        x = np.asarray(plant(x, HOVER_U), dtype=float).ravel()
+        ekf.predict(HOVER_U, DT)
+        ekf.update(_measure(x) + rng.normal(0.0, noise))
+        if t >= 1.0:
+            inside = np.linalg.norm(ekf.f_ext - f_true) <= 0.1 * 3.0
+            if inside and t_inside is None:
+                t_inside = t
+            elif not inside:
+                t_inside = None
+    assert t_inside is not None and t_inside - 1.0 < 3.0
+    # the reported uncertainty covers the actual error
+    assert np.all(np.abs(ekf.f_ext - f_true) < 3 * ekf.f_ext_std)
+
+
+def test_nan_measurement_keeps_state_finite() -> None:
+    ekf = DisturbanceEKF(P)
+    ekf.reset(measurement=np.zeros(9))
+    before = ekf.x
+    res = ekf.update(np.full(9, np.nan))
+    assert not res.accepted and res.n_used == 0
+    np.testing.assert_array_equal(ekf.x, before)
+    # partly NaN: the finite entries are used
+    z = np.zeros(9)
+    z[EKF_MEASUREMENT.idx("x")] = 0.01
+    z[EKF_MEASUREMENT.idx("vy")] = np.nan
+    res = ekf.update(z)
+    assert res.accepted and res.n_used == 8
+    assert ekf.x[S.idx("x")] > 0.0
+    assert np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))
+
+
+def test_nan_input_and_bad_dt_skip_prediction() -> None:
+    ekf = DisturbanceEKF(P)
+    before = ekf.x
+    assert not ekf.predict(np.full(4, np.nan), DT)
+    assert not ekf.predict(HOVER_U, math.nan)
+    assert not ekf.predict(HOVER_U, -0.1)
+    assert ekf.n_predict_skipped == 3
+    np.testing.assert_array_equal(ekf.x, before)
+    assert ekf.predict(HOVER_U, DT)
+
+
+def test_outlier_is_gated_then_filter_reinitializes() -> None:
+    cfg = EkfConfig(max_rejections=5)
+    ekf = DisturbanceEKF(P, cfg)
+    ekf.reset(measurement=np.zeros(9))
+    for _ in range(20):  # settle
+        ekf.predict(HOVER_U, DT)
+        ekf.update(np.zeros(9))
+    jump = np.zeros(9)
+    jump[EKF_MEASUREMENT.idx("x")] = 5.0
+    res = ekf.update(jump)
+    assert not res.accepted and res.mahalanobis2 > cfg.gate_chi2
+    assert abs(ekf.x[S.idx("x")]) < 0.01
+    for _ in range(cfg.max_rejections - 2):
+        ekf.predict(HOVER_U, DT)
+        assert not ekf.update(jump).accepted
+    ekf.predict(HOVER_U, DT)
+    res = ekf.update(jump)
+    assert res.reinitialized and ekf.n_reinit == 1
+    assert ekf.x[S.idx("x")] == pytest.approx(5.0)
+
+
+def test_estimate_is_clamped_to_physical_limits() -> None:
+    cfg = EkfConfig(force_max_n=10.0, gate_chi2=1e12)
+    ekf = DisturbanceEKF(P, cfg)
+    ekf.reset(measurement=np.zeros(9))
+    # velocity measurements that imply an enormous acceleration
+    for i in range(100):
+        ekf.predict(HOVER_U, DT)
+        z = np.zeros(9)
+        z[EKF_MEASUREMENT.idx("vx")] = 50.0 * (i + 1) * DT
+        ekf.update(z)
+    assert np.all(np.abs(ekf.f_ext) <= 10.0 + 1e-12)
+    assert abs(ekf.x[S.idx("vx")]) <= cfg.speed_max_mps + 1e-12
+    assert abs(ekf.x[S.idx("roll")]) < math.pi / 2
+
+
+def test_joseph_update_keeps_covariance_symmetric_positive() -> None:
+    ekf = DisturbanceEKF(P)
+    rng = np.random.default_rng(0)
+    ekf.reset(measurement=np.zeros(9))
+    for _ in range(300):
+        ekf.predict(HOVER_U, DT)
+        ekf.update(rng.normal(0.0, 0.01, 9))
+    Pm = ekf.P
+    np.testing.assert_allclose(Pm, Pm.T, atol=1e-15)
+    assert np.linalg.eigvalsh(Pm).min() > 0
+
+
+def test_yaw_innovation_wraps() -> None:
+    ekf = DisturbanceEKF(P)
+    z = np.zeros(9)
+    z[EKF_MEASUREMENT.idx("yaw")] = math.pi - 0.01
+    ekf.reset(measurement=z)
+    z[EKF_MEASUREMENT.idx("yaw")] = -math.pi + 0.01  # 0.02 rad away, across the cut
+    res = ekf.update(z)
+    assert res.accepted
+    yaw = ekf.x[S.idx("yaw")]
+    assert abs(abs(yaw) - math.pi) < 0.02
+
+
+def test_reset_restores_initial_covariance() -> None:
+    ekf = DisturbanceEKF(P)
+    ekf.reset(measurement=np.zeros(9))
+    p0 = ekf.P
+    for _ in range(50):
+        ekf.predict(HOVER_U, DT)
+        ekf.update(np.zeros(9))
+    assert not np.allclose(ekf.P, p0)
+    z = np.arange(9, dtype=float) * 0.1
+    ekf.reset(measurement=z)
+    np.testing.assert_allclose(ekf.P, p0)
+    np.testing.assert_allclose(ekf.x[[S.idx(lab) for lab in EKF_MEASUREMENT.labels]], z)
+    np.testing.assert_array_equal(ekf.f_ext, np.zeros(3))
