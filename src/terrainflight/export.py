@@ -401,6 +401,10 @@ def load_results(folder: str | Path, need_flight: bool = False) -> Results:
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder")
     plan_path, traj_path = folder / PLAN_JSON, folder / TRAJECTORY_CSV
+    if not plan_path.is_file() and (folder / "failed_iterate.json").is_file():
+        raise InputError(
+            f"{folder}: no {PLAN_JSON}; the last planning attempt failed (its last iterate is in failed_iterate.json)"
+        )
     if not plan_path.is_file():
         raise InputError(
             f"{folder}: no results here ({PLAN_JSON} not found; run 'terrainflight plan' or 'fly')"
@@ -522,10 +526,12 @@ def _clearance_guard(results: Results, pts: np.ndarray) -> Callable[[int, int], 
         s = np.linspace(0.0, 1.0, n)
         leg = pts[i] + s[:, None] * (pts[j] - pts[i])
         agl = leg[:, 2] - terrain.clearance(leg[:, 0], leg[:, 1])
-        floor = float(np.min(own[i : j + 1]))
+        if not np.any(np.isfinite(agl)):
+            return True  # no terrain under this leg (outside the grid's valid cells)
+        floor = float(np.nanmin(own[i : j + 1])) if np.any(np.isfinite(own[i : j + 1])) else -np.inf
         if h_min is not None:
             floor = min(floor, h_min)
-        return bool(np.min(agl) >= floor - 1e-3)
+        return bool(np.nanmin(agl) >= floor - 1e-3)
 
     return accept
 
@@ -1046,7 +1052,7 @@ def run_export(
     if fmt == "geojson":
         gj = geojson_document(results, tolerance_m)
         atomic_write(path, lambda fh: fh.write(json.dumps(gj, allow_nan=False) + "\n"))
-        return ExportResult(path, fmt, len(gj["features"]))
+        return ExportResult(path, fmt, len(gj["features"][0]["geometry"]["coordinates"]))
     table = csv_table(results, rate_hz, source)  # type: ignore[arg-type]
     atomic_write(path, _write_csv_table(table))
     return ExportResult(path, fmt, len(table["t"]))

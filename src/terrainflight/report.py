@@ -368,7 +368,12 @@ def _fig_topdown(res: Results, title: str, with_flight: bool) -> Figure:
         z.set_xlim(w[0] - half, w[0] + half)
         z.set_ylim(w[1] - half, w[1] + half)
         z.set_aspect("equal")
-        z.set_title(f"WP{i} (\u00b1{half:g} m)", fontsize=9)
+        miss = float(np.min(np.hypot(tr["x"] - w[0], tr["y"] - w[1])))
+        z.set_title(
+            f"WP{i}: plan passes {miss:.2f} m away",
+            fontsize=9,
+            color="k" if miss <= (sigma or 0.5) else "tab:red",
+        )
         z.tick_params(labelsize=7)
         z.set_xlabel("east [m]", fontsize=8)
         if i == 0:
@@ -744,6 +749,8 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return "nan" if not math.isfinite(v) else f"{v:.4g}"
     if isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+        if len(v) > 8:
+            return f"{len(v)} values, {_fmt(min(v))} to {_fmt(max(v))}"
         return ", ".join(_fmt(x) for x in v)
     if isinstance(v, list) and all(isinstance(x, Mapping) and "name" in x for x in v):
         parts = []
