@@ -386,7 +386,7 @@ def test_real_logs_parameters_physically_sensible(ulog_dir, real_fits):
                 assert 2.0 <= p2["omega"] <= 40.0 and 0.3 <= p2["xi"] <= 3.0, (name, axis, p2)
         # the automatic window lies inside the airborne part of the flight
         a, b = result.window_s
-        assert result.log.airborne.all() and b - a > 30.0
+        assert result.log.airborne.all() and b - a > 20.0
 
 
 def test_real_logs_tau_ordered_by_attitude_gain(ulog_dir, real_fits):
@@ -403,9 +403,10 @@ def test_real_logs_tau_ordered_by_attitude_gain(ulog_dir, real_fits):
 
 def test_real_log_window_and_yaw(ulog_dir, real_fits):
     ekf = real_fits["ekf_failure"]
-    # takeoff 2.4 s, landing 67.2 s (then a re-takeoff and the attitude failure, excluded)
+    # takeoff 2.4 s, landing 67.2 s (then a re-takeoff and the attitude failure, excluded);
+    # the gentle first seconds (command std ~2 deg against ~15 deg later) are trimmed
     a, b = ekf.window_s
-    assert 2.4 < a < 6.0 and 60.0 < b < 67.2
+    assert 2.4 < a < 14.0 and 60.0 < b < 67.2
     # in stabilized mode the yaw setpoint follows the yaw: no lag to identify, preset kept
     assert not ekf.axes["yaw"].identified_first
     assert "not observable" in ekf.axes["yaw"].reason_first
@@ -609,3 +610,21 @@ def test_numerics_do_not_import_matplotlib():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_automatic_window_trims_quiet_ends(tmp_path):
+    rng = np.random.default_rng(5)
+    dt, n = 0.02, 2500  # 50 s: hover 0-10 s, manoeuvres 10-40 s, hover 40-50 s
+    t = np.arange(n) * dt
+    cmd = np.zeros((n, 3))
+    busy = (t >= 10.0) & (t < 40.0)
+    cmd[busy, 0] = random_steps(rng, int(busy.sum()), dt)
+    cmd[busy, 1] = random_steps(rng, int(busy.sum()), dt)
+    att = np.column_stack([sysid.simulate_first_order(cmd[:, i], 0.0, dt, 1.0, 0.2) for i in range(3)])
+    att += rng.normal(0.0, 0.1 * DEG, att.shape)
+    log = sysid.load_log(write_csv(tmp_path / "hover_steps.csv", t, cmd, att))
+    a, b = sysid.select_window(log)
+    assert 8.0 <= a <= 10.5 and 39.5 <= b <= 42.0, (a, b)
+    result = sysid.identify(log)
+    roll = result.axes["roll"].first_order
+    assert roll is not None and within(roll.params["tau"], 0.2) and roll.vaf_validation > 0.95

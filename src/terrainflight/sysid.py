@@ -109,6 +109,9 @@ class IdentifyOptions:
         Largest standard deviation of a used parameter relative to its value [-].
     takeoff_margin_s, landing_margin_s : float
         Margins cut from the airborne stretch after take-off and before landing [s].
+    block_s, quiet_fraction : float
+        Block length [s] and relative command level [-] that trim quiet ends off the
+        automatic window (:func:`select_window`).
     min_window_s : float
         Shortest usable window [s].
     rate_hz : float or None
@@ -124,6 +127,8 @@ class IdentifyOptions:
     max_rel_std: float = 1.0
     takeoff_margin_s: float = 2.5
     landing_margin_s: float = 1.0
+    block_s: float = 2.0
+    quiet_fraction: float = 0.25
     min_window_s: float = 3.0
     rate_hz: float | None = None
 
@@ -719,7 +724,14 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def select_window(log: AttitudeLog, options: IdentifyOptions | None = None) -> tuple[float, float]:
-    """The fitting window: the longest airborne stretch, without the margins.
+    """The fitting window: the longest airborne stretch, without the margins and quiet ends.
+
+    Quiet ends are trimmed: the stretch is cut into blocks of ``options.block_s``; a
+    block is active when the roll or pitch command's standard deviation in it reaches
+    ``options.quiet_fraction`` of that axis' standard deviation over the stretch (and
+    ``min_excitation_deg``). The window runs from the first to the last active block, so
+    a long hover before or after the manoeuvres does not dilute the fit nor fill the
+    cross-validation part. Quiet stretches in the middle stay.
 
     Parameters
     ----------
@@ -755,7 +767,29 @@ def select_window(log: AttitudeLog, options: IdentifyOptions | None = None) -> t
             f"{where}no airborne stretch long enough: longest {longest:.1f} s, "
             f"needs {opt.min_window_s:.1f} s plus margins (from {log.airborne_from})"
         )
-    return best
+    return _trim_quiet_ends(log, best, opt)
+
+
+def _trim_quiet_ends(
+    log: AttitudeLog, window: tuple[float, float], opt: IdentifyOptions
+) -> tuple[float, float]:
+    part = log.between(*window)
+    cmd = part.cmd[:, :2]
+    level = cmd.std(axis=0)
+    axes = level >= math.radians(opt.min_excitation_deg)
+    block = max(round(opt.block_s / part.dt), 2)
+    n_blocks = len(part.t) // block
+    if not axes.any() or n_blocks < 2:
+        return window
+    floor = np.maximum(opt.quiet_fraction * level, math.radians(opt.min_excitation_deg))
+    active = [
+        bool(np.any((cmd[k * block : (k + 1) * block].std(axis=0) >= floor) & axes)) for k in range(n_blocks)
+    ]
+    first = active.index(True)
+    last = n_blocks - 1 - active[::-1].index(True)
+    start = window[0] if first == 0 else float(part.t[first * block])
+    end = window[1] if last == n_blocks - 1 else float(part.t[min((last + 1) * block, len(part.t) - 1)])
+    return (start, end) if end - start >= opt.min_window_s else window
 
 
 def parse_window(text: str) -> tuple[float, float]:
