@@ -409,7 +409,7 @@ def test_real_log_window_and_yaw(ulog_dir, real_fits):
     assert 2.4 < a < 14.0 and 60.0 < b < 67.2
     # in stabilized mode the yaw setpoint follows the yaw: no lag to identify, preset kept
     assert not ekf.axes["yaw"].identified_first
-    assert "not observable" in ekf.axes["yaw"].reason_first
+    assert "no lag to identify" in ekf.axes["yaw"].reason_first
     spec = ekf.vehicle_spec()
     assert spec["mpc_attitude"]["tau"][2] == FRIENDS_HEXACOPTER.mpc_attitude.tau[2]
     assert any("yaw first order" in line for line in ekf.kept_from_preset())

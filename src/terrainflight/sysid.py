@@ -1122,13 +1122,13 @@ def fit_model(
     )
     params = {name: float(v) for name, v in zip(problem.names, res.x, strict=True)}
     params.setdefault("delay", 0.0)
-    # Cross-validation: refit on the first part, simulate the rest from its measured start.
+    # Cross-validation: refit on the first part, run that model freely over the whole window
+    # (so the held-back part starts from the model's own state) and score the held-back part.
     split = round(n * (1.0 - validation_fraction))
     vaf_v = nrmse_v = float("nan")
     if split >= 20 and n - split >= 20:
         est = _AxisProblem(order, cmd[:split], y[:split], dt, fit_delay)
         res_e = _solve(est, max_delay_s, tau_hint)
-        # Warm the held-back simulation with the estimation part, so the initial state is consistent.
         full = _AxisProblem(order, cmd, y, dt, fit_delay)
         sim_v = full.simulate(res_e.x)[split:]
         vaf_v, nrmse_v = vaf(y[split:], sim_v), nrmse(y[split:], sim_v)
@@ -1156,7 +1156,7 @@ def _gate(fit: ModelFit, options: IdentifyOptions) -> str:
     if fit.explained < options.min_explained:
         return (
             f"model explains {max(fit.explained, -9.99):.2f} of the error left by attitude = command "
-            f"(needs {options.min_explained:.2f}): the lag is not observable, the setpoint follows the attitude"
+            f"(needs {options.min_explained:.2f}): no lag to identify (does the setpoint follow the attitude?)"
         )
     if "xi" in fit.at_bound and fit.params["xi"] >= _BOUNDS["xi"][1] * 0.999:
         return "xi at its upper bound: the response is first-order-like, Eq. 4 cannot be identified from it"
