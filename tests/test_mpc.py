@@ -305,3 +305,37 @@ def test_terminal_weight_is_symmetric_positive_definite(mpc: NMPC) -> None:
     assert np.linalg.eigvalsh(p).min() > 0
     # Riccati weight exceeds the stage weight on position (cost-to-go of the whole tail)
     assert p[0, 0] > mpc.config.weights.position[0]
+
+
+def test_tracking_planned_trajectory_rms_below_2cm(mpc: NMPC) -> None:
+    """The planner's own Plan (5 deg slope, three waypoints) as the reference."""
+    from terrainflight.config import mission_from_dict
+    from terrainflight.planner import plan_mission
+
+    mission = mission_from_dict(
+        {
+            "terrain": {
+                "synthetic": {"kind": "slope", "size_m": [120, 120], "resolution_m": 2.0, "slope_deg": 5}
+            },
+            "waypoints": {"crs": "local", "points": [[-20, -10], [0, 8], [20, 0]]},
+            "planner": {"nodes_per_segment": 40},
+        }
+    )
+    plan = plan_mission(mission)
+    assert plan.ok, plan.status
+    mpc.reset()
+    mpc.set_reference(plan)
+    xr0, _ = plan.sample(0.0)
+    x = np.r_[xr0[V.PLANNER_STATE.sl("p")], xr0[V.PLANNER_STATE.sl("v")], xr0[V.PLANNER_STATE.sl("eta")]]
+    err = []
+    t = 0.0
+    while t < plan.duration:
+        cmd = mpc.step(t, x, np.zeros(3))
+        _assert_in_bounds(cmd)
+        x = _step_plant(x, cmd, np.zeros(3))
+        t += DT
+        xr, _ = plan.sample(t)
+        err.append(np.linalg.norm(x[V.MPC_STATE.sl("p")] - xr[V.PLANNER_STATE.sl("p")]))
+    rms = float(np.sqrt(np.mean(np.square(err))))
+    assert rms < 0.02, f"tracking RMS {rms:.4f} m"
+    assert mpc.stats.qp_failures == 0
