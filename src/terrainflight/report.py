@@ -741,13 +741,17 @@ def flatten_summary(data: Mapping[str, Any], prefix: str = "") -> list[tuple[str
     return rows
 
 
-def _fmt(v: Any) -> str:
+def _fmt(v: Any, key: str = "") -> str:
     if isinstance(v, bool) or v is None:
         return str(v).lower() if v is not None else "\u2013"
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        return "nan" if not math.isfinite(v) else f"{v:.4g}"
+        if not math.isfinite(v):
+            return "nan"
+        if key.endswith(("lon", "lat")):
+            return f"{v:.7f}"  # degrees: 1e-7 deg is about 1 cm
+        return f"{v:.1f}" if abs(v) >= 1e4 else f"{v:.4g}"
     if isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
         if len(v) > 8:
             return f"{len(v)} values, {_fmt(min(v))} to {_fmt(max(v))}"
@@ -773,15 +777,42 @@ def _raw(v: Any) -> str:
     return json.dumps(v)
 
 
+_UNITS = (("_mps2", "m/s\u00b2"), ("_mps", "m/s"), ("_ms", "ms"), ("_rps", "rad/s"), ("_deg", "deg"),
+          ("_hz", "Hz"), ("_m", "m"), ("_s", "s"), ("_n", "N"))  # fmt: skip
+
+
+def _label(key: str) -> str:
+    """Readable label of a summary key: known keys by name, others from the key and its unit suffix."""
+    if key in LABELS:
+        return LABELS[key]
+    words = key.replace(".", " ")
+    for suffix, unit in _UNITS:
+        if words.endswith(suffix):
+            return f"{words[: -len(suffix)].replace('_', ' ')} [{unit}]"
+    return words.replace("_", " ")
+
+
+class _MissionDumper(yaml.SafeDumper):
+    """YAML with short lists of numbers on one line (``[4.0, 0.0, 0.0]``)."""
+
+
+def _represent_list(dumper: yaml.SafeDumper, data: list[Any]) -> yaml.Node:
+    flow = all(isinstance(v, int | float | str | bool) or v is None for v in data) and len(data) <= 8
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+_MissionDumper.add_representer(list, _represent_list)
+
+
 def _table(rows: Sequence[tuple[str, Any]], table_id: str) -> str:
     out = [
         f'<table id="{table_id}"><thead><tr><th>quantity</th><th>value</th><th>key</th></tr></thead><tbody>'
     ]
     for key, v in rows:
-        label = LABELS.get(key, key.replace("_", " "))
+        label = _label(key)
         out.append(
             f'<tr><td>{html.escape(label)}</td><td class="v" data-key="{html.escape(key)}" '
-            f'data-value="{html.escape(_raw(v))}">{html.escape(_fmt(v))}</td>'
+            f'data-value="{html.escape(_raw(v))}">{html.escape(_fmt(v, key))}</td>'
             f"<td><code>{html.escape(key)}</code></td></tr>"
         )
     out.append("</tbody></table>")
@@ -973,7 +1004,9 @@ def build_report(out_dir: str | Path) -> Path:
     parts.append("<h2>Mission settings</h2>")
     mission = {k: v for k, v in res.mission.items() if k != "source"}
     if mission:
-        parts.append(f"<pre>{html.escape(yaml.safe_dump(mission, sort_keys=False, width=100))}</pre>")
+        parts.append(
+            f"<pre>{html.escape(yaml.dump(mission, Dumper=_MissionDumper, sort_keys=False, width=100))}</pre>"
+        )
     else:
         parts.append("<p>plan.json carries no mission.</p>")
     parts.append("</body></html>")
