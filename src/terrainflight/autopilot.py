@@ -186,7 +186,7 @@ class AutopilotGains:
     """normalized thrust (0..1) that hovers, for ``thrust_normalized`` setpoints [-]."""
     takeoff_speed: float = 1.0
     """climb speed of the take-off [m/s]."""
-    takeoff_tolerance_m: float = 0.1
+    takeoff_tolerance_m: float = 0.05
     """take-off is done within this height of the target [m]."""
     land_speed: float = 0.7
     """descent speed of the landing [m/s]."""
@@ -399,6 +399,7 @@ class PositionController:
         dt: float,
         vz_override: float | None = None,
         a_ff: np.ndarray | None = None,
+        integrate_z: bool = True,
     ) -> tuple[np.ndarray, float]:
         """One step of the loop.
 
@@ -416,6 +417,9 @@ class PositionController:
             Vertical velocity setpoint replacing the height loop [m/s].
         a_ff : numpy.ndarray, shape (3,), optional
             Acceleration feed-forward [m/s^2].
+        integrate_z : bool
+            False freezes the vertical integrator (take-off: the hover
+            feed-forward suffices and the climb would wind it up).
 
         Returns
         -------
@@ -448,7 +452,7 @@ class PositionController:
         if dt > 0:
             # anti-windup: integrate only while the output is not limited
             grow = self._ki * e_v * dt
-            if saturated:
+            if saturated or not integrate_z:
                 grow[2] = 0.0
             if saturated or tilted:
                 grow[:2] = 0.0
@@ -632,10 +636,11 @@ class Autopilot:
             self.thrust_sp = 0.0
             return
         if mode is Mode.TAKEOFF:
-            # ramp the height setpoint up at the take-off speed
-            self.p_sp[2] = min(self.p_sp[2] + g.takeoff_speed * dt, self._z_target)
-            self.v_ff = np.array([0.0, 0.0, g.takeoff_speed if self.p_sp[2] < self._z_target else 0.0])
-            if abs(est.p[2] - self._z_target) < g.takeoff_tolerance_m and abs(est.v[2]) < 0.2:
+            # ramp the height setpoint up at the take-off speed, easing in over the last metre
+            rate = min(g.takeoff_speed, g.takeoff_speed * max(self._z_target - self.p_sp[2], 0.0) + 0.05)
+            self.p_sp[2] = min(self.p_sp[2] + rate * dt, self._z_target)
+            self.v_ff = np.array([0.0, 0.0, rate if self.p_sp[2] < self._z_target else 0.0])
+            if abs(est.p[2] - self._z_target) < g.takeoff_tolerance_m and abs(est.v[2]) < 0.1:
                 self.takeoff_done = True
                 self.v_ff = np.zeros(3)
                 self.p_sp[2] = self._z_target
@@ -652,7 +657,16 @@ class Autopilot:
             if self.mode is Mode.LANDED:
                 self.thrust_sp = 0.0
                 return
-        q, acc = self.position.update(self.p_sp, self.v_ff, self.yaw_sp, est.p, est.v, dt, vz_override)
+        q, acc = self.position.update(
+            self.p_sp,
+            self.v_ff,
+            self.yaw_sp,
+            est.p,
+            est.v,
+            dt,
+            vz_override,
+            integrate_z=self.mode is not Mode.TAKEOFF,
+        )
         self.q_sp = tuple(q)
         self.att_sp_euler = quat_to_euler(q)
         self.thrust_sp = self.mass * acc

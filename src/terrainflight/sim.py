@@ -170,10 +170,17 @@ class Offboard:
 
 @dataclass(frozen=True)
 class Hold:
-    """Hold ``position`` (default: the current one) for ``duration_s``."""
+    """Hold ``position`` for ``duration_s``; by default keep holding (after take-off) or hold here."""
 
     duration_s: float
     position: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Idle:
+    """Let time pass without a command (e.g. standing disarmed on the ground before take-off)."""
+
+    duration_s: float
 
 
 @dataclass(frozen=True)
@@ -184,7 +191,7 @@ class Land:
     max_duration_s: float = 120.0
 
 
-Phase = Takeoff | Offboard | Hold | Land
+Phase = Takeoff | Offboard | Hold | Land | Idle
 
 
 @dataclass
@@ -699,7 +706,7 @@ class Simulator:
     # -- estimate ----------------------------------------------------------------- #
     def _make_estimate(self, t: float) -> StateEstimate:
         cfg = self.config
-        x = self._history[0] if self._history else self.plant.x
+        x = self._history[0] if self._delay_steps > 0 and self._history else self.plant.x
         rng = self._rng
         p = x[_P] + self._pos_bias + cfg.position_noise_m * rng.standard_normal(3)
         v = x[_V] + self._vel_bias + cfg.velocity_noise_mps * rng.standard_normal(3)
@@ -749,8 +756,12 @@ class Simulator:
             ap.set_offboard_setpoint(self.t, sp)
             ap.start_offboard(self.t)
         elif isinstance(phase, Hold):
-            pos = None if phase.position is None else np.asarray(phase.position, float)
-            ap.hold(self.t, est, pos)
+            if phase.position is not None:
+                ap.hold(self.t, est, np.asarray(phase.position, float))
+            elif ap.mode is not Mode.HOLD:
+                ap.hold(self.t, est)
+            duration = phase.duration_s
+        elif isinstance(phase, Idle):
             duration = phase.duration_s
         elif isinstance(phase, Land):
             ap.land(self.t, est, None if phase.xy is None else np.asarray(phase.xy, float))
@@ -798,11 +809,13 @@ class Simulator:
         gyro_sigma = cfg.gyro_noise_rps
         q_bias = self._q_bias
         biased = bool(np.any(self._att_bias != 0))
+        delayed = self._delay_steps > 0
         first = True
         while True:
             k = self.k
             t = k * dt
-            history.append(x.copy())
+            if delayed:
+                history.append(x.copy())
             if k % est_div == 0:
                 self.estimate = self._make_estimate(t)
                 gz = None if terrain is None else self._clearance(x[0], x[1])

@@ -1,0 +1,357 @@
+"""Closed-loop simulation: hover, take-off, landing, offboard loss, collision, estimate, log files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from terrainflight.autopilot import Mode, OffboardSetpoint, StateEstimate
+from terrainflight.config import SimulationConfig, SyntheticTerrain, WindConfig
+from terrainflight.sim import (
+    LOG_COLUMNS,
+    AttitudeCommand,
+    ExitStatus,
+    FlightLog,
+    Hold,
+    Idle,
+    Land,
+    LogInfo,
+    Offboard,
+    PositionOffboard,
+    Simulator,
+    Takeoff,
+)
+from terrainflight.terrain import Surface, Terrain, synthetic_grid
+from terrainflight.vehicle import FRIENDS_HEXACOPTER, GRAVITY, HEXA_STATE, hover_state, rotation_matrix
+from terrainflight.wind import Wind
+
+P = FRIENDS_HEXACOPTER
+STILL = SimulationConfig()  # default estimate noise (5 mm, 1 cm/s, 2 mrad)
+EXACT = SimulationConfig(position_noise_m=0.0, velocity_noise_mps=0.0, attitude_noise_rad=0.0)
+
+
+def make_terrain(**spec: object) -> Terrain:
+    grid = synthetic_grid(SyntheticTerrain(**spec))
+    surface = Surface(grid)
+    return Terrain(grid, surface, surface, source=f"synthetic:{spec['kind']}")
+
+
+@pytest.fixture(scope="module")
+def flat() -> Terrain:
+    return make_terrain(kind="flat", size_m=(60.0, 60.0), resolution_m=1.0, base_m=120.0)
+
+
+def airborne(position: tuple[float, float, float]) -> np.ndarray:
+    return hover_state(HEXA_STATE, np.array(position), 0.0, P)
+
+
+def deviation(
+    log: FlightLog, target: tuple[float, float, float], rows: np.ndarray | None = None
+) -> np.ndarray:
+    d = np.column_stack([log["x"] - target[0], log["y"] - target[1], log["z"] - target[2]])
+    err = np.linalg.norm(d, axis=1)
+    return err if rows is None else err[rows]
+
+
+# --------------------------------------------------------------------------- #
+# hover
+# --------------------------------------------------------------------------- #
+def test_position_hold_hovers_within_a_centimetre(flat: Terrain) -> None:
+    target = (2.0, -1.0, 125.0)
+    sim = Simulator(P, flat, None, STILL, start_state=airborne(target))
+    sim.run_phase("hold", Hold(20.0))
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.COMPLETE
+    assert np.max(deviation(log, target)) < 0.01
+    assert np.all(log["airborne"] == 1.0)
+
+
+def test_offboard_position_controller_hovers_within_a_centimetre() -> None:
+    target = (0.0, 0.0, 50.0)
+    sim = Simulator(P, None, None, STILL, start_state=airborne(target))
+    sim.run_phase("hover", Offboard(PositionOffboard(P, target), duration_s=20.0))
+    log = sim.finish()
+    assert np.max(deviation(log, target)) < 0.01
+    assert np.all(log.mode[i] == "offboard" for i in range(len(log)))
+    # the reference the controller reports is logged
+    np.testing.assert_allclose(log["z_ref"], 50.0)
+    assert log.summary()["tracking"]["max_m"] < 0.01
+
+
+# --------------------------------------------------------------------------- #
+# ground, take-off, landing
+# --------------------------------------------------------------------------- #
+def test_vehicle_rests_on_the_ground_before_take_off(flat: Terrain) -> None:
+    sim = Simulator(P, flat, None, STILL, start_xy=(3.0, 4.0))
+    sim.run_phase("wait", Idle(2.0))
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.COMPLETE
+    np.testing.assert_allclose(log["z"], 120.0, atol=1e-9)
+    assert np.all(log["airborne"] == 0.0) and np.all(log["rotor_max"] == 0.0)
+
+
+def test_take_off_climbs_to_the_height_above_terrain(flat: Terrain) -> None:
+    sim = Simulator(P, flat, None, STILL, start_xy=(3.0, 4.0))
+    rec = sim.run_phase("takeoff", Takeoff(3.0))
+    assert rec.status == "done"
+    assert rec.end < 8.0  # 3 m at 1 m/s plus settling
+    sim.run_phase("hold", Hold(3.0))
+    log = sim.finish()
+    hold = log.rows_in(["hold"])
+    assert np.all(np.abs(log["agl"][hold] - 3.0) < 0.05)
+    settled = hold & (log["t"] > rec.end + 2.0)
+    assert np.all(np.abs(log["agl"][settled] - 3.0) < 0.02)
+    # vertical: no horizontal drift while climbing
+    assert np.max(np.hypot(log["x"] - 3.0, log["y"] - 4.0)) < 0.05
+    # no overshoot worth mentioning
+    assert np.max(log["agl"]) < 3.15
+
+
+def test_land_touches_down_and_disarms(flat: Terrain) -> None:
+    sim = Simulator(P, flat, None, STILL, start_state=airborne((5.0, 5.0, 126.0)))
+    rec = sim.run_phase("land", Land(xy=(6.0, 5.0)))
+    assert rec.status == "done", rec.reason
+    sim.run_phase("after", Idle(1.0))
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.COMPLETE
+    assert sim.autopilot.mode is Mode.LANDED and not sim.autopilot.armed
+    assert log["z"][-1] == pytest.approx(120.0, abs=1e-9)
+    assert math.hypot(log["x"][-1] - 6.0, log["y"][-1] - 5.0) < 0.1
+    assert log["rotor_max"][-1] < 1.0  # rotors spun down
+    # touchdown was slow
+    assert np.min(log["vz"]) > -1.1
+    assert any("touchdown" in e["detail"] for e in log.events)
+
+
+def test_full_cycle_takeoff_offboard_land_is_complete(flat: Terrain) -> None:
+    sim = Simulator(P, flat, None, STILL, start_xy=(0.0, 0.0))
+    sim.run_phase("takeoff", Takeoff(3.0))
+    t0 = sim.t
+
+    def ref(t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        s = min(0.5 * (t - t0), 3.0)
+        return np.array([s, 0.0, 123.0]), np.array([0.5 if s < 3.0 else 0.0, 0.0, 0.0]), 0.0
+
+    sim.run_phase("track", Offboard(PositionOffboard(P, ref), duration_s=9.0))
+    sim.run_phase("land", Land())
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.COMPLETE
+    assert [p.name for p in log.phases] == ["takeoff", "track", "land"]
+    assert all(p.status == "done" for p in log.phases)
+    assert math.hypot(log["x"][-1] - 3.0, log["y"][-1]) < 0.15
+
+
+# --------------------------------------------------------------------------- #
+# failsafe, collision
+# --------------------------------------------------------------------------- #
+def test_offboard_loss_switches_to_position_hold() -> None:
+    t_loss = 3.0
+    target = (0.0, 0.0, 50.0)
+    inner = PositionOffboard(P, target)
+
+    def flaky(t: float, est: StateEstimate) -> OffboardSetpoint | None:
+        return inner(t, est) if t < t_loss else None
+
+    sim = Simulator(P, None, None, STILL, start_state=airborne(target))
+    sim.run_phase("offboard", Offboard(flaky, duration_s=10.0))
+    log = sim.finish()
+    switch = [e for e in log.events if "timeout" in e["detail"]]
+    assert len(switch) == 1
+    # the last setpoint came at t_loss - 0.02; PX4-like timeout 0.5 s, checked at the estimate rate
+    assert t_loss - 0.02 + 0.5 <= switch[0]["t"] <= t_loss + 0.5 + 0.02
+    after = log["t"] > switch[0]["t"]
+    assert all(log.mode[i] == "hold" for i in np.flatnonzero(after))
+    assert np.max(deviation(log, target, after)) < 0.05
+
+
+def test_flight_into_a_wall_crashes() -> None:
+    wall = make_terrain(
+        kind="wall", size_m=(60.0, 40.0), resolution_m=0.5, height_m=7.0, width_m=0.9, position_m=10.0
+    )
+    sim = Simulator(P, wall, None, STILL)
+    sim.run_phase("takeoff", Takeoff(3.0))
+    t0 = sim.t
+
+    def ref(t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        return np.array([min(t - t0, 20.0), 0.0, 3.0]), np.array([1.0, 0.0, 0.0]), 0.0
+
+    rec = sim.run_phase("track", Offboard(PositionOffboard(P, ref), duration_s=30.0))
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.CRASHED
+    assert rec.status == "crashed"
+    assert rec.end < 15.0
+    crash = next(e for e in log.events if e["kind"] == "crash")
+    assert "hit the terrain" in crash["detail"]
+    # stopped at the wall, not beyond it
+    assert 8.0 < log["x"][-1] < 10.0
+    assert log["agl"][-1] < 0.0
+
+
+def test_falling_onto_the_ground_in_offboard_is_a_crash(flat: Terrain) -> None:
+    def cut(t: float, est: StateEstimate) -> OffboardSetpoint:
+        return OffboardSetpoint(0.0, 0.0, 0.0, thrust_mps2=2.0)
+
+    sim = Simulator(P, flat, None, STILL, start_state=airborne((0.0, 0.0, 125.0)))
+    rec = sim.run_phase("drop", Offboard(cut, duration_s=10.0))
+    assert rec.status == "crashed"
+    assert sim.finish().exit_status is ExitStatus.CRASHED
+
+
+def test_phase_time_limit_ends_as_timeout() -> None:
+    never = Offboard(PositionOffboard(P, (0.0, 0.0, 50.0)), until=lambda s: False, max_duration_s=1.0)
+    sim = Simulator(P, None, None, STILL, start_state=airborne((0.0, 0.0, 50.0)))
+    sim.run([("wait", never), ("hold", Hold(1.0))])
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.TIMEOUT
+    assert [p.status for p in log.phases] == ["timeout"]
+
+
+# --------------------------------------------------------------------------- #
+# estimate and wind
+# --------------------------------------------------------------------------- #
+def test_estimate_carries_bias_and_delay() -> None:
+    cfg = EXACT.model_copy(update={"estimate_delay_s": 0.1, "position_bias_m": (0.3, 0.0, -0.2)})
+    speed = 1.0
+    x0 = airborne((0.0, 0.0, 50.0))
+    x0[HEXA_STATE.sl("v")] = [speed, 0.0, 0.0]
+    sim = Simulator(P, None, None, cfg, start_state=x0)
+    ref = lambda t: (np.array([speed * t, 0.0, 50.0]), np.array([speed, 0.0, 0.0]), 0.0)  # noqa: E731
+    sim.run_phase("fly", Offboard(PositionOffboard(P, ref), duration_s=4.0))
+    log = sim.finish()
+    late = log["t"] > 2.0
+    # estimate = true position 0.1 s ago + bias; at 1 m/s that lags 0.1 m in x
+    lag = log["x"][late] - (log["x_est"][late] - 0.3)
+    np.testing.assert_allclose(lag, speed * 0.1, atol=0.01)
+    np.testing.assert_allclose(log["z_est"][late] - log["z"][late], -0.2, atol=0.01)
+
+
+def test_estimate_noise_has_the_configured_spread() -> None:
+    cfg = SimulationConfig(position_noise_m=0.02, velocity_noise_mps=0.05, seed=5)
+    sim = Simulator(P, None, None, cfg, start_state=airborne((0.0, 0.0, 50.0)))
+    sim.run_phase("hold", Hold(10.0))
+    log = sim.finish()
+    e = log["x_est"] - log["x"]
+    assert np.std(e) == pytest.approx(0.02, rel=0.15)
+    assert np.std(log["vz_est"] - log["vz"]) == pytest.approx(0.05, rel=0.15)
+
+
+def test_true_external_force_is_the_wind_drag() -> None:
+    wind = Wind(mean_mps=(4.0, -2.0, 0.0))
+    sim = Simulator(P, None, wind, EXACT, start_state=airborne((0.0, 0.0, 50.0)))
+    sim.run_phase("hold", Hold(15.0))
+    log = sim.finish()
+    late = log["t"] > 10.0
+    # rotor drag of the wind in the body x-y plane: F = T c_d R diag(1, 1, 0) R^T w, T = m * thrust
+    af = P.airframe
+    for i in np.flatnonzero(late)[::25]:
+        R = rotation_matrix(np.array([log["roll"][i], log["pitch"][i], log["yaw"][i]]))
+        T = af.mass_kg * log["thrust_cmd"][i]
+        expected = T * af.drag_coefficient * R @ np.diag([1.0, 1.0, 0.0]) @ R.T @ np.array([4.0, -2.0, 0.0])
+        f = np.array([log["fx_true"][i], log["fy_true"][i], log["fz_true"][i]])
+        np.testing.assert_allclose(f, expected, rtol=0.02, atol=0.01)
+    # roughly T c_d |w| horizontally for a near-level hover
+    f_xy = np.column_stack([log["fx_true"], log["fy_true"]])[late].mean(axis=0)
+    np.testing.assert_allclose(
+        f_xy, af.mass_kg * GRAVITY * af.drag_coefficient * np.array([4.0, -2.0]), rtol=0.03
+    )
+    # the position loop's integrator rejects it
+    assert np.max(deviation(log, (0.0, 0.0, 50.0), late)) < 0.03
+
+
+def test_turbulent_hover_is_seeded_and_reproducible() -> None:
+    cfg = WindConfig(mean_mps=(3.0, 0.0, 0.0), turbulence="light", seed=11)
+    runs = []
+    for _ in range(2):
+        sim_cfg = SimulationConfig(max_duration_s=6.0, seed=2)
+        wind = Wind.from_config(cfg, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s)
+        sim = Simulator(P, None, wind, sim_cfg, start_state=airborne((0.0, 0.0, 50.0)))
+        sim.run_phase("hold", Hold(5.0))
+        runs.append(sim.finish())
+    np.testing.assert_array_equal(runs[0]["x"], runs[1]["x"])
+    assert np.std(runs[0]["wind_x"]) > 0.1
+    assert runs[0].summary()["wind"]["turbulence"]["model"].startswith("dryden")
+
+
+# --------------------------------------------------------------------------- #
+# observer, log files, configuration errors
+# --------------------------------------------------------------------------- #
+def test_observer_runs_in_every_phase_and_fills_the_log(flat: Terrain) -> None:
+    seen: list[tuple[float, str]] = []
+
+    def observer(t: float, est: StateEstimate, cmd: AttitudeCommand) -> LogInfo:
+        seen.append((t, cmd.mode.value))
+        return LogInfo(force_estimate=np.array([1.0, 2.0, 3.0]), extra={"ekf_ok": 1.0})
+
+    sim = Simulator(P, flat, None, STILL, observer=observer)
+    sim.run_phase("wait", Idle(0.5))
+    sim.run_phase("takeoff", Takeoff(2.0))
+    sim.run_phase("hold", Hold(2.0))
+    log = sim.finish()
+    assert {m for _, m in seen} >= {"idle", "takeoff", "hold"}
+    assert len(seen) == len(log)
+    np.testing.assert_allclose(log["fy_est"], 2.0)
+    np.testing.assert_allclose(log["ekf_ok"], 1.0)
+    # the hover thrust command is logged in m/s^2
+    hold = log["t"] > log.phases[-1].end - 0.5
+    assert np.mean(log["thrust_cmd"][hold]) == pytest.approx(GRAVITY, rel=0.03)
+
+
+def test_flight_files_follow_the_contract(tmp_path, flat: Terrain) -> None:
+    def ctrl(t: float, est: StateEstimate) -> OffboardSetpoint:
+        sp = inner(t, est)
+        return OffboardSetpoint(
+            sp.roll,
+            sp.pitch,
+            sp.yaw,
+            thrust_mps2=sp.thrust_mps2,
+            reference=sp.reference,
+            force_estimate=np.zeros(3),
+            solve_time_s=0.002,
+            extra={"qp_iter": 3.0},
+        )
+
+    inner = PositionOffboard(P, (0.0, 0.0, 123.0))
+    sim = Simulator(P, flat, Wind(mean_mps=(2.0, 0.0, 0.0)), STILL)
+    sim.run([("takeoff", Takeoff(3.0)), ("track", Offboard(ctrl, duration_s=2.0)), ("land", Land())])
+    log = sim.finish()
+    js, cs = log.write(tmp_path, desired_agl_m=3.0, tracking_phases=["track"], summary={"mission": "test"})
+    data = json.loads(js.read_text())
+    for key in ("exit_status", "phases", "tracking", "agl", "mpc", "ekf", "sim", "wind"):
+        assert key in data
+    assert data["exit_status"] == "complete" and data["mission"] == "test"
+    assert data["mpc"]["solve_time_ms"]["p50"] == pytest.approx(2.0)
+    assert data["mpc"]["failures"] == 0
+    assert data["sim"]["real_time_factor"] > 0
+    assert data["ekf"]["force_rms_error_n"] == pytest.approx(2 * 2.02 * 9.81 * 0.03, rel=0.1)
+    assert {p["name"] for p in data["phases"]} == {"takeoff", "track", "land"}
+    header = cs.read_text().splitlines()[0].split(",")
+    required = (
+        "t,phase,x,y,z,vx,vy,vz,roll,pitch,yaw,x_est,y_est,z_est,x_ref,y_ref,z_ref,"
+        "thrust_cmd,roll_cmd,pitch_cmd,yaw_cmd,fx_est,fy_est,fz_est,fx_true,fy_true,fz_true,terrain_z,agl"
+    ).split(",")
+    assert set(required) <= set(header)
+    assert "qp_iter" in header
+    assert not list(tmp_path.glob(".*tmp"))  # atomic writes leave nothing behind
+    back = FlightLog.read(tmp_path)
+    assert back.exit_status is ExitStatus.COMPLETE and len(back) == len(log)
+    np.testing.assert_allclose(back["x"], log["x"], rtol=1e-5, atol=1e-5)
+    assert back.phase == log.phase
+    assert len(LOG_COLUMNS) == len({c for c, _, _ in LOG_COLUMNS})
+
+
+def test_rates_must_divide_the_plant_rate() -> None:
+    with pytest.raises(ValueError, match="control_rate_hz"):
+        Simulator(P, None, None, STILL, control_rate_hz=30.0)
+    with pytest.raises(ValueError, match="estimate_rate_hz"):
+        Simulator(P, None, None, SimulationConfig(estimate_rate_hz=150.0))
+
+
+def test_hand_over_without_setpoint_aborts() -> None:
+    sim = Simulator(P, None, None, STILL, start_state=airborne((0.0, 0.0, 50.0)))
+    sim.run([("track", Offboard(lambda t, est: None, duration_s=1.0)), ("hold", Hold(1.0))])
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.ABORTED
+    assert "no setpoint" in log.reason
