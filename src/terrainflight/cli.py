@@ -203,14 +203,15 @@ def identify(
     log: Annotated[Path, typer.Argument(help="PX4 ULog (.ulg) or CSV log (t, roll_cmd, ..., yaw).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Vehicle parameter YAML to write.")],
     window: Annotated[
-        str | None, typer.Option(help="Fitting window START:END [s since log start]; default automatic.")
+        str | None,
+        typer.Option(help="Fitting window START:END (seconds since log start); default automatic."),
     ] = None,
     delay: Annotated[bool, typer.Option("--delay/--no-delay", help="Also fit a pure input delay.")] = False,
     preset: Annotated[
         str, typer.Option(help="Vehicle preset kept for unidentified axes.")
     ] = "friends-hexacopter",
     rate: Annotated[
-        float | None, typer.Option(help="Resampling rate [Hz]; default the attitude rate.")
+        float | None, typer.Option(help="Resampling rate (Hz); default the attitude rate.")
     ] = None,
     plot: Annotated[Path | None, typer.Option(help="Plot PNG; default <out>_fit.png beside --out.")] = None,
     no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,

@@ -1059,20 +1059,27 @@ def _solve(problem: _AxisProblem, max_delay: float, tau_hint: float | None) -> s
     return res
 
 
-def _std_devs(res: scipy.optimize.OptimizeResult, n: int) -> np.ndarray:
+def _std_devs(res: scipy.optimize.OptimizeResult, n: int, on_bound: np.ndarray) -> np.ndarray:
     """Parameter standard deviations from ``J^T J`` at the optimum.
 
     The residuals of an output-error fit are strongly autocorrelated, which makes
     the textbook ``s^2 (J^T J)^-1`` far too optimistic; it is scaled by the
     variance inflation ``(1 + rho) / (1 - rho)`` of an AR(1) process with the
-    residuals' lag-one autocorrelation ``rho``.
+    residuals' lag-one autocorrelation ``rho``. Parameters on a bound (``on_bound``,
+    e.g. a delay of 0) are held fixed there: they get NaN and leave the others'
+    covariance alone.
     """
     r, J = res.fun, res.jac
-    p = J.shape[1]
-    s2 = float(r @ r) / max(n - p, 1)
+    free = ~on_bound
+    std = np.full(J.shape[1], np.nan)
+    if not free.any():
+        return std
+    Jf = J[:, free]
+    s2 = float(r @ r) / max(n - Jf.shape[1], 1)
     rho = float(np.clip(np.corrcoef(r[:-1], r[1:])[0, 1], 0.0, 0.99)) if n > 3 and np.std(r) > 0 else 0.0
-    cov = np.linalg.pinv(J.T @ J) * s2 * (1 + rho) / (1 - rho)
-    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    cov = np.linalg.pinv(Jf.T @ Jf) * s2 * (1 + rho) / (1 - rho)
+    std[free] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return std
 
 
 def fit_model(
@@ -1113,13 +1120,10 @@ def fit_model(
     problem = _AxisProblem(order, cmd, y, dt, fit_delay)
     res = _solve(problem, max_delay_s, tau_hint)
     sim = problem.simulate(res.x)
-    std = _std_devs(res, n)
     lo, hi = _bounds(problem.names, max_delay_s)
-    at_bound = tuple(
-        name
-        for name, x, a, b in zip(problem.names, res.x, lo, hi, strict=True)
-        if name != "delay" and (x <= a + 1e-6 * (b - a) or x >= b - 1e-6 * (b - a))
-    )
+    on_bound = (res.x <= lo + 1e-6 * (hi - lo)) | (res.x >= hi - 1e-6 * (hi - lo))
+    std = _std_devs(res, n, on_bound)
+    at_bound = tuple(name for name, b in zip(problem.names, on_bound, strict=True) if b and name != "delay")
     params = {name: float(v) for name, v in zip(problem.names, res.x, strict=True)}
     params.setdefault("delay", 0.0)
     # Cross-validation: refit on the first part, run that model freely over the whole window
