@@ -1,0 +1,362 @@
+"""Trajectory optimizer (paper Sec. 3): properties of the solutions, not digits.
+
+Every test solves a real NLP (IPOPT or fatrop); none is timed (speed lives in
+``benchmarks/bench_planner.py``).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from terrainflight.cli import app
+from terrainflight.config import (
+    AltitudeConfig,
+    PlannerConfig,
+    PlannerWeights,
+    load_mission,
+    mission_from_dict,
+)
+from terrainflight.errors import InputError
+from terrainflight.planner import (
+    TRAJECTORY_COLUMNS,
+    Plan,
+    SoftMaxHeightWarning,
+    TrajectoryPlanner,
+    plan_mission,
+)
+from terrainflight.terrain import load_terrain
+from terrainflight.vehicle import FRIENDS_HEXACOPTER, PLANNER_INPUT, PLANNER_STATE, planner_model
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples"
+S, U = PLANNER_STATE, PLANNER_INPUT
+LIM = FRIENDS_HEXACOPTER.planner_limits
+TOL = 1e-5  # constraint tolerance of the solver's answer
+
+HILLS = {
+    "name": "hills",
+    "terrain": {
+        "synthetic": {
+            "kind": "hills",
+            "size_m": [120, 120],
+            "resolution_m": 2.0,
+            "height_m": 6.0,
+            "hill_sigma_m": 15.0,
+            "seed": 3,
+        },
+        "footprint": {"enabled": False},
+    },
+    "waypoints": {"crs": "local", "points": [[-30, -20], [-10, 0], [15, -5], [30, 20]]},
+    "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
+    "planner": {"nodes_per_segment": 30, "waypoint_tolerance_m": 0.5},
+}
+
+
+def _mission(base: dict, **over: object) -> object:
+    d = copy.deepcopy(base)
+    for path, value in over.items():
+        node = d
+        keys = path.split("__")
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    return mission_from_dict(d)
+
+
+def _wall(**over: object) -> dict:
+    d = yaml.safe_load((EXAMPLES / "wall_high_ktf.yaml").read_text())
+    for path, value in over.items():
+        node = d
+        keys = path.split("__")
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    return d
+
+
+def _check_bounds(plan: Plan) -> None:
+    """Eq. 16-18 and the model: every bound and the collocation residual at every node."""
+    x, u = plan.x, plan.u
+    tilt = math.radians(LIM.tilt_max_deg)
+    vxy = np.hypot(x[:, S.idx("vx")], x[:, S.idx("vy")])
+    assert vxy.max() <= LIM.vxy_max_mps + TOL
+    assert np.abs(x[:, S.idx("vz")]).max() <= LIM.vz_max_mps + TOL
+    assert np.abs(x[:, S.sl("eta")][:, :2]).max() <= tilt + TOL
+    assert np.abs(x[:, S.idx("roll_rate")]).max() <= math.radians(LIM.roll_rate_max_dps) + TOL
+    assert np.abs(x[:, S.idx("pitch_rate")]).max() <= math.radians(LIM.pitch_rate_max_dps) + TOL
+    assert np.abs(x[:, S.idx("yaw_rate")]).max() <= math.radians(LIM.yaw_rate_max_dps) + TOL
+    assert u[:, U.idx("thrust")].min() >= LIM.thrust_min_mps2 - TOL
+    assert u[:, U.idx("thrust")].max() <= LIM.thrust_max_mps2 + TOL
+    assert np.abs(u[:, U.sl("eta_cmd")][:, :2]).max() <= tilt + TOL
+    assert np.abs(u[:, U.sl("a")]).max() <= LIM.accel_max_mps2 + TOL
+    np.testing.assert_allclose(x[:, S.sl("v_int")], x[:, S.sl("v")], atol=1e-6)
+    # final state at rest (Eq. 16)
+    assert np.abs(x[-1, S.sl("v")]).max() <= 0.05 + TOL
+    # backward Euler (Eq. 9) with the vehicle's own planner model
+    f = planner_model(FRIENDS_HEXACOPTER)
+    dt = np.diff(plan.t)
+    xdot = np.asarray(f(x[1:].T, u[1:].T)).T
+    resid = x[1:] - x[:-1] - dt[:, None] * xdot
+    assert np.abs(resid).max() < 1e-6
+
+
+@pytest.fixture(scope="module")
+def hills_plan() -> Plan:
+    return plan_mission(_mission(HILLS))
+
+
+# --------------------------------------------------------------------------- #
+# analytic and property checks
+# --------------------------------------------------------------------------- #
+def test_flat_terrain_gives_constant_height() -> None:
+    m = _mission(HILLS, terrain__synthetic={"kind": "flat", "size_m": [120, 120], "base_m": 12.0})
+    plan = plan_mission(m)
+    assert plan.ok
+    z = plan.x[:, S.idx("z")]
+    np.testing.assert_allclose(z, 12.0 + 3.0, atol=1e-4)
+    assert plan.agl["rms_error_m"] < 1e-4
+
+
+def test_waypoints_window_and_bounds_on_hills(hills_plan: Plan) -> None:
+    plan = hills_plan
+    assert plan.status == "optimal"
+    assert np.all(plan.waypoint_errors_m <= 0.5 + TOL)
+    agl = plan.x[:, S.idx("z")] - plan.clearance_z
+    assert agl[1:].min() >= 2.5 - TOL and agl[1:].max() <= 3.5 + TOL
+    # the hills really make the vehicle climb and descend
+    assert np.ptp(plan.x[:, S.idx("z")]) > 2.0
+    _check_bounds(plan)
+    # durations: sum of segments is the total; at most the speed limit is used
+    assert math.isclose(float(np.sum(plan.segment_durations_s)), plan.duration, rel_tol=1e-12)
+    path = float(np.sum(np.linalg.norm(np.diff(plan.waypoints, axis=0), axis=1)))
+    assert plan.duration >= (path - 3 * 0.5) / LIM.vxy_max_mps
+    # yaw follows the segment heading (cost Eq. 15b)
+    heading = TrajectoryPlanner.headings(plan.waypoints)
+    mid = np.cumsum([0, *plan.nodes_per_segment])[:-1] + np.asarray(plan.nodes_per_segment) // 2
+    np.testing.assert_allclose(plan.x[mid, S.idx("yaw")], heading, atol=0.1)
+
+
+def test_costs_by_term_add_up(hills_plan: Plan) -> None:
+    c = hills_plan.cost
+    parts = c["terrain"] + c["time"] + c["accel"] + c["yaw"] + c["soft_max_height"]
+    assert math.isclose(parts, c["total"], rel_tol=1e-12)
+    assert math.isclose(c["time"], hills_plan.duration * 1.0, rel_tol=1e-9)  # k_time = 1
+
+
+def test_sample_is_consistent_with_nodes(hills_plan: Plan) -> None:
+    plan = hills_plan
+    for i in (0, 7, plan.t.size - 1):
+        xs, us = plan.sample(plan.t[i])
+        np.testing.assert_allclose(xs, plan.x[i], atol=1e-12)
+        if i > 0:
+            np.testing.assert_allclose(us, plan.u[i], atol=1e-12)
+    # clamped outside [0, duration]
+    np.testing.assert_allclose(plan.sample(-5.0)[0], plan.x[0])
+    np.testing.assert_allclose(plan.sample(plan.duration + 9.0)[0], plan.x[-1])
+    # between nodes the position is the backward-Euler one: p_{i-1} + s dt v_i
+    i = 12
+    tm = 0.5 * (plan.t[i - 1] + plan.t[i])
+    xs, _ = plan.sample(tm)
+    p_be = plan.x[i - 1, S.sl("p")] + 0.5 * (plan.t[i] - plan.t[i - 1]) * plan.x[i, S.sl("v")]
+    np.testing.assert_allclose(xs[S.sl("p")], p_be, atol=1e-6)
+
+
+def test_write_and_load_round_trip(hills_plan: Plan, tmp_path: Path) -> None:
+    files = hills_plan.write(tmp_path)
+    assert {p.name for p in files} == {"plan.json", "trajectory.csv", "terrain.npz"}
+    header = (tmp_path / "trajectory.csv").read_text().splitlines()[0]
+    assert header.split(",") == TRAJECTORY_COLUMNS
+    info = json.loads((tmp_path / "plan.json").read_text())
+    for key in ("status", "total_time_s", "segment_durations_s", "nodes_per_segment", "waypoint_errors_m",
+                "crs", "origin", "mission"):  # fmt: skip
+        assert key in info
+    for key in ("name", "iterations", "solve_time_s", "build_time_s"):
+        assert key in info["solver"]
+    for key in ("min_m", "max_m", "rms_error_m", "dense_min_m"):
+        assert key in info["agl"]
+    for key in ("terrain", "time", "accel", "yaw", "total"):
+        assert key in info["cost"]
+    assert info["mission"]["name"] == "hills"
+    back = Plan.load(tmp_path)
+    assert back.status == hills_plan.status
+    np.testing.assert_allclose(back.t, hills_plan.t, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(back.x, hills_plan.x, rtol=0, atol=1e-9)  # rates rebuilt from eta
+    np.testing.assert_allclose(back.u, hills_plan.u, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(back.clearance_z, hills_plan.clearance_z, atol=1e-9)
+    with np.load(tmp_path / "terrain.npz") as npz:
+        assert npz["z"].shape == (npz["y"].size, npz["x"].size) == npz["clearance_z"].shape
+    assert Plan.load(tmp_path / "plan.json").duration == pytest.approx(hills_plan.duration)
+
+
+def test_load_rejects_missing_files(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="plan file not found"):
+        Plan.load(tmp_path)
+
+
+def test_warm_start_and_fatrop_agree_with_ipopt(hills_plan: Plan) -> None:
+    m = _mission(HILLS)
+    terrain = load_terrain(m)
+    wp = terrain.waypoints_local
+    fat = TrajectoryPlanner(
+        terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner.model_copy(update={"solver": "fatrop"})
+    )
+    p_f = fat.solve(wp)
+    assert p_f.ok
+    assert p_f.cost["total"] == pytest.approx(hills_plan.cost["total"], rel=1e-3)
+    assert p_f.duration == pytest.approx(hills_plan.duration, rel=1e-3)
+    ip = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    cold = ip.solve(wp)
+    warm = ip.solve(wp, warm_start=cold)
+    assert warm.ok and warm.solver["iterations"] <= cold.solver["iterations"]
+    assert warm.cost["total"] == pytest.approx(cold.cost["total"], rel=1e-6)
+    assert warm.solver["build_time_s"] == cold.solver["build_time_s"]  # the NLP was built once
+
+
+def test_auto_nodes_follow_segment_length() -> None:
+    m = _mission(HILLS, planner={"nodes_per_segment": "auto", "nodes_per_metre": 1.0, "min_nodes": 5,
+                                 "max_nodes": 100})  # fmt: skip
+    terrain = load_terrain(m)
+    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    wp = terrain.waypoints_local
+    n = pl.nodes_per_segment(wp)
+    length = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    assert all(5 <= k <= 100 for k in n)
+    assert all(k >= math.ceil(d) for k, d in zip(n, length, strict=True))
+    assert n[2] > n[0]  # the longer segment gets more nodes
+
+
+def test_waypoint_outside_terrain_is_input_error() -> None:
+    m = _mission(HILLS)
+    terrain = load_terrain(m)
+    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    with pytest.raises(InputError, match="waypoint 1"):
+        pl.solve(np.array([[0.0, 0.0], [5000.0, 0.0]]))
+
+
+# --------------------------------------------------------------------------- #
+# the paper's scenarios
+# --------------------------------------------------------------------------- #
+def test_scenario1_real_dem(dem_dir: Path) -> None:
+    m = load_mission(EXAMPLES / "scenario1_ned.yaml")
+    plan = plan_mission(m)
+    assert plan.status == "optimal"
+    assert plan.nodes_per_segment == [80, 80, 80]
+    assert np.all(plan.waypoint_errors_m <= 0.5 + TOL)
+    agl = plan.x[1:, S.idx("z")] - plan.clearance_z[1:]
+    assert agl.min() >= 2.5 - TOL and agl.max() <= 3.5 + TOL
+    assert plan.agl["dense_min_m"] >= 2.5 - 0.1
+    assert np.ptp(plan.terrain_z) > 5.0  # real relief under the path
+    assert plan.crs is not None and plan.crs.startswith("EPSG:")
+    assert plan.origin["lon"] == pytest.approx(-79.12, abs=0.05)
+    _check_bounds(plan)
+
+
+@pytest.fixture(scope="module")
+def wall_plans() -> tuple[Plan, Plan]:
+    low = plan_mission(load_mission(EXAMPLES / "wall_low_ktf.yaml"))
+    high = plan_mission(load_mission(EXAMPLES / "wall_high_ktf.yaml"))
+    return low, high
+
+
+def test_wall_high_ktf_keeps_height_and_takes_longer(wall_plans: tuple[Plan, Plan]) -> None:
+    low, high = wall_plans
+    assert low.ok and high.ok
+    for p in (low, high):
+        assert p.agl["min_m"] >= 2.5 - TOL
+        assert p.agl["dense_min_m"] >= 2.5 - 0.1
+        _check_bounds(p)
+    assert high.duration > low.duration + 5.0
+    # height above ground stays near h_des with high k_TF; the low one arcs far above it
+    assert high.agl["rms_error_m"] < 0.1 < 1.0 < low.agl["rms_error_m"]
+    assert high.agl["max_m"] < low.agl["max_m"] - 2.0
+    # the climb is nearly vertical: the vehicle gains 7 m within ~2 m horizontally of the wall
+    x, z = high.x[:, S.idx("x")], high.x[:, S.idx("z")]
+    rising = (z > 3.5) & (z < 9.5) & (x < 0)
+    assert np.ptp(x[rising]) < 2.0
+    assert np.ptp(low.x[(low.x[:, S.idx("z")] > 3.5) & (low.x[:, 0] < 0), 0]) > 3.0  # an arc
+
+
+def test_wall_footprint_keeps_horizontal_clearance() -> None:
+    d = _wall(terrain__footprint={"enabled": True, "radius_m": 0.6, "margin_m": 0.3})
+    plan = plan_mission(mission_from_dict(d))
+    assert plan.ok
+    r = 0.6
+    assert plan.agl["footprint_radius_m"] == pytest.approx(r)
+    assert plan.agl["dense_min_m"] >= 2.5 - 0.1
+    # dense path: no point within r horizontally of the wall (|x| <= 0.45) is below 7 m + h-
+    ts = np.linspace(0, plan.duration, 20_000)
+    xs, _ = plan.sample_many(ts)
+    near = np.abs(xs[:, S.idx("x")]) <= 0.45 + r
+    assert near.any()
+    assert xs[near, S.idx("z")].min() >= 7.0 + 2.5 - 0.1
+
+
+def test_infeasible_max_height_falls_back_to_soft() -> None:
+    # 34 nodes of at most 1 s for 30 m: the window 2.5..3.5 m would need a slow vertical
+    # climb and descent at the wall, which does not fit; an arc does.
+    d = _wall(altitude__max_m=3.5, planner__nodes_per_segment=34)
+    with pytest.warns(SoftMaxHeightWarning, match="could not be held"):
+        plan = plan_mission(mission_from_dict(d))
+    assert plan.ok
+    tries = plan.solver["attempts"]
+    assert [t["soft"] for t in tries] == [False, True]
+    assert tries[0]["return_status"] != "Solve_Succeeded"
+    s = plan.soft_max_height
+    assert s is not None and s["max_excess_m"] > 0.5
+    assert abs(s["worst_at"][0]) < 5.0  # exceeded at the wall
+    agl = plan.x[1:, S.idx("z")] - plan.clearance_z[1:]
+    assert agl.min() >= 2.5 - TOL  # h- stays hard
+    assert np.max(agl - 3.5) == pytest.approx(s["max_excess_m"], abs=1e-6)
+    assert plan.warnings and "h+" in plan.warnings[0]
+
+
+# --------------------------------------------------------------------------- #
+# command line
+# --------------------------------------------------------------------------- #
+def test_cli_plan_writes_files(tmp_path: Path) -> None:
+    d = copy.deepcopy(HILLS)
+    d["planner"]["nodes_per_segment"] = 40
+    mission = tmp_path / "m.yaml"
+    mission.write_text(yaml.safe_dump(d))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["plan", str(mission), "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["status"] == "optimal"
+    for name in ("plan.json", "trajectory.csv", "terrain.npz"):
+        assert (out / name).is_file()
+    assert not list(out.glob(".*tmp"))  # nothing half-written left
+
+
+def test_cli_plan_failure_exits_1_with_diagnosis(tmp_path: Path) -> None:
+    # 10 nodes of at most 0.5 s cannot cover 45 m at 1 m/s: infeasible with or without slack
+    d = copy.deepcopy(HILLS)
+    d["waypoints"]["points"] = [[-20, 0], [25, 0]]
+    d["planner"].update({"nodes_per_segment": 10, "max_step_s": 0.5, "max_iter": 200})
+    mission = tmp_path / "bad.yaml"
+    mission.write_text(yaml.safe_dump(d))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["plan", str(mission), "--out", str(out), "--quiet"])
+    assert res.exit_code == 1
+    msg = res.stderr
+    assert "trajectory optimization failed" in msg and "most violated" in msg and "node" in msg
+    assert len(msg.strip().splitlines()) == 1
+    data = json.loads((out / "failed_iterate.json").read_text())
+    diag = data["diagnosis"]
+    assert diag["constraint"] and diag["violation"] > 1e-3 and len(diag["position_m"]) == 3
+    assert np.asarray(data["x"]).shape == (11, S.size)
+    assert not (out / "plan.json").exists()
+
+
+def test_config_step_bounds_validated() -> None:
+    with pytest.raises(ValueError, match="min_step_s"):
+        PlannerConfig(min_step_s=1.0, max_step_s=0.5)
+    assert PlannerWeights().terrain > 0 and AltitudeConfig().max_m == 3.5
