@@ -1,0 +1,124 @@
+"""Speed of the closed-loop simulation: plant step, plant + autopilot, a short mission.
+
+Prints the figures and writes ``bench-results/sim.json``. Real-time factor =
+simulated time / wall time (higher is faster); ``fraction_of_real_time`` is its
+inverse, the share of one real second the simulation of one second costs.
+Timings on a shared machine are noisy: each figure is the best of ``REPEAT`` runs.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from terrainflight.config import SimulationConfig, SyntheticTerrain, WindConfig
+from terrainflight.sim import Hold, Land, Offboard, Plant, PositionOffboard, Simulator, Takeoff
+from terrainflight.terrain import Surface, Terrain, synthetic_grid
+from terrainflight.vehicle import FRIENDS_HEXACOPTER, HEXA_STATE, hover_state
+from terrainflight.wind import Wind
+
+P = FRIENDS_HEXACOPTER
+REPEAT = 3
+OUT = Path(__file__).resolve().parents[1] / "bench-results" / "sim.json"
+
+
+def best(fn, repeat: int = REPEAT) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def bench_plant_step(n: int = 40000) -> float:
+    plant = Plant(P, 1.0 / 400.0)
+    plant.x[:] = hover_state(HEXA_STATE, np.zeros(3), 0.0, P)
+    plant.u[:] = P.hover_rotor_speed
+
+    def run() -> None:
+        for _ in range(n):
+            plant.step()
+
+    return best(run) / n
+
+
+def bench_hold(duration: float = 30.0) -> float:
+    def run() -> None:
+        x0 = hover_state(HEXA_STATE, np.array([0.0, 0.0, 50.0]), 0.0, P)
+        sim = Simulator(P, None, None, SimulationConfig(), start_state=x0)
+        sim.run_phase("hold", Hold(duration))
+
+    return duration / best(run)
+
+
+def bench_mission() -> dict[str, float]:
+    grid = synthetic_grid(
+        SyntheticTerrain(kind="hills", size_m=(200.0, 200.0), resolution_m=1.0, height_m=4.0)
+    )
+    surface = Surface(grid)
+    terrain = Terrain(grid, surface, surface, source="synthetic:hills")
+    cfg = SimulationConfig(max_duration_s=120.0)
+    results: dict[str, float] = {}
+
+    def run() -> None:
+        wind = Wind.from_config(
+            WindConfig(mean_mps=(4.0, 0.0, 0.0), turbulence="light", seed=1),
+            1.0 / cfg.plant_rate_hz,
+            cfg.max_duration_s,
+        )
+        sim = Simulator(P, terrain, wind, cfg)
+        sim.run_phase("takeoff", Takeoff(3.0))
+        t0 = sim.t
+        z0 = float(terrain.height(0.0, 0.0)) + 3.0
+
+        def ref(t: float) -> tuple[np.ndarray, np.ndarray, float]:
+            s = min(t - t0, 30.0)
+            return np.array([s, 0.0, z0]), np.array([1.0 if s < 30.0 else 0.0, 0.0, 0.0]), 0.0
+
+        sim.run_phase("track", Offboard(PositionOffboard(P, ref), duration_s=32.0))
+        sim.run_phase("land", Land())
+        log = sim.finish()
+        results.update(
+            sim_time_s=log.meta["sim_time_s"],
+            wall_time_s=log.meta["wall_time_s"],
+            real_time_factor=log.meta["real_time_factor"],
+            exit_status=log.exit_status.value,
+        )
+
+    wall = best(run)
+    results["best_wall_time_s"] = wall
+    results["best_real_time_factor"] = results["sim_time_s"] / wall
+    return results
+
+
+def main() -> None:
+    step_s = bench_plant_step()
+    hold_rtf = bench_hold()
+    mission = bench_mission()
+    res = {
+        "plant_rk4_step_us": 1e6 * step_s,
+        "plant_only_real_time_factor_400hz": 1.0 / (400 * step_s),
+        "plant_autopilot_hold_real_time_factor": hold_rtf,
+        "plant_autopilot_hold_fraction_of_real_time": 1.0 / hold_rtf,
+        "plant_autopilot_hold_us_per_plant_step": 1e6 / (400 * hold_rtf),
+        "mission_pid_offboard_turbulence_terrain": mission,
+        "notes": "best of 3; shared 2-core machine, figures are noisy; mission = take-off, 30 m at 1 m/s "
+        "over synthetic hills under 4 m/s wind + light Dryden turbulence with the PID offboard "
+        "controller (no MPC/EKF), land",
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+    }
+    for k, v in res.items():
+        print(f"{k:48s} {v}")
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
