@@ -75,10 +75,7 @@ def continuous_truth(
 
 
 def write_csv(path: Path, t: np.ndarray, cmd: np.ndarray, att: np.ndarray) -> Path:
-    rows = np.column_stack([t, cmd, att])
-    header = ",".join(sysid.CSV_COLUMNS)
-    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt="%.9g")
-    return path
+    return sysid.write_csv_log(path, t, cmd, att)
 
 
 _ULOG_TYPES = {"uint64_t": "Q", "float": "f", "bool": "?"}

@@ -687,6 +687,34 @@ def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
     return AttitudeLog(t=t, cmd=cmd, att=att, airborne=np.ones(len(t), dtype=bool), source=str(path))
 
 
+def write_csv_log(path: str | Path, t: np.ndarray, cmd: np.ndarray, att: np.ndarray) -> Path:
+    """Write attitude commands and attitude in the CSV format :func:`read_csv` reads.
+
+    For the simulator's step responses and other autopilots' logs.
+
+    Parameters
+    ----------
+    path : str or Path
+        File to write (atomically).
+    t : ndarray, shape (n,)
+        Time [s], increasing.
+    cmd, att : ndarray, shape (n, 3)
+        Commanded and actual roll, pitch, yaw [rad], ENU/FLU Z-Y-X.
+
+    Returns
+    -------
+    Path
+    """
+    t, cmd, att = np.asarray(t, float), np.asarray(cmd, float), np.asarray(att, float)
+    if cmd.shape != (len(t), 3) or att.shape != (len(t), 3):
+        raise ValueError(f"cmd and att must have shape ({len(t)}, 3), got {cmd.shape} and {att.shape}")
+    rows = np.column_stack([t, cmd, att])
+    lines = [",".join(CSV_COLUMNS)] + [",".join(f"{v:.9g}" for v in row) for row in rows]
+    path = Path(path)
+    _atomic_write(path, "\n".join(lines) + "\n")
+    return path
+
+
 def load_log(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
     """Read a flight log: ``.ulg`` through pyulog, ``.csv`` as the plain CSV format.
 
