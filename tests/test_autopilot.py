@@ -201,3 +201,18 @@ def test_attitude_authority_kept_at_full_thrust() -> None:
     # the open-loop response helper runs the same machinery
     r = attitude_response(P, lambda t: (0.0, 0.1 if t > 0.2 else 0.0, 0.0), 1.0)
     assert r.att[-1, 1] == pytest.approx(0.1, abs=0.01)
+
+
+def test_identification_command_excites_every_axis_throughout() -> None:
+    from terrainflight.sim import identification_command
+
+    cmd = identification_command(30.0, amplitude_rad=(0.1, 0.2, 0.3), seed=4)
+    t = np.arange(0.0, 30.0, 0.01)
+    c = np.array([cmd(ti) for ti in t])
+    assert np.all(c[t < 0.5] == 0.0)
+    for half in (t < 15.0, t >= 15.0):
+        for i, amp in enumerate((0.1, 0.2, 0.3)):
+            assert set(np.round(np.unique(c[half, i]) / amp).astype(int)) == {-1, 0, 1}
+            assert np.count_nonzero(np.diff(c[half, i])) >= 5
+    again = identification_command(30.0, amplitude_rad=(0.1, 0.2, 0.3), seed=4)
+    assert all(again(ti) == cmd(ti) for ti in t[::97])

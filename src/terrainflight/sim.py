@@ -1201,3 +1201,58 @@ def attitude_step_response(
         return c
 
     return attitude_response(params, command, t_step_s + 2 * hold_s, gains=gains, rate_hz=rate_hz)
+
+
+def identification_command(
+    duration_s: float,
+    amplitude_rad: Sequence[float] = (0.15, 0.15, 0.3),
+    dwell_s: tuple[float, float] = (0.8, 2.0),
+    seed: int = 0,
+) -> Callable[[float], tuple[float, float, float]]:
+    """Random step sequences on all three axes at once, for :func:`attitude_response`.
+
+    Each axis jumps between ``-amplitude``, ``0`` and ``+amplitude`` after
+    random dwell times drawn uniformly from ``dwell_s``, independently of the
+    other axes, for the whole record, so any part of it (e.g. a held-back
+    validation window) excites every axis.
+
+    Parameters
+    ----------
+    duration_s : float
+        Length of the sequence [s].
+    amplitude_rad : (float, float, float)
+        Step size of roll, pitch, yaw [rad].
+    dwell_s : (float, float)
+        Shortest and longest time between steps [s].
+    seed : int
+        Random seed.
+
+    Returns
+    -------
+    callable
+        ``t -> (roll, pitch, yaw)`` [rad]; zero for the first half second.
+    """
+    rng = np.random.default_rng(seed)
+    times: list[np.ndarray] = []
+    values: list[np.ndarray] = []
+    for amp in amplitude_rad:
+        t = [0.0, 0.5]
+        while t[-1] < duration_s:
+            t.append(t[-1] + rng.uniform(*dwell_s))
+        levels = rng.choice([-1.0, 0.0, 1.0], size=len(t))
+        levels[0] = 0.0
+        # every switch changes the level
+        for i in range(2, len(levels)):
+            while levels[i] == levels[i - 1]:
+                levels[i] = rng.choice([-1.0, 0.0, 1.0])
+        times.append(np.asarray(t))
+        values.append(amp * levels)
+
+    def command(t: float) -> tuple[float, float, float]:
+        out = [
+            float(v[max(np.searchsorted(ts, t, side="right") - 1, 0)])
+            for ts, v in zip(times, values, strict=True)
+        ]
+        return out[0], out[1], out[2]
+
+    return command
