@@ -34,7 +34,7 @@ TRAJECTORY_COLUMNS = (
 FLIGHT_COLUMNS = (
     "t,phase,x,y,z,vx,vy,vz,roll,pitch,yaw,x_est,y_est,z_est,x_ref,y_ref,z_ref,"
     "thrust_cmd,roll_cmd,pitch_cmd,yaw_cmd,fx_est,fy_est,fz_est,fx_true,fy_true,fz_true,"
-    "terrain_z,agl,mpc_solve_ms"
+    "terrain_z,clearance_z,agl,airborne,solve_time_ms,controller_ok"
 ).split(",")
 G = 9.80665
 H_DES = 3.0
@@ -241,14 +241,16 @@ def _write_flight(
     fx_est, fy_est, fz_est = lag(fx_true, 0.4), lag(fy_true, 0.4), lag(fz_true, 0.4)
     ground = terrain(np.stack([y, x], axis=1))
     agl = z - clearance(np.stack([y, x], axis=1))
-    solve_ms = rng.lognormal(np.log(2.0), 0.25, t.size)
+    solve_ms = np.where(phase == "track", rng.lognormal(np.log(2.0), 0.25, t.size), np.nan)
+    airborne = (agl > 0.05).astype(float)
     cols = dict(
         t=t, phase=phase, x=x, y=y, z=z, vx=vx, vy=vy, vz=vz, roll=roll, pitch=pitch, yaw=yaw,
         x_est=x + rng.normal(0, 0.01, t.size), y_est=y + rng.normal(0, 0.01, t.size),
         z_est=z + rng.normal(0, 0.01, t.size), x_ref=x_ref, y_ref=y_ref, z_ref=z_ref,
         thrust_cmd=np.full(t.size, G) + lowpass_noise(0.2, 0.5), roll_cmd=roll, pitch_cmd=pitch, yaw_cmd=yaw,
         fx_est=fx_est, fy_est=fy_est, fz_est=fz_est, fx_true=fx_true, fy_true=fy_true, fz_true=fz_true,
-        terrain_z=ground, agl=agl, mpc_solve_ms=solve_ms,
+        terrain_z=ground, clearance_z=z - agl, agl=agl, airborne=airborne, solve_time_ms=solve_ms,
+        controller_ok=np.where(phase == "track", "1", ""),
     )  # fmt: skip
     _write_csv(path / "flight.csv", FLIGHT_COLUMNS, cols)
 
@@ -258,7 +260,15 @@ def _write_flight(
     phases = []
     for name in ("takeoff", "track", "land"):
         sel = t[phase == name]
-        phases.append({"name": name, "start": float(sel[0]), "end": float(sel[-1] + 1 / rate)})
+        phases.append(
+            {
+                "name": name,
+                "kind": name,
+                "start": float(sel[0]),
+                "end": float(sel[-1] + 1 / rate),
+                "status": "done",
+            }
+        )
     flight = {
         "exit_status": "complete",
         "phases": phases,
@@ -269,9 +279,9 @@ def _write_flight(
         },
         "mpc": {
             "solve_time_ms": {
-                "p50": float(np.percentile(solve_ms, 50)),
-                "p99": float(np.percentile(solve_ms, 99)),
-                "max": float(solve_ms.max()),
+                "p50": float(np.nanpercentile(solve_ms, 50)),
+                "p99": float(np.nanpercentile(solve_ms, 99)),
+                "max": float(np.nanmax(solve_ms)),
             },
             "failures": 0,
         },

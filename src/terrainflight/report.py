@@ -59,7 +59,7 @@ _MAP_CMAP = LinearSegmentedColormap.from_list(
     "tf_map", ["#e8f0d8", "#c9d9a6", "#d8c79a", "#b89a7a", "#f2efe9"]
 )
 #: per-step MPC solve time columns looked for in flight.csv [ms]
-SOLVE_TIME_COLUMNS = ("mpc_solve_ms", "mpc_solve_time_ms", "solve_time_ms", "mpc_ms")
+SOLVE_TIME_COLUMNS = ("solve_time_ms", "mpc_solve_ms", "mpc_solve_time_ms", "mpc_ms")
 
 
 # --------------------------------------------------------------------------- #
@@ -139,7 +139,9 @@ def _terrain_window(res: Results, max_cells: int = 160) -> tuple[np.ndarray, np.
 def _agl_series(res: Results, cols: Mapping[str, np.ndarray]) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Height above the clearance surface (what h-/h+ bound) and above the raw terrain [m]."""
     above_clear = None
-    if res.terrain is not None:
+    if "clearance_z" in cols and cols["clearance_z"].dtype != object:
+        above_clear = cols["z"] - cols["clearance_z"]
+    elif res.terrain is not None:
         above_clear = cols["z"] - res.terrain.clearance(cols["x"], cols["y"])
     if "terrain_z" in cols and cols["terrain_z"].dtype != object:
         above_raw = cols["z"] - cols["terrain_z"]
@@ -172,9 +174,11 @@ def _phases(res: Results) -> list[tuple[str, float, float]]:
     out = []
     for p in (res.flight or {}).get("phases") or []:
         try:
-            out.append((str(p["name"]), float(p["start"]), float(p["end"])))
+            name, a, b = str(p["name"]), float(p["start"]), float(p["end"])
         except (KeyError, TypeError, ValueError):
             continue
+        if math.isfinite(a) and math.isfinite(b) and b > a:
+            out.append((name, a, b))
     if not out and res.flight_log is not None and "phase" in res.flight_log:
         ph, t = res.flight_log["phase"], res.flight_log["t"]
         start = 0
