@@ -373,11 +373,13 @@ def _fig_topdown(res: Results, title: str, with_flight: bool) -> Figure:
         z.set_ylim(w[1] - half, w[1] + half)
         z.set_aspect("equal")
         miss = float(np.min(np.hypot(tr["x"] - w[0], tr["y"] - w[1])))
-        z.set_title(
-            f"WP{i}: plan passes {miss:.2f} m away",
-            fontsize=9,
-            color="k" if miss <= (sigma or 0.5) else "tab:red",
-        )
+        text = f"WP{i}: plan passes {miss:.2f} m away"
+        worst = miss
+        if fl is not None:
+            fmiss = float(np.nanmin(np.hypot(fl["x"] - w[0], fl["y"] - w[1])))
+            text = f"WP{i}: plan {miss:.2f} m, flight {fmiss:.2f} m away"
+            worst = max(miss, fmiss)
+        z.set_title(text, fontsize=9, color="k" if worst <= (sigma or 0.5) else "tab:red")
         z.tick_params(labelsize=7)
         z.set_xlabel("east [m]", fontsize=8)
         if i == 0:
