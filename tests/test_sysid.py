@@ -625,3 +625,27 @@ def test_automatic_window_trims_quiet_ends(tmp_path):
     result = sysid.identify(log)
     roll = result.axes["roll"].first_order
     assert roll is not None and within(roll.params["tau"], 0.2) and roll.vaf_validation > 0.95
+
+
+def test_terrainflight_plan_accepts_the_identified_file(simulated_csv, tmp_path):
+    pytest.importorskip("terrainflight.planner")
+    path, truth = simulated_csv
+    runner = CliRunner()
+    res = runner.invoke(app, ["identify", str(path), "--out", str(tmp_path / "sim.yaml"), "--no-plot"])
+    assert res.exit_code == 0, res.output + res.stderr
+    mission = tmp_path / "m.yaml"
+    data = {
+        "terrain": {
+            "synthetic": {"kind": "flat", "size_m": [100, 100], "resolution_m": 2.0},
+            "footprint": {"enabled": False},
+        },
+        "waypoints": {"crs": "local", "points": [[-15, 0], [15, 0]]},
+        "planner": {"nodes_per_segment": 40},
+        "vehicle": {"file": "sim.yaml"},
+    }
+    mission.write_text(yaml.safe_dump(data))
+    assert within(load_mission(mission).vehicle_params().planner_attitude.omega[1], truth["pitch"]["omega"])
+    res = runner.invoke(app, ["plan", str(mission), "--out", str(tmp_path / "plan"), "--quiet"])
+    assert res.exit_code == 0, res.output + res.stderr
+    plan = json.loads((tmp_path / "plan" / "plan.json").read_text())
+    assert plan["status"] in ("optimal", "acceptable")
