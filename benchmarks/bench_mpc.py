@@ -1,0 +1,290 @@
+"""Latency of the control step (EKF update + RTI NMPC), and the same OCP in do-mpc.
+
+A 60 s closed loop at 50 Hz: the plant is the MPC model itself (RK4) under a
+constant external force, measured with seeded noise; the EKF estimates the
+force and the NMPC tracks a plan from the planner (5 deg slope, three
+waypoints; held at its end). Timed per step: ``ekf.predict + ekf.update +
+nmpc.step``.
+
+Beside it, the same optimal control problem -- the same RK4 shooting model,
+Eq. 22 weights with the same terminal weight, the same input bounds, soft
+state bounds -- is set up the way a user of do-mpc would (do-mpc from PyPI,
+IPOPT solving it to convergence at every step, do-mpc's own warm start) and
+flown in the same loop with the same EKF. Printed: p50 / p99 / max per step,
+tracking RMS of both, and the ratio of the medians.
+
+Usage::
+
+    python benchmarks/bench_mpc.py [--duration 60] [--dompc-duration 60] [--no-dompc]
+
+Writes ``bench-results/mpc.json``. do-mpc is the optional ``bench`` extra
+(``pip install -e '.[bench]'``); without it that part is skipped.
+Timings on a shared 2-core machine are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from terrainflight import vehicle as V
+from terrainflight.config import ControllerConfig, mission_from_dict
+from terrainflight.ekf import DisturbanceEKF
+from terrainflight.mpc import NMPC
+from terrainflight.planner import plan_mission
+
+P = V.FRIENDS_HEXACOPTER
+DT = 0.02
+F_TRUE = np.array([1.5, -2.5, 0.0])  # constant external force on the plant [N]
+NOISE = np.r_[[0.005] * 3, [0.01] * 3, [0.002] * 3]  # measurement noise std (p, v, eta)
+OUT = Path(__file__).resolve().parents[1] / "bench-results" / "mpc.json"
+
+
+def make_plan():
+    """The reference: a planner Plan over a gentle slope."""
+    mission = mission_from_dict(
+        {
+            "terrain": {
+                "synthetic": {"kind": "slope", "size_m": [120, 120], "resolution_m": 2.0, "slope_deg": 5}
+            },
+            "waypoints": {"crs": "local", "points": [[-20, -10], [0, 8], [20, 0]]},
+            "planner": {"nodes_per_segment": 40},
+        }
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = plan_mission(mission)
+    if not plan.ok:
+        raise SystemExit(f"planner failed ({plan.status}); cannot benchmark")
+    return plan
+
+
+def closed_loop(
+    control: Callable[[float, DisturbanceEKF], tuple[np.ndarray, float]], plan, duration: float, seed: int = 0
+) -> dict[str, float]:
+    """Fly ``duration`` [s]; ``control(t, ekf) -> (mpc_input, yaw_cmd)`` is timed with the EKF."""
+    plant = V.rk4_step(V.mpc_model(P), DT, 2)
+    ekf = DisturbanceEKF(P, ControllerConfig().ekf)
+    rng = np.random.default_rng(seed)
+    xr0, _ = plan.sample(0.0)
+    x = np.r_[xr0[V.PLANNER_STATE.sl("p")], xr0[V.PLANNER_STATE.sl("v")], xr0[V.PLANNER_STATE.sl("eta")]]
+    ekf.reset(measurement=x)
+    u_prev = None
+    times, errors, f_err = [], [], []
+    for i in range(round(duration / DT)):
+        t = i * DT
+        z = x + rng.normal(0.0, NOISE)
+        tic = time.perf_counter()
+        if u_prev is not None:
+            ekf.predict(u_prev, DT)
+        ekf.update(z)
+        u, yaw_cmd = control(t, ekf)
+        times.append(time.perf_counter() - tic)
+        u_prev = np.r_[u, yaw_cmd]
+        x = np.asarray(plant(x, u, np.r_[F_TRUE, yaw_cmd]), dtype=float).ravel()
+        xr, _ = plan.sample(t + DT)
+        errors.append(float(np.linalg.norm(x[:3] - xr[V.PLANNER_STATE.sl("p")])))
+        f_err.append(float(np.linalg.norm(ekf.f_ext - F_TRUE)))
+    ms = 1e3 * np.asarray(times)
+    e = np.asarray(errors)
+    return {
+        "steps": len(times),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "mean_ms": float(ms.mean()),
+        "tracking_rms_m": float(np.sqrt(np.mean(e**2))),
+        "tracking_max_m": float(e.max()),
+        "force_rms_error_n": float(np.sqrt(np.mean(np.square(f_err[len(f_err) // 10 :])))),
+    }
+
+
+def rti_controller(config: ControllerConfig, plan) -> tuple[Callable, NMPC]:
+    """The NMPC as a closed-loop controller."""
+    mpc = NMPC(P, config, plan)
+
+    def control(t: float, ekf: DisturbanceEKF) -> tuple[np.ndarray, float]:
+        cmd = mpc.step(t, ekf.x, ekf.f_ext)
+        return cmd.mpc_input(), cmd.yaw_cmd
+
+    return control, mpc
+
+
+def dompc_controller(config: ControllerConfig, plan, terminal: np.ndarray) -> tuple[Callable, dict]:
+    """The same OCP in do-mpc: discrete RK4 model, Eq. 22 cost, bounds, soft state bounds, IPOPT."""
+    import do_mpc
+
+    N, dt = config.horizon, config.dt_s
+    lim = P.mpc_limits
+    wt = config.weights
+    F = V.rk4_step(V.mpc_model(P), dt)
+    model = do_mpc.model.Model("discrete", "SX")
+    x = model.set_variable("_x", "x", shape=(9, 1))
+    u = model.set_variable("_u", "u", shape=(3, 1))
+    x_ref = model.set_variable("_tvp", "x_ref", shape=(9, 1))
+    u_ref = model.set_variable("_tvp", "u_ref", shape=(3, 1))
+    yaw_cmd = model.set_variable("_tvp", "yaw_cmd", shape=(1, 1))
+    f_ext = model.set_variable("_tvp", "f_ext", shape=(3, 1))
+    model.set_rhs("x", F(x, u, ca.vertcat(f_ext, yaw_cmd)))
+    model.setup()
+
+    mpc = do_mpc.controller.MPC(model)
+    mpc.settings.n_horizon = N
+    mpc.settings.t_step = dt
+    mpc.settings.store_full_solution = False
+    mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
+    q = ca.DM(np.r_[wt.position, wt.velocity, wt.attitude, 1e-6])
+    r = ca.DM(np.r_[wt.thrust, wt.attitude_cmd])
+    e = x - x_ref
+    du = u - u_ref
+    lterm = 0.5 * (ca.sum1(q * e**2) + ca.sum1(r * du**2))
+    cy, sy = ca.cos(yaw_cmd), ca.sin(yaw_cmd)
+    rz_t = ca.vertcat(ca.horzcat(cy, sy, 0), ca.horzcat(-sy, cy, 0), ca.horzcat(0, 0, 1))
+    to_heading = ca.diagcat(rz_t, rz_t, ca.SX.eye(3))
+    mterm = 0.5 * ca.mtimes([e.T, to_heading.T, ca.DM(terminal), to_heading, e])
+    mpc.set_objective(mterm=mterm, lterm=lterm)
+    mpc.set_rterm(u=np.zeros(3))
+    tilt = math.radians(lim.tilt_max_deg)
+    mpc.bounds["lower", "_u", "u"] = np.array([lim.thrust_min_mps2, -tilt, -tilt])
+    mpc.bounds["upper", "_u", "u"] = np.array([lim.thrust_max_mps2, tilt, tilt])
+    soft = {3: lim.vxy_max_mps, 4: lim.vxy_max_mps, 5: lim.vz_max_mps, 6: tilt, 7: tilt}
+    for i, bound in soft.items():
+        for sign, tag in ((1.0, "up"), (-1.0, "lo")):
+            mpc.set_nl_cons(
+                f"soft_{i}_{tag}", sign * x[i], ub=bound, soft_constraint=True, penalty_term_cons=wt.slack_l1
+            )
+    tvp = mpc.get_tvp_template()
+    now = {"t": 0.0, "f": np.zeros(3)}
+    ps, pi = V.PLANNER_STATE, V.PLANNER_INPUT
+    x_idx = np.r_[np.arange(0, 3), np.arange(3, 6), np.arange(6, 9)]
+    assert ps.sl("p") == slice(0, 3) and ps.sl("v") == slice(3, 6) and ps.sl("eta") == slice(6, 9)
+
+    def tvp_fun(_t_do_mpc: float):
+        times = np.minimum(now["t"] + np.arange(N + 1) * dt, plan.duration)
+        xs, us = plan.sample_many(times)
+        yaw = np.unwrap(us[:, pi.idx("yaw_cmd")])
+        for k in range(N + 1):
+            xr = xs[k, x_idx].copy()
+            xr[8] = yaw[k]
+            tvp["_tvp", k, "x_ref"] = xr
+            tvp["_tvp", k, "u_ref"] = us[k, [pi.idx("thrust"), pi.idx("roll_cmd"), pi.idx("pitch_cmd")]]
+            tvp["_tvp", k, "yaw_cmd"] = yaw[k]
+            tvp["_tvp", k, "f_ext"] = now["f"]
+        return tvp
+
+    mpc.set_tvp_fun(tvp_fun)
+    mpc.setup()
+    stats = {"failures": 0, "iterations": []}
+    first = {"done": False}
+
+    def control(t: float, ekf: DisturbanceEKF) -> tuple[np.ndarray, float]:
+        now["t"], now["f"] = t, ekf.f_ext
+        x0 = ekf.x[:9].reshape(-1, 1)
+        if not first["done"]:
+            mpc.x0 = x0
+            mpc.set_initial_guess()
+            first["done"] = True
+        u0 = np.asarray(mpc.make_step(x0), dtype=float).ravel()
+        st = mpc.solver_stats
+        if not st.get("success", False):
+            stats["failures"] += 1
+        stats["iterations"].append(int(st.get("iter_count", 0)))
+        _, us = plan.sample(min(t, plan.duration))
+        return u0, float(us[pi.idx("yaw_cmd")])
+
+    return control, stats
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="closed-loop length for the RTI [s]")
+    ap.add_argument("--dompc-duration", type=float, default=60.0, help="closed-loop length for do-mpc [s]")
+    ap.add_argument("--no-dompc", action="store_true", help="skip the do-mpc comparison")
+    args = ap.parse_args()
+
+    plan = make_plan()
+    print(f"reference: plan of {plan.duration:.1f} s ({plan.status}); plant force {F_TRUE.tolist()} N")
+    results: dict[str, object] = {
+        "machine": {
+            "python": platform.python_version(),
+            "casadi": ca.__version__,
+            "note": "shared 2-core VM",
+        },
+        "loop": {"rate_hz": 1 / DT, "duration_s": args.duration, "force_n": F_TRUE.tolist()},
+    }
+    for name, cfg in (
+        ("rti_hpipm", ControllerConfig()),
+        ("rti_hpipm_jit", ControllerConfig(jit=True)),
+    ):
+        try:
+            control, mpc = rti_controller(cfg, plan)
+        except RuntimeError as exc:  # e.g. no C compiler for the JIT variant
+            print(f"{name}: not available ({exc})")
+            continue
+        res = closed_loop(control, plan, args.duration)
+        res.update(
+            build_time_s=mpc.build_time_s,
+            qp_failures=mpc.stats.qp_failures,
+            fallbacks=mpc.stats.fallbacks,
+            reinits=mpc.stats.reinits,
+            nmpc_only_ms=mpc.stats.solve_time_ms(),
+        )
+        results[name] = res
+        print(
+            f"{name:14s} EKF+RTI per step: p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms  "
+            f"max {res['max_ms']:.3f} ms | tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
+            f"(max {100 * res['tracking_max_m']:.1f} cm) | QP failures {res['qp_failures']}"
+        )
+    rti = results.get("rti_hpipm")
+    targets = {"p50_ms": 1.0, "p99_ms": 2.5}
+    if isinstance(rti, dict):
+        results["targets"] = {k: {"target": v, "met": rti[k] <= v} for k, v in targets.items()}
+
+    if not args.no_dompc:
+        try:
+            import do_mpc  # noqa: F401
+        except ImportError:
+            print("do-mpc not installed (pip install -e '.[bench]'): comparison skipped")
+        else:
+            cfg = ControllerConfig()
+            ref_mpc = NMPC(P, cfg, plan)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                control, stats = dompc_controller(cfg, plan, ref_mpc.terminal_weight)
+            res = closed_loop(control, plan, args.dompc_duration)
+            res.update(
+                solver_failures=stats["failures"],
+                ipopt_iterations_median=float(np.median(stats["iterations"])),
+            )
+            results["do_mpc_ipopt"] = res
+            print(
+                f"{'do-mpc/IPOPT':14s} EKF+NLP per step: p50 {res['p50_ms']:.2f} ms  p99 {res['p99_ms']:.2f} ms  "
+                f"max {res['max_ms']:.2f} ms | tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
+                f"| IPOPT failures {res['solver_failures']}, median {res['ipopt_iterations_median']:.0f} it"
+            )
+            if isinstance(rti, dict):
+                ratio = res["p50_ms"] / rti["p50_ms"]
+                results["speedup_p50"] = ratio
+                results["targets"]["speedup_p50"] = {"target": 30.0, "met": ratio >= 30.0}  # type: ignore[index]
+                print(
+                    f"speed-up of the RTI over do-mpc/IPOPT (median step): {ratio:.1f}x (target >= 30x); "
+                    f"tracking RMS {100 * rti['tracking_rms_m']:.2f} cm vs {100 * res['tracking_rms_m']:.2f} cm"
+                )
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    tmp = OUT.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=2) + "\n")
+    tmp.replace(OUT)
+    print(f"wrote {OUT.relative_to(OUT.parents[1])}  (note: timings on a shared machine are noisy)")
+
+
+if __name__ == "__main__":
+    main()
