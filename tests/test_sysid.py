@@ -649,3 +649,53 @@ def test_terrainflight_plan_accepts_the_identified_file(simulated_csv, tmp_path)
     assert res.exit_code == 0, res.output + res.stderr
     plan = json.loads((tmp_path / "plan" / "plan.json").read_text())
     assert plan["status"] in ("optimal", "acceptable")
+
+
+def test_simulator_step_responses_identify_to_the_preset(tmp_path):
+    """The simulated autopilot is tuned to the paper's Table 2; identify should find that again."""
+    sim = pytest.importorskip("terrainflight.sim")
+    if not hasattr(sim, "attitude_step_response"):
+        pytest.skip("simulator has no attitude_step_response")
+    for i, axis in enumerate(sysid.AXES):
+        csv_path = sim.attitude_step_response(FRIENDS_HEXACOPTER, axis, 0.2).write_csv(
+            tmp_path / f"{axis}.csv"
+        )
+        result = sysid.identify(sysid.load_log(csv_path))
+        fit = result.axes[axis]
+        assert fit.identified_first and fit.first_order is not None, fit.reason_first
+        assert fit.first_order.vaf > 0.98
+        assert within(fit.first_order.params["tau"], FRIENDS_HEXACOPTER.mpc_attitude.tau[i], rel=0.10)
+        assert within(fit.first_order.params["K"], 1.0, rel=0.05)
+        others = [a for a in sysid.AXES if a != axis]
+        assert all(result.axes[a].first_order is None for a in others)  # not excited: not fitted
+        assert "too little excitation" in result.axes[others[0]].reason_first
+
+
+def test_flight_csv_with_airborne_column_and_empty_cells(tmp_path):
+    """The simulator's flight.csv: text columns, an airborne flag, no setpoint at first."""
+    rng = np.random.default_rng(11)
+    dt, n = 0.02, 2000  # 40 s: on the ground 0-5 s and 35-40 s
+    t = np.arange(n) * dt
+    air = (t >= 5.0) & (t < 35.0)
+    cmd = np.zeros((n, 3))
+    cmd[air, 0] = random_steps(rng, int(air.sum()), dt)
+    cmd[air, 1] = random_steps(rng, int(air.sum()), dt)
+    att = np.column_stack([sysid.simulate_first_order(cmd[:, i], 0.0, dt, 0.97, 0.16) for i in range(3)])
+    lines = ["t,phase,roll,pitch,yaw,roll_cmd,pitch_cmd,yaw_cmd,airborne"]
+    for k in range(n):
+        c = ["", "", ""] if t[k] < 2.0 else [f"{v:.9g}" for v in cmd[k]]
+        phase = "idle" if t[k] < 5.0 else ("track" if t[k] < 35.0 else "landed")
+        lines.append(",".join([f"{t[k]:.9g}", phase, *(f"{v:.9g}" for v in att[k]), *c, str(int(air[k]))]))
+    path = tmp_path / "flight.csv"
+    path.write_text("\n".join(lines) + "\n")
+    log = sysid.load_log(path)
+    assert log.airborne_from == "airborne column" and log.t[0] == pytest.approx(2.0)
+    a, b = sysid.select_window(log)
+    assert 7.4 <= a <= 9.6 and 32.0 <= b <= 34.1, (a, b)
+    fit = sysid.identify(log).axes["roll"].first_order
+    assert fit is not None and within(fit.params["tau"], 0.16) and within(fit.params["K"], 0.97)
+    bad = tmp_path / "bad.csv"
+    bad.write_text(path.read_text().replace(",1\n", ",yes\n", 1))
+    one_line_exit_2(
+        ["identify", str(bad), "--out", str(tmp_path / "v.yaml")], "column airborne: not a number 'yes'"
+    )

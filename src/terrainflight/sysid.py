@@ -637,9 +637,13 @@ def _thrust_airborne(ulog: Any, t: np.ndarray, t_sp: np.ndarray, sp: Mapping[str
 def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
     """Read a CSV log with the header ``t, roll_cmd, pitch_cmd, yaw_cmd, roll, pitch, yaw``.
 
-    Time in seconds, angles in radians (ENU/FLU Z-Y-X). Extra columns are ignored.
-    The whole file counts as airborne. Non-uniform time stamps are resampled
-    (commands held, attitude interpolated) at ``rate_hz`` or the median spacing.
+    Time in seconds, angles in radians (ENU/FLU Z-Y-X). Other columns are ignored,
+    except ``airborne`` (1 in the air, 0 on the ground, as in the simulator's
+    ``flight.csv``): with it the automatic window keeps to the airborne part (with the
+    take-off and landing margins), without it the whole file counts as airborne. Rows
+    with an empty cell in a needed column (no setpoint yet) are skipped. Non-uniform
+    time stamps are resampled (commands held, attitude interpolated) at ``rate_hz``
+    or the median spacing.
 
     Raises
     ------
@@ -661,15 +665,25 @@ def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
         raise InputError(
             f"{path}: CSV log lacks column(s) {', '.join(missing)} (needs {', '.join(CSV_COLUMNS)})"
         )
-    cols = [header.index(c) for c in CSV_COLUMNS]
-    try:
-        data = np.array([[float(r[i]) for i in cols] for r in rows], dtype=float)
-    except (ValueError, IndexError):
-        raise InputError(f"{path}: CSV log has a non-numeric or missing value") from None
+    has_airborne = "airborne" in header
+    cols = [header.index(c) for c in (*CSV_COLUMNS, *(("airborne",) if has_airborne else ()))]
+
+    def cell(row: list[str], i: int, line: int) -> float:
+        text = row[i].strip() if i < len(row) else ""
+        try:
+            return float(text) if text else math.nan
+        except ValueError:
+            raise InputError(f"{path}: column {header[i]}: not a number {text!r} (data row {line})") from None
+
+    data = np.array([[cell(r, i, k + 1) for i in cols] for k, r in enumerate(rows)], dtype=float).reshape(
+        len(rows), len(cols)
+    )
+    data = data[~np.isnan(data[:, : len(CSV_COLUMNS)]).any(axis=1)]
     if len(data) < 10:
-        raise InputError(f"{path}: CSV log has only {len(data)} rows")
-    if not np.isfinite(data).all():
-        raise InputError(f"{path}: CSV log has non-finite values")
+        raise InputError(f"{path}: CSV log has only {len(data)} complete rows")
+    if not np.isfinite(data[:, : len(CSV_COLUMNS)]).all():
+        raise InputError(f"{path}: CSV log has infinite values")
+    airborne_raw = np.nan_to_num(data[:, -1], nan=0.0) >= 0.5 if has_airborne else None
     t_raw = data[:, 0]
     steps = np.diff(t_raw)
     if (steps <= 0).any():
@@ -684,7 +698,12 @@ def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
     else:
         t = _grid(t_raw[0], t_raw[-1], dt)
         cmd, att = _on_grid(t, t_raw, data[:, 1:4], t_raw, data[:, 4:7])
-    return AttitudeLog(t=t, cmd=cmd, att=att, airborne=np.ones(len(t), dtype=bool), source=str(path))
+    if airborne_raw is None:
+        return AttitudeLog(t=t, cmd=cmd, att=att, airborne=np.ones(len(t), dtype=bool), source=str(path))
+    airborne = _hold(t_raw, airborne_raw, t) if len(t) != len(t_raw) else airborne_raw
+    return AttitudeLog(
+        t=t, cmd=cmd, att=att, airborne=airborne, source=str(path), airborne_from="airborne column"
+    )
 
 
 def write_csv_log(path: str | Path, t: np.ndarray, cmd: np.ndarray, att: np.ndarray) -> Path:
