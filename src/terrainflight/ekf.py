@@ -102,8 +102,13 @@ class DisturbanceEKF:
         f = ekf_model(params)
         scaled = ca.Function("ekf_ode_scaled", [xs, us, dt], [dt * f(xs, us)], ["x", "u", "dt"], ["xdot"])
         x_next = rk4_step(scaled, 1.0)(xs, us, dt)
+        # one packed input and one packed output: each numpy <-> CasADi conversion costs ~15 us
         self._predict_fn = ca.Function(
-            "ekf_predict", [xs, us, dt], [x_next, ca.jacobian(x_next, xs)], ["x", "u", "dt"], ["x_next", "F"]
+            "ekf_predict",
+            [ca.vertcat(xs, us, dt)],
+            [ca.vertcat(x_next, ca.vec(ca.densify(ca.jacobian(x_next, xs))))],
+            ["x_u_dt"],
+            ["x_next_F"],
         )
         c = self.config
         ones = np.ones(3)
@@ -226,8 +231,9 @@ class DisturbanceEKF:
         F : numpy.ndarray, shape (15, 15)
             ``d x_next / d x``.
         """
-        x_next, F = self._predict_fn(x, u, dt)
-        return np.asarray(x_next, dtype=float).ravel(), np.asarray(F, dtype=float)
+        n = self.n
+        out = np.asarray(self._predict_fn(np.r_[x, u, dt].reshape(-1, 1)), dtype=float).ravel()
+        return out[:n], out[n:].reshape(n, n, order="F")
 
     def predict(self, u: np.ndarray, dt: float) -> bool:
         """Propagate the estimate over ``dt`` [s] with input ``u`` (:data:`EKF_INPUT`, shape (4,)).
