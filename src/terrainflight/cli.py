@@ -155,6 +155,124 @@ def plan(
 
 
 # --- fly and demo command (owned by mission.py) ---
+def _flight_runner(quiet: bool, as_json: bool, run: Callable[..., T]) -> T:
+    """Run a plan-and-fly job with a rich progress display on an interactive stderr."""
+    show = not quiet and not as_json and sys.stderr.isatty()
+    if not show:
+        return guarded(lambda: run(progress=None, plan_progress=None))
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=console, transient=True) as bar:
+        plan_task = bar.add_task("planning", total=None, info="building the NLP")
+        fly_task = bar.add_task("flying", total=1.0, info="", visible=False)
+
+        def plan_progress(it: int, obj: float, viol: float) -> None:
+            bar.update(plan_task, info=f"iteration {it}  cost {obj:.4g}  violation {viol:.1e}")
+
+        def progress(phase: str, t: float, total: float) -> None:
+            if not bar.tasks[fly_task].visible:
+                bar.update(plan_task, visible=False)
+                bar.update(fly_task, visible=True, total=total)
+            if round(t * 50) % 10 == 0:
+                bar.update(fly_task, completed=min(t, total), info=f"{phase}  t = {t:5.1f} s")
+
+        return guarded(lambda: run(progress=progress, plan_progress=plan_progress))
+
+
+def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None:
+    import json
+
+    from terrainflight.mission import FlightResult
+
+    assert isinstance(result, FlightResult)
+    s = result.summary
+    if as_json:
+        typer.echo(json.dumps({**s, "files": [str(p) for p in result.files]}, indent=2, default=str))
+        return
+    if quiet:
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    def fmt(v: object, unit: str = "", digits: int = 3) -> str:
+        return "-" if v is None else (f"{v:.{digits}f} {unit}".strip() if isinstance(v, float) else str(v))
+
+    table = Table(title=f"flight {s['exit_status']}: {s.get('reason', '')}", show_header=False)
+    plan = result.plan
+    rows = [
+        ("plan", f"{plan.status}, {plan.duration:.1f} s, solve {plan.solver['solve_time_s']:.3f} s"),
+        ("tracking RMS / max", f"{fmt(s['tracking']['rms_m'], 'm')} / {fmt(s['tracking']['max_m'], 'm')}"),
+        (
+            "height above terrain min / max",
+            f"{fmt(s['agl']['min_m'], 'm', 2)} / {fmt(s['agl']['max_m'], 'm', 2)}",
+        ),
+        ("landing error", fmt(s.get("landing_error_m"), "m", 2)),
+        (
+            "MPC step p50 / p99",
+            f"{fmt(s['mpc']['solve_time_ms']['p50'], 'ms', 2)} / "
+            f"{fmt(s['mpc']['solve_time_ms']['p99'], 'ms', 2)}",
+        ),
+        ("MPC fallbacks", str(s["mpc"]["failures"])),
+        ("EKF force RMS error", fmt(s["ekf"]["force_rms_error_n"], "N", 2)),
+        ("real-time factor", fmt(s["sim"].get("real_time_factor"), "x", 1)),
+    ]
+    for key, val in rows:
+        table.add_row(key, val)
+    Console().print(table)
+    report = out / "report.html"
+    typer.echo(f"results in {out}" + (f"; report: {report}" if report.exists() else ""))
+
+
+@app.command()
+def fly(
+    mission: MissionArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).", show_default=False)],
+    plan_file: Annotated[
+        Path | None,
+        typer.Option("--plan", help="Fly this plan.json instead of planning.", show_default=False),
+    ] = None,
+    no_report: Annotated[bool, typer.Option("--no-report", help="Skip figures and report.html.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
+) -> None:
+    """Plan (unless --plan is given) and fly a mission in the closed-loop simulation."""
+    from terrainflight.config import load_mission
+    from terrainflight.mission import run_fly
+
+    m = guarded(lambda: load_mission(mission))
+    result = _flight_runner(
+        quiet,
+        as_json,
+        lambda **kw: run_fly(m, out, plan_path=plan_file, report=not no_report, **kw),
+    )
+    _print_flight(result, out, quiet, as_json)
+    if not result.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).")] = Path("demo-output"),
+    short: Annotated[bool, typer.Option("--short", help="Fly only the first segment (quick check).")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
+) -> None:
+    """Plan, fly and report the bundled demo mission (USGS Sagehen Creek, 4 m/s wind)."""
+    from terrainflight.mission import run_demo
+
+    result = _flight_runner(quiet, as_json, lambda **kw: run_demo(out, short=short, **kw))
+    _print_flight(result, out, quiet, as_json)
+    if not result.ok:
+        raise typer.Exit(1)
+
 
 # --- report command (owned by report.py) ---
 FolderArg = Annotated[
