@@ -194,3 +194,18 @@ def test_bundled_demo_mission_is_valid_and_small() -> None:
         assert 100 <= math.hypot(x1 - x0, y1 - y0) <= 200
     readme = (dem.parent / "README.md").read_text()
     assert "U.S. Geological Survey" in readme and "public domain" in readme
+
+
+def test_synthetic_plan_without_crs_or_terrain_grid(tmp_path: Path) -> None:
+    """A plan on a synthetic terrain (crs null) and without terrain.npz still gets its report."""
+    src = make_result_folder(tmp_path / "src", with_flight=True)
+    dst = tmp_path / "synthetic"
+    dst.mkdir()
+    plan = json.loads((src.path / "plan.json").read_text())
+    plan["crs"], plan["origin"] = None, {"x": 0.0, "y": 0.0, "lon": None, "lat": None}
+    (dst / "plan.json").write_text(json.dumps(plan))
+    for name in ("trajectory.csv", "flight.json", "flight.csv"):
+        (dst / name).write_bytes((src.path / name).read_bytes())
+    parsed = _parse(build_report(dst))
+    assert parsed.tables["plan-summary"]["crs"][1] == "\u2013"
+    assert len(parsed.images) == len(PLAN_PNGS | FLIGHT_PNGS)

@@ -237,6 +237,12 @@ def _mark_waypoints(ax: Axes, times: Sequence[float]) -> None:
 # --------------------------------------------------------------------------- #
 # shared figures
 # --------------------------------------------------------------------------- #
+def _exaggeration(horizontal: float, vertical: float) -> float:
+    """Vertical exaggeration that makes the relief at least a quarter of the horizontal extent (1 if <1.5)."""
+    k = 0.25 * horizontal / max(vertical, 1e-3)
+    return 1.0 if k < 1.5 else float(k)
+
+
 def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     fig = Figure(figsize=(9.0, 6.5))
     ax = fig.add_subplot(projection="3d")
@@ -276,7 +282,7 @@ def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     ax.set_ylim(y0, y1)
     ax.set_zlim(z0, z1)
     dx, dy, dz = x1 - x0, y1 - y0, max(z1 - z0, 1e-3)
-    exag = max(1.0, 0.25 * max(dx, dy) / dz)
+    exag = _exaggeration(max(dx, dy), dz)
     ax.set_box_aspect((dx, dy, dz * exag))
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
@@ -913,7 +919,7 @@ def _plotly_view(res: Results) -> str:
     zs = np.concatenate([tr["z"], win[2].ravel()]) if win is not None else tr["z"]
     dz = max(float(np.nanmax(zs) - np.nanmin(zs)), 1e-3)
     dmax = max(x1 - x0, y1 - y0)
-    exag = max(1.0, 0.25 * dmax / dz)
+    exag = _exaggeration(dmax, dz)
     fig = go.Figure(traces)
     fig.update_layout(
         height=700,
