@@ -38,10 +38,12 @@ command line.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
+import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -562,7 +564,9 @@ def read_ulog(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
     if not path.is_file():
         raise InputError(f"{path}: log file not found")
     try:
-        ulog = ULog(str(path), list(ULOG_TOPICS))
+        # pyulog prints its parse warnings; keep stdout clean for --json
+        with contextlib.redirect_stdout(sys.stderr):
+            ulog = ULog(str(path), list(ULOG_TOPICS))
     except Exception as exc:  # pyulog raises bare Exceptions on corrupt files
         raise InputError(f"{path}: not a readable ULog file ({exc.__class__.__name__}: {exc})") from None
 
@@ -582,7 +586,7 @@ def read_ulog(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
 
     sp = sp_d.data
     t_sp_raw = _times(ulog, sp_d)
-    if all(k in sp for k in ("roll_body", "pitch_body", "yaw_body")) and np.isfinite(sp["roll_body"]).all():
+    if all(k in sp for k in ("roll_body", "pitch_body", "yaw_body")) and np.isfinite(sp["roll_body"]).any():
         eta_sp = np.column_stack([sp["roll_body"], sp["pitch_body"], sp["yaw_body"]]).astype(float)
     elif all(f"q_d[{i}]" in sp for i in range(4)):
         eta_sp = _quat_to_euler_ned(np.column_stack([sp[f"q_d[{i}]"] for i in range(4)]).astype(float))
