@@ -26,12 +26,12 @@ REPEAT = 3
 OUT = Path(__file__).resolve().parents[1] / "bench-results" / "sim.json"
 
 
-def best(fn, repeat: int = REPEAT) -> float:
+def best(fn, repeat: int = REPEAT, clock=time.perf_counter) -> float:
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return min(times)
 
 
@@ -47,13 +47,13 @@ def bench_plant_step(n: int = 40000) -> float:
     return best(run) / n
 
 
-def bench_hold(duration: float = 30.0) -> float:
+def bench_hold(duration: float = 30.0) -> tuple[float, float]:
     def run() -> None:
         x0 = hover_state(HEXA_STATE, np.array([0.0, 0.0, 50.0]), 0.0, P)
         sim = Simulator(P, None, None, SimulationConfig(), start_state=x0)
         sim.run_phase("hold", Hold(duration))
 
-    return duration / best(run)
+    return duration / best(run), duration / best(run, clock=time.process_time)
 
 
 def bench_mission() -> dict[str, float]:
@@ -87,6 +87,7 @@ def bench_mission() -> dict[str, float]:
             sim_time_s=log.meta["sim_time_s"],
             wall_time_s=log.meta["wall_time_s"],
             real_time_factor=log.meta["real_time_factor"],
+            cpu_real_time_factor=log.meta["cpu_real_time_factor"],
             exit_status=log.exit_status.value,
         )
 
@@ -98,7 +99,7 @@ def bench_mission() -> dict[str, float]:
 
 def main() -> None:
     step_s = bench_plant_step()
-    hold_rtf = bench_hold()
+    hold_rtf, hold_cpu_rtf = bench_hold()
     mission = bench_mission()
     res = {
         "plant_rk4_step_us": 1e6 * step_s,
@@ -106,8 +107,10 @@ def main() -> None:
         "plant_autopilot_hold_real_time_factor": hold_rtf,
         "plant_autopilot_hold_fraction_of_real_time": 1.0 / hold_rtf,
         "plant_autopilot_hold_us_per_plant_step": 1e6 / (400 * hold_rtf),
+        "plant_autopilot_hold_cpu_real_time_factor": hold_cpu_rtf,
+        "plant_autopilot_hold_cpu_us_per_plant_step": 1e6 / (400 * hold_cpu_rtf),
         "mission_pid_offboard_turbulence_terrain": mission,
-        "notes": "best of 3; shared 2-core machine, figures are noisy; mission = take-off, 30 m at 1 m/s "
+        "notes": "best of 3 (wall clock; cpu_* use process time, less affected by other load); shared 2-core machine, figures are noisy; mission = take-off, 30 m at 1 m/s "
         "over synthetic hills under 4 m/s wind + light Dryden turbulence with the PID offboard "
         "controller (no MPC/EKF), land",
         "python": platform.python_version(),

@@ -701,7 +701,7 @@ class Autopilot:
         if not self.armed:
             self.last_mix = None
             return np.zeros(6)
-        rate_sp = self._attitude_loop(tuple(float(c) for c in q))
+        rate_sp = self._attitude_loop(tuple(np.asarray(q, float).tolist()))
         self.last_rate_sp = rate_sp
         torque = self._rate_loop(rate_sp, w_b, dt)
         mix = self.mixer.allocate(self.thrust_sp, torque)
@@ -737,7 +737,7 @@ class Autopilot:
         self, rate_sp: Sequence[float], w_b: Sequence[float], dt: float
     ) -> tuple[float, float, float]:
         g = self.gains
-        w = (float(w_b[0]), float(w_b[1]), float(w_b[2]))
+        w = tuple(np.asarray(w_b, float).tolist())
         prev = self._w_prev
         self._w_prev = w
         a = dt / (dt + 1.0 / (2 * math.pi * g.rate_d_cutoff_hz)) if dt > 0 else 0.0

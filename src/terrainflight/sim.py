@@ -15,7 +15,8 @@ resulting :class:`FlightLog` carries the :class:`ExitStatus` and writes
 ``flight.json`` and ``flight.csv`` (ARCHITECTURE.md).
 
 Ground contact: the vehicle rests on the footprint clearance surface of the
-terrain (:meth:`Terrain.clearance_height`). Touching it while idle, landed,
+terrain (:meth:`Terrain.clearance_height`), checked every plant step within
+:data:`NEAR_GROUND_M` of it and at the estimate rate above. Touching it while idle, landed,
 taking off or landing, slowly and nearly level, is contact; anything else
 (height above the clearance surface below zero in flight) ends the run as
 ``crashed``.
@@ -77,6 +78,11 @@ from terrainflight.wind import Wind
 
 S = HEXA_STATE
 _P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
+
+
+NEAR_GROUND_M = 1.0
+"""Within this height above the clearance surface contact is checked every plant step [m];
+higher up it is checked at the estimate rate (at most one estimate period late, ~2 cm at 2 m/s)."""
 
 
 class ExitStatus(StrEnum):
@@ -649,6 +655,7 @@ class Simulator:
             self.plant.x[:] = x0
             self.on_ground = True
         self.k = 0
+        self._last_gz = -math.inf if terrain is None else self._clearance(self.plant.x[0], self.plant.x[1])
         self.estimate = self._make_estimate(0.0)
         if start_state is not None:
             self.autopilot.position.integral[:] = 0.0
@@ -664,6 +671,7 @@ class Simulator:
         self.status: ExitStatus | None = None
         self.reason = ""
         self.wall_time_s = 0.0
+        self.cpu_time_s = 0.0
         self.controller_time_s = 0.0
         self._n_events_seen = 0
         self._current_phase = "init"
@@ -768,11 +776,12 @@ class Simulator:
             limit = phase.max_duration_s
         else:  # pragma: no cover - typing guards this
             raise TypeError(f"unknown phase {phase!r}")
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
             return self._loop(rec, phase, controller, until, duration, limit, t0)
         finally:
             self.wall_time_s += time.perf_counter() - wall0
+            self.cpu_time_s += time.process_time() - cpu0
 
     def _end_phase(
         self, rec: PhaseRecord, status: str, reason: str, flight: ExitStatus | None = None
@@ -856,11 +865,12 @@ class Simulator:
                 pw[3:6] = self.extra_force(t)
             plant.step()
             self.k = k + 1
-            if not np.isfinite(x).all() or 1 - 2 * (x[7] ** 2 + x[8] ** 2) < -0.5:
+            if k % est_div == 0 and (not np.isfinite(x).all() or 1 - 2 * (x[7] ** 2 + x[8] ** 2) < -0.5):
                 return self._end_phase(
                     rec, "unstable", "state not finite or vehicle upside down", ExitStatus.UNSTABLE
                 )
-            if terrain is not None:
+            # contact check: every step near the ground, at the estimate rate higher up
+            if terrain is not None and (x[2] - self._last_gz < NEAR_GROUND_M or self.k % est_div == 0):
                 failure = self._contact()
                 if failure:
                     self.events.append({"t": self.t, "kind": "crash", "detail": failure})
@@ -871,6 +881,7 @@ class Simulator:
         """Ground contact after a plant step; returns a crash description or ''."""
         x = self.plant.x
         gz = self._clearance(x[0], x[1])
+        self._last_gz = gz
         if x[2] >= gz:
             self.on_ground = False
             return ""
@@ -983,6 +994,8 @@ class Simulator:
             "sim_time_s": sim_time,
             "wall_time_s": self.wall_time_s,
             "real_time_factor": sim_time / self.wall_time_s if self.wall_time_s > 0 else None,
+            "cpu_time_s": self.cpu_time_s,
+            "cpu_real_time_factor": sim_time / self.cpu_time_s if self.cpu_time_s > 0 else None,
             "controller_time_s": self.controller_time_s,
             "plant_autopilot_real_time_factor": (
                 sim_time / (self.wall_time_s - self.controller_time_s)
