@@ -55,9 +55,8 @@ PLAN_COLOUR = "#d62728"
 FLIGHT_COLOUR = "#1f77b4"
 BAND_COLOUR = "#2ca02c"
 PHASE_COLOURS = ("#fdd9a0", "#d6e9f8", "#e5d8f0", "#d9f0d3", "#f8d6d6", "#eeeeee")
-_MAP_CMAP = LinearSegmentedColormap.from_list(
-    "tf_map", ["#e8f0d8", "#c9d9a6", "#d8c79a", "#b89a7a", "#f2efe9"]
-)
+_MAP_COLOURS = ("#e8f0d8", "#c9d9a6", "#d8c79a", "#b89a7a", "#f2efe9")  # valley green to rock and snow
+_MAP_CMAP = LinearSegmentedColormap.from_list("tf_map", list(_MAP_COLOURS))
 #: per-step MPC solve time columns looked for in flight.csv [ms]
 SOLVE_TIME_COLUMNS = ("solve_time_ms", "mpc_solve_ms", "mpc_solve_time_ms", "mpc_ms")
 
@@ -868,7 +867,7 @@ def _plotly_view(res: Results) -> str:
                 x=x,
                 y=y,
                 z=z,
-                colorscale="Earth",
+                colorscale=[[i / (len(_MAP_COLOURS) - 1), c] for i, c in enumerate(_MAP_COLOURS)],
                 opacity=0.9,
                 showscale=True,
                 name="terrain",
