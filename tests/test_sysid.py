@@ -699,3 +699,13 @@ def test_flight_csv_with_airborne_column_and_empty_cells(tmp_path):
     one_line_exit_2(
         ["identify", str(bad), "--out", str(tmp_path / "v.yaml")], "column airborne: not a number 'yes'"
     )
+
+
+def test_resampling_rate_barely_changes_the_fit(ulog_dir):
+    base = sysid.identify(sysid.load_log(ulog_dir / "ekf_failure.ulg"))
+    fine = sysid.identify(sysid.load_log(ulog_dir / "ekf_failure.ulg", rate_hz=100.0))
+    assert fine.log.dt == pytest.approx(0.01)
+    for axis in ("roll", "pitch"):
+        a, b = base.axes[axis].first_order, fine.axes[axis].first_order
+        assert a is not None and b is not None
+        assert within(b.params["tau"], a.params["tau"]) and within(b.params["K"], a.params["K"])
