@@ -8,6 +8,7 @@ file used by a mission, the MPC and the planner models; error cases through the 
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
@@ -343,13 +344,15 @@ def test_csv_and_json_through_the_cli(simulated_csv, tmp_path):
 REAL_LOGS = ("ekf_failure", "gps_interference", "esc_status_log")
 
 
-@pytest.fixture(scope="module")
-def real_fits() -> dict[str, sysid.Identification]:
-    from conftest import ULOG_DIR
+@functools.cache
+def _fits_in(folder: Path) -> dict[str, sysid.Identification]:
+    return {name: sysid.identify(sysid.load_log(folder / f"{name}.ulg")) for name in REAL_LOGS}
 
-    if not ULOG_DIR.is_dir():
-        pytest.skip(f"PX4 logs not found at {ULOG_DIR}")
-    return {name: sysid.identify(sysid.load_log(ULOG_DIR / f"{name}.ulg")) for name in REAL_LOGS}
+
+@pytest.fixture
+def real_fits(ulog_dir: Path) -> dict[str, sysid.Identification]:
+    """Automatic-window fits of the three real logs (computed once per session)."""
+    return _fits_in(ulog_dir)
 
 
 def test_real_logs_first_order_fit_well(ulog_dir, real_fits):
