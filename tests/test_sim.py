@@ -355,3 +355,27 @@ def test_hand_over_without_setpoint_aborts() -> None:
     log = sim.finish()
     assert log.exit_status is ExitStatus.ABORTED
     assert "no setpoint" in log.reason
+
+
+def test_simulator_from_a_mission_file() -> None:
+    from terrainflight.config import mission_from_dict
+
+    mission = mission_from_dict(
+        {
+            "terrain": {"synthetic": {"kind": "flat", "size_m": [40.0, 40.0], "base_m": 10.0}},
+            "waypoints": {"crs": "local", "points": [[0.0, 0.0], [10.0, 0.0]]},
+            "wind": {"mean_mps": [3.0, 0.0, 0.0], "turbulence": "light", "seed": 2},
+            "controller": {"rate_hz": 100.0},
+            "simulation": {"max_duration_s": 30.0},
+        }
+    )
+    terrain = make_terrain(kind="flat", size_m=(40.0, 40.0), base_m=10.0)
+    sim = Simulator.from_mission(mission, terrain, start_xy=(1.0, 2.0))
+    assert sim.control_rate_hz == 100.0
+    assert sim.wind.turbulence is not None
+    # Dryden scales at the desired height (3 m: clamped to the model's 10 ft)
+    assert sim.wind.turbulence.params.length[2] == pytest.approx(3.048)
+    np.testing.assert_allclose(sim.state[:3], [1.0, 2.0, 10.0], atol=1e-9)
+    log = sim.run([("takeoff", Takeoff(mission.altitude.desired_m)), ("land", Land())])
+    assert log.exit_status is ExitStatus.COMPLETE
+    assert np.diff(log["t"][:3]) == pytest.approx(0.01)

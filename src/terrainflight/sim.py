@@ -63,7 +63,7 @@ from terrainflight.autopilot import (
     PositionController,
     StateEstimate,
 )
-from terrainflight.config import SimulationConfig
+from terrainflight.config import Mission, SimulationConfig
 from terrainflight.terrain import Terrain
 from terrainflight.vehicle import (
     HEXA_STATE,
@@ -678,6 +678,43 @@ class Simulator:
         self._last_sp: OffboardSetpoint | None = None
         self._last_sp_k = -1
         self._last_info: LogInfo | None = None
+
+    @classmethod
+    def from_mission(
+        cls,
+        mission: Mission,
+        terrain: Terrain | None,
+        *,
+        start_xy: tuple[float, float] | None = None,
+        start_yaw: float = 0.0,
+        observer: Observer | None = None,
+        gains: AutopilotGains | None = None,
+    ) -> Simulator:
+        """The simulator a mission file describes.
+
+        Vehicle, wind (Dryden scales at the desired height above terrain),
+        simulation settings and control rate come from ``mission``; the vehicle
+        stands at ``start_xy`` (default: the terrain's first waypoint, else the
+        origin).
+        """
+        cfg = mission.simulation
+        if start_xy is None:
+            wp = getattr(terrain, "waypoints_local", None)
+            start_xy = (float(wp[0][0]), float(wp[0][1])) if wp is not None and len(wp) else (0.0, 0.0)
+        wind = Wind.from_config(
+            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.max_duration_s, height_m=mission.altitude.desired_m
+        )
+        return cls(
+            mission.vehicle_params(),
+            terrain,
+            wind,
+            cfg,
+            control_rate_hz=mission.controller.rate_hz,
+            start_xy=start_xy,
+            start_yaw=start_yaw,
+            gains=gains,
+            observer=observer,
+        )
 
     @staticmethod
     def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
