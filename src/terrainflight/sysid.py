@@ -1336,7 +1336,9 @@ def plot_fit(result: Identification, path: str | Path) -> Path:
     fig, axs = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     for i, name in enumerate(AXES):
         ax, fit = axs[i], result.axes[name]
-        ax.plot(log.t, np.degrees(log.cmd[:, i]), color="0.6", lw=0.8, label="command")
+        ax.plot(
+            log.t, np.degrees(log.cmd[:, i]), color="0.6", lw=0.8, drawstyle="steps-post", label="command"
+        )
         ax.plot(log.t, np.degrees(log.att[:, i]), color="k", lw=1.2, label="measured")
         models = (
             (fit.first_order, fit.identified_first, "C0", "1st order"),
