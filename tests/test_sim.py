@@ -379,3 +379,24 @@ def test_simulator_from_a_mission_file() -> None:
     log = sim.run([("takeoff", Takeoff(mission.altitude.desired_m)), ("land", Land())])
     assert log.exit_status is ExitStatus.COMPLETE
     assert np.diff(log["t"][:3]) == pytest.approx(0.01)
+
+
+def test_offboard_loss_in_wind_hands_over_without_a_bump() -> None:
+    """Hold starts from the offboard controller's tilt against the wind, so it barely moves."""
+    t_loss = 8.0
+    target = (0.0, 0.0, 50.0)
+    inner = PositionOffboard(P, target)
+
+    def flaky(t: float, est: StateEstimate) -> OffboardSetpoint | None:
+        return inner(t, est) if t < t_loss else None
+
+    sim = Simulator(P, None, Wind(mean_mps=(5.0, 2.0, 0.0)), STILL, start_state=airborne(target))
+    sim.run_phase("offboard", Offboard(flaky, duration_s=14.0))
+    log = sim.finish()
+    switch = next(e["t"] for e in log.events if "timeout" in e["detail"])
+    i = int(np.searchsorted(log["t"], switch))
+    here = (log["x"][i], log["y"][i], log["z"][i])
+    after = log["t"] > switch
+    # hold keeps the position of the switch (with a zeroed integrator this wind pushed it 0.46 m away)
+    assert np.max(deviation(log, here, after)) < 0.03
+    assert abs(sim.autopilot.position.integral[0]) > 1.0  # it does carry the wind compensation

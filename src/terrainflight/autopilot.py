@@ -557,7 +557,7 @@ class Autopilot:
         self.v_ff = np.zeros(3)
         self.yaw_sp = float(est.eta[2])
         if self.mode is Mode.OFFBOARD:
-            self.position.reset()
+            self._seed_from_offboard()
         self._set_mode(t, Mode.HOLD, reason)
 
     def start_offboard(self, t: float) -> None:
@@ -582,7 +582,26 @@ class Autopilot:
         self.yaw_sp = float(est.eta[2])
         self._land_t0 = t
         self._touchdown_since = None
+        if self.mode is Mode.OFFBOARD:
+            self._seed_from_offboard()
         self._set_mode(t, Mode.LAND, "commanded")
+
+    def _seed_from_offboard(self) -> None:
+        """Bumpless transfer: start the velocity integrator at the last offboard thrust vector.
+
+        Under a steady disturbance the offboard controller was tilting against
+        it; the position loop takes over with that tilt instead of from zero.
+        """
+        q = self.q_sp
+        acc = self.thrust_sp / self.mass
+        bz = _body_z(q)
+        seed = np.array([acc * bz[0], acc * bz[1], acc * bz[2] - GRAVITY])
+        n = float(np.linalg.norm(seed))
+        if not math.isfinite(n):
+            self.position.reset()
+            return
+        lim = self.gains.vel_i_limit
+        self.position.integral[:] = seed if n <= lim else seed * (lim / n)
 
     def set_offboard_setpoint(self, t: float, sp: OffboardSetpoint) -> None:
         """Receive an offboard setpoint at time ``t`` [s]; applied at once in offboard mode."""
