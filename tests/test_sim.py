@@ -400,3 +400,15 @@ def test_offboard_loss_in_wind_hands_over_without_a_bump() -> None:
     # hold keeps the position of the switch (with a zeroed integrator this wind pushed it 0.46 m away)
     assert np.max(deviation(log, here, after)) < 0.03
     assert abs(sim.autopilot.position.integral[0]) > 1.0  # it does carry the wind compensation
+
+
+def test_log_time_is_strictly_increasing_across_phases(flat: Terrain) -> None:
+    sim = Simulator(P, flat, None, STILL)
+    log = sim.run([("wait", Idle(0.2)), ("takeoff", Takeoff(1.0)), ("hold", Hold(0.5)), ("land", Land())])
+    assert log.exit_status is ExitStatus.COMPLETE
+    steps = np.diff(log["t"])
+    np.testing.assert_allclose(steps, 1.0 / sim.control_rate_hz, rtol=1e-9)
+    assert [p.name for p in log.phases] == ["wait", "takeoff", "hold", "land"]
+    # phases tile the flight
+    for a, b in zip(log.phases[:-1], log.phases[1:], strict=True):
+        assert a.end == b.start

@@ -677,7 +677,8 @@ class Simulator:
         self._current_phase = "init"
         self._last_sp: OffboardSetpoint | None = None
         self._last_sp_k = -1
-        self._last_info: LogInfo | None = None
+        self._last_row_k = -1
+        self._last_est_k = -1
 
     @classmethod
     def from_mission(
@@ -862,7 +863,8 @@ class Simulator:
             t = k * dt
             if delayed:
                 history.append(x.copy())
-            if k % est_div == 0:
+            if k % est_div == 0 and k != self._last_est_k:
+                self._last_est_k = k
                 self.estimate = self._make_estimate(t)
                 gz = None if terrain is None else self._clearance(x[0], x[1])
                 ap.update_estimate(t, self.estimate, gz)
@@ -872,7 +874,8 @@ class Simulator:
                     sp = self._ask(controller, t, self.estimate)
                     if sp is not None:
                         ap.set_offboard_setpoint(t, sp)
-                self._log_row(t)
+                if k != self._last_row_k:  # a phase boundary's row belongs to the phase that ended
+                    self._log_row(t)
                 first = False
                 # end of phase?
                 elapsed = t - t0
@@ -947,6 +950,7 @@ class Simulator:
             self._n_events_seen += 1
 
     def _log_row(self, t: float) -> None:
+        self._last_row_k = self.k
         x = self.plant.x
         est = self.estimate
         ap = self.autopilot
