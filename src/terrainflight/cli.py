@@ -261,7 +261,7 @@ def fly(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).")] = Path("demo-output"),
-    short: Annotated[bool, typer.Option("--short", help="Fly only the first segment (quick check).")] = False,
+    short: Annotated[bool, typer.Option("--short", help="Fly only the first 30 m (quick check).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
 ) -> None:

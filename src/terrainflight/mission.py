@@ -389,12 +389,18 @@ def demo_mission_file() -> Iterator[Path]:
 
 
 def demo_mission(short: bool = False) -> Mission:
-    """The bundled demo mission; ``short`` keeps only its first two waypoints (for tests)."""
+    """The bundled demo mission.
+
+    ``short`` flies only the first quarter of its first segment (about 30 m):
+    the same terrain, wind and settings in a fraction of the time, for tests
+    and a quick check of an installation.
+    """
     with demo_mission_file() as path:
         mission = load_mission(path)
     if short:
         data = mission.model_dump()
-        data["waypoints"]["points"] = data["waypoints"]["points"][:2]
+        (a0, b0), (a1, b1) = data["waypoints"]["points"][:2]
+        data["waypoints"]["points"] = [(a0, b0), (a0 + 0.25 * (a1 - a0), b0 + 0.25 * (b1 - b0))]
         data.pop("source")
         from terrainflight.config import mission_from_dict
 
