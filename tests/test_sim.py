@@ -412,3 +412,38 @@ def test_log_time_is_strictly_increasing_across_phases(flat: Terrain) -> None:
     # phases tile the flight
     for a, b in zip(log.phases[:-1], log.phases[1:], strict=True):
         assert a.end == b.start
+
+
+@pytest.mark.slow
+def test_terrain_following_over_the_scenario_1_dem(dem_dir) -> None:
+    """PID offboard flight along the first segment of scenario 1, 3 m above the clearance surface."""
+    from pathlib import Path
+
+    from terrainflight.config import load_mission
+    from terrainflight.terrain import load_terrain
+
+    mission = load_mission(Path(__file__).resolve().parents[1] / "examples" / "scenario1_ned.yaml")
+    mission = mission.model_copy(update={"wind": WindConfig(mean_mps=(3.0, 0.0, 0.0), turbulence="light")})
+    terrain = load_terrain(mission)
+    wp = terrain.waypoints_local
+    sim = Simulator.from_mission(mission, terrain)
+    sim.run_phase("takeoff", Takeoff(3.0))
+    a, b = wp[0], wp[1]
+    length = float(np.linalg.norm(b - a))
+    u = (b - a) / length
+    t0 = sim.t
+
+    def ref(t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        s = min(t - t0, length)
+        xy = a + u * s
+        z = float(terrain.clearance_height(*xy)) + 3.0
+        return np.array([xy[0], xy[1], z]), np.r_[u if s < length else 0 * u, 0.0], 0.0
+
+    sim.run_phase("track", Offboard(PositionOffboard(P, ref), duration_s=length + 3.0))
+    sim.run_phase("land", Land())
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.COMPLETE
+    summary = log.summary(desired_agl_m=3.0, agl_phases=["track"], tracking_phases=["track"])
+    assert summary["agl"]["min_m"] > 2.5  # inside the paper's window
+    assert summary["agl"]["max_m"] < 3.5
+    assert math.hypot(log["x"][-1] - b[0], log["y"][-1] - b[1]) < 0.5

@@ -453,7 +453,9 @@ class FlightLog:
         if summary:
             content.update(summary)
         json_path, csv_path = out / "flight.json", out / "flight.csv"
-        _atomic_write(json_path, json.dumps(content, indent=2, default=_json_default) + "\n")
+        _atomic_write(
+            json_path, json.dumps(_no_nan(content), indent=2, default=_json_default, allow_nan=False) + "\n"
+        )
         cols = self.columns
         numeric = [c for c in cols if c not in _TEXT_COLUMNS]
         arr = np.column_stack([self.data[c] for c in numeric]) if len(self) else np.zeros((0, len(numeric)))
@@ -468,7 +470,7 @@ class FlightLog:
                     cells.append(self.mode[i])
                 else:
                     v = vals[c]
-                    cells.append("" if not math.isfinite(v) else f"{v:.6g}")
+                    cells.append("" if not math.isfinite(v) else f"{v:.10g}")
             lines.append(",".join(cells))
         _atomic_write(csv_path, "\n".join(lines) + "\n")
         return json_path, csv_path
@@ -488,7 +490,10 @@ class FlightLog:
             if c in _TEXT_COLUMNS:
                 continue
             data[c] = np.array([float(r[j]) if r[j] != "" else math.nan for r in body])
-        phases = [PhaseRecord(**p) for p in meta_json.get("phases", [])]
+        phases = [
+            PhaseRecord(**{**p, "end": math.nan if p.get("end") is None else p["end"]})
+            for p in meta_json.get("phases", [])
+        ]
         meta = dict(meta_json.get("sim", {}))
         meta["wind"] = meta_json.get("wind")
         meta["vehicle"] = meta_json.get("vehicle")
@@ -502,6 +507,19 @@ class FlightLog:
             meta_json.get("reason", ""),
             meta,
         )
+
+
+def _no_nan(o: Any) -> Any:
+    """Replace non-finite floats by None (strict JSON) throughout a nested structure."""
+    if isinstance(o, dict):
+        return {k: _no_nan(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_no_nan(v) for v in o]
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    if isinstance(o, np.ndarray):
+        return _no_nan(o.tolist())
+    return o
 
 
 def _json_default(o: Any) -> Any:
