@@ -1,9 +1,11 @@
 """Make the bundled demo data: a small crop of the USGS Sagehen 10 m DEM and its mission.
 
 The crop is a 640 m x 640 m window (64 x 64 cells) on the north-west flank of
-a ridge above the flat valley floor of Sagehen Creek, near Truckee, California:
-the first waypoint is on the flat floor, the path climbs the toe of the slope
-and then the slope itself (up to about 28 degrees over 10 m cells).
+a ridge in the Sagehen Creek area near Truckee, California. Its flat north-west
+part (2117.8 m everywhere) is the surface of a lake (Independence Lake, by its
+elevation and position), so the waypoints stay on land: the first is on the
+shore, the path climbs the flank (slopes up to about 24 degrees over 10 m
+cells, 18 on average) and turns onto a bench below the ridge.
 
 The crop keeps the source's CRS (EPSG:26911, NAD83 / UTM zone 11N), its 10 m
 grid, its cell values (float32, no resampling) and its nodata value, and is
@@ -37,8 +39,8 @@ SOURCE_SHA256 = "27a9fae85af093a4782064f2a0383488bd891655d350ce731d4a546f7d6553a
 
 #: Crop window in the source raster: first row, first column, rows, columns [cells].
 WINDOW = (164, 230, 64, 64)
-#: Waypoints as source raster cells (row, column): valley floor, toe of the slope, upper slope.
-WAYPOINT_CELLS = ((189, 251), (197, 259), (201, 270))
+#: Waypoints as source raster cells (row, column): lake shore, mid-slope, bench below the ridge.
+WAYPOINT_CELLS = ((201, 247), (210, 256), (205, 270))
 
 DEM_NAME = "sagehen_demo_10m.tif"
 MISSION_NAME = "demo_mission.yaml"

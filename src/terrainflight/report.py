@@ -338,8 +338,11 @@ def _fig_topdown(res: Results, title: str, with_flight: bool) -> Figure:
     except InputError:
         wps = np.zeros((0, 2))
     n = len(wps)
-    fig = Figure(figsize=(10.0, 9.0 if n else 7.0))
-    gs = fig.add_gridspec(2 if n else 1, max(n, 1), height_ratios=[3.2, 1.0] if n else [1.0])
+    x0, x1, y0, y1 = _region(res)
+    map_h = float(np.clip(7.6 * (y1 - y0) / max(x1 - x0, 1e-9), 3.0, 8.0))  # map height [in] at its aspect
+    zoom_h = 2.4 if n else 0.0
+    fig = Figure(figsize=(10.0, map_h + zoom_h + 1.2))
+    gs = fig.add_gridspec(2 if n else 1, max(n, 1), height_ratios=[map_h, zoom_h] if n else [1.0])
     ax = fig.add_subplot(gs[0, :])
     _map(ax, res)
     tr = res.trajectory
@@ -389,7 +392,10 @@ def _fig_topdown(res: Results, title: str, with_flight: bool) -> Figure:
         z.set_xlabel("east [m]", fontsize=8)
         if i == 0:
             z.set_ylabel("north [m]", fontsize=8)
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.06, top=0.95, hspace=0.25, wspace=0.35)
+    total = map_h + zoom_h + 1.2
+    fig.subplots_adjust(
+        left=0.08, right=0.98, bottom=0.55 / total, top=1 - 0.4 / total, hspace=0.32, wspace=0.35
+    )
     return fig
 
 

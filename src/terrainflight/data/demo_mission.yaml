@@ -6,9 +6,9 @@ terrain:
 waypoints:
   crs: EPSG:4326            # lon, lat [deg]
   points:
-    - [-120.2911768, 39.4475502]
-    - [-120.2902146, 39.4468568]
-    - [-120.2889214, 39.4465331]
+    - [-120.2915900, 39.4464575]
+    - [-120.2905076, 39.4456775]
+    - [-120.2889044, 39.4461733]
 altitude: {desired_m: 3.0, min_m: 2.5, max_m: 3.5}   # above terrain [m]
 planner:
   waypoint_tolerance_m: 0.5
