@@ -79,22 +79,24 @@ def closed_loop(
     x = np.r_[xr0[V.PLANNER_STATE.sl("p")], xr0[V.PLANNER_STATE.sl("v")], xr0[V.PLANNER_STATE.sl("eta")]]
     ekf.reset(measurement=x)
     u_prev = None
-    times, errors, f_err = [], [], []
+    times, cpu, errors, f_err = [], [], [], []
     for i in range(round(duration / DT)):
         t = i * DT
         z = x + rng.normal(0.0, NOISE)
-        tic = time.perf_counter()
+        tic, tic_cpu = time.perf_counter(), time.thread_time()
         if u_prev is not None:
             ekf.predict(u_prev, DT)
         ekf.update(z)
         u, yaw_cmd = control(t, ekf)
         times.append(time.perf_counter() - tic)
+        cpu.append(time.thread_time() - tic_cpu)
         u_prev = np.r_[u, yaw_cmd]
         x = np.asarray(plant(x, u, np.r_[F_TRUE, yaw_cmd]), dtype=float).ravel()
         xr, _ = plan.sample(t + DT)
         errors.append(float(np.linalg.norm(x[:3] - xr[V.PLANNER_STATE.sl("p")])))
         f_err.append(float(np.linalg.norm(ekf.f_ext - F_TRUE)))
     ms = 1e3 * np.asarray(times)
+    cpu_ms = 1e3 * np.asarray(cpu)
     e = np.asarray(errors)
     return {
         "steps": len(times),
@@ -102,6 +104,10 @@ def closed_loop(
         "p99_ms": float(np.percentile(ms, 99)),
         "max_ms": float(ms.max()),
         "mean_ms": float(ms.mean()),
+        # CPU time of this thread: what the step costs when it is not preempted by other load
+        "cpu_p50_ms": float(np.percentile(cpu_ms, 50)),
+        "cpu_p99_ms": float(np.percentile(cpu_ms, 99)),
+        "cpu_max_ms": float(cpu_ms.max()),
         "tracking_rms_m": float(np.sqrt(np.mean(e**2))),
         "tracking_max_m": float(e.max()),
         "force_rms_error_n": float(np.sqrt(np.mean(np.square(f_err[len(f_err) // 10 :])))),
@@ -222,17 +228,18 @@ def main() -> None:
         "loop": {"rate_hz": 1 / DT, "duration_s": args.duration, "force_n": F_TRUE.tolist()},
     }
     for name, cfg in (
-        ("rti_hpipm", ControllerConfig()),
-        ("rti_hpipm_jit", ControllerConfig(jit=True)),
+        ("rti_hpipm", ControllerConfig()),  # default: stage linearization JIT-compiled
+        ("rti_hpipm_nojit", ControllerConfig(jit=False)),
     ):
         try:
             control, mpc = rti_controller(cfg, plan)
-        except RuntimeError as exc:  # e.g. no C compiler for the JIT variant
+        except RuntimeError as exc:
             print(f"{name}: not available ({exc})")
             continue
         res = closed_loop(control, plan, args.duration)
         res.update(
             build_time_s=mpc.build_time_s,
+            jit=mpc.jit_active,
             qp_failures=mpc.stats.qp_failures,
             fallbacks=mpc.stats.fallbacks,
             reinits=mpc.stats.reinits,
@@ -241,7 +248,8 @@ def main() -> None:
         results[name] = res
         print(
             f"{name:14s} EKF+RTI per step: p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms  "
-            f"max {res['max_ms']:.3f} ms | tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
+            f"max {res['max_ms']:.3f} ms (CPU p50 {res['cpu_p50_ms']:.3f} p99 {res['cpu_p99_ms']:.3f} ms) "
+            f"| tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
             f"(max {100 * res['tracking_max_m']:.1f} cm) | QP failures {res['qp_failures']}"
         )
     rti = results.get("rti_hpipm")
@@ -268,15 +276,18 @@ def main() -> None:
             results["do_mpc_ipopt"] = res
             print(
                 f"{'do-mpc/IPOPT':14s} EKF+NLP per step: p50 {res['p50_ms']:.2f} ms  p99 {res['p99_ms']:.2f} ms  "
-                f"max {res['max_ms']:.2f} ms | tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
+                f"max {res['max_ms']:.2f} ms (CPU p50 {res['cpu_p50_ms']:.2f} ms) "
+                f"| tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
                 f"| IPOPT failures {res['solver_failures']}, median {res['ipopt_iterations_median']:.0f} it"
             )
             if isinstance(rti, dict):
                 ratio = res["p50_ms"] / rti["p50_ms"]
                 results["speedup_p50"] = ratio
+                results["speedup_cpu_p50"] = res["cpu_p50_ms"] / rti["cpu_p50_ms"]
                 results["targets"]["speedup_p50"] = {"target": 30.0, "met": ratio >= 30.0}  # type: ignore[index]
                 print(
-                    f"speed-up of the RTI over do-mpc/IPOPT (median step): {ratio:.1f}x (target >= 30x); "
+                    f"speed-up of the RTI over do-mpc/IPOPT (median step): {ratio:.1f}x wall, "
+                    f"{results['speedup_cpu_p50']:.1f}x CPU (target >= 30x); "
                     f"tracking RMS {100 * rti['tracking_rms_m']:.2f} cm vs {100 * res['tracking_rms_m']:.2f} cm"
                 )
     OUT.parent.mkdir(parents=True, exist_ok=True)

@@ -264,7 +264,9 @@ class ControllerConfig(_Section):
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
     hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
-    jit: bool = Field(False, description="compile the stage linearization with the system C compiler")
+    jit: bool = Field(
+        True, description="compile the stage linearization with the system C compiler (falls back if none)"
+    )
     qp_warm_start: bool = Field(True, description="start HPIPM from the shifted previous solution")
     qp_tol: float = Field(1e-6, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)")
     hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = Field(

@@ -299,12 +299,24 @@ class NMPC:
         xn = F(xs_, us_, ps_)
         a_k, b_k = ca.jacobian(xn, xs_), ca.jacobian(xn, us_)
         c_k = ca.mtimes(a_k, xs_) + ca.mtimes(b_k, us_) - xn
-        stage_opts: dict[str, object] = {"cse": True}
+        stage_outs = [ca.densify(a_k), ca.densify(b_k), c_k]
+        stage = ca.Function("mpc_stage_lin", [xs_, us_, ps_], stage_outs, {"cse": True})
+        self.jit_active = False
         if cfg.jit:
-            stage_opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O2"], "verbose": False})
-        stage = ca.Function(
-            "mpc_stage_lin", [xs_, us_, ps_], [ca.densify(a_k), ca.densify(b_k), c_k], stage_opts
-        )
+            try:
+                jit_opts = {"flags": ["-O2"], "verbose": False}
+                stage_jit = ca.Function(
+                    "mpc_stage_lin",
+                    [xs_, us_, ps_],
+                    stage_outs,
+                    {"cse": True, "jit": True, "compiler": "shell", "jit_options": jit_opts},
+                )
+                stage_jit(MPC_STATE.pack(), MPC_INPUT.pack(thrust=GRAVITY), MPC_PARAM.pack())
+                stage, self.jit_active = stage_jit, True
+            except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
+                log.warning(
+                    "NMPC: JIT compilation unavailable (%s); using the interpreted stage function", exc
+                )
         stage_map = stage.map(N)
 
         # --- the QP's constraint matrix from the stage blocks: [A_k B_k -I] gaps, soft-bound rows
