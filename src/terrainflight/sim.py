@@ -676,8 +676,6 @@ class Simulator:
         self._last_gz = -math.inf if terrain is None else self._clearance(self.plant.x[0], self.plant.x[1])
         self.estimate = self._make_estimate(0.0)
         if start_state is not None:
-            self.autopilot.position.integral[:] = 0.0
-            self.autopilot._set_mode(0.0, Mode.HOLD, "started airborne")
             self.autopilot.hold(0.0, self.estimate, reason="started airborne")
         # bookkeeping
         self._rows: list[list[float]] = []
@@ -697,6 +695,8 @@ class Simulator:
         self._last_sp_k = -1
         self._last_row_k = -1
         self._last_est_k = -1
+        self._info: LogInfo | None = None
+        self._info_k = -1
 
     @classmethod
     def from_mission(
@@ -888,6 +888,9 @@ class Simulator:
                 ap.update_estimate(t, self.estimate, gz)
                 self._note_events()
             if k % ctrl_div == 0:
+                if self.observer is not None and k != self._last_row_k:
+                    # before the controller: it sees the command applied over the last interval
+                    self._observe(t)
                 if controller is not None and not first:
                     sp = self._ask(controller, t, self.estimate)
                     if sp is not None:
@@ -960,6 +963,19 @@ class Simulator:
         self.on_ground = True
         return ""
 
+    @property
+    def command(self) -> AttitudeCommand:
+        """What the autopilot's inner loops track now (thrust [m/s^2], attitude [rad], mode)."""
+        ap = self.autopilot
+        return AttitudeCommand(ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float), ap.mode)
+
+    def _observe(self, t: float) -> None:
+        assert self.observer is not None
+        c0 = time.perf_counter()
+        self._info = self.observer(t, self.estimate, self.command)
+        self._info_k = self.k
+        self.controller_time_s += time.perf_counter() - c0
+
     def _note_events(self) -> None:
         ev = self.autopilot.events
         while self._n_events_seen < len(ev):
@@ -974,12 +990,8 @@ class Simulator:
         ap = self.autopilot
         eta = quat_to_euler(x[_Q])
         eta_est = est.eta
-        cmd = AttitudeCommand(ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float), ap.mode)
-        info = None
-        if self.observer is not None:
-            c0 = time.perf_counter()
-            info = self.observer(t, est, cmd)
-            self.controller_time_s += time.perf_counter() - c0
+        cmd = self.command
+        info = self._info if self._info_k == self.k else None
         sp = self._last_sp if self._last_sp_k == self.k else None
         ref = sp.reference if sp is not None and sp.reference is not None else None
         f_est = sp.force_estimate if sp is not None and sp.force_estimate is not None else None
