@@ -46,6 +46,8 @@ if TYPE_CHECKING:  # pragma: no cover
 CROP_PAD_CELLS = 2
 #: Vertical safety added to clearance nodes that the conservative correction raises [m].
 CLEARANCE_EPS_M = 1e-3
+#: Vertical allowance added to the clearance target for sampling between lattice points [m].
+CLEARANCE_VERTICAL_M = 0.01
 #: Deficit of the clearance spline below its target that counts as none (round-off) [m].
 CLEARANCE_TOL_M = 1e-9
 #: Rounds of local correction before the clearance surface is shifted globally.
@@ -189,6 +191,11 @@ class Surface:
         xc, yc = self._clip(np.asarray(x, float), np.asarray(y, float))
         return self._spline(xc, yc, grid=True).T
 
+    def gradient_grid(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dh/dx, dh/dy)`` [m/m] on the tensor grid ``x`` by ``y``, each shape (ny, nx)."""
+        xc, yc = self._clip(np.asarray(x, float), np.asarray(y, float))
+        return self._spline(xc, yc, dx=1, grid=True).T, self._spline(xc, yc, dy=1, grid=True).T
+
     # -- symbolic ----------------------------------------------------------- #
     def casadi_function(self, name: str = "terrain") -> ca.Function:
         """CasADi function ``name(x, y) -> h`` with exact derivatives.
@@ -288,13 +295,17 @@ class Terrain:
         return (self.raw_grid or self.grid).bilinear(x, y)
 
     def max_height_within(
-        self, x: np.ndarray | float, y: np.ndarray | float, radius_m: float | None = None
+        self,
+        x: np.ndarray | float,
+        y: np.ndarray | float,
+        radius_m: float | None = None,
+        raw: bool = False,
     ) -> np.ndarray:
-        """Highest terrain within a disk around each point [m].
+        """Highest terrain within a disk around each point [m]: what a vehicle of that radius could touch.
 
-        The maximum of the spline surface and the bilinear raw DEM over a
-        stencil of rings (spacing at most a quarter of the grid cell) inside
-        the disk: what a vehicle of that radius could touch.
+        The maximum of the terrain surface over a polar stencil filling the
+        disk (centre plus rings, spacing a quarter of the radius or of the grid
+        cell, whichever is smaller).
 
         Parameters
         ----------
@@ -302,13 +313,17 @@ class Terrain:
             Local coordinates [m]; broadcast.
         radius_m : float, optional
             Disk radius [m]; default the footprint radius (0 for a point).
+        raw : bool
+            Also take the bilinear raw DEM (:meth:`raw_height`) into account.
         """
         r = self.footprint_radius_m if radius_m is None else float(radius_m)
         xb, yb = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
-        offsets = _disk_stencil(r, 0.25 * min(self.grid.resolution))
+        offsets = _disk_stencil(r, max(0.25 * min(r, *self.grid.resolution), 1e-3))
         px = xb.reshape(-1, 1) + offsets[:, 0]
         py = yb.reshape(-1, 1) + offsets[:, 1]
-        h = np.maximum(self.height(px, py), self.raw_height(px, py))
+        h = self.height(px, py)
+        if raw:
+            h = np.maximum(h, self.raw_height(px, py))
         return h.max(axis=1).reshape(xb.shape)
 
     def casadi_height(self) -> ca.Function:
@@ -708,22 +723,61 @@ def _lattice(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _dip_allowance(f: np.ndarray) -> np.ndarray:
+    """How far a smooth surface sampled as ``f`` (regular lattice) may dip between samples [m].
+
+    Per axis and interval, a parabola through the two samples with the local
+    convexity (largest second difference ``c`` of its end samples) dips below
+    the lower sample by ``c / 8 * (1 - 2 d / c)^2`` when ``d = |f1 - f0| < c / 2``
+    (an interior minimum), else not at all. Each sample gets the larger dip of
+    the intervals beside it, summed over the two axes. ``_dip_allowance(-f)``
+    is how far the surface may rise above its samples.
+    """
+    out = np.zeros_like(f)
+    for axis in (0, 1):
+        g = np.moveaxis(f, axis, 0)
+        if g.shape[0] < 3:
+            continue
+        curv = np.zeros_like(g)
+        curv[1:-1] = np.maximum(g[:-2] - 2 * g[1:-1] + g[2:], 0.0)
+        c = np.maximum(curv[:-1], curv[1:])
+        d = np.abs(g[1:] - g[:-1])
+        safe = np.where(c > 0, c, 1.0)
+        dip = np.where(c > 0, c / 8 * np.clip(1 - 2 * d / safe, 0.0, None) ** 2, 0.0)
+        side = np.zeros_like(g)
+        side[:-1] = dip
+        side[1:] = np.maximum(side[1:], dip)
+        out += np.moveaxis(side, 0, axis)
+    return out
+
+
+def _deficit(clear_l: np.ndarray, target_l: np.ndarray) -> np.ndarray:
+    """How far the clearance may lie below the target around each lattice sample [m] (<= 0: safe)."""
+    excess = clear_l - target_l
+    return _dip_allowance(excess) - excess
+
+
 def clearance_surface(
     surface: Surface,
-    raw: Grid,
     radius_m: float,
     base: Grid | None = None,
 ) -> tuple[Surface, Grid, list[str]]:
     """Footprint clearance surface: the highest terrain within ``radius_m``, fitted as a B-spline.
 
-    1. Nodes: disk maximum filter of the raw nodes over ``radius_m`` plus half
-       a cell diagonal (``base``, computed by the caller on the DEM's own
-       grid when the planning grid is resampled).
+    The target is the maximum of the terrain surface over a disk of
+    ``radius_m`` around every point, sampled on the lattice of nodes and cell
+    midpoints (spacing h/2): by a disk maximum filter of the lattice samples
+    (radius widened by the lattice half-diagonal) when the disk is larger than
+    the lattice, else by a polar stencil of the disk around every sample; a
+    curvature allowance covers peaks between samples.
+
+    1. Nodes: the target at the nodes (the maximum filter *before* the fit),
+       never below the terrain nodes nor ``base`` (the DEM's own nodes dilated
+       at their resolution, when the planning grid was resampled).
     2. Fit an interpolating cubic B-spline to them.
-    3. Conservative correction: on the lattice of nodes and cell midpoints,
-       the target is the disk maximum of ``max(surface, bilinear raw DEM)``;
-       where the clearance spline dips below it (spline ringing next to steps),
-       nodes nearby are raised and the spline refitted; after
+    3. Conservative correction: where the fitted spline's lower envelope dips
+       below the target on the lattice (spline ringing next to steps), the
+       nodes beside the dip are raised and the spline refitted; after
        ``CLEARANCE_ROUNDS`` rounds any remaining deficit is removed by a global
        shift (exact for an interpolating spline).
 
@@ -731,12 +785,10 @@ def clearance_surface(
     ----------
     surface : Surface
         The terrain surface (planning grid).
-    raw : Grid
-        The filled raw grid at the DEM's resolution [m].
     radius_m : float
         Vehicle radius plus margin [m].
     base : Grid, optional
-        Dilated nodes on ``surface.grid``; computed from ``surface.grid`` if None.
+        Lower bound of the nodes on ``surface.grid`` [m].
 
     Returns
     -------
@@ -747,17 +799,21 @@ def clearance_surface(
     dx, dy = g.resolution
     xl, yl = _lattice(g.x), _lattice(g.y)
     hx, hy = 0.5 * dx, 0.5 * dy
-    if raw.shape == g.shape and np.array_equal(raw.x, g.x) and np.array_equal(raw.y, g.y):
-        bilinear_l = np.empty((yl.size, xl.size))  # nodes, edge midpoints, cell centres
-        bilinear_l[0::2, 0::2] = raw.z
-        bilinear_l[1::2, 0::2] = 0.5 * (raw.z[:-1] + raw.z[1:])
-        bilinear_l[0::2, 1::2] = 0.5 * (raw.z[:, :-1] + raw.z[:, 1:])
-        bilinear_l[1::2, 1::2] = 0.25 * (raw.z[:-1, :-1] + raw.z[1:, :-1] + raw.z[:-1, 1:] + raw.z[1:, 1:])
+    half_diag = 0.5 * math.hypot(hx, hy)
+    if radius_m >= 2 * half_diag:
+        # lattice finer than the disk: disk maximum over lattice samples, radius widened by
+        # the half-diagonal so that no point of the disk is farther than that from a sample
+        spline_l = surface.height_grid(xl, yl)
+        peaks = spline_l + _dip_allowance(-spline_l)  # the surface may peak between samples
+        target = disk_max_filter(peaks, hx, hy, radius_m + half_diag)
     else:
-        bilinear_l = raw.bilinear(xl[None, :], yl[:, None])
-    terrain_l = np.maximum(surface.height_grid(xl, yl), bilinear_l)
-    target = disk_max_filter(terrain_l, hx, hy, radius_m + 0.5 * math.hypot(hx, hy))
-    # nodes: the dilated lattice at the nodes, never below the terrain nodes or the caller's base
+        # disk smaller than a cell (coarse DEM): maximum over a polar stencil around every sample
+        # (the rim in the steepest-ascent direction, h + r |grad h|, is exact for a plane)
+        gx, gy = surface.gradient_grid(xl, yl)
+        target = surface.height_grid(xl, yl) + radius_m * np.hypot(gx, gy)
+        for ox, oy in _disk_stencil(radius_m, 0.5 * radius_m):
+            np.maximum(target, surface.height_grid(xl + ox, yl + oy), out=target)
+    target += CLEARANCE_VERTICAL_M
     zc = np.maximum(target[0::2, 0::2], g.z)
     if base is not None:
         zc = np.maximum(zc, base.z)
@@ -765,15 +821,15 @@ def clearance_surface(
     clear = Surface(Grid(g.x, g.y, zc))
     raised = 0
     for _ in range(CLEARANCE_ROUNDS):
-        deficit = target - clear.height_grid(xl, yl)
+        deficit = _deficit(clear.height_grid(xl, yl), target)
         if deficit.max() <= CLEARANCE_TOL_M:
             break
         bump = ndimage.maximum_filter(np.maximum(deficit, 0.0), size=3, mode="nearest")[0::2, 0::2]
-        hit = bump > 0
+        hit = bump > CLEARANCE_TOL_M
         raised += int(hit.sum())
         zc = zc + np.where(hit, bump + CLEARANCE_EPS_M, 0.0)
         clear = Surface(Grid(g.x, g.y, zc))
-    deficit = float((target - clear.height_grid(xl, yl)).max())
+    deficit = float(_deficit(clear.height_grid(xl, yl), target).max())
     if deficit > CLEARANCE_TOL_M:
         zc = zc + deficit + CLEARANCE_EPS_M
         clear = Surface(Grid(g.x, g.y, zc))
@@ -1178,7 +1234,7 @@ def _prepare(
         notes.append(f"resampled from {max(dx, dy):g} m to {cfg.resolution_m:g} m (GDAL)")
     surface = Surface(grid, smoothing=cfg.smoothing)
     if radius > 0:
-        clear, clear_grid, more = clearance_surface(surface, raw, reach, base)
+        clear, clear_grid, more = clearance_surface(surface, reach, base)
         notes += more
     else:
         clear, clear_grid = surface, grid
