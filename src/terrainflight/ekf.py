@@ -134,7 +134,8 @@ class DisturbanceEKF:
             np.arange(EKF_STATE.sl("v").start, EKF_STATE.sl("v").stop),
             np.arange(EKF_STATE.sl("eta").start, EKF_STATE.sl("eta").stop),
         ]
-        self._angle_rows = np.arange(EKF_MEASUREMENT.sl("eta").start, EKF_MEASUREMENT.sl("eta").stop)
+        self._angle_mask = np.zeros(EKF_MEASUREMENT.size, dtype=bool)
+        self._angle_mask[EKF_MEASUREMENT.sl("eta")] = True
         lo = np.full(n, -np.inf)
         hi = np.full(n, np.inf)
         for grp, lim in (("v", c.speed_max_mps), ("w", c.rate_max_rps), ("f_ext", c.force_max_n)):
@@ -258,22 +259,25 @@ class DisturbanceEKF:
         if z.size != EKF_MEASUREMENT.size:
             raise ValueError(f"measurement of size {z.size}, expected {EKF_MEASUREMENT.size}")
         ok = np.isfinite(z)
-        m = int(ok.sum())
-        if m == 0:
-            return UpdateResult(False, 0, math.nan)
-        idx = self._h_idx[ok]
-        y = z[ok] - self._x[idx]
-        ang = np.isin(np.flatnonzero(ok), self._angle_rows)
+        if ok.all():  # the usual case: precomputed selections
+            m, idx, ang, r_diag = EKF_MEASUREMENT.size, self._h_idx, self._angle_mask, self._r_diag
+            y = z - self._x[idx]
+        else:
+            m = int(ok.sum())
+            if m == 0:
+                return UpdateResult(False, 0, math.nan)
+            idx, ang, r_diag = self._h_idx[ok], self._angle_mask[ok], self._r_diag[ok]
+            y = z[ok] - self._x[idx]
         y[ang] = _wrap(y[ang])
-        R = np.diag(self._r_diag[ok])
+        R = np.diag(r_diag)
         P = self._P
         PHt = P[:, idx]
         S = PHt[idx, :] + R
-        try:
-            S_inv_y = np.linalg.solve(S, y)
+        try:  # one factorization for the gain and the gate: S^-1 [H P, y]
+            sol = np.linalg.solve(S, np.column_stack([PHt.T, y]))
         except np.linalg.LinAlgError:
             return UpdateResult(False, m, math.nan)
-        d2 = float(y @ S_inv_y)
+        d2 = float(y @ sol[:, -1])
         threshold = self.config.gate_chi2 * m / EKF_MEASUREMENT.size
         if not math.isfinite(d2) or d2 > threshold:
             self.n_rejected += 1
@@ -289,7 +293,7 @@ class DisturbanceEKF:
                 return UpdateResult(False, m, d2, reinitialized=True)
             return UpdateResult(False, m, d2)
         self._consecutive_rejections = 0
-        K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P H' S^-1
+        K = sol[:, :-1].T  # S symmetric: K = P H' S^-1
         x = self._x + K @ y
         I_KH = np.eye(self.n)
         I_KH[:, idx] -= K
