@@ -285,12 +285,14 @@ def test_observer_runs_in_every_phase_and_fills_the_log(flat: Terrain) -> None:
         seen.append((t, cmd.mode.value))
         return LogInfo(force_estimate=np.array([1.0, 2.0, 3.0]), extra={"ekf_ok": 1.0})
 
-    sim = Simulator(P, flat, None, STILL, observer=observer)
+    ticks: list[float] = []
+    sim = Simulator(P, flat, None, STILL, observer=observer, progress=lambda s: ticks.append(s.t))
     sim.run_phase("wait", Idle(0.5))
     sim.run_phase("takeoff", Takeoff(2.0))
     sim.run_phase("hold", Hold(2.0))
     log = sim.finish()
     assert {m for _, m in seen} >= {"idle", "takeoff", "hold"}
+    np.testing.assert_allclose(np.diff(ticks), 1.0)  # progress once per simulated second
     assert len(seen) == len(log)
     np.testing.assert_allclose(log["fy_est"], 2.0)
     np.testing.assert_allclose(log["ekf_ok"], 1.0)
@@ -324,6 +326,7 @@ def test_flight_files_follow_the_contract(tmp_path, flat: Terrain) -> None:
     assert data["exit_status"] == "complete" and data["mission"] == "test"
     assert data["mpc"]["solve_time_ms"]["p50"] == pytest.approx(2.0)
     assert data["mpc"]["failures"] == 0
+    assert data["rotors"]["saturated_fraction"] == 0.0
     assert data["sim"]["real_time_factor"] > 0
     assert data["ekf"]["force_rms_error_n"] == pytest.approx(2 * 2.02 * 9.81 * 0.03, rel=0.1)
     assert {p["name"] for p in data["phases"]} == {"takeoff", "track", "land"}

@@ -393,6 +393,9 @@ class FlightLog:
         )
         f_err = _finite(f_err)
         ok = _finite(d["controller_ok"])
+        flying = d["airborne"] > 0.5
+        vmax = self.meta.get("rotor_speed_max")
+        saturated = float(np.mean(d["rotor_max"][flying] >= 0.99 * vmax)) if vmax and flying.any() else None
         last = {k: float(d[k][-1]) if len(self) else None for k in ("x", "y", "z")}
         return {
             "exit_status": self.exit_status.value,
@@ -423,6 +426,7 @@ class FlightLog:
                 "samples": int(f_err.size),
             },
             "sim": {k: self.meta[k] for k in self.meta if k not in ("wind", "vehicle")},
+            "rotors": {"saturated_fraction": saturated},
             "wind": self.meta.get("wind"),
             "vehicle": self.meta.get("vehicle"),
             "final_position_m": last,
@@ -623,6 +627,11 @@ class Simulator:
         before hand-over); its :class:`LogInfo` fills log columns.
     extra_force : callable, optional
         ``f(t) -> (3,)`` additional external force on the plant, ENU [N].
+    progress : callable, optional
+        ``progress(sim)`` called every ``progress_interval_s`` of simulated time
+        (for a progress display; it must not change the simulation).
+    progress_interval_s : float
+        Simulated time between progress calls [s].
     """
 
     def __init__(
@@ -639,8 +648,12 @@ class Simulator:
         gains: AutopilotGains | None = None,
         observer: Observer | None = None,
         extra_force: Callable[[float], np.ndarray] | None = None,
+        progress: Callable[[Simulator], None] | None = None,
+        progress_interval_s: float = 1.0,
     ) -> None:
         cfg = config or SimulationConfig()
+        self.progress = progress
+        self._progress_div = max(1, round(progress_interval_s * cfg.plant_rate_hz))
         self.config = cfg
         self.params = params
         self.terrain = terrain
@@ -708,6 +721,7 @@ class Simulator:
         start_yaw: float = 0.0,
         observer: Observer | None = None,
         gains: AutopilotGains | None = None,
+        progress: Callable[[Simulator], None] | None = None,
     ) -> Simulator:
         """The simulator a mission file describes.
 
@@ -733,6 +747,7 @@ class Simulator:
             start_yaw=start_yaw,
             gains=gains,
             observer=observer,
+            progress=progress,
         )
 
     @staticmethod
@@ -897,6 +912,8 @@ class Simulator:
                         ap.set_offboard_setpoint(t, sp)
                 if k != self._last_row_k:  # a phase boundary's row belongs to the phase that ended
                     self._log_row(t)
+                    if self.progress is not None and k % self._progress_div == 0:
+                        self.progress(self)
                 first = False
                 # end of phase?
                 elapsed = t - t0
@@ -1077,6 +1094,7 @@ class Simulator:
             "estimate_rate_hz": self.config.estimate_rate_hz,
             "control_rate_hz": self.control_rate_hz,
             "integrator": "rk4",
+            "rotor_speed_max": self.params.airframe.rotor_speed_max,
             "wind": self.wind.describe(),
             "vehicle": self.params.name,
         }
