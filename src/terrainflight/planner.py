@@ -51,6 +51,7 @@ warm-started from an earlier :class:`Plan`.
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import itertools
@@ -137,6 +138,38 @@ class _Nlp:
     terms: ca.Function  # (w, p) -> costs by term
     n_p: int = 0
     callback: Any = None
+    problem: dict[str, Any] = field(default_factory=dict, repr=False)
+    options: dict[str, Any] = field(default_factory=dict, repr=False)
+    warm_solver: ca.Function | None = None
+
+    def warm(self) -> ca.Function:
+        """A second solver of the same NLP tuned for warm starts (built on first use).
+
+        IPOPT: ``warm_start_init_point`` with the previous multipliers, small
+        ``mu_init`` and bound pushes; fatrop: small ``mu_init`` and ``bound_push``.
+        """
+        if self.warm_solver is None:
+            t0 = time.perf_counter()
+            opts = copy.deepcopy(self.options)
+            opts.pop("iteration_callback", None)
+            if self.shape.solver == "ipopt":
+                opts["ipopt"].update(
+                    {
+                        "warm_start_init_point": "yes",
+                        "mu_init": 1e-5,
+                        "mu_strategy": "monotone",
+                        "warm_start_bound_push": 1e-8,
+                        "warm_start_bound_frac": 1e-8,
+                        "warm_start_slack_bound_push": 1e-8,
+                        "warm_start_slack_bound_frac": 1e-8,
+                        "warm_start_mult_bound_push": 1e-8,
+                    }
+                )
+            else:
+                opts["fatrop"].update({"mu_init": 1e-5, "bound_push": 1e-8})
+            self.warm_solver = ca.nlpsol("planner_warm", self.shape.solver, self.problem, opts)
+            self.build_time_s += time.perf_counter() - t0
+        return self.warm_solver
 
 
 def _node_names() -> tuple[str, ...]:
@@ -307,6 +340,7 @@ class Plan:
     )
     mission: dict[str, Any] | None = None
     terrain: Terrain | None = field(default=None, repr=False)
+    _solution: dict[str, Any] | None = field(default=None, repr=False)
 
     # -- queries ------------------------------------------------------------ #
     @property
@@ -643,7 +677,11 @@ class TrajectoryPlanner:
             line = a[None, :] + s[:, None] * (b - a)[None, :]
             climb = float(np.sum(np.abs(np.diff(self.terrain.clearance_height(line[:, 0], line[:, 1])))))
             length = max(d, climb * lim.vxy_max_mps / lim.vz_max_mps)
-            out.append(int(np.clip(math.ceil(length * cfg.nodes_per_metre), cfg.min_nodes, cfg.max_nodes)))
+            # enough nodes that the segment can be flown within the speed limit at max_step_s
+            # (25 % spare for the curve the path takes), else the NLP is infeasible
+            feasible = math.ceil(1.25 * length / (lim.vxy_max_mps * cfg.max_step_s))
+            n = max(math.ceil(length * cfg.nodes_per_metre), feasible)
+            out.append(int(np.clip(n, cfg.min_nodes, max(cfg.max_nodes, feasible))))
         return tuple(out)
 
     @staticmethod
@@ -903,6 +941,8 @@ class TrajectoryPlanner:
             terms=terms,
             n_p=int(P.numel()),
             callback=callback,
+            problem=nlp,
+            options=opts,
         )
 
     def nlp_for(self, nodes: tuple[int, ...], soft: bool) -> _Nlp:
@@ -1068,7 +1108,14 @@ class TrajectoryPlanner:
         nlp = self.nlp_for(nodes, soft)
         built_now = not attempts or attempts[-1].get("soft") != soft
         w0 = None
-        if warm_start is not None:
+        duals: dict[str, np.ndarray] = {}
+        solver = nlp.solver
+        prev = warm_start._solution if warm_start is not None else None
+        if prev is not None and prev["shape"] == nlp.shape:
+            w0 = np.clip(prev["w"], nlp.lbx, nlp.ubx)
+            duals = {"lam_x0": prev["lam_x"], "lam_g0": prev["lam_g"]}
+            solver = nlp.warm()
+        elif warm_start is not None:
             w0 = self._warm_from(nlp, warm_start)
         if w0 is None:
             w0 = self.initial_guess(nlp, wp, x0)
@@ -1080,12 +1127,13 @@ class TrajectoryPlanner:
             nlp.callback.target = self.progress
             nlp.callback.lbg, nlp.callback.ubg = lbg, ubg
             nlp.callback.iteration = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sol = nlp.solver(x0=w0, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=lbg, ubg=ubg)
+            sol = solver(x0=w0, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=lbg, ubg=ubg, **duals)
         solve_time = time.perf_counter() - t0
-        stats = nlp.solver.stats()
+        solve_cpu = time.process_time() - c0
+        stats = solver.stats()
         ret = str(stats.get("return_status", "unknown"))
         if nlp.shape.solver == "ipopt":
             status: PlanStatus = _IPOPT_OK.get(ret, "failed")  # type: ignore[assignment]
@@ -1099,10 +1147,22 @@ class TrajectoryPlanner:
                 "return_status": ret,
                 "iterations": int(stats.get("iter_count", -1)),
                 "solve_time_s": solve_time,
+                "solve_cpu_s": solve_cpu,
                 "build_time_s": nlp.build_time_s if built_now else 0.0,
             }
         )
-        return self._make_plan(nlp, wopt, gopt, p, lbg, ubg, status, ret, stats, solve_time, wp)
+        plan = self._make_plan(nlp, wopt, gopt, p, lbg, ubg, status, ret, stats, solve_time, wp)
+        plan.solver["solve_cpu_s"] = solve_cpu
+        plan.solver["warm_start"] = (
+            "primal-dual" if duals else ("primal" if warm_start is not None else "none")
+        )
+        plan._solution = {
+            "shape": nlp.shape,
+            "w": wopt,
+            "lam_x": np.asarray(sol["lam_x"]).ravel(),
+            "lam_g": np.asarray(sol["lam_g"]).ravel(),
+        }
+        return plan
 
     # -- results ------------------------------------------------------------ #
     def _make_plan(

@@ -1,0 +1,238 @@
+"""Benchmark of the trajectory optimizer against the paper's computation times.
+
+For each paper scenario (examples/scenario1_ned.yaml on the real DEM,
+examples/wall_low_ktf.yaml, examples/wall_high_ktf.yaml) and each solver
+(IPOPT, fatrop) the NLP is built once, then solved ``--solves`` times:
+
+* ``cold``: every solve starts from the initial guess (what the paper's
+  "mean computation time over 50 optimizations" measures);
+* ``warm``: re-plans with the waypoints moved by up to 0.2 m (seeded), each
+  started from the previous plan.
+
+Then a scaling run: 2, 4, ... 64 segments of a seeded zig-zag over hills,
+solve time per segment.
+
+Prints the figures next to the paper's (0.842 s, 5.719 s, 10.526 s on an
+i7-9750H) and the targets, and writes ``bench-results/planner.json``.
+Timing on a shared machine is noisy: the load average is recorded.
+
+    .venv/bin/python benchmarks/bench_planner.py [--solves 50] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from terrainflight.config import load_mission, mission_from_dict
+from terrainflight.planner import TrajectoryPlanner
+from terrainflight.terrain import load_terrain
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples"
+OUT = REPO / "bench-results" / "planner.json"
+
+SCENARIOS = {
+    "scenario1": ("scenario1_ned.yaml", 0.842, 0.10),
+    "wall_low_ktf": ("wall_low_ktf.yaml", 5.719, 0.5),
+    "wall_high_ktf": ("wall_high_ktf.yaml", 10.526, 0.5),
+}
+"""name -> (mission file, paper's mean solve time [s], target median [s])."""
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, float)
+    return {
+        "mean": float(a.mean()),
+        "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+        "min": float(a.min()),
+        "max": float(a.max()),
+    }
+
+
+def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
+    """Build once, then ``solves`` cold and ``solves`` warm solves."""
+    path, paper, target = SCENARIOS[name]
+    mission = load_mission(EXAMPLES / path)
+    mission = mission.model_copy(update={"planner": mission.planner.model_copy(update={"solver": solver})})
+    terrain = load_terrain(mission)
+    wp = terrain.waypoints_local
+    planner = TrajectoryPlanner(terrain, mission.vehicle_params(), mission.altitude, mission.planner)
+    t0 = time.perf_counter()
+    first = planner.solve(wp)
+    first_wall = time.perf_counter() - t0
+    cold_t, cold_it, statuses = [], [], []
+    for _ in range(solves):
+        p = planner.solve(wp)
+        cold_t.append(p.solver["solve_time_s"])
+        cold_it.append(p.solver["iterations"])
+        statuses.append(p.status)
+    rng = np.random.default_rng(seed)
+    warm_t, warm_it = [], []
+    prev = first
+    for _ in range(solves):
+        moved = wp + np.vstack([[0.0, 0.0], rng.uniform(-0.2, 0.2, (wp.shape[0] - 1, 2))])
+        p = planner.solve(moved, warm_start=prev if prev.ok else None)
+        warm_t.append(p.solver["solve_time_s"])
+        warm_it.append(p.solver["iterations"])
+        statuses.append(p.status)
+        prev = p
+    cold = _stats(cold_t)
+    return {
+        "scenario": name,
+        "solver": solver,
+        "nodes": int(sum(first.nodes_per_segment)),
+        "variables": first.solver["variables"],
+        "terrain_eval": first.solver["terrain_eval"],
+        "build_time_s": first.solver["build_time_s"],
+        "first_solve_wall_s": first_wall,
+        "cold_solve_s": cold,
+        "cold_iterations_median": float(np.median(cold_it)),
+        "warm_solve_s": _stats(warm_t),
+        "warm_iterations_median": float(np.median(warm_it)),
+        "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
+        "duration_s": first.duration,
+        "paper_mean_s": paper,
+        "target_median_s": target,
+        "meets_target_cold": cold["median"] <= target,
+    }
+
+
+def zigzag_mission(segments: int, nodes: int) -> object:
+    """A seeded zig-zag of ``segments`` segments (about 12 m each) over hills."""
+    rng = np.random.default_rng(segments)
+    pts = [np.array([0.0, 0.0])]
+    heading = 0.0
+    for k in range(segments):
+        heading += (1 if k % 2 else -1) * rng.uniform(0.4, 0.9)
+        pts.append(pts[-1] + 12.0 * np.array([np.cos(heading), np.sin(heading)]))
+    p = np.asarray(pts)
+    p -= p.mean(axis=0)
+    span = float(np.max(np.ptp(p, axis=0))) + 80.0
+    return mission_from_dict(
+        {
+            "name": f"zigzag{segments}",
+            "terrain": {
+                "synthetic": {
+                    "kind": "hills",
+                    "size_m": [span, span],
+                    "resolution_m": 2.0,
+                    "height_m": 4.0,
+                    "hill_sigma_m": 12.0,
+                    "hills": 8,
+                    "seed": 1,
+                },
+                "footprint": {"enabled": False},
+            },  # fmt: skip
+            "waypoints": {"crs": "local", "points": p.tolist()},
+            "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
+            "planner": {"nodes_per_segment": nodes},
+        }
+    )
+
+
+def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> list[dict]:
+    rows = []
+    for k in sizes:
+        m = zigzag_mission(k, nodes)
+        m = m.model_copy(update={"planner": m.planner.model_copy(update={"solver": solver})})
+        terrain = load_terrain(m)
+        planner = TrajectoryPlanner(terrain, m.vehicle_params(), m.altitude, m.planner)
+        first = planner.solve(terrain.waypoints_local)
+        times, iters, ok = [], [], []
+        for _ in range(solves):
+            p = planner.solve(terrain.waypoints_local)
+            times.append(p.solver["solve_time_s"])
+            iters.append(p.solver["iterations"])
+            ok.append(p.ok)
+        med = float(np.median(times))
+        rows.append(
+            {
+                "solver": solver,
+                "segments": k,
+                "nodes": k * nodes,
+                "build_time_s": first.solver["build_time_s"],
+                "solve_median_s": med,
+                "solve_per_segment_s": med / k,
+                "iterations_median": float(np.median(iters)),
+                "all_ok": bool(all(ok)),
+            }
+        )
+        print(
+            f"  {solver:6s} {k:3d} segments {k * nodes:5d} nodes  build {first.solver['build_time_s']:6.2f} s  "
+            f"solve {med:7.3f} s  per segment {1e3 * med / k:7.2f} ms  it {np.median(iters):5.0f}  "
+            f"{'ok' if all(ok) else 'FAILED'}",
+            flush=True,
+        )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--solves", type=int, default=50, help="solves per scenario and mode")
+    ap.add_argument("--quick", action="store_true", help="5 solves, scaling up to 16 segments")
+    ap.add_argument("--solvers", default="ipopt,fatrop")
+    args = ap.parse_args()
+    solves = 5 if args.quick else args.solves
+    solvers = args.solvers.split(",")
+    sizes = [2, 4, 8, 16] if args.quick else [2, 4, 8, 16, 32, 64]
+    warnings.simplefilter("ignore")
+    load0 = os.getloadavg()[0]
+    results: list[dict] = []
+    print(f"trajectory optimizer benchmark: {solves} solves per case, load average {load0:.2f}, "
+          f"{os.cpu_count()} cores (timings on a shared machine are noisy)")  # fmt: skip
+    print(f"{'scenario':14s} {'solver':6s} {'nodes':>5s} {'build':>6s} | {'cold mean':>9s} {'median':>7s} "
+          f"{'p95':>7s} {'it':>4s} | {'warm med':>8s} {'it':>4s} | {'paper':>6s} {'target':>6s}")  # fmt: skip
+    for name, (path, _, _) in SCENARIOS.items():
+        m = load_mission(EXAMPLES / path)
+        dem = m.dem_path()
+        if dem is not None and not dem.is_file():
+            print(f"{name:14s} skipped: {dem} not found")
+            continue
+        for solver in solvers:
+            r = bench_scenario(name, solver, solves)
+            results.append(r)
+            c, w = r["cold_solve_s"], r["warm_solve_s"]
+            print(
+                f"{name:14s} {solver:6s} {r['nodes']:5d} {r['build_time_s']:6.2f} | {c['mean']:9.3f} "
+                f"{c['median']:7.3f} {c['p95']:7.3f} {r['cold_iterations_median']:4.0f} | "
+                f"{w['median']:8.3f} {r['warm_iterations_median']:4.0f} | {r['paper_mean_s']:6.3f} "
+                f"{r['target_median_s']:6.2f} {'meets' if r['meets_target_cold'] else 'MISSES'} {r['statuses']}",
+                flush=True,
+            )
+    print("scaling (20 nodes per segment, solve time per segment; target: no worse than linear growth)")
+    scaling: list[dict] = []
+    for solver in solvers:
+        scaling += bench_scaling(solver, sizes, 20, 3)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(
+        json.dumps(
+            {
+                "benchmark": "planner",
+                "machine": {
+                    "platform": platform.platform(),
+                    "cpus": os.cpu_count(),
+                    "load_average_start": load0,
+                    "load_average_end": os.getloadavg()[0],
+                },
+                "solves": solves,
+                "scenarios": results,
+                "scaling": scaling,
+            },
+            indent=2,
+        )  # fmt: skip
+        + "\n"
+    )
+    print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
