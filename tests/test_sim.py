@@ -450,3 +450,28 @@ def test_terrain_following_over_the_scenario_1_dem(dem_dir) -> None:
     assert summary["agl"]["min_m"] > 2.5  # inside the paper's window
     assert summary["agl"]["max_m"] < 3.5
     assert math.hypot(log["x"][-1] - b[0], log["y"][-1] - b[1]) < 0.5
+
+
+def test_take_off_and_land_on_a_slope() -> None:
+    slope = make_terrain(kind="slope", size_m=(60.0, 60.0), resolution_m=1.0, slope_deg=15.0)
+    sim = Simulator(P, slope, None, STILL, start_xy=(4.0, 0.0))
+    z0 = float(slope.clearance_height(4.0, 0.0))
+    log = sim.run([("takeoff", Takeoff(3.0)), ("hold", Hold(2.0)), ("land", Land())])
+    assert log.exit_status is ExitStatus.COMPLETE, log.reason
+    assert log["z"][-1] == pytest.approx(z0, abs=0.02)
+    assert np.max(np.abs(log["agl"][log.rows_in(["hold"])] - 3.0)) < 0.05
+
+
+def test_extra_force_enters_the_plant_and_the_true_force_log() -> None:
+    push = np.array([0.0, 1.0, -2.0])
+    sim = Simulator(P, None, None, EXACT, start_state=airborne((0.0, 0.0, 50.0)), extra_force=lambda t: push)
+    sim.run_phase("hold", Hold(8.0))
+    log = sim.finish()
+    late = log["t"] > 4.0
+    f = np.column_stack([log["fx_true"], log["fy_true"], log["fz_true"]])[late]
+    np.testing.assert_allclose(f, np.tile(push, (f.shape[0], 1)), atol=1e-9)
+    # the hold rejects it (slowly: the PI loop's integrator mode is ~2 s): more thrust, back near the spot
+    assert np.mean(log["thrust_cmd"][late]) == pytest.approx(GRAVITY + 2.0 / P.airframe.mass_kg, rel=0.02)
+    err = deviation(log, (0.0, 0.0, 50.0))
+    assert np.max(err[log["t"] > 7.0]) < 0.03
+    assert np.max(err[log["t"] > 7.0]) < 0.5 * np.max(err)
