@@ -251,8 +251,23 @@ def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     if win is not None:
         x, y, z = win
         xx, yy = np.meshgrid(x, y)
+        dxg = float(np.mean(np.diff(x))) if x.size > 1 else 1.0
+        dyg = float(np.mean(np.diff(y))) if y.size > 1 else 1.0
+        norm = Normalize(vmin=float(np.nanmin(z)), vmax=float(np.nanmax(z)))
+        rgb = LightSource(azdeg=315, altdeg=45).shade(
+            z, cmap=_MAP_CMAP, norm=norm, blend_mode="soft", vert_exag=1.0, dx=dxg, dy=dyg
+        )
         ax.plot_surface(
-            xx, yy, z, cmap="terrain", alpha=0.55, linewidth=0, antialiased=True, rcount=80, ccount=80
+            xx,
+            yy,
+            z,
+            facecolors=rgb,
+            shade=False,
+            alpha=0.8,
+            linewidth=0,
+            antialiased=True,
+            rcount=80,
+            ccount=80,
         )
         zs.append(z.ravel())
     elif "terrain_z" in tr:
@@ -282,7 +297,7 @@ def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     ax.set_zlim(z0, z1)
     dx, dy, dz = x1 - x0, y1 - y0, max(z1 - z0, 1e-3)
     exag = _exaggeration(max(dx, dy), dz)
-    ax.set_box_aspect((dx, dy, dz * exag))
+    ax.set_box_aspect((dx, dy, dz * exag), zoom=1.08)
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.set_zlabel("elevation [m]")
@@ -290,7 +305,7 @@ def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     note = f" (vertical exaggeration \u00d7{exag:.1f})" if exag > 1.05 else ""
     ax.set_title(title + note, fontsize=11)
     ax.legend(loc="upper left", fontsize=8)
-    fig.subplots_adjust(left=0.0, right=0.95, bottom=0.03, top=0.93)
+    fig.subplots_adjust(left=0.04, right=0.97, bottom=0.02, top=0.94)
     return fig
 
 
