@@ -465,13 +465,13 @@ def test_take_off_and_land_on_a_slope() -> None:
 def test_extra_force_enters_the_plant_and_the_true_force_log() -> None:
     push = np.array([0.0, 1.0, -2.0])
     sim = Simulator(P, None, None, EXACT, start_state=airborne((0.0, 0.0, 50.0)), extra_force=lambda t: push)
-    sim.run_phase("hold", Hold(8.0))
+    sim.run_phase("hold", Hold(10.0))
     log = sim.finish()
     late = log["t"] > 4.0
     f = np.column_stack([log["fx_true"], log["fy_true"], log["fz_true"]])[late]
     np.testing.assert_allclose(f, np.tile(push, (f.shape[0], 1)), atol=1e-9)
-    # the hold rejects it (slowly: the PI loop's integrator mode is ~2 s): more thrust, back near the spot
+    # the hold rejects it (slowly: the PI loop's integrator mode is ~3 s): more thrust, back near the spot
     assert np.mean(log["thrust_cmd"][late]) == pytest.approx(GRAVITY + 2.0 / P.airframe.mass_kg, rel=0.02)
     err = deviation(log, (0.0, 0.0, 50.0))
-    assert np.max(err[log["t"] > 7.0]) < 0.03
-    assert np.max(err[log["t"] > 7.0]) < 0.5 * np.max(err)
+    assert np.max(err[log["t"] > 9.0]) < 0.02
+    assert np.max(err[log["t"] > 9.0]) < 0.2 * np.max(err)
