@@ -131,7 +131,7 @@ def zigzag_mission(segments: int, nodes: int) -> object:
                     "seed": 1,
                 },
                 "footprint": {"enabled": False},
-            },  # fmt: skip
+            },
             "waypoints": {"crs": "local", "points": p.tolist()},
             "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
             "planner": {"nodes_per_segment": nodes},
@@ -228,7 +228,7 @@ def main() -> None:
                 "scaling": scaling,
             },
             indent=2,
-        )  # fmt: skip
+        )
         + "\n"
     )
     print(f"wrote {OUT}")

@@ -217,7 +217,10 @@ def test_warm_start_and_fatrop_agree_with_ipopt(hills_plan: Plan) -> None:
     warm = ip.solve(wp, warm_start=cold)
     assert warm.ok and warm.solver["iterations"] <= cold.solver["iterations"]
     assert warm.cost["total"] == pytest.approx(cold.cost["total"], rel=1e-6)
-    assert warm.solver["build_time_s"] == cold.solver["build_time_s"]  # the NLP was built once
+    assert warm.solver["warm_start"] == "primal-dual"
+    again = ip.solve(wp)
+    assert again.solver["build_time_s"] == cold.solver["build_time_s"]  # the NLP was built once
+    np.testing.assert_allclose(again.x, cold.x, atol=1e-9)  # same cold solve, same answer
 
 
 def test_auto_nodes_follow_segment_length() -> None:

@@ -141,6 +141,7 @@ class _Nlp:
     problem: dict[str, Any] = field(default_factory=dict, repr=False)
     options: dict[str, Any] = field(default_factory=dict, repr=False)
     warm_solver: ca.Function | None = None
+    warm_build_time_s: float = 0.0
 
     def warm(self) -> ca.Function:
         """A second solver of the same NLP tuned for warm starts (built on first use).
@@ -168,7 +169,7 @@ class _Nlp:
             else:
                 opts["fatrop"].update({"mu_init": 1e-5, "bound_push": 1e-8})
             self.warm_solver = ca.nlpsol("planner_warm", self.shape.solver, self.problem, opts)
-            self.build_time_s += time.perf_counter() - t0
+            self.warm_build_time_s = time.perf_counter() - t0
         return self.warm_solver
 
 
@@ -1156,6 +1157,8 @@ class TrajectoryPlanner:
         plan.solver["warm_start"] = (
             "primal-dual" if duals else ("primal" if warm_start is not None else "none")
         )
+        if duals:
+            plan.solver["warm_build_time_s"] = nlp.warm_build_time_s
         plan._solution = {
             "shape": nlp.shape,
             "w": wopt,
