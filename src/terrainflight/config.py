@@ -270,7 +270,7 @@ class ControllerConfig(_Section):
     qp_warm_start: bool = Field(True, description="start HPIPM from the shifted previous solution")
     qp_tol: float = Field(1e-6, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)")
     hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = Field(
-        "robust", description="HPIPM interior-point preset"
+        "speed", description="HPIPM interior-point preset"
     )
     max_consecutive_failures: int = Field(
         5, ge=1, description="failed QPs in a row before the NMPC re-initializes and commands hover"
