@@ -121,8 +121,10 @@ def test_land_touches_down_and_disarms(flat: Terrain) -> None:
     assert log["z"][-1] == pytest.approx(120.0, abs=1e-9)
     assert math.hypot(log["x"][-1] - 6.0, log["y"][-1] - 5.0) < 0.1
     assert log["rotor_max"][-1] < 1.0  # rotors spun down
-    # touchdown was slow
+    # touchdown was slow, and the descent began only over the landing point
     assert np.min(log["vz"]) > -1.1
+    descending = log["vz"] < -0.2
+    assert np.all(np.hypot(log["x"][descending] - 6.0, log["y"][descending] - 5.0) < 0.35)
     assert any("touchdown" in e["detail"] for e in log.events)
 
 

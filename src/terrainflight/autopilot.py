@@ -194,6 +194,8 @@ class AutopilotGains:
     """descent speed close to the ground [m/s]."""
     land_slow_height_m: float = 1.5
     """below this height above ground the landing slows down [m]."""
+    land_approach_radius_m: float = 0.3
+    """a landing at a given point descends once within this horizontal distance of it [m]."""
     touchdown_speed: float = 0.15
     """vertical speed below which the vehicle may have landed [m/s]."""
     touchdown_time_s: float = 0.5
@@ -516,6 +518,7 @@ class Autopilot:
         self._last_est_t: float | None = None
         self._z_target = 0.0
         self._land_t0 = 0.0
+        self._land_approach = False
         self._touchdown_since: float | None = None
         self.takeoff_done = False
         # offboard
@@ -574,10 +577,11 @@ class Autopilot:
         self._apply_offboard()
 
     def land(self, t: float, est: StateEstimate, xy: np.ndarray | None = None) -> None:
-        """Descend at ``xy`` [m] (default: the current position), detect touchdown, disarm."""
+        """Land at ``xy`` [m] (default: here): fly there at the current height, descend, detect touchdown, disarm."""
         self.p_sp = est.p.copy()
         if xy is not None:
             self.p_sp[:2] = np.asarray(xy, float)[:2]
+        self._land_approach = xy is not None
         self.v_ff = np.zeros(3)
         self.yaw_sp = float(est.eta[2])
         self._land_t0 = t
@@ -666,13 +670,17 @@ class Autopilot:
                 self._set_mode(t, Mode.HOLD, "take-off complete")
         vz_override = None
         if self.mode is Mode.LAND:
-            speed = g.land_speed
             height = None if ground_z is None else est.p[2] - ground_z
-            if height is not None and height < g.land_slow_height_m:
-                speed = g.land_slow_speed
-            vz_override = -speed
-            self.p_sp[2] = est.p[2]
-            self._detect_touchdown(t, est, height)
+            if self._land_approach and math.hypot(*(self.p_sp[:2] - est.p[:2])) < g.land_approach_radius_m:
+                self._land_approach = False
+                self._land_t0 = t
+            if not self._land_approach:  # descend (while approaching, hold the height)
+                speed = g.land_speed
+                if height is not None and height < g.land_slow_height_m:
+                    speed = g.land_slow_speed
+                vz_override = -speed
+                self.p_sp[2] = est.p[2]
+                self._detect_touchdown(t, est, height)
             if self.mode is Mode.LANDED:
                 self.thrust_sp = 0.0
                 return

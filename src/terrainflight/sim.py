@@ -191,7 +191,7 @@ class Idle:
 
 @dataclass(frozen=True)
 class Land:
-    """Descend at ``xy`` (default: here) until touchdown and disarm."""
+    """Land at ``xy`` (default: here): fly there at the current height, descend until touchdown, disarm."""
 
     xy: tuple[float, float] | None = None
     max_duration_s: float = 120.0
