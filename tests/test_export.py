@@ -273,6 +273,9 @@ def test_csv_resampled_at_rate(folder: Folder, tmp_path: Path) -> None:
     # flown path at 10 Hz
     fl = read_csv_columns(run_export(folder.path, "csv", out=tmp_path / "f.csv", source="flight").path)
     assert np.allclose(np.diff(fl["t"]), 0.1, atol=1e-9) and "fx_est" in fl
+    src_fl = read_csv_columns(folder.path / "flight.csv")
+    k = np.searchsorted(src_fl["t"], fl["t"] + 1e-9, side="right") - 1
+    assert list(fl["phase"]) == list(src_fl["phase"][k]) and set(fl["phase"]) == {"takeoff", "track", "land"}
 
 
 # --------------------------------------------------------------------------- #

@@ -875,7 +875,7 @@ def geojson_document(results: Results, tolerance_m: float) -> dict[str, Any]:
 # CSV resampling
 # --------------------------------------------------------------------------- #
 def resample(cols: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, np.ndarray]:
-    """Linearly resample numeric columns on a uniform time grid.
+    """Linearly resample columns on a uniform time grid.
 
     Parameters
     ----------
@@ -888,8 +888,8 @@ def resample(cols: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, np.nda
     Returns
     -------
     dict of str to numpy.ndarray
-        Same numeric columns at ``t = t0, t0 + 1/rate, ...`` (the last sample at
-        or before the end time).
+        Same columns at ``t = t0, t0 + 1/rate, ...`` (the last sample at or
+        before the end time); text columns take the latest sample's value.
     """
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise InputError(f"--rate must be a positive number of Hz, got {rate_hz}")
@@ -899,8 +899,12 @@ def resample(cols: Mapping[str, np.ndarray], rate_hz: float) -> dict[str, np.nda
     n = math.floor((t[-1] - t[0]) * rate_hz + 1e-9) + 1
     tn = t[0] + np.arange(n) / rate_hz
     out: dict[str, np.ndarray] = {"t": tn}
+    prev = np.clip(np.searchsorted(t, tn + 1e-9, side="right") - 1, 0, len(t) - 1)
     for name, v in cols.items():
-        if name == "t" or v.dtype == object:
+        if name == "t":
+            continue
+        if v.dtype == object:  # text such as 'phase': the value of the latest sample
+            out[name] = v[prev]
             continue
         if name in ("roll", "pitch", "yaw"):
             u = np.interp(tn, t, np.unwrap(v))
