@@ -477,3 +477,24 @@ def test_extra_force_enters_the_plant_and_the_true_force_log() -> None:
     err = deviation(log, (0.0, 0.0, 50.0))
     assert np.max(err[log["t"] > 9.0]) < 0.02
     assert np.max(err[log["t"] > 9.0]) < 0.2 * np.max(err)
+
+
+def test_observer_sees_the_setpoint_the_controller_just_sent() -> None:
+    """Order at a control step: controller, then observer (its command is applied until the next step)."""
+    sent: dict[float, float] = {}
+    seen: dict[float, float] = {}
+
+    def ctrl(t: float, est: StateEstimate) -> OffboardSetpoint:
+        roll = 0.05 * math.sin(3.0 * t)
+        sent[t] = roll
+        return OffboardSetpoint(roll, 0.0, 0.0, thrust_mps2=GRAVITY)
+
+    def observer(t: float, est: StateEstimate, cmd: AttitudeCommand) -> None:
+        seen[t] = float(cmd.eta[0])
+
+    sim = Simulator(P, None, None, STILL, start_state=airborne((0.0, 0.0, 50.0)), observer=observer)
+    sim.run_phase("offboard", Offboard(ctrl, duration_s=1.0))
+    assert sim.phase == "offboard"
+    common = sorted(set(sent) & set(seen))
+    assert len(common) >= 49
+    np.testing.assert_allclose([seen[t] for t in common], [sent[t] for t in common], atol=1e-12)

@@ -140,7 +140,13 @@ class LogInfo:
 
 
 Observer = Callable[[float, StateEstimate, AttitudeCommand], LogInfo | None]
-"""Called at every control step in every phase with ``(t, estimate, command)``."""
+"""Called at every control step in every phase with ``(t, estimate, command)``.
+
+Order at a control step: new estimate -> offboard controller (if the phase has
+one) -> observer -> log row. The observer's ``command`` is what the autopilot
+tracks from ``t`` until the next control step (the controller's new setpoint
+in offboard mode, the autopilot's own otherwise).
+"""
 
 
 # --------------------------------------------------------------------------- #
@@ -774,6 +780,11 @@ class Simulator:
         return self.status is not None
 
     @property
+    def phase(self) -> str:
+        """Name of the current (or last) phase."""
+        return self._current_phase
+
+    @property
     def phase_time(self) -> float:
         """Time since the current phase started [s]."""
         return self.t - self.phases[-1].start if self.phases else self.t
@@ -903,13 +914,13 @@ class Simulator:
                 ap.update_estimate(t, self.estimate, gz)
                 self._note_events()
             if k % ctrl_div == 0:
-                if self.observer is not None and k != self._last_row_k:
-                    # before the controller: it sees the command applied over the last interval
-                    self._observe(t)
                 if controller is not None and not first:
                     sp = self._ask(controller, t, self.estimate)
                     if sp is not None:
                         ap.set_offboard_setpoint(t, sp)
+                if self.observer is not None and k != self._last_row_k:
+                    # after the controller: it sees the command applied from now to the next step
+                    self._observe(t)
                 if k != self._last_row_k:  # a phase boundary's row belongs to the phase that ended
                     self._log_row(t)
                     if self.progress is not None and k % self._progress_div == 0:
