@@ -167,3 +167,54 @@ def test_full_mission_on_scenario1_dem(tmp_path, dem_dir):
     assert s["agl"]["min_m"] >= mission.altitude.min_m - 0.3
     assert s["landing_error_m"] <= 0.5
     assert s["tracking"]["rms_m"] < 0.03
+
+
+POLY = {
+    "name": "polynomial-wind",
+    "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
+    "waypoints": {"crs": "local", "points": [[0, 0], [8, 8]]},
+    "controller": {"ekf": {"force_noise": 3.0}},
+    "wind": {"mean_mps": [4.0, 0.0, 0.0], "turbulence": "light", "seed": 3},
+    "simulation": {"seed": 5},
+}
+
+
+def test_polynomial_path_with_sharp_corners_in_wind():
+    """Paper Sec. 5.3: a polynomial path with sharp corners under 4 m/s wind with light
+    turbulence. The paper reports 20 cm maximum error; we require max <= 10 cm, RMS <= 3 cm."""
+    from terrainflight.reference import PolynomialReference
+
+    mission = mission_from_dict(POLY)
+    ref = PolynomialReference.paper_test()
+    log = fly_mission(mission, ref, load_terrain(mission))
+    assert log.exit_status is ExitStatus.COMPLETE, log.reason
+    rows = log.rows_in(["follow"])
+    err = log.tracking_error()[rows]
+    assert rows.sum() >= 0.95 * ref.duration * mission.controller.rate_hz
+    assert float(np.max(err)) <= 0.10
+    assert float(np.sqrt(np.mean(err**2))) <= 0.03
+    # the wind really acted: mean true force along the wind of more than 1 N
+    assert float(np.mean(log["fx_true"][rows])) > 1.0
+
+
+def test_polynomial_reference_is_flat_consistent():
+    """The reference's thrust and attitude reproduce its own acceleration through the
+    planner model (differential flatness), and its pieces join smoothly at the corners."""
+    from terrainflight import vehicle as V
+    from terrainflight.reference import PolynomialReference
+
+    ref = PolynomialReference.paper_test()
+    t = np.linspace(0.0, ref.duration, 2001)
+    x, u = ref.sample_many(t)
+    f = V.planner_model(V.FRIENDS_HEXACOPTER)
+    vdot = V.PLANNER_STATE.sl("v")
+    acc = np.array([np.asarray(f(xi, ui)).ravel()[vdot] for xi, ui in zip(x[::50], u[::50], strict=True)])
+    np.testing.assert_allclose(acc, u[::50, 4:7], atol=1e-9)
+    # corners: the vehicle stops there, and velocity is continuous everywhere
+    corners_t = ref.t_corner
+    xc, _ = ref.sample_many(corners_t)
+    np.testing.assert_allclose(xc[:, 0:3], ref.corners, atol=1e-12)
+    np.testing.assert_allclose(xc[:, 3:6], 0.0, atol=1e-12)
+    dt = t[1] - t[0]
+    a_max = np.max(np.linalg.norm(u[:, 4:7], axis=1))
+    assert np.max(np.linalg.norm(np.diff(x[:, 3:6], axis=0), axis=1)) <= 1.01 * a_max * dt

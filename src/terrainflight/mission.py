@@ -170,7 +170,7 @@ def _within(sim: Simulator, target: np.ndarray, pos_tol: float, speed_tol: float
 
 def fly_mission(
     mission: Mission,
-    plan: Plan,
+    plan: Plan | Reference,
     terrain: Terrain,
     *,
     use_mpc: bool = True,
@@ -183,8 +183,9 @@ def fly_mission(
     ----------
     mission : Mission
         Vehicle, controller, wind and simulation settings.
-    plan : Plan
-        A successful plan (``plan.ok``).
+    plan : Plan or Reference
+        A successful plan (``plan.ok``), or any reference trajectory with
+        ``sample``/``duration`` (e.g. :class:`~terrainflight.reference.PolynomialReference`).
     terrain : Terrain
     use_mpc : bool
         False flies the hand-over and the plan with the autopilot's PID
@@ -198,17 +199,20 @@ def fly_mission(
     -------
     FlightLog
     """
-    if not plan.ok:
+    if isinstance(plan, Plan) and not plan.ok:
         raise MethodFailure(f"cannot fly a plan with status {plan.status!r}")
     params = mission.vehicle_params()
     ctrl = mission.controller
     use_ekf = ctrl.use_ekf if use_ekf is None else use_ekf
     sim_cfg = mission.simulation
-    x0 = plan.x[0]
+    x0, _ = plan.sample(0.0)
     start = x0[PLANNER_STATE.sl("p")].copy()
     yaw0 = float(x0[PLANNER_STATE.idx("yaw")])
-    end = plan.x[-1][PLANNER_STATE.sl("p")].copy()
-    land_xy = (float(plan.waypoints[-1, 0]), float(plan.waypoints[-1, 1]))
+    end = plan.sample(plan.duration)[0][PLANNER_STATE.sl("p")].copy()
+    if isinstance(plan, Plan):
+        land_xy = (float(plan.waypoints[-1, 0]), float(plan.waypoints[-1, 1]))
+    else:
+        land_xy = (float(end[0]), float(end[1]))
     takeoff_h = sim_cfg.takeoff_height_m or mission.altitude.desired_m
     total = plan.duration + 40.0
     wind = Wind.from_config(
@@ -273,7 +277,7 @@ def fly_mission(
     return sim.finish()
 
 
-def _plan_reference(plan: Plan, t: float) -> tuple[np.ndarray, np.ndarray, float]:
+def _plan_reference(plan: Plan | Reference, t: float) -> tuple[np.ndarray, np.ndarray, float]:
     x, _ = plan.sample(t)
     return (
         x[PLANNER_STATE.sl("p")].copy(),
