@@ -131,6 +131,9 @@ def test_wind_from_config_is_seeded_and_sums_its_parts() -> None:
     parts = a.mean + a.turbulence.velocity(t) + a.gusts[0].velocity(t)
     np.testing.assert_allclose(ta, parts, atol=1e-12)
     np.testing.assert_allclose(a.velocity(t), ta, atol=1e-12)
+    desc = a.describe()
+    assert desc["config"]["seed"] == 3 and desc["config"]["turbulence"] == "light"
+    assert desc["turbulence"]["sigma_mps"][2] == pytest.approx(0.1 * LIGHT_W20)
 
 
 def test_calm_and_mean_only_wind_are_constant() -> None:

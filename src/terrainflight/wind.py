@@ -323,6 +323,8 @@ class Wind:
         self.mean = np.asarray(mean_mps, float).reshape(3)
         self.turbulence = turbulence
         self.gusts = tuple(gusts)
+        self.config: WindConfig | None = None
+        """The mission-file section this wind was built from (set by :meth:`from_config`)."""
 
     @classmethod
     def calm(cls) -> Wind:
@@ -353,7 +355,9 @@ class Wind:
             speed = max(float(np.linalg.norm(mean)), cfg.min_advection_mps)
             params = DrydenParams.low_altitude(w20, height, speed)
             turb = DrydenTurbulence(params, dt_s, duration_s, np.random.default_rng(cfg.seed), mean)
-        return cls(mean, turb, [Gust.from_config(g) for g in cfg.gusts])
+        wind = cls(mean, turb, [Gust.from_config(g) for g in cfg.gusts])
+        wind.config = cfg
+        return wind
 
     def velocity(self, t: np.ndarray | float) -> np.ndarray:
         """Air velocity, ENU [m/s], at times ``t`` [s]; shape ``(*t.shape, 3)``."""
@@ -384,6 +388,8 @@ class Wind:
     def describe(self) -> dict[str, object]:
         """JSON-ready summary (for ``flight.json``)."""
         out: dict[str, object] = {"mean_mps": self.mean.tolist(), "gusts": len(self.gusts)}
+        if self.config is not None:
+            out["config"] = self.config.model_dump(mode="json")
         if self.turbulence is not None:
             p = self.turbulence.params
             out["turbulence"] = {
