@@ -216,3 +216,18 @@ def test_identification_command_excites_every_axis_throughout() -> None:
             assert np.count_nonzero(np.diff(c[half, i])) >= 5
     again = identification_command(30.0, amplitude_rad=(0.1, 0.2, 0.3), seed=4)
     assert all(again(ti) == cmd(ti) for ti in t[::97])
+
+
+def test_sysid_identifies_table_2_time_constants_from_the_simulation() -> None:
+    """The autopilot + plant, identified with sysid.py, gives the MPC's first-order loop (Table 2)."""
+    from terrainflight import sysid
+    from terrainflight.sim import identification_command
+
+    r = attitude_response(P, identification_command(30.0, seed=1), 30.0, rate_hz=100.0)
+    ident = sysid.identify(r.attitude_log(), window=(0.0, 30.0))
+    for axis, tau_paper in TABLE2_TAU.items():
+        fit = ident.axes[axis].first_order
+        assert fit is not None and ident.axes[axis].identified_first
+        assert fit.params["tau"] == pytest.approx(tau_paper, rel=0.15), axis
+        assert fit.params["K"] == pytest.approx(1.0, abs=0.15), axis
+        assert fit.vaf > 0.95 and fit.vaf_validation > 0.95

@@ -50,7 +50,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import casadi as ca
 import numpy as np
@@ -75,6 +75,9 @@ from terrainflight.vehicle import (
     rk4_step,
 )
 from terrainflight.wind import Wind
+
+if TYPE_CHECKING:
+    from terrainflight.sysid import AttitudeLog
 
 S = HEXA_STATE
 _P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
@@ -1216,6 +1219,19 @@ class StepResponse:
         """Columns by name (``t, roll_cmd, pitch_cmd, yaw_cmd, roll, pitch, yaw``)."""
         arr = np.column_stack([self.t, self.cmd, self.att])
         return {c: arr[:, i] for i, c in enumerate(self.COLUMNS)}
+
+    def attitude_log(self) -> AttitudeLog:
+        """The response as a :class:`terrainflight.sysid.AttitudeLog` (airborne throughout)."""
+        from terrainflight.sysid import AttitudeLog
+
+        return AttitudeLog(
+            t=self.t - self.t[0],
+            cmd=self.cmd.copy(),
+            att=self.att.copy(),
+            airborne=np.ones(self.t.size, dtype=bool),
+            source="simulation",
+            airborne_from="simulation",
+        )
 
     def write_csv(self, path: str | Path) -> Path:
         """Write the columns as CSV (the format ``sysid.read_csv`` reads)."""
