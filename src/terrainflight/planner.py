@@ -894,6 +894,7 @@ class TrajectoryPlanner:
                     "acceptable_iter": 10,
                     "mu_strategy": "adaptive",
                     "linear_solver": "mumps",
+                    "min_refinement_steps": 0,  # measured: -10..15 % solve time, same iterations
                     "sb": "yes",
                 },
                 "print_time": False,
