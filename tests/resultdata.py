@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import rasterio
 from pyproj import Transformer
-from scipy.interpolate import CubicSpline, RegularGridInterpolator
+from scipy.interpolate import CubicSpline, RectBivariateSpline
 
 from terrainflight.config import load_mission
 from terrainflight.data import demo_mission_path
@@ -40,6 +40,17 @@ G = 9.80665
 H_DES = 3.0
 
 
+class Surface:
+    """Interpolating bicubic spline of a grid, as the planner fits it; called with points (n, 2) as (y, x)."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> None:
+        self._f = RectBivariateSpline(y, x, z, kx=3, ky=3, s=0)
+
+    def __call__(self, yx: np.ndarray) -> np.ndarray:
+        yx = np.atleast_2d(np.asarray(yx, dtype=float))
+        return np.asarray(self._f.ev(yx[:, 0], yx[:, 1]), dtype=float)
+
+
 @dataclass
 class Folder:
     """Paths and the arrays the folder was built from (for assertions)."""
@@ -49,8 +60,8 @@ class Folder:
     origin: tuple[float, float]
     waypoints_lonlat: np.ndarray
     waypoints_local: np.ndarray
-    terrain: RegularGridInterpolator
-    clearance: RegularGridInterpolator
+    terrain: Surface
+    clearance: Surface
     bounds_lonlat: tuple[float, float, float, float]
 
 
@@ -104,8 +115,8 @@ def make_result_folder(path: Path, with_flight: bool = True, seed: int = 0) -> F
     mission = load_mission(demo_mission_path())
     crs, (ox, oy), gx, gy, gz, gcl = _terrain_grid()
     np.savez(path / "terrain.npz", x=gx, y=gy, z=gz, clearance_z=gcl)
-    terrain = RegularGridInterpolator((gy, gx), gz)
-    clearance = RegularGridInterpolator((gy, gx), gcl)
+    terrain = Surface(gx, gy, gz)
+    clearance = Surface(gx, gy, gcl)
 
     to_crs = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
     to_ll = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
@@ -135,13 +146,13 @@ def make_result_folder(path: Path, with_flight: bool = True, seed: int = 0) -> F
     traj = dict(
         t=t, x=xy[:, 0], y=xy[:, 1], z=z, vx=vx, vy=vy, vz=vz, roll=roll, pitch=pitch, yaw=yaw,
         thrust=thrust, roll_cmd=roll, pitch_cmd=pitch, yaw_cmd=yaw, ax=ax, ay=ay, az=az,
-        terrain_z=ground, agl=z - clear,
+        terrain_z=ground, agl=z - ground,  # as the planner writes it: above the raw terrain
     )  # fmt: skip
     _write_csv(path / "trajectory.csv", TRAJECTORY_COLUMNS, traj)
 
     wp_idx = [int(np.argmin(np.hypot(xy[:, 0] - w[0], xy[:, 1] - w[1]))) for w in wps]
     wp_err = [float(np.hypot(*(xy[i] - w))) for i, w in zip(wp_idx, wps, strict=True)]
-    agl = traj["agl"]
+    agl = z - clear  # plan.json's AGL figures are above the clearance surface
     lon0, lat0 = to_ll.transform(ox, oy)
     plan = {
         "status": "optimal",
@@ -185,8 +196,8 @@ def make_result_folder(path: Path, with_flight: bool = True, seed: int = 0) -> F
 def _write_flight(
     path: Path,
     traj: dict[str, np.ndarray],
-    terrain: RegularGridInterpolator,
-    clearance: RegularGridInterpolator,
+    terrain: Surface,
+    clearance: Surface,
     rng: np.random.Generator,
 ) -> None:
     rate = 50.0

@@ -209,3 +209,16 @@ def test_synthetic_plan_without_crs_or_terrain_grid(tmp_path: Path) -> None:
     parsed = _parse(build_report(dst))
     assert parsed.tables["plan-summary"]["crs"][1] == "\u2013"
     assert len(parsed.images) == len(PLAN_PNGS | FLIGHT_PNGS)
+
+
+def test_plan_height_above_clearance_matches_plan_json(folder: Folder) -> None:
+    """The report's height above the clearance surface (from terrain.npz) reproduces plan.json's figures."""
+    from terrainflight.export import load_results
+
+    res = load_results(folder.path)
+    tr = res.trajectory
+    assert res.terrain is not None
+    agl = tr["z"] - res.terrain.clearance(tr["x"], tr["y"])
+    assert abs(agl.min() - res.plan["agl"]["min_m"]) < 1e-6
+    assert abs(agl.max() - res.plan["agl"]["max_m"]) < 1e-6
+    assert abs(res.terrain.height(tr["x"], tr["y"]) - tr["terrain_z"]).max() < 1e-6

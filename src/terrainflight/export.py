@@ -43,7 +43,7 @@ from typing import Any, Literal
 import numpy as np
 from pyproj import CRS, Transformer
 from pyproj.exceptions import CRSError
-from scipy.interpolate import RegularGridInterpolator
+from scipy.interpolate import RectBivariateSpline, RegularGridInterpolator
 
 from terrainflight.errors import InputError
 
@@ -153,26 +153,33 @@ class TerrainGrid:
     clearance_z: np.ndarray
 
     @functools.cached_property
-    def _interpolators(self) -> dict[str, RegularGridInterpolator]:
-        return {
-            name: RegularGridInterpolator(
-                (self.y, self.x), g, method="linear", bounds_error=False, fill_value=None
-            )
-            for name, g in (("z", self.z), ("clearance_z", self.clearance_z))
-        }
+    def _interpolators(self) -> dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
+        out: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {}
+        for name, g in (("z", self.z), ("clearance_z", self.clearance_z)):
+            if np.all(np.isfinite(g)) and min(g.shape) >= 4:
+                # the interpolating cubic spline: the same surface the planner fitted to these nodes
+                spline = RectBivariateSpline(self.y, self.x, g, kx=3, ky=3, s=0)
+                out[name] = lambda yy, xx, f=spline: f.ev(yy, xx)
+            else:  # nodata (e.g. outside a corridor crop) or a tiny grid: bilinear, NaN where unknown
+                lin = RegularGridInterpolator((self.y, self.x), g, method="linear")
+                out[name] = lambda yy, xx, f=lin: f(np.stack([yy, xx], axis=-1))
+        return out
 
     def _interp(self, name: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        f = self._interpolators[name]
         xx = np.clip(np.asarray(x, dtype=float), self.x[0], self.x[-1])
         yy = np.clip(np.asarray(y, dtype=float), self.y[0], self.y[-1])
-        return f(np.stack([yy.ravel(), xx.ravel()], axis=-1)).reshape(xx.shape)
+        return np.asarray(self._interpolators[name](yy.ravel(), xx.ravel()), dtype=float).reshape(xx.shape)
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear terrain height [m] at local ``(x, y)`` [m], clamped to the grid."""
+        """Terrain height [m] at local ``(x, y)`` [m], clamped to the grid.
+
+        Interpolating bicubic spline (the planner's surface through these nodes);
+        bilinear when the grid has nodata cells.
+        """
         return self._interp("z", x, y)
 
     def clearance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear clearance-surface height [m] at local ``(x, y)`` [m]."""
+        """Clearance-surface height [m] at local ``(x, y)`` [m] (interpolated as :meth:`height`)."""
         return self._interp("clearance_z", x, y)
 
 

@@ -54,7 +54,14 @@ DPI = 110
 PLAN_COLOUR = "#d62728"
 FLIGHT_COLOUR = "#1f77b4"
 BAND_COLOUR = "#2ca02c"
-PHASE_COLOURS = ("#fdd9a0", "#d6e9f8", "#e5d8f0", "#d9f0d3", "#f8d6d6", "#eeeeee")
+PHASE_COLOURS = (
+    "#fdd9a0",
+    "#d6e9f8",
+    "#e5d8f0",
+    "#f1e8c6",
+    "#f8d6d6",
+    "#e6e6e6",
+)  # no green: the band is green
 _MAP_COLOURS = ("#e8f0d8", "#c9d9a6", "#d8c79a", "#b89a7a", "#f2efe9")  # valley green to rock and snow
 _MAP_CMAP = LinearSegmentedColormap.from_list("tf_map", list(_MAP_COLOURS))
 #: per-step MPC solve time columns looked for in flight.csv [ms]
@@ -189,17 +196,25 @@ def _phases(res: Results) -> list[tuple[str, float, float]]:
 
 
 def _shade_phases(
-    axes: Iterable[Axes], phases: Sequence[tuple[str, float, float]], label_top: bool = True
+    axes: Iterable[Axes],
+    phases: Sequence[tuple[str, float, float]],
+    label_top: bool = True,
+    min_label_width: float = 0.06,
 ) -> None:
+    """Shade each phase; name it above the first axes when it spans ``min_label_width`` of the flight
+    (narrower phases are named in the legend only, so labels do not overlap)."""
     names = list(dict.fromkeys(n for n, _, _ in phases))
     colour = {n: PHASE_COLOURS[i % len(PHASE_COLOURS)] for i, n in enumerate(names)}
     axes = list(axes)
     for ax in axes:
         for name, a, b in phases:
             ax.axvspan(a, b, color=colour[name], alpha=0.6, lw=0, zorder=0)
-    if label_top and axes:
+    if label_top and axes and phases:
         ax = axes[0]
+        span = max(b for _, _, b in phases) - min(a for _, a, _ in phases)
         for name, a, b in phases:
+            if b - a < min_label_width * span:
+                continue
             ax.text(
                 (a + b) / 2,
                 1.01,
@@ -402,7 +417,8 @@ def _fig_topdown(res: Results, title: str, with_flight: bool) -> Figure:
             fmiss = float(np.nanmin(np.hypot(fl["x"] - w[0], fl["y"] - w[1])))
             text = f"WP{i}: plan {miss:.2f} m, flight {fmiss:.2f} m away"
             worst = max(miss, fmiss)
-        z.set_title(text, fontsize=9, color="k" if worst <= (sigma or 0.5) else "tab:red")
+        ok = worst <= (sigma or 0.5) * (1 + 1e-3) + 1e-6  # the planner may use the tolerance in full
+        z.set_title(text, fontsize=9, color="k" if ok else "tab:red")
         z.tick_params(labelsize=7)
         z.set_xlabel("east [m]", fontsize=8)
         if i == 0:
@@ -629,7 +645,7 @@ def _fig_mpc(res: Results) -> Figure:
     if col is not None:
         a1, a2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2.2, 1.0]})
         phases = _phases(res)
-        _shade_phases([a1], phases)
+        _shade_phases([a1], phases, min_label_width=0.12)
         a1.plot(fl["t"], fl[col], ".", ms=1.5, color="k", label="per control step")
         a1.set_xlabel("time [s]")
         a1.set_ylabel("MPC solve time [ms]")
