@@ -498,3 +498,22 @@ def test_observer_sees_the_setpoint_the_controller_just_sent() -> None:
     common = sorted(set(sent) & set(seen))
     assert len(common) >= 49
     np.testing.assert_allclose([seen[t] for t in common], [sent[t] for t in common], atol=1e-12)
+
+
+def test_non_finite_setpoints_are_rejected_and_end_in_hold() -> None:
+    target = (0.0, 0.0, 50.0)
+    inner = PositionOffboard(P, target)
+
+    def broken(t: float, est: StateEstimate) -> OffboardSetpoint:
+        sp = inner(t, est)
+        return sp if t < 2.0 else OffboardSetpoint(math.nan, 0.0, 0.0, thrust_mps2=sp.thrust_mps2)
+
+    sim = Simulator(P, None, None, STILL, start_state=airborne(target))
+    sim.run_phase("offboard", Offboard(broken, duration_s=5.0))
+    log = sim.finish()
+    assert log.exit_status is ExitStatus.COMPLETE
+    assert np.all(np.isfinite(log["x"]))
+    assert sim.autopilot.mode is Mode.HOLD and sim.autopilot.rejected_setpoints > 100
+    assert log.summary()["mpc"]["failures"] == sim.autopilot.rejected_setpoints
+    assert sum(e["kind"] == "setpoint" for e in log.events) == 1
+    assert np.max(deviation(log, target)) < 0.02

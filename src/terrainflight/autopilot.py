@@ -524,6 +524,8 @@ class Autopilot:
         # offboard
         self.offboard_sp: OffboardSetpoint | None = None
         self.offboard_t = -math.inf
+        self.rejected_setpoints = 0
+        """Offboard setpoints refused for non-finite values."""
         # rate loop state
         self._rate_int = [0.0, 0.0, 0.0]
         self._w_prev: tuple[float, float, float] | None = None
@@ -607,12 +609,26 @@ class Autopilot:
         lim = self.gains.vel_i_limit
         self.position.integral[:] = seed if n <= lim else seed * (lim / n)
 
-    def set_offboard_setpoint(self, t: float, sp: OffboardSetpoint) -> None:
-        """Receive an offboard setpoint at time ``t`` [s]; applied at once in offboard mode."""
+    def set_offboard_setpoint(self, t: float, sp: OffboardSetpoint) -> bool:
+        """Receive an offboard setpoint at time ``t`` [s]; applied at once in offboard mode.
+
+        A setpoint with a non-finite attitude or thrust is rejected (as if it
+        never arrived: the timeout then switches to hold).
+
+        Returns
+        -------
+        bool
+            Whether the setpoint was accepted.
+        """
+        thrust = sp.thrust_mps2 if sp.thrust_mps2 is not None else sp.thrust_normalized
+        if not all(math.isfinite(float(v)) for v in (sp.roll, sp.pitch, sp.yaw, thrust)):  # type: ignore[arg-type]
+            self.rejected_setpoints += 1
+            return False
         self.offboard_sp = sp
         self.offboard_t = t
         if self.mode is Mode.OFFBOARD:
             self._apply_offboard()
+        return True
 
     def _apply_offboard(self) -> None:
         sp = self.offboard_sp

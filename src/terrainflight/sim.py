@@ -715,6 +715,7 @@ class Simulator:
         self._current_phase = "init"
         self._last_sp: OffboardSetpoint | None = None
         self._last_sp_k = -1
+        self._last_sp_rejected = False
         self._last_row_k = -1
         self._last_est_k = -1
         self._info: LogInfo | None = None
@@ -846,7 +847,10 @@ class Simulator:
                 return self._end_phase(
                     rec, "aborted", "controller gave no setpoint at hand-over", ExitStatus.ABORTED
                 )
-            ap.set_offboard_setpoint(self.t, sp)
+            if not ap.set_offboard_setpoint(self.t, sp):
+                return self._end_phase(
+                    rec, "aborted", "controller gave a non-finite setpoint at hand-over", ExitStatus.ABORTED
+                )
             ap.start_offboard(self.t)
         elif isinstance(phase, Hold):
             if phase.position is not None:
@@ -882,6 +886,7 @@ class Simulator:
         self.controller_time_s += time.perf_counter() - c0
         if sp is not None:
             self._last_sp, self._last_sp_k = sp, self.k
+            self._last_sp_rejected = False
         return sp
 
     def _loop(
@@ -919,8 +924,16 @@ class Simulator:
             if k % ctrl_div == 0:
                 if controller is not None and not first:
                     sp = self._ask(controller, t, self.estimate)
-                    if sp is not None:
-                        ap.set_offboard_setpoint(t, sp)
+                    if sp is not None and not ap.set_offboard_setpoint(t, sp):
+                        self._last_sp_rejected = True
+                        if ap.rejected_setpoints == 1:
+                            self.events.append(
+                                {
+                                    "t": t,
+                                    "kind": "setpoint",
+                                    "detail": "non-finite offboard setpoint rejected",
+                                }
+                            )
                 if self.observer is not None and k != self._last_row_k:
                     # after the controller: it sees the command applied from now to the next step
                     self._observe(t)
@@ -1060,7 +1073,7 @@ class Simulator:
             x[2] - cz,
             0.0 if self.on_ground else 1.0,
             math.nan if sp is None or sp.solve_time_s is None else 1e3 * sp.solve_time_s,
-            math.nan if sp is None else (1.0 if sp.ok else 0.0),
+            math.nan if sp is None else (1.0 if sp.ok and not self._last_sp_rejected else 0.0),
             float(rotors.min()),
             float(rotors.max()),
         ]
