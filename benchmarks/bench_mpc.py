@@ -83,13 +83,13 @@ def closed_loop(
     for i in range(round(duration / DT)):
         t = i * DT
         z = x + rng.normal(0.0, NOISE)
-        tic, tic_cpu = time.perf_counter(), time.thread_time()
+        tic, tic_cpu = time.perf_counter(), time.process_time()
         if u_prev is not None:
             ekf.predict(u_prev, DT)
         ekf.update(z)
         u, yaw_cmd = control(t, ekf)
         times.append(time.perf_counter() - tic)
-        cpu.append(time.thread_time() - tic_cpu)
+        cpu.append(time.process_time() - tic_cpu)
         u_prev = np.r_[u, yaw_cmd]
         x = np.asarray(plant(x, u, np.r_[F_TRUE, yaw_cmd]), dtype=float).ravel()
         xr, _ = plan.sample(t + DT)
@@ -104,7 +104,7 @@ def closed_loop(
         "p99_ms": float(np.percentile(ms, 99)),
         "max_ms": float(ms.max()),
         "mean_ms": float(ms.mean()),
-        # CPU time of this thread: what the step costs when it is not preempted by other load
+        # CPU time of the process (all its threads): what the step costs without preemption by other load
         "cpu_p50_ms": float(np.percentile(cpu_ms, 50)),
         "cpu_p99_ms": float(np.percentile(cpu_ms, 99)),
         "cpu_max_ms": float(cpu_ms.max()),
