@@ -669,7 +669,7 @@ def _fig_mpc(res: Results) -> Figure:
             fl["t"][0], period, f" control period {period:.0f} ms", va="bottom", fontsize=7, color="tab:red"
         )
         _lo, hi = a1.get_ylim()
-        a1.set_ylim(0, max(hi, period * 1.15))
+        a1.set_ylim(0, 1.35 * max(hi, period * 1.15))  # room for the legend above the points
         fig.suptitle("MPC solve time per control step (measured on the simulation machine)", fontsize=11)
     else:
         ax = fig.subplots()
