@@ -814,7 +814,12 @@ def _fmt(v: Any, key: str = "") -> str:
         return "; ".join(parts)
     if isinstance(v, str):
         return v
-    return json.dumps(v)
+    if isinstance(v, list) and not v:
+        return "none"
+    if isinstance(v, list) and len(v) > 2:
+        return f"{len(v)} entries (see the JSON file)"
+    text = json.dumps(v)
+    return text if len(text) <= 120 else text[:117] + "..."
 
 
 def _raw(v: Any) -> str:
@@ -833,11 +838,15 @@ def _label(key: str) -> str:
     """Readable label of a summary key: known keys by name, others from the key and its unit suffix."""
     if key in LABELS:
         return LABELS[key]
-    words = key.replace(".", " ")
-    for suffix, unit in _UNITS:
-        if words.endswith(suffix):
-            return f"{words[: -len(suffix)].replace('_', ' ')} [{unit}]"
-    return words.replace("_", " ")
+    parts, unit = [], ""
+    for part in key.split("."):
+        for suffix, u in _UNITS:
+            if part.endswith(suffix) and len(part) > len(suffix):
+                part, unit = part[: -len(suffix)], u  # a unit on a parent applies to its leaves
+                break
+        parts.append(part.replace("_", " "))
+    label = " ".join(parts)
+    return f"{label} [{unit}]" if unit else label
 
 
 class _MissionDumper(yaml.SafeDumper):
