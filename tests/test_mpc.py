@@ -339,3 +339,16 @@ def test_tracking_planned_trajectory_rms_below_2cm(mpc: NMPC) -> None:
     rms = float(np.sqrt(np.mean(np.square(err))))
     assert rms < 0.02, f"tracking RMS {rms:.4f} m"
     assert mpc.stats.qp_failures == 0
+
+
+def test_jit_and_interpreted_linearization_agree(mpc: NMPC) -> None:
+    plain = NMPC(P, ControllerConfig(jit=False), HoverReference((1.0, 2.0, 3.0), yaw=0.5))
+    mpc.reset()
+    mpc.set_reference(HoverReference((1.0, 2.0, 3.0), yaw=0.5))
+    x = V.MPC_STATE.pack(v=[0.3, -0.2, 0.1], eta=[0.05, -0.02, 0.4])
+    for i in range(3):
+        a = mpc.step(i * DT, x, np.array([0.5, -1.0, 0.2]))
+        b = plain.step(i * DT, x, np.array([0.5, -1.0, 0.2]))
+        np.testing.assert_allclose(a.mpc_input(), b.mpc_input(), atol=1e-8)
+        x = _step_plant(x, a, np.zeros(3))
+    assert not plain.jit_active
