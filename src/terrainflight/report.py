@@ -800,6 +800,8 @@ def _fmt(v: Any, key: str = "") -> str:
         if key.endswith(("lon", "lat")):
             return f"{v:.7f}"  # degrees: 1e-7 deg is about 1 cm
         return f"{v:.1f}" if abs(v) >= 1e4 else f"{v:.4g}"
+    if isinstance(v, list) and not v:
+        return "none"
     if isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
         if len(v) > 8:
             return f"{len(v)} values, {_fmt(min(v))} to {_fmt(max(v))}"
@@ -814,8 +816,6 @@ def _fmt(v: Any, key: str = "") -> str:
         return "; ".join(parts)
     if isinstance(v, str):
         return v
-    if isinstance(v, list) and not v:
-        return "none"
     if isinstance(v, list) and len(v) > 2:
         return f"{len(v)} entries (see the JSON file)"
     text = json.dumps(v)
