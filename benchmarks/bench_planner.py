@@ -69,19 +69,21 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     first = planner.solve(wp)
     first_wall = time.perf_counter() - t0
-    cold_t, cold_it, statuses = [], [], []
+    cold_t, cold_cpu, cold_it, statuses = [], [], [], []
     for _ in range(solves):
         p = planner.solve(wp)
         cold_t.append(p.solver["solve_time_s"])
+        cold_cpu.append(p.solver["solve_cpu_s"])
         cold_it.append(p.solver["iterations"])
         statuses.append(p.status)
     rng = np.random.default_rng(seed)
-    warm_t, warm_it = [], []
+    warm_t, warm_cpu, warm_it = [], [], []
     prev = first
     for _ in range(solves):
         moved = wp + np.vstack([[0.0, 0.0], rng.uniform(-0.2, 0.2, (wp.shape[0] - 1, 2))])
         p = planner.solve(moved, warm_start=prev if prev.ok else None)
         warm_t.append(p.solver["solve_time_s"])
+        warm_cpu.append(p.solver["solve_cpu_s"])
         warm_it.append(p.solver["iterations"])
         statuses.append(p.status)
         prev = p
@@ -95,15 +97,52 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
         "build_time_s": first.solver["build_time_s"],
         "first_solve_wall_s": first_wall,
         "cold_solve_s": cold,
+        "cold_solve_cpu_s": _stats(cold_cpu),
         "cold_iterations_median": float(np.median(cold_it)),
         "warm_solve_s": _stats(warm_t),
+        "warm_solve_cpu_s": _stats(warm_cpu),
         "warm_iterations_median": float(np.median(warm_it)),
+        "warm_build_time_s": p.solver.get("warm_build_time_s", 0.0),
         "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
         "duration_s": first.duration,
         "paper_mean_s": paper,
         "target_median_s": target,
         "meets_target_cold": cold["median"] <= target,
+        "meets_target_warm": float(np.median(warm_t)) <= target,
     }
+
+
+def bench_terrain_eval(name: str, solves: int) -> list[dict]:
+    """``casadi.interpolant('bspline')`` vs the surface's ``Function.bspline`` inside the NLP."""
+    mission = load_mission(EXAMPLES / SCENARIOS[name][0])
+    terrain = load_terrain(mission)
+    wp = terrain.waypoints_local
+    rows = []
+    for how in ("interpolant", "bspline"):
+        t0 = time.perf_counter()
+        planner = TrajectoryPlanner(
+            terrain, mission.vehicle_params(), mission.altitude, mission.planner, terrain_eval=how
+        )
+        first = planner.solve(wp)
+        setup = time.perf_counter() - t0
+        cpu = [planner.solve(wp).solver["solve_cpu_s"] for _ in range(solves)]
+        rows.append(
+            {
+                "scenario": name,
+                "terrain_eval": how,
+                "grid_nodes": int(terrain.clearance.grid.z.size),
+                "setup_and_first_solve_s": setup,
+                "build_time_s": first.solver["build_time_s"],
+                "solve_cpu_median_s": float(np.median(cpu)),
+                "iterations": first.solver["iterations"],
+            }
+        )
+        print(
+            f"  {name:14s} {how:11s} grid {terrain.clearance.grid.z.size:6d} nodes  "
+            f"set-up + first solve {setup:6.2f} s  solve CPU median {np.median(cpu):6.3f} s",
+            flush=True,
+        )
+    return rows
 
 
 def zigzag_mission(segments: int, nodes: int) -> object:
@@ -115,7 +154,7 @@ def zigzag_mission(segments: int, nodes: int) -> object:
         heading += (1 if k % 2 else -1) * rng.uniform(0.4, 0.9)
         pts.append(pts[-1] + 12.0 * np.array([np.cos(heading), np.sin(heading)]))
     p = np.asarray(pts)
-    p -= p.mean(axis=0)
+    p -= 0.5 * (p.min(axis=0) + p.max(axis=0))
     span = float(np.max(np.ptp(p, axis=0))) + 80.0
     return mission_from_dict(
         {
@@ -147,13 +186,15 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
         terrain = load_terrain(m)
         planner = TrajectoryPlanner(terrain, m.vehicle_params(), m.altitude, m.planner)
         first = planner.solve(terrain.waypoints_local)
-        times, iters, ok = [], [], []
+        times, cpu, iters, ok = [], [], [], []
         for _ in range(solves):
             p = planner.solve(terrain.waypoints_local)
             times.append(p.solver["solve_time_s"])
+            cpu.append(p.solver["solve_cpu_s"])
             iters.append(p.solver["iterations"])
             ok.append(p.ok)
         med = float(np.median(times))
+        med_cpu = float(np.median(cpu))
         rows.append(
             {
                 "solver": solver,
@@ -162,13 +203,16 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
                 "build_time_s": first.solver["build_time_s"],
                 "solve_median_s": med,
                 "solve_per_segment_s": med / k,
+                "solve_cpu_median_s": med_cpu,
+                "solve_cpu_per_segment_s": med_cpu / k,
                 "iterations_median": float(np.median(iters)),
                 "all_ok": bool(all(ok)),
             }
         )
         print(
             f"  {solver:6s} {k:3d} segments {k * nodes:5d} nodes  build {first.solver['build_time_s']:6.2f} s  "
-            f"solve {med:7.3f} s  per segment {1e3 * med / k:7.2f} ms  it {np.median(iters):5.0f}  "
+            f"solve {med:7.3f} s  per segment {1e3 * med / k:7.2f} ms  CPU per segment {1e3 * med_cpu / k:7.2f} ms  "
+            f"it {np.median(iters):5.0f}  "
             f"{'ok' if all(ok) else 'FAILED'}",
             flush=True,
         )
@@ -180,6 +224,7 @@ def main() -> None:
     ap.add_argument("--solves", type=int, default=50, help="solves per scenario and mode")
     ap.add_argument("--quick", action="store_true", help="5 solves, scaling up to 16 segments")
     ap.add_argument("--solvers", default="ipopt,fatrop")
+    ap.add_argument("--scaling-only", action="store_true", help="run only the segment scaling")
     args = ap.parse_args()
     solves = 5 if args.quick else args.solves
     solvers = args.solvers.split(",")
@@ -189,9 +234,11 @@ def main() -> None:
     results: list[dict] = []
     print(f"trajectory optimizer benchmark: {solves} solves per case, load average {load0:.2f}, "
           f"{os.cpu_count()} cores (timings on a shared machine are noisy)")  # fmt: skip
+    print("wall-clock solve times [s]; 'cpu' = process CPU time of the median solve; targets on the median")
     print(f"{'scenario':14s} {'solver':6s} {'nodes':>5s} {'build':>6s} | {'cold mean':>9s} {'median':>7s} "
-          f"{'p95':>7s} {'it':>4s} | {'warm med':>8s} {'it':>4s} | {'paper':>6s} {'target':>6s}")  # fmt: skip
-    for name, (path, _, _) in SCENARIOS.items():
+          f"{'p95':>7s} {'cpu':>6s} {'it':>4s} | {'warm mean':>9s} {'median':>7s} {'p95':>7s} {'cpu':>6s} "
+          f"{'it':>4s} | {'paper':>6s} {'target':>6s} cold/warm")  # fmt: skip
+    for name, (path, _, _) in [] if args.scaling_only else SCENARIOS.items():
         m = load_mission(EXAMPLES / path)
         dem = m.dem_path()
         if dem is not None and not dem.is_file():
@@ -201,17 +248,28 @@ def main() -> None:
             r = bench_scenario(name, solver, solves)
             results.append(r)
             c, w = r["cold_solve_s"], r["warm_solve_s"]
+            cc, wc = r["cold_solve_cpu_s"], r["warm_solve_cpu_s"]
+            verdict = "/".join(
+                "meets" if r[k] else "MISSES" for k in ("meets_target_cold", "meets_target_warm")
+            )
             print(
                 f"{name:14s} {solver:6s} {r['nodes']:5d} {r['build_time_s']:6.2f} | {c['mean']:9.3f} "
-                f"{c['median']:7.3f} {c['p95']:7.3f} {r['cold_iterations_median']:4.0f} | "
-                f"{w['median']:8.3f} {r['warm_iterations_median']:4.0f} | {r['paper_mean_s']:6.3f} "
-                f"{r['target_median_s']:6.2f} {'meets' if r['meets_target_cold'] else 'MISSES'} {r['statuses']}",
+                f"{c['median']:7.3f} {c['p95']:7.3f} {cc['median']:6.3f} {r['cold_iterations_median']:4.0f} | "
+                f"{w['mean']:9.3f} {w['median']:7.3f} {w['p95']:7.3f} {wc['median']:6.3f} "
+                f"{r['warm_iterations_median']:4.0f} | {r['paper_mean_s']:6.3f} {r['target_median_s']:6.2f} "
+                f"{verdict} {r['statuses']}",
                 flush=True,
             )
+    print("terrain evaluation inside the NLP (IPOPT)")
+    terrain_eval: list[dict] = []
+    for name in () if args.scaling_only else ("scenario1", "wall_high_ktf"):
+        m = load_mission(EXAMPLES / SCENARIOS[name][0])
+        if m.dem_path() is None or m.dem_path().is_file():
+            terrain_eval += bench_terrain_eval(name, max(3, solves // 5))
     print("scaling (20 nodes per segment, solve time per segment; target: no worse than linear growth)")
     scaling: list[dict] = []
     for solver in solvers:
-        scaling += bench_scaling(solver, sizes, 20, 3)
+        scaling += bench_scaling(solver, sizes, 20, 5)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(
         json.dumps(
@@ -225,6 +283,7 @@ def main() -> None:
                 },
                 "solves": solves,
                 "scenarios": results,
+                "terrain_eval": terrain_eval,
                 "scaling": scaling,
             },
             indent=2,

@@ -302,23 +302,27 @@ def test_wall_footprint_keeps_horizontal_clearance() -> None:
     assert xs[near, S.idx("z")].min() >= 7.0 + 2.5 - 0.1
 
 
-def test_infeasible_max_height_falls_back_to_soft() -> None:
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_infeasible_max_height_falls_back_to_soft(solver: str) -> None:
     # 34 nodes of at most 1 s for 30 m: the window 2.5..3.5 m would need a slow vertical
     # climb and descent at the wall, which does not fit; an arc does.
-    d = _wall(altitude__max_m=3.5, planner__nodes_per_segment=34)
+    d = _wall(altitude__max_m=3.5, planner__nodes_per_segment=34, planner__solver=solver)
     with pytest.warns(SoftMaxHeightWarning, match="could not be held"):
         plan = plan_mission(mission_from_dict(d))
     assert plan.ok
     tries = plan.solver["attempts"]
     assert [t["soft"] for t in tries] == [False, True]
-    assert tries[0]["return_status"] != "Solve_Succeeded"
+    assert "Succe" not in tries[0]["return_status"] and "SUCCESS" not in tries[0]["return_status"]
     s = plan.soft_max_height
     assert s is not None and s["max_excess_m"] > 0.5
     assert abs(s["worst_at"][0]) < 5.0  # exceeded at the wall
     agl = plan.x[1:, S.idx("z")] - plan.clearance_z[1:]
     assert agl.min() >= 2.5 - TOL  # h- stays hard
     assert np.max(agl - 3.5) == pytest.approx(s["max_excess_m"], abs=1e-6)
-    assert plan.warnings and "h+" in plan.warnings[0]
+    assert any(w.startswith("h+ = 3.5 m could not be held") for w in plan.warnings)
+    # so few nodes cut the wall's corners between nodes: the dense re-check says so
+    assert plan.agl["dense_min_m"] < 2.4
+    assert any("between nodes" in w for w in plan.warnings)
 
 
 # --------------------------------------------------------------------------- #

@@ -99,6 +99,14 @@ class SoftMaxHeightWarning(UserWarning):
     """The maximum height h+ could not be held and was relaxed."""
 
 
+class DenseClearanceWarning(UserWarning):
+    """Between the nodes the path comes closer to the terrain than h- (too few nodes)."""
+
+
+DENSE_TOLERANCE_M = 0.1
+"""How far below h- the dense re-check may go before :class:`DenseClearanceWarning` [m]."""
+
+
 # --------------------------------------------------------------------------- #
 # Problem shape and the built NLP
 # --------------------------------------------------------------------------- #
@@ -1087,6 +1095,15 @@ class TrajectoryPlanner:
         if not plan.ok and has_max and mode == "auto" and not soft_first:
             plan = self._attempt(wp, x0, nodes, True, warm_start, attempts)
         plan.solver["attempts"] = attempts
+        dense = plan.agl["dense_min_m"]
+        if plan.ok and dense < self.altitude.min_m - DENSE_TOLERANCE_M:
+            at = plan.agl["dense_min_at"]
+            msg = (
+                f"between nodes the path comes to {dense:.2f} m above the terrain (h- = {self.altitude.min_m} m) "
+                f"at x {at[0]:.1f} m, y {at[1]:.1f} m, z {at[2]:.1f} m; more nodes per segment would help"
+            )
+            plan.warnings.append(msg)
+            warnings.warn(msg, DenseClearanceWarning, stacklevel=2)
         if plan.soft_max_height and plan.soft_max_height.get("max_excess_m", 0.0) > 1e-3:
             s = plan.soft_max_height
             msg = (
@@ -1139,8 +1156,9 @@ class TrajectoryPlanner:
         ret = str(stats.get("return_status", "unknown"))
         if nlp.shape.solver == "ipopt":
             status: PlanStatus = _IPOPT_OK.get(ret, "failed")  # type: ignore[assignment]
-        else:
+        else:  # fatrop's own flag is a number; casadi's unified status names it
             status = "optimal" if stats.get("success", False) else "failed"
+            ret = f"{stats.get('unified_return_status', 'unknown')} (fatrop flag {ret})"
         wopt = np.asarray(sol["x"]).ravel()
         gopt = np.asarray(sol["g"]).ravel()
         attempts.append(
@@ -1405,6 +1423,7 @@ def run_plan(
 
 __all__ = [
     "TRAJECTORY_COLUMNS",
+    "DenseClearanceWarning",
     "Plan",
     "SoftMaxHeightWarning",
     "TerrainEvaluator",
