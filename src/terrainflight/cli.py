@@ -137,7 +137,7 @@ def plan(
     elif not quiet:
         s = result.solver
         typer.echo(
-            f"plan {result.status}: {result.duration:.1f} s over {len(result.nodes_per_segment)} segments, "
+            f"plan {result.status}: {result.duration:.1f} s over {len(result.nodes_per_segment)} segment(s), "
             f"{s['name']} {s['iterations']} iterations, build {s['build_time_s']:.2f} s, "
             f"solve {s['solve_time_s']:.3f} s"
         )

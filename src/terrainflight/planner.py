@@ -181,10 +181,6 @@ class _Nlp:
         return self.warm_solver
 
 
-def _node_names() -> tuple[str, ...]:
-    return S.labels
-
-
 class _Progress(ca.Callback):
     """IPOPT iteration callback forwarding (iteration, objective, infeasibility)."""
 
@@ -955,10 +951,13 @@ class TrajectoryPlanner:
             options=opts,
         )
 
+    def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
+        return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft,
+                      terrain_eval=self._hc_sx.how)  # fmt: skip
+
     def nlp_for(self, nodes: tuple[int, ...], soft: bool) -> _Nlp:
         """The NLP for this shape, built on first use and cached."""
-        shape = _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft,
-                       terrain_eval=self._hc_sx.how)  # fmt: skip
+        shape = self._shape(nodes, soft)
         if shape not in self._cache:
             self._cache[shape] = self._build(shape)
         return self._cache[shape]
@@ -1124,8 +1123,8 @@ class TrajectoryPlanner:
         warm_start: Plan | None,
         attempts: list[dict[str, Any]],
     ) -> Plan:
+        built_now = self._shape(nodes, soft) not in self._cache
         nlp = self.nlp_for(nodes, soft)
-        built_now = not attempts or attempts[-1].get("soft") != soft
         w0 = None
         duals: dict[str, np.ndarray] = {}
         solver = nlp.solver
