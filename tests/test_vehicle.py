@@ -23,7 +23,7 @@ def _models():
             V.planner_model(P),
             [
                 V.hover_state(V.PLANNER_STATE, [1, 2, 3], 0.4),
-                V.PLANNER_INPUT.pack(thrust=V.GRAVITY, eta_cmd=[0, 0, 0.4 / 0.9762]),
+                V.PLANNER_INPUT.pack(thrust=V.GRAVITY, eta_cmd=[0, 0, 0.4 / P.planner_attitude.K[2]]),
             ],
         ),
         (

@@ -26,8 +26,17 @@ diag(0.011, 0.015, 0.021) kg m^2, rotor ``motorConstant`` 8.54858e-6 N s^2,
 ``momentConstant`` 0.06 m, ``maxRotVelocity`` 1500 rad/s,
 ``timeConstantUp`` 0.0125 s. The arm length (0.25 m) is the rotor radius of
 that model rounded; the lumped drag coefficient is a typical value for a
-vehicle of that size (Kamel et al. identify 0.01-0.05 s/m). The inner-loop
-constants and limits are Table 1 (planner) and Table 2 (MPC) of the paper.
+vehicle of that size (Kamel et al. identify 0.01-0.05 s/m).
+
+Inner-loop constants: the preset ``friends-hexacopter`` carries the first-
+and second-order models *identified* (``terrainflight.sysid``) from attitude
+step responses of our own simulated autopilot + 6-DOF plant (60 s of random
+steps on all axes, seed 1; VAF 0.985-0.999), as the paper identified its
+Gazebo/PX4 vehicle; the first-order time constants agree with the paper's
+Table 2 within 4 %. The paper's Table 1 second-order values (omega about
+6 rad/s on roll and pitch) cannot coexist with Table 2's tau = 0.14-0.17 s in
+one vehicle, so the preset ``friends-paper`` keeps Tables 1 and 2 verbatim for
+reproducing the paper. Limits are Table 1 (planner) and Table 2 (MPC) in both.
 """
 
 from __future__ import annotations
@@ -185,17 +194,37 @@ FRIENDS_HEXACOPTER = VehicleParams(
         rotor_speed_max=1500.0,
         radius_m=0.45,
     ),
+    # identified from the simulated autopilot + plant (see the module docstring and
+    # tests/test_identified_preset.py, which repeats the identification)
+    # Yaw gains are 1: the loop has integral action (zero steady-state error), and a
+    # gain other than 1 on the unbounded yaw angle would pull a constant heading away
+    # in the MPC's prediction (the first-order fit gives 1.07 only to mimic the
+    # second-order shape).
     planner_attitude=SecondOrderAttitude(
-        K=(0.9757, 0.9862, 0.9762),
-        omega=(6.2179, 6.0429, 3.8762),
-        xi=(0.9353, 0.9216, 0.8653),
+        K=(0.992, 0.997, 1.0),
+        omega=(11.97, 11.54, 5.92),
+        xi=(0.808, 0.903, 0.807),
     ),
-    mpc_attitude=FirstOrderAttitude(K=(0.9951, 0.9634, 0.9900), tau=(0.1430, 0.1650, 0.3020)),
+    mpc_attitude=FirstOrderAttitude(K=(1.029, 1.038, 1.0), tau=(0.149, 0.170, 0.310)),
     planner_limits=PlannerLimits(),
     mpc_limits=MpcLimits(),
 )
 
-PRESETS: dict[str, VehicleParams] = {FRIENDS_HEXACOPTER.name: FRIENDS_HEXACOPTER}
+FRIENDS_PAPER = FRIENDS_HEXACOPTER.model_copy(
+    update={
+        "name": "friends-paper",
+        # Table 1 of the paper (second order, planner and EKF)
+        "planner_attitude": SecondOrderAttitude(
+            K=(0.9757, 0.9862, 0.9762),
+            omega=(6.2179, 6.0429, 3.8762),
+            xi=(0.9353, 0.9216, 0.8653),
+        ),
+        # Table 2 of the paper (first order, MPC)
+        "mpc_attitude": FirstOrderAttitude(K=(0.9951, 0.9634, 0.9900), tau=(0.1430, 0.1650, 0.3020)),
+    }
+)
+
+PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER)}
 
 
 def _deep_update(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
