@@ -23,6 +23,7 @@ DEM's vertical datum [m]. See ``docs/terrain.md``.
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,10 +49,12 @@ CROP_PAD_CELLS = 2
 CLEARANCE_EPS_M = 1e-3
 #: Vertical allowance added to the clearance target for sampling between lattice points [m].
 CLEARANCE_VERTICAL_M = 0.01
-#: Deficit of the clearance spline below its target that counts as none (round-off) [m].
-CLEARANCE_TOL_M = 1e-9
+#: Deficit of the clearance spline below its target that counts as none (within the vertical allowance) [m].
+CLEARANCE_TOL_M = 1e-3
+#: Factor on the deficit by which nodes beside a dip are raised (> 1 converges in fewer rounds).
+CLEARANCE_OVERSHOOT = 1.25
 #: Rounds of local correction before the clearance surface is shifted globally.
-CLEARANCE_ROUNDS = 6
+CLEARANCE_ROUNDS = 3
 #: Values beyond this magnitude are nodata whatever the file declares [m].
 NODATA_ABS_LIMIT = 1e6
 
@@ -258,6 +261,9 @@ class Terrain:
         The specification of a synthetic terrain (its exact shape).
     notes : list of str
         What loading did (reprojection, filled holes, unit conversion, ...).
+    timings : dict of str to float
+        Wall-clock time of the loading steps [s] (``read_s``, ``fill_resample_s``,
+        ``fit_s``, ``clearance_s``, ``total_s``).
     """
 
     grid: Grid
@@ -275,6 +281,7 @@ class Terrain:
     clearance_grid: Grid | None = field(default=None, repr=False)
     synthetic: SyntheticTerrain | None = None
     notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
     _transformers: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     # -- heights ------------------------------------------------------------ #
@@ -731,23 +738,32 @@ def _dip_allowance(f: np.ndarray) -> np.ndarray:
     the lower sample by ``c / 8 * (1 - 2 d / c)^2`` when ``d = |f1 - f0| < c / 2``
     (an interior minimum), else not at all. Each sample gets the larger dip of
     the intervals beside it, summed over the two axes. ``_dip_allowance(-f)``
-    is how far the surface may rise above its samples.
+    is how far the surface may rise above its samples. Computed in float32
+    (meant for small quantities such as differences of two surfaces).
     """
-    out = np.zeros_like(f)
+    f = np.asarray(f, dtype=np.float32)
+    out = np.zeros(f.shape, dtype=np.float32)
     for axis in (0, 1):
-        g = np.moveaxis(f, axis, 0)
-        if g.shape[0] < 3:
+        g = f if axis == 0 else np.ascontiguousarray(f.T)
+        n = g.shape[0]
+        if n < 3:
             continue
         curv = np.zeros_like(g)
-        curv[1:-1] = np.maximum(g[:-2] - 2 * g[1:-1] + g[2:], 0.0)
-        c = np.maximum(curv[:-1], curv[1:])
+        np.subtract(g[:-2] + g[2:], 2 * g[1:-1], out=curv[1:-1])
+        np.maximum(curv, 0.0, out=curv)
+        c = np.maximum(curv[:-1], curv[1:])  # per interval
         d = np.abs(g[1:] - g[:-1])
-        safe = np.where(c > 0, c, 1.0)
-        dip = np.where(c > 0, c / 8 * np.clip(1 - 2 * d / safe, 0.0, None) ** 2, 0.0)
-        side = np.zeros_like(g)
-        side[:-1] = dip
-        side[1:] = np.maximum(side[1:], dip)
-        out += np.moveaxis(side, 0, axis)
+        # (1 - 2 d / c)^+ ^2 * c / 8, zero where c == 0
+        q = np.divide(d, c, out=np.full_like(c, np.inf), where=c > 0)
+        np.multiply(q, -2.0, out=q)
+        q += 1.0
+        np.maximum(q, 0.0, out=q)
+        dip = q * q * c * 0.125
+        side = np.empty_like(g)
+        side[0] = dip[0]
+        side[-1] = dip[-1]
+        np.maximum(dip[:-1], dip[1:], out=side[1:-1])  # the larger of the intervals on both sides
+        out += side if axis == 0 else side.T
     return out
 
 
@@ -827,7 +843,7 @@ def clearance_surface(
         bump = ndimage.maximum_filter(np.maximum(deficit, 0.0), size=3, mode="nearest")[0::2, 0::2]
         hit = bump > CLEARANCE_TOL_M
         raised += int(hit.sum())
-        zc = zc + np.where(hit, bump + CLEARANCE_EPS_M, 0.0)
+        zc = zc + np.where(hit, CLEARANCE_OVERSHOOT * bump + CLEARANCE_EPS_M, 0.0)
         clear = Surface(Grid(g.x, g.y, zc))
     deficit = float(_deficit(clear.height_grid(xl, yl), target).max())
     if deficit > CLEARANCE_TOL_M:
@@ -1142,6 +1158,7 @@ def load_terrain(mission: Mission) -> Terrain:
     crs = mission.waypoints.crs
     if cfg.synthetic is not None:
         return _load_synthetic(cfg, cfg.synthetic, pts, crs, radius, margin)
+    tic = time.perf_counter()
     path = mission.dem_path()
     assert path is not None
     reader = _DemReader(path, cfg.resolution_m)
@@ -1169,6 +1186,7 @@ def load_terrain(mission: Mission) -> Terrain:
         warped_at_resolution = reader.vrt is not None and cfg.resolution_m is not None
     finally:
         reader.close()
+    t_read = time.perf_counter() - tic
     terrain = _prepare(
         raw,
         local,
@@ -1185,6 +1203,7 @@ def load_terrain(mission: Mission) -> Terrain:
     terrain.origin_lonlat = origin_lonlat
     terrain.source = str(path)
     terrain.notes = notes + terrain.notes
+    terrain.timings = {"read_s": t_read, **terrain.timings, "total_s": time.perf_counter() - tic}
     return terrain
 
 
@@ -1193,6 +1212,7 @@ def _load_synthetic(
 ) -> Terrain:
     if crs not in ("local", "dem"):
         raise InputError(f"waypoints.crs: {crs} needs a DEM; a synthetic terrain has only the local frame")
+    tic = time.perf_counter()
     full = synthetic_grid(spec)
     x0, y0, x1, y1 = full.bounds
     for k, (px, py) in enumerate(pts):
@@ -1204,9 +1224,11 @@ def _load_synthetic(
     pad = cfg.crop_margin_m + radius + margin + CROP_PAD_CELLS * spec.resolution_m
     lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
     raw = _crop_grid(full, lo[0], lo[1], hi[0], hi[1])
+    t_read = time.perf_counter() - tic
     terrain = _prepare(raw, pts, cfg, radius, margin, name=f"synthetic:{spec.kind}", crs=None, resample=True)
     terrain.source = f"synthetic:{spec.kind}"
     terrain.synthetic = spec
+    terrain.timings = {"read_s": t_read, **terrain.timings, "total_s": time.perf_counter() - tic}
     return terrain
 
 
@@ -1221,6 +1243,7 @@ def _prepare(
     resample: bool,
 ) -> Terrain:
     """Fill, resample, dilate and fit a cropped grid (shared by DEM and synthetic terrains)."""
+    tic = time.perf_counter()
     halfwidth = cfg.corridor_halfwidth_m + radius + margin
     raw, notes = fill_nodata(raw, local, cfg.max_fill_cells, halfwidth, name=name)
     dx, dy = raw.resolution
@@ -1228,16 +1251,23 @@ def _prepare(
     grid, base = raw, None
     if resample and cfg.resolution_m is not None and not math.isclose(cfg.resolution_m, max(dx, dy)):
         grid = resample_grid(raw, cfg.resolution_m, "terrain", crs)
-        if radius > 0:  # the DEM's own peaks, dilated at its resolution, then the maximum per new cell
+        if radius > 0 and cfg.resolution_m > max(dx, dy):  # keep the DEM's own peaks when coarsening
             base_raw = Grid(raw.x, raw.y, disk_max_filter(raw.z, dx, dy, reach + 0.5 * math.hypot(dx, dy)))
             base = resample_grid(base_raw, cfg.resolution_m, "max", crs)
         notes.append(f"resampled from {max(dx, dy):g} m to {cfg.resolution_m:g} m (GDAL)")
+    t_fit = time.perf_counter()
     surface = Surface(grid, smoothing=cfg.smoothing)
+    t_clear = time.perf_counter()
     if radius > 0:
         clear, clear_grid, more = clearance_surface(surface, reach, base)
         notes += more
     else:
         clear, clear_grid = surface, grid
+    timings = {
+        "fill_resample_s": t_fit - tic,
+        "fit_s": t_clear - t_fit,
+        "clearance_s": time.perf_counter() - t_clear,
+    }
     return Terrain(
         grid=grid,
         surface=surface,
@@ -1248,4 +1278,5 @@ def _prepare(
         waypoints_local=np.asarray(local, dtype=float).copy(),
         clearance_grid=clear_grid,
         notes=notes,
+        timings=timings,
     )
