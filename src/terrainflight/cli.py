@@ -181,8 +181,7 @@ def _flight_runner(quiet: bool, as_json: bool, run: Callable[..., T]) -> T:
             if not bar.tasks[fly_task].visible:
                 bar.update(plan_task, visible=False)
                 bar.update(fly_task, visible=True, total=total)
-            if round(t * 50) % 10 == 0:
-                bar.update(fly_task, completed=min(t, total), info=f"{phase}  t = {t:5.1f} s")
+            bar.update(fly_task, completed=min(t, total), info=f"{phase}  t = {t:5.1f} s")
 
         return guarded(lambda: run(progress=progress, plan_progress=plan_progress))
 

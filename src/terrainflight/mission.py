@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from terrainflight.autopilot import OffboardSetpoint, StateEstimate
+from terrainflight.autopilot import Mode, OffboardSetpoint, StateEstimate
 from terrainflight.config import Mission, load_mission
 from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
 from terrainflight.errors import InputError, MethodFailure
@@ -50,7 +50,7 @@ from terrainflight.vehicle import EKF_INPUT, EKF_STATE, GRAVITY, PLANNER_STATE, 
 from terrainflight.wind import Wind
 
 Progress = Callable[[str, float, float], None]
-"""``progress(phase, t_sim, t_total_estimate)``: called at every control step [s]."""
+"""``progress(phase, t_sim, t_total_estimate)``: called every 0.2 s of simulated time [s]."""
 
 
 # --------------------------------------------------------------------------- #
@@ -89,6 +89,11 @@ class DisturbanceObserver:
         self._t = t
 
     def __call__(self, t: float, est: StateEstimate, cmd: AttitudeCommand) -> LogInfo:
+        if cmd.mode in (Mode.IDLE, Mode.LANDED):
+            # standing on the ground: the support force is no disturbance to learn;
+            # start afresh at the next step in the air
+            self._t = None
+            return LogInfo(force_estimate=np.zeros(3))
         self.advance(t, est)
         self._u = EKF_INPUT.pack(thrust=cmd.thrust_mps2, eta_cmd=cmd.eta)
         return LogInfo(force_estimate=self.ekf.f_ext.copy())
@@ -229,9 +234,9 @@ def fly_mission(
         start_xy=(float(start[0]), float(start[1])),
         start_yaw=yaw0,
         observer=observer,
+        progress=None if progress is None else (lambda s: progress(s.phase, s.t, total)),
+        progress_interval_s=0.2,
     )
-    if progress is not None:
-        _wrap_progress(sim, progress, total)
 
     if use_mpc:
         nmpc = NMPC(params, ctrl)
@@ -284,16 +289,6 @@ def _plan_reference(plan: Plan | Reference, t: float) -> tuple[np.ndarray, np.nd
         x[PLANNER_STATE.sl("v")].copy(),
         float(x[PLANNER_STATE.idx("yaw")]),
     )
-
-
-def _wrap_progress(sim: Simulator, progress: Progress, total: float) -> None:
-    inner = sim._log_row  # the one per-control-step hook of the simulator
-
-    def log_row(t: float) -> None:
-        inner(t)
-        progress(sim._current_phase, t, total)
-
-    sim._log_row = log_row  # type: ignore[method-assign]
 
 
 def summary_options(mission: Mission) -> dict[str, Any]:
