@@ -39,9 +39,10 @@ thus states that stay constant along a segment. The variables and
 constraints are ordered stage by stage, which is what fatrop needs; IPOPT gets
 the very same NLP.
 
-The terrain enters as a CasADi call node (``never_inline``) to the
-``Function.bspline`` of the surface, so the rest of the NLP is pure SX with
-exact first and second derivatives.
+The terrain below all nodes enters as one call node of a mapped B-spline
+function (:class:`TerrainEvaluator`: ``casadi.interpolant('bspline')`` on the
+clearance grid, or the surface's own ``Function.bspline``), so the rest of the
+NLP is pure SX with exact first and second derivatives.
 
 The NLP is built once per problem shape (nodes per segment, solver, soft or
 hard h+) and re-solved with parameters (waypoints, yaw targets, desired
