@@ -18,40 +18,26 @@ from pathlib import Path
 
 import numpy as np
 
-from terrainflight.config import mission_from_dict
-from terrainflight.mission import fly_mission
-from terrainflight.reference import PolynomialReference
-from terrainflight.terrain import load_terrain
-
-MISSION = {
-    "name": "polynomial-wind",
-    "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
-    "waypoints": {"crs": "local", "points": [[0, 0], [8, 8]]},
-    "controller": {"ekf": {"force_noise": 3.0}},
-    "wind": {"mean_mps": [4.0, 0.0, 0.0], "turbulence": "light", "seed": 3},
-    "simulation": {"seed": 5},
-}
+from terrainflight.mission import POLYNOMIAL_TEST, polynomial_test
 
 
 def main(out_dir: Path) -> None:
     """Fly the polynomial test with and without the EKF and print the errors."""
-    mission = mission_from_dict(MISSION)
-    terrain = load_terrain(mission)
-    reference = PolynomialReference.paper_test()
-    print(f"polynomial path: {len(reference.corners)} corners, {reference.duration:.1f} s, wind 4 m/s east")
+    print(
+        f"polynomial path under {POLYNOMIAL_TEST['wind']['mean_mps'][0]:.0f} m/s east wind, light turbulence"
+    )
     for use_ekf in (True, False):
-        log = fly_mission(mission, reference, terrain, use_ekf=use_ekf)
+        log, reference = polynomial_test(use_ekf)
         rows = log.rows_in(["follow"])
         err = log.tracking_error()[rows]
         label = "with EKF   " if use_ekf else "without EKF"
         print(
-            f"  {label}: {log.exit_status.value}, tracking RMS {100 * np.sqrt(np.mean(err**2)):.1f} cm, "
-            f"max {100 * err.max():.1f} cm (paper: 20 cm max)"
+            f"  {label}: {log.exit_status.value}, {len(reference.corners)} corners, {reference.duration:.1f} s, "
+            f"tracking RMS {100 * np.sqrt(np.mean(err**2)):.1f} cm, max {100 * err.max():.1f} cm "
+            "(paper: 20 cm max)"
         )
         if use_ekf:
-            json_path, csv_path = log.write(
-                out_dir, desired_agl_m=mission.altitude.desired_m, tracking_phases=["follow"]
-            )
+            json_path, csv_path = log.write(out_dir, desired_agl_m=3.0, tracking_phases=["follow"])
             print(f"  wrote {json_path} and {csv_path}")
 
 

@@ -169,28 +169,16 @@ def test_full_mission_on_scenario1_dem(tmp_path, dem_dir):
     assert s["tracking"]["rms_m"] < 0.03
 
 
-POLY = {
-    "name": "polynomial-wind",
-    "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
-    "waypoints": {"crs": "local", "points": [[0, 0], [8, 8]]},
-    "controller": {"ekf": {"force_noise": 3.0}},
-    "wind": {"mean_mps": [4.0, 0.0, 0.0], "turbulence": "light", "seed": 3},
-    "simulation": {"seed": 5},
-}
-
-
 def test_polynomial_path_with_sharp_corners_in_wind():
     """Paper Sec. 5.3: a polynomial path with sharp corners under 4 m/s wind with light
     turbulence. The paper reports 20 cm maximum error; we require max <= 10 cm, RMS <= 3 cm."""
-    from terrainflight.reference import PolynomialReference
+    from terrainflight.mission import polynomial_test
 
-    mission = mission_from_dict(POLY)
-    ref = PolynomialReference.paper_test()
-    log = fly_mission(mission, ref, load_terrain(mission))
+    log, ref = polynomial_test()
     assert log.exit_status is ExitStatus.COMPLETE, log.reason
     rows = log.rows_in(["follow"])
     err = log.tracking_error()[rows]
-    assert rows.sum() >= 0.95 * ref.duration * mission.controller.rate_hz
+    assert rows.sum() >= 0.95 * ref.duration * 50.0
     assert float(np.max(err)) <= 0.10
     assert float(np.sqrt(np.mean(err**2))) <= 0.03
     # the wind really acted: mean true force along the wind of more than 1 N

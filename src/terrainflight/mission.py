@@ -375,6 +375,37 @@ def _report(out: Path) -> list[Path]:
 
 
 # --------------------------------------------------------------------------- #
+# The paper's polynomial tracking test (Sec. 5.3)
+# --------------------------------------------------------------------------- #
+POLYNOMIAL_TEST = {
+    "name": "polynomial-wind",
+    "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
+    "waypoints": {"crs": "local", "points": [[0, 0], [8, 8]]},
+    "controller": {"ekf": {"force_noise": 3.0}},
+    "wind": {"mean_mps": [4.0, 0.0, 0.0], "turbulence": "light", "seed": 3},
+    "simulation": {"seed": 5},
+}
+"""Mission settings of the polynomial test: flat ground, 4 m/s east wind, light turbulence."""
+
+
+def polynomial_test(use_ekf: bool = True) -> tuple[FlightLog, Any]:
+    """Fly the paper's polynomial path with sharp corners under 4 m/s wind (Sec. 5.3).
+
+    Returns
+    -------
+    (FlightLog, PolynomialReference)
+        The flight (tracking statistics over the ``follow`` phase) and the path.
+    """
+    from terrainflight.config import mission_from_dict
+    from terrainflight.reference import PolynomialReference
+
+    mission = mission_from_dict(POLYNOMIAL_TEST)
+    reference = PolynomialReference.paper_test(height_m=mission.altitude.desired_m)
+    log = fly_mission(mission, reference, load_terrain(mission), use_ekf=use_ekf)
+    return log, reference
+
+
+# --------------------------------------------------------------------------- #
 # The demo
 # --------------------------------------------------------------------------- #
 @contextlib.contextmanager
@@ -426,6 +457,7 @@ __all__ = [
     "demo_mission_file",
     "flight_summary",
     "fly_mission",
+    "polynomial_test",
     "run_demo",
     "run_fly",
 ]
