@@ -352,3 +352,18 @@ def test_jit_and_interpreted_linearization_agree(mpc: NMPC) -> None:
         np.testing.assert_allclose(a.mpc_input(), b.mpc_input(), atol=1e-8)
         x = _step_plant(x, a, np.zeros(3))
     assert not plain.jit_active
+
+
+def test_default_reference_is_hover_at_the_first_state() -> None:
+    ctrl = NMPC(P, ControllerConfig(jit=False))
+    x = V.MPC_STATE.pack(p=[3.0, -1.0, 2.0], eta=[0.0, 0.0, 1.2])
+    x0 = x.copy()
+    for i in range(int(2.0 / DT)):
+        cmd = ctrl.step(i * DT, x, np.zeros(3))
+        assert cmd.status is StepStatus.OK
+        x = _step_plant(x, cmd, np.zeros(3))
+    ref = ctrl.reference
+    assert isinstance(ref, HoverReference)
+    np.testing.assert_allclose(ref.position, x0[:3])
+    assert ref.yaw == pytest.approx(1.2)
+    assert np.linalg.norm(x[:3] - x0[:3]) < 0.01

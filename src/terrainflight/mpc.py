@@ -556,6 +556,8 @@ class NMPC:
         Command
         """
         x = mpc_state_of(x_est)
+        if np.all(np.isfinite(x)):
+            self._last_x = x.copy()
         if self._prepared is None or self._prepared["t"] != t:
             self.prepare(t, f_ext, yaw_now=float(x[self._yaw_i]))
         return self.feedback(x)
@@ -575,7 +577,8 @@ class NMPC:
         tic = time.perf_counter()
         N = self.N
         if self._reference is None:
-            self._reference = HoverReference(tuple(self._last_x[MPC_STATE.sl("p")]), 0.0)
+            lx = self._last_x
+            self._reference = HoverReference(tuple(lx[MPC_STATE.sl("p")]), float(lx[self._yaw_i]))
         ref = self._reference
         t_end = ref.duration
         times = np.minimum(t + self._node_times, t_end)
