@@ -268,7 +268,9 @@ class ControllerConfig(_Section):
         True, description="compile the stage linearization with the system C compiler (falls back if none)"
     )
     qp_warm_start: bool = Field(True, description="start HPIPM from the shifted previous solution")
-    qp_tol: float = Field(1e-6, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)")
+    qp_tol: float = Field(
+        1e-6, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)"
+    )
     hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = Field(
         "speed", description="HPIPM interior-point preset"
     )
