@@ -10,7 +10,11 @@ Gauss-Newton scheme every control step solves ONE structured QP,
   and the dynamics of all stages are linearized around it at once (a single
   CasADi function produces the QP matrices);
 * feedback phase -- the new state estimate is embedded as the bound on the
-  first state and the QP is solved (HPIPM, or qpOASES as an alternative).
+  first state and the QP is solved (HPIPM, or qpOASES as an alternative),
+  HPIPM warm-started from the shifted solution.
+
+The per-stage linearization is JIT-compiled with the system C compiler when
+``ControllerConfig.jit`` is set and a compiler exists (else interpreted).
 
 The QP is written in absolute variables ``w = [x0 u0 x1 u1 ... x_N]`` with the
 stage input ``u = [thrust, roll_cmd, pitch_cmd, s_vxy, s_vz, s_tilt]``, where
