@@ -773,10 +773,24 @@ def _deficit(clear_l: np.ndarray, target_l: np.ndarray) -> np.ndarray:
     return _dip_allowance(excess) - excess
 
 
+def _fine_bump(clear: Surface, fine: Grid, g: Grid) -> np.ndarray:
+    """Deficit of ``clear`` below the point targets ``fine`` (finer grid), on the corners of their cells."""
+    d = np.maximum(fine.z + CLEARANCE_VERTICAL_M - clear.height_grid(fine.x, fine.y), 0.0)
+    ci = np.clip(np.searchsorted(g.x, fine.x) - 1, 0, g.x.size - 2)
+    cj = np.clip(np.searchsorted(g.y, fine.y) - 1, 0, g.y.size - 2)
+    jj, ii = np.meshgrid(cj, ci, indexing="ij")
+    bump = np.zeros(g.shape)
+    for oj in (0, 1):
+        for oi in (0, 1):
+            np.maximum.at(bump, (jj + oj, ii + oi), d)
+    return bump
+
+
 def clearance_surface(
     surface: Surface,
     radius_m: float,
     base: Grid | None = None,
+    fine: Grid | None = None,
 ) -> tuple[Surface, Grid, list[str]]:
     """Footprint clearance surface: the highest terrain within ``radius_m``, fitted as a B-spline.
 
@@ -805,6 +819,10 @@ def clearance_surface(
         Vehicle radius plus margin [m].
     base : Grid, optional
         Lower bound of the nodes on ``surface.grid`` [m].
+    fine : Grid, optional
+        Point targets on a finer grid (the DEM's own nodes dilated at their
+        resolution, when the planning grid is coarser) that the clearance
+        surface must not pass below [m].
 
     Returns
     -------
@@ -838,14 +856,18 @@ def clearance_surface(
     raised = 0
     for _ in range(CLEARANCE_ROUNDS):
         deficit = _deficit(clear.height_grid(xl, yl), target)
-        if deficit.max() <= CLEARANCE_TOL_M:
-            break
         bump = ndimage.maximum_filter(np.maximum(deficit, 0.0), size=3, mode="nearest")[0::2, 0::2]
+        if fine is not None:
+            np.maximum(bump, _fine_bump(clear, fine, g), out=bump)
+        if bump.max() <= CLEARANCE_TOL_M:
+            break
         hit = bump > CLEARANCE_TOL_M
         raised += int(hit.sum())
         zc = zc + np.where(hit, CLEARANCE_OVERSHOOT * bump + CLEARANCE_EPS_M, 0.0)
         clear = Surface(Grid(g.x, g.y, zc))
     deficit = float(_deficit(clear.height_grid(xl, yl), target).max())
+    if fine is not None:
+        deficit = max(deficit, float(_fine_bump(clear, fine, g).max()))
     if deficit > CLEARANCE_TOL_M:
         zc = zc + deficit + CLEARANCE_EPS_M
         clear = Surface(Grid(g.x, g.y, zc))
@@ -973,7 +995,9 @@ class _DemReader:
             if dst_crs is None:
                 raise InputError(f"{self.name}: a rotated raster needs a CRS to be resampled north-up")
             tr, w, h = calculate_default_transform(ds.crs, dst_crs, ds.width, ds.height, *ds.bounds)
-            res = resolution_m or float(f"{abs(tr.a):.3g}")
+            # no coarser than the source's smallest pixel side, so that GDAL's bilinear is a
+            # pointwise interpolation (when it downsamples it widens its kernel into a filter)
+            res = resolution_m or float(f"{0.999 * self._pixel_size_m(dst_crs):.3g}")
             tr, w, h = aligned_target(tr, w, h, res)
             self.vrt = WarpedVRT(
                 ds,
@@ -984,6 +1008,7 @@ class _DemReader:
                 resampling=Resampling.bilinear,
                 nodata=np.nan,
                 dtype="float64",
+                tolerance=1e-6,  # [pixel]; GDAL approximates the transformation to 0.125 px by default
             )
             self.notes.append(
                 f"reprojected from {_crs_string(self.dem_crs)} to {_crs_string(self.work_crs)} "
@@ -992,6 +1017,17 @@ class _DemReader:
         self.src = self.vrt if self.vrt is not None else ds
         b = self.src.bounds
         self.origin = (0.5 * (b.left + b.right), 0.5 * (b.bottom + b.top))
+
+    def _pixel_size_m(self, dst_crs: str) -> float:
+        """Smallest side of the source's centre pixel in the working CRS [m]."""
+        from pyproj import Transformer
+
+        ds = self.ds
+        r, c = ds.height // 2, ds.width // 2
+        corners = [ds.transform @ (c + dc, r + dr) for dc, dr in ((0, 0), (1, 0), (0, 1))]
+        tr = Transformer.from_crs(ds.crs.to_wkt(), dst_crs, always_xy=True)
+        (x0, x1, x2), (y0, y1, y2) = tr.transform(*zip(*corners, strict=True))
+        return min(math.hypot(x1 - x0, y1 - y0), math.hypot(x2 - x0, y2 - y0))
 
     def close(self) -> None:
         if self.vrt is not None:
@@ -1248,18 +1284,18 @@ def _prepare(
     raw, notes = fill_nodata(raw, local, cfg.max_fill_cells, halfwidth, name=name)
     dx, dy = raw.resolution
     reach = radius + margin
-    grid, base = raw, None
+    grid, base, fine = raw, None, None
     if resample and cfg.resolution_m is not None and not math.isclose(cfg.resolution_m, max(dx, dy)):
         grid = resample_grid(raw, cfg.resolution_m, "terrain", crs)
         if radius > 0 and cfg.resolution_m > max(dx, dy):  # keep the DEM's own peaks when coarsening
-            base_raw = Grid(raw.x, raw.y, disk_max_filter(raw.z, dx, dy, reach + 0.5 * math.hypot(dx, dy)))
-            base = resample_grid(base_raw, cfg.resolution_m, "max", crs)
+            fine = Grid(raw.x, raw.y, disk_max_filter(raw.z, dx, dy, reach))
+            base = resample_grid(fine, cfg.resolution_m, "max", crs)
         notes.append(f"resampled from {max(dx, dy):g} m to {cfg.resolution_m:g} m (GDAL)")
     t_fit = time.perf_counter()
     surface = Surface(grid, smoothing=cfg.smoothing)
     t_clear = time.perf_counter()
     if radius > 0:
-        clear, clear_grid, more = clearance_surface(surface, reach, base)
+        clear, clear_grid, more = clearance_surface(surface, reach, base, fine)
         notes += more
     else:
         clear, clear_grid = surface, grid
