@@ -134,6 +134,10 @@ class DisturbanceEKF:
             np.arange(EKF_STATE.sl("v").start, EKF_STATE.sl("v").stop),
             np.arange(EKF_STATE.sl("eta").start, EKF_STATE.sl("eta").stop),
         ]
+        self._q_diag = np.diag(self._q_density)
+        self._R = np.diag(self._r_diag)
+        self._eye = np.eye(n)
+        self._xud = np.zeros((n + EKF_INPUT.size + 1, 1))
         self._angle_mask = np.zeros(EKF_MEASUREMENT.size, dtype=bool)
         self._angle_mask[EKF_MEASUREMENT.sl("eta")] = True
         lo = np.full(n, -np.inf)
@@ -203,10 +207,10 @@ class DisturbanceEKF:
 
     def _accept(self, x: np.ndarray, P: np.ndarray) -> bool:
         """Take ``(x, P)`` if finite; otherwise restore the last good estimate."""
-        if np.all(np.isfinite(x)) and np.all(np.isfinite(P)):
+        if math.isfinite(float(x.sum()) + float(P.sum())):  # NaN and inf propagate into the sums
             self._x = self._clamp(x)
             self._P = 0.5 * (P + P.T)
-            self._good = (self._x.copy(), self._P.copy())
+            self._good = (self._x, self._P)  # never modified in place, so no copies needed
             return True
         self.n_restored += 1
         log.warning("EKF: non-finite estimate, last good estimate restored (#%d)", self.n_restored)
@@ -233,7 +237,11 @@ class DisturbanceEKF:
             ``d x_next / d x``.
         """
         n = self.n
-        out = np.asarray(self._predict_fn(np.r_[x, u, dt].reshape(-1, 1)), dtype=float).ravel()
+        buf = self._xud
+        buf[:n, 0] = x
+        buf[n:-1, 0] = u
+        buf[-1, 0] = dt
+        out = np.asarray(self._predict_fn(buf), dtype=float).ravel()
         return out[:n], out[n:].reshape(n, n, order="F")
 
     def predict(self, u: np.ndarray, dt: float) -> bool:
@@ -250,7 +258,7 @@ class DisturbanceEKF:
             self.n_predict_skipped += 1
             return False
         x_next, F = self.transition(self._x, u, dt)
-        P = F @ self._P @ F.T + np.diag(self._q_density * dt)
+        P = F @ self._P @ F.T + self._q_diag * dt
         return self._accept(x_next, P)
 
     def update(self, measurement: np.ndarray) -> UpdateResult:
@@ -260,16 +268,15 @@ class DisturbanceEKF:
             raise ValueError(f"measurement of size {z.size}, expected {EKF_MEASUREMENT.size}")
         ok = np.isfinite(z)
         if ok.all():  # the usual case: precomputed selections
-            m, idx, ang, r_diag = EKF_MEASUREMENT.size, self._h_idx, self._angle_mask, self._r_diag
+            m, idx, ang, R = EKF_MEASUREMENT.size, self._h_idx, self._angle_mask, self._R
             y = z - self._x[idx]
         else:
             m = int(ok.sum())
             if m == 0:
                 return UpdateResult(False, 0, math.nan)
-            idx, ang, r_diag = self._h_idx[ok], self._angle_mask[ok], self._r_diag[ok]
+            idx, ang, R = self._h_idx[ok], self._angle_mask[ok], np.diag(self._r_diag[ok])
             y = z[ok] - self._x[idx]
         y[ang] = _wrap(y[ang])
-        R = np.diag(r_diag)
         P = self._P
         PHt = P[:, idx]
         S = PHt[idx, :] + R
@@ -295,7 +302,7 @@ class DisturbanceEKF:
         self._consecutive_rejections = 0
         K = sol[:, :-1].T  # S symmetric: K = P H' S^-1
         x = self._x + K @ y
-        I_KH = np.eye(self.n)
+        I_KH = self._eye.copy()
         I_KH[:, idx] -= K
         P_new = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
         accepted = self._accept(x, P_new)
