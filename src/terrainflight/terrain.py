@@ -958,10 +958,7 @@ class _DemReader:
 
     def __init__(self, path: Path, resolution_m: float | None) -> None:
         import rasterio
-        from pyproj import CRS as PCRS
         from rasterio.errors import RasterioIOError
-        from rasterio.vrt import WarpedVRT
-        from rasterio.warp import Resampling, aligned_target, calculate_default_transform
 
         self.name = path.name
         if not path.exists():
@@ -970,6 +967,17 @@ class _DemReader:
             self.ds = rasterio.open(path)
         except RasterioIOError as exc:
             raise InputError(f"{path}: not a raster GDAL can read ({str(exc).splitlines()[0]})") from None
+        try:
+            self._setup(resolution_m)
+        except BaseException:
+            self.ds.close()
+            raise
+
+    def _setup(self, resolution_m: float | None) -> None:
+        from pyproj import CRS as PCRS
+        from rasterio.vrt import WarpedVRT
+        from rasterio.warp import Resampling, aligned_target, calculate_default_transform
+
         ds = self.ds
         self.notes: list[str] = []
         self.vrt: Any = None
