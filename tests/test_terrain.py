@@ -543,3 +543,24 @@ def test_surface_casadi_matches_numpy_on_a_known_function():
         assert float(s.height(px, py)) == pytest.approx(np.sin(px / 3) * np.cos(py / 4), abs=1e-4)
     # clamped outside the grid
     assert float(s.height(-5.0, 0.0)) == pytest.approx(float(s.height(0.0, 0.0)))
+
+
+def test_dem_without_crs_takes_metres_and_refuses_epsg(tmp_path):
+    path = _write(tmp_path / "nocrs.asc", _plane(60), driver="AAIGrid", crs=None)
+    with pytest.warns(UserWarning, match="no CRS"):
+        terrain = T.load_terrain(_local_mission(path, [[-20.0, 0.0], [20.0, 10.0]]))
+    assert terrain.crs is None and terrain.origin_lonlat is None
+    with pytest.raises(InputError, match="needs a georeferenced DEM"), pytest.warns(UserWarning):
+        T.load_terrain(_mission({"dem": str(path)}, [[0.0, 0.0], [1.0, 1.0]], crs="EPSG:4326"))
+
+
+def test_smoothing_spline_keeps_the_clearance_above_it(tmp_path):
+    rng = np.random.default_rng(RNG_SEED)
+    z = (_plane(100) + rng.normal(0, 0.5, (100, 100))).astype("float32")
+    path = _write(tmp_path / "noisy.tif", z)
+    terrain = T.load_terrain(_local_mission(path, [[-30.0, 0.0], [30.0, 5.0]], smoothing=2000.0))
+    g = terrain.grid
+    xx, yy = np.meshgrid(g.x, g.y)
+    assert np.std(terrain.height(xx, yy) - g.z) > 0.1  # smoothed, no longer interpolating
+    pts = _random_points(terrain, 2000)
+    assert np.all(terrain.clearance_height(*pts.T) >= terrain.max_height_within(*pts.T))
