@@ -273,16 +273,6 @@ class NMPC:
         self._zero_w = ca.DM.zeros(self.nw)
         self._yaw_i = MPC_STATE.idx("yaw")
         self._u0_idx = np.arange(self._uo(0), self._uo(0) + MPC_INPUT.size)
-        ps = PLANNER_STATE
-        self._planner_x_idx = np.r_[
-            np.arange(ps.sl("p").start, ps.sl("p").stop),
-            np.arange(ps.sl("v").start, ps.sl("v").stop),
-            np.arange(ps.sl("eta").start, ps.sl("eta").stop),
-        ]
-        self._planner_u_idx = np.array(
-            [PLANNER_INPUT.idx("thrust"), PLANNER_INPUT.idx("roll_cmd"), PLANNER_INPUT.idx("pitch_cmd")]
-        )
-        self._planner_yaw_cmd_i = PLANNER_INPUT.idx("yaw_cmd")
         self._node_times = np.arange(self.N + 1) * self.dt
 
     # ----------------------------------------------------------------- build
@@ -383,7 +373,20 @@ class NMPC:
         d = ca.MX.sym("step_data", self._nd)
         shift, reinit = d[self._d_shift], d[self._d_reinit]
         f_ext, x_last = d[self._d_f], d[self._d_x]
-        yaw_cmd, w_ref = d[self._d_yaw], d[self._d_wref]
+        # the reference as sampled: rows of PLANNER_STATE / PLANNER_INPUT, one column per node
+        xs_ref = ca.reshape(d[self._d_xs], PLANNER_STATE.size, N + 1)
+        us_ref = ca.reshape(d[self._d_us], PLANNER_INPUT.size, N + 1)
+        # yaw commands unwrapped continuously, the first within pi of the current yaw (anchor)
+        raw = us_ref[PLANNER_INPUT.idx("yaw_cmd"), :]
+        steps = ca.horzcat(raw[0] - d[self._d_anchor], raw[1:] - raw[:-1])
+        yaw_cmd = ca.transpose(d[self._d_anchor] + ca.cumsum(ca.atan2(ca.sin(steps), ca.cos(steps))))
+        ps = PLANNER_STATE
+        x_ref = ca.vertcat(
+            xs_ref[ps.sl("p"), :], xs_ref[ps.sl("v"), :], xs_ref[ps.idx("roll") : ps.idx("pitch") + 1, :]
+        )
+        x_ref = ca.vertcat(x_ref, ca.transpose(yaw_cmd))
+        u_ref = ca.vertcat(us_ref[self._planner_u_idx.tolist(), :N], ca.MX.zeros(nu - ctrl, N))
+        w_ref = ca.reshape(ca.vertcat(x_ref, ca.horzcat(u_ref, ca.MX.zeros(nu, 1))), -1, 1)[: self.nw]
         stage_par = ca.vertcat(ca.repmat(f_ext, 1, N), ca.transpose(yaw_cmd[:N]))
         z = ca.reshape(ca.vertcat(w_prev, ca.MX.zeros(nu)), nx + nu, N + 1)
         x_prev, u_prev = z[:nx, :], z[nx:, :N]
@@ -463,23 +466,30 @@ class NMPC:
         self._u_lo, self._u_hi = u_lo[:ctrl], u_hi[:ctrl]
 
     def _layout_data(self) -> None:
-        """Offsets of the per-step data vector ``[shift, reinit, f_ext, x_last, yaw_cmd, w_ref]``."""
+        """Offsets of the per-step data vector.
+
+        ``[shift, reinit, f_ext (3), x_last (9), yaw anchor, reference states (N+1) x 15,
+        reference inputs (N+1) x 7]``, the reference exactly as ``sample_many`` returns it
+        (row-major), so Python only copies it in.
+        """
         N, nx = self.N, self.nx
-        o = 0
-        self._d_shift = o
-        self._d_reinit = o + 1
-        self._d_f = slice(o + 2, o + 5)
-        self._d_x = slice(o + 5, o + 5 + nx)
-        o += 5 + nx
-        self._d_yaw = slice(o, o + N + 1)
-        o += N + 1
-        self._d_wref = slice(o, o + self.nw)
-        self._nd = o + self.nw
-        # where the reference goes inside w_ref
+        self._d_shift, self._d_reinit = 0, 1
+        self._d_f = slice(2, 5)
+        self._d_x = slice(5, 5 + nx)
+        self._d_anchor = 5 + nx
+        o = 6 + nx
+        self._d_xs = slice(o, o + (N + 1) * PLANNER_STATE.size)
+        o = self._d_xs.stop
+        self._d_us = slice(o, o + (N + 1) * PLANNER_INPUT.size)
+        self._nd = self._d_us.stop
+        # where states and inputs sit inside w = [x0 u0 x1 u1 ... xN]
         stride = nx + self.nu
         self._ref_x_idx = np.concatenate([k * stride + np.arange(nx) for k in range(N + 1)])
         self._ref_u_idx = np.concatenate([k * stride + nx + np.arange(MPC_INPUT.size) for k in range(N)])
-        self._ref_yaw_idx = np.arange(N + 1) * stride + MPC_STATE.idx("yaw")
+        self._planner_u_idx = np.array(
+            [PLANNER_INPUT.idx("thrust"), PLANNER_INPUT.idx("roll_cmd"), PLANNER_INPUT.idx("pitch_cmd")]
+        )
+        self._planner_yaw_cmd_i = PLANNER_INPUT.idx("yaw_cmd")
 
     def _terminal_weight(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Terminal weight at hover, heading 0: Riccati solution or scaled Q, shape (9, 9)."""
@@ -592,15 +602,7 @@ class NMPC:
         else:
             pairs = [ref.sample(float(tk)) for tk in times]
             xs, us = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-        xs, us = np.asarray(xs, dtype=float), np.asarray(us, dtype=float)
-        xr = xs[:, self._planner_x_idx]
-        ur = us[:N, self._planner_u_idx]
-        yaw = us[:, self._planner_yaw_cmd_i]
-        # unwrap the yaw commands continuously, starting within pi of the current yaw
-        anchor = yaw_now if yaw_now is not None and math.isfinite(yaw_now) else yaw[0]
-        steps = np.diff(yaw, prepend=anchor)
-        yaw = anchor + np.cumsum((steps + math.pi) % (2 * math.pi) - math.pi)
-
+        yaw0 = float(us[0][self._planner_yaw_cmd_i])
         d = self._data
         shift = (t - self._t_w) / self.dt if self._w is not None else math.nan
         reinit = not (0.0 <= shift <= N / 2)
@@ -608,18 +610,16 @@ class NMPC:
         d[self._d_reinit] = 1.0 if reinit else 0.0
         d[self._d_f] = np.zeros(3) if f_ext is None else np.asarray(f_ext, dtype=float).ravel()[:3]
         d[self._d_x] = self._last_x
-        d[self._d_yaw] = yaw
-        w_ref = d[self._d_wref]
-        w_ref[self._ref_x_idx] = xr.ravel()
-        w_ref[self._ref_u_idx] = ur.ravel()
-        w_ref[self._ref_yaw_idx] = yaw
-        finite = bool(np.all(np.isfinite(d)))
+        d[self._d_anchor] = yaw_now if yaw_now is not None and math.isfinite(yaw_now) else yaw0
+        d[self._d_xs] = np.ravel(xs)
+        d[self._d_us] = np.ravel(us)
+        finite = math.isfinite(float(d.sum()))  # NaN and inf propagate into the sum
         w_prev = self._w if (self._w is not None and not reinit) else self._zero_w
         out = self._prep(w_prev, d.reshape(-1, 1)) if finite else None
         self._prepared = {
             "t": t,
             "qp": out,
-            "yaw_cmd": wrap_angle(float(yaw[0])),
+            "yaw_cmd": wrap_angle(yaw0),
             "time": time.perf_counter() - tic,
         }
 
