@@ -433,6 +433,21 @@ def test_resampling_to_a_planning_resolution(tmp_path):
     assert np.all(terrain.clearance_height(xx[inner], yy[inner]) >= g.z[inner])
 
 
+def test_refining_to_a_finer_planning_grid(tmp_path):
+    rng = np.random.default_rng(RNG_SEED)
+    z = (_plane(100) + rng.normal(0, 0.3, (100, 100))).astype("float32")
+    path = _write(tmp_path / "coarse.tif", z)  # 2 m cells
+    terrain = T.load_terrain(_local_mission(path, [[-30.0, 0.0], [30.0, 5.0]], resolution_m=0.5))
+    assert terrain.grid.resolution == pytest.approx((0.5, 0.5))
+    # bilinear refinement: the planning grid passes through the DEM's nodes
+    g, raw = terrain.grid, terrain.raw_grid
+    xx, yy = np.meshgrid(raw.x[2:-2], raw.y[2:-2])
+    np.testing.assert_allclose(terrain.height(xx, yy), raw.z[2:-2, 2:-2], atol=1e-4)
+    pts = _random_points(terrain, 2000)
+    assert np.all(terrain.clearance_height(*pts.T) >= terrain.max_height_within(*pts.T))
+    assert g.z.size > raw.z.size
+
+
 def test_point_vehicle_has_no_clearance_offset(tmp_path):
     path = _write(tmp_path / "plane.tif", _plane(60))
     terrain = T.load_terrain(_local_mission(path, [[-20.0, 0.0], [20.0, 0.0]], footprint={"enabled": False}))

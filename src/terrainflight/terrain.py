@@ -412,6 +412,7 @@ class Terrain:
         return {
             "source": self.source,
             "crs": self.crs,
+            "dem_crs": self.dem_crs,
             "origin": {
                 "x": self.origin[0],
                 "y": self.origin[1],
