@@ -367,3 +367,33 @@ def test_config_step_bounds_validated() -> None:
     with pytest.raises(ValueError, match="min_step_s"):
         PlannerConfig(min_step_s=1.0, max_step_s=0.5)
     assert PlannerWeights().terrain > 0 and AltitudeConfig().max_m == 3.5
+
+
+def test_hand_assembled_derivatives_match_casadi() -> None:
+    """IPOPT gets the terrain chain rule written out; it must equal casadi's own AD."""
+    import casadi as ca
+
+    m = _mission(HILLS, planner__nodes_per_segment=8)
+    terrain = load_terrain(m)
+    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    wp = terrain.waypoints_local
+    nlp = pl.nlp_for(pl.nodes_per_segment(wp), soft=True)
+    rng = np.random.default_rng(7)
+    w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
+    p = pl._params(wp, 1000.0)
+    lam_g = rng.standard_normal(nlp.n_g)
+    x, par, f, g = (nlp.problem[k] for k in ("x", "p", "f", "g"))
+    lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
+    ref = ca.Function(
+        "ref",
+        [x, par, lf, lg],
+        [ca.triu(ca.hessian(lf * f + ca.dot(lg, g), x)[0]), ca.jacobian(g, x), ca.gradient(f, x)],
+    )
+    h_ref, j_ref, g_ref = (a.full() for a in ref(w, p, 0.7, lam_g))
+    h = nlp.options["hess_lag"](w, p, 0.7, lam_g).full()
+    j = nlp.options["jac_g"](w, p)[1].full()
+    gr = nlp.options["grad_f"](w, p)[1].full()
+    assert np.abs(h - h_ref).max() <= 1e-10 * max(1.0, np.abs(h_ref).max())
+    assert np.abs(j - j_ref).max() <= 1e-12 * max(1.0, np.abs(j_ref).max())
+    assert np.abs(gr - g_ref).max() <= 1e-12 * max(1.0, np.abs(g_ref).max())
+    assert np.abs(h_ref).max() > 0 and np.abs(np.diag(h_ref)).sum() > 0

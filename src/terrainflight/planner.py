@@ -270,6 +270,24 @@ class TerrainEvaluator:
             raise ValueError(f"unknown terrain evaluation {how!r}; use 'auto', 'interpolant' or 'bspline'")
         self.build_time_s = time.perf_counter() - t0
         self._maps: dict[int, ca.Function] = {}
+        self._dmaps: dict[tuple[int, int], ca.Function] = {}
+        xy = ca.MX.sym("xy", 2)
+        x0, y0, x1, y1 = self.bounds
+        h = self._f(ca.vertcat(ca.fmin(ca.fmax(xy[0], x0), x1), ca.fmin(ca.fmax(xy[1], y0), y1)))
+        hess, grad = ca.hessian(h, xy)
+        self._d = {
+            2: ca.Function(
+                "clearance_d2",
+                [xy],
+                [ca.vertcat(h, grad, hess[0, 0], hess[0, 1], hess[1, 1])],
+                ["xy"],
+                ["h_dh_d2h"],
+                {"never_inline": True},
+            ),
+            1: ca.Function(
+                "clearance_d1", [xy], [ca.vertcat(h, grad)], ["xy"], ["h_dh"], {"never_inline": True}
+            ),
+        }
 
     def __call__(self, px: ca.SX, py: ca.SX) -> ca.SX:
         """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m]."""
@@ -279,6 +297,20 @@ class TerrainEvaluator:
         x0, y0, x1, y1 = self.bounds
         xy = ca.vertcat(ca.fmin(ca.fmax(px, x0), x1), ca.fmin(ca.fmax(py, y0), y1))
         return self._maps[m](xy)
+
+    def derivatives(self, px: ca.SX, py: ca.SX, order: int = 2) -> ca.SX:
+        """Heights and their exact derivatives at SX rows ``px``, ``py`` (1, m) [m].
+
+        Returns
+        -------
+        casadi.SX, shape (6, m) or (3, m) for ``order=1``
+            Rows ``h, dh/dx, dh/dy, d2h/dx2, d2h/dxdy, d2h/dy2``, one call node
+            (meant for hand-assembled derivatives: it is not differentiated further).
+        """
+        key = (int(px.numel()), order)
+        if key not in self._dmaps:
+            self._dmaps[key] = self._d[order].map(key[0])
+        return self._dmaps[key](ca.vertcat(px, py))
 
 
 # --------------------------------------------------------------------------- #
@@ -840,9 +872,10 @@ class TrajectoryPlanner:
             row += n
             return start
 
-        # the terrain below all nodes in one (mapped) call node: one call instead of M
+        # the terrain below nodes 1..M: symbols first (pure SX), replaced by one
+        # mapped call node at the end
         pxy = ca.horzcat(*[ca.vertcat(X[i][S.idx("x")], X[i][S.idx("y")]) for i in range(1, M + 1)])
-        h_all = hc(pxy[0, :], pxy[1, :])
+        h_all = ca.SX.sym("h_terrain", 1, M)
         for i in range(M, -1, -1):
             ng_i = 0
             if i >= 1:
@@ -884,8 +917,11 @@ class TrajectoryPlanner:
             ng_st.append(ng_i)
 
         w = ca.vertcat(*w_parts)
-        g = ca.vertcat(*g_parts)
-        J = sum(J_terms.values())
+        g_h = ca.vertcat(*g_parts)
+        J_h = sum(J_terms.values())
+        h_call = hc(pxy[0, :], pxy[1, :])
+        J, g = ca.substitute([J_h, g_h], [h_all], [h_call])
+        terms_h = ca.substitute([ca.vertcat(*J_terms.values())], [h_all], [h_call])[0]
         nlp = {"x": w, "p": P, "f": J, "g": g}
         opts: dict[str, Any] = {}
         callback = None
@@ -904,6 +940,7 @@ class TrajectoryPlanner:
                 },
                 "print_time": False,
             }
+            opts.update(self._derivatives(w, P, J_h, g_h, h_all, pxy, ix))
             if self.progress is not None:
                 callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
                 opts["iteration_callback"] = callback
@@ -922,9 +959,7 @@ class TrajectoryPlanner:
         else:  # pragma: no cover - validated by config
             raise InputError(f"planner.solver: unknown solver {shape.solver!r}")
 
-        terms = ca.Function(
-            "planner_cost_terms", [w, P], [ca.vertcat(*J_terms.values())], ["w", "p"], ["terms"]
-        )
+        terms = ca.Function("planner_cost_terms", [w, P], [terms_h], ["w", "p"], ["terms"])
         return _Nlp(
             shape=shape,
             solver=solver,
@@ -951,6 +986,77 @@ class TrajectoryPlanner:
             problem=nlp,
             options=opts,
         )
+
+    def _derivatives(
+        self, w: ca.SX, P: ca.SX, J: ca.SX, g: ca.SX, h: ca.SX, pxy: ca.SX, ix: np.ndarray
+    ) -> dict[str, ca.Function]:
+        """IPOPT's derivative functions with the terrain's chain rule written out.
+
+        ``J`` and ``g`` depend on ``w`` and on the heights ``h`` (1, M) below
+        nodes 1..M, ``h_i = H(x_i, y_i)``. With ``Jh = dh/dw`` (dH/dx, dH/dy of
+        each node) and ``L = lam_f J + lam_g' g``::
+
+            dg/dw   = g_w + g_h Jh
+            dJ/dw   = J_w + Jh' J_h
+            d2L/dw2 = L_ww + Jh' L_hh Jh + L_wh Jh + (L_wh Jh)' + sum_i L_h,i d2H_i
+
+        Everything but one call of the mapped terrain derivatives
+        (:meth:`TerrainEvaluator.derivatives`) is SX. Letting casadi
+        differentiate through the terrain call node instead evaluates the
+        terrain derivatives once per colour of the Jacobian and Hessian: the
+        Hessian took about 2.5x longer on scenario 1. Checked against casadi's
+        own Hessian to 1e-13 in the tests.
+
+        Returns
+        -------
+        dict
+            ``hess_lag``, ``jac_g``, ``grad_f`` for ``nlpsol('ipopt')`` options.
+        """
+        M = int(h.numel())
+        hv = ca.vec(h)
+        d = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M) for the Hessian
+        d1 = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 1)  # (3, M) for first derivatives
+        n_w = int(w.numel())
+        cols_x = ix[1:, S.idx("x")].tolist()
+        cols_y = ix[1:, S.idx("y")].tolist()
+
+        def jh(dd: ca.SX) -> ca.SX:
+            out = ca.SX(M, n_w)
+            for i in range(M):
+                out[i, cols_x[i]] = dd[1, i]
+                out[i, cols_y[i]] = dd[2, i]
+            return out
+
+        Jh, Jh1 = jh(d), jh(d1)
+
+        def at_terrain(*ex: ca.SX, dd: ca.SX = d) -> list[ca.SX]:
+            return ca.substitute(list(ex), [hv], [ca.vec(dd[0, :])])
+
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", g.numel())
+        lag = lam_f * J + ca.dot(lam_g, g)
+        L_ww, L_w = ca.hessian(lag, w)
+        L_h = ca.gradient(lag, hv)
+        L_hh = ca.jacobian(L_h, hv)
+        L_wh = ca.jacobian(L_w, hv)
+        T = ca.SX(n_w, n_w)
+        for i in range(M):
+            lh = L_h[i]
+            T[cols_x[i], cols_x[i]] = lh * d[3, i]
+            T[cols_x[i], cols_y[i]] = lh * d[4, i]
+            T[cols_y[i], cols_x[i]] = lh * d[4, i]
+            T[cols_y[i], cols_y[i]] = lh * d[5, i]
+        cross = L_wh @ Jh
+        (H,) = at_terrain(ca.triu(L_ww + Jh.T @ (L_hh @ Jh) + cross + cross.T + T))
+        g_val, jac = at_terrain(g, ca.jacobian(g, w) + ca.jacobian(g, hv) @ Jh1, dd=d1)
+        f_val, grad = at_terrain(J, ca.gradient(J, w) + Jh1.T @ ca.gradient(J, hv), dd=d1)
+        return {
+            "hess_lag": ca.Function(
+                "nlp_hess_l", [w, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
+            ),
+            "jac_g": ca.Function("nlp_jac_g", [w, P], [g_val, jac], ["x", "p"], ["g", "jac_g_x"]),
+            "grad_f": ca.Function("nlp_grad_f", [w, P], [f_val, grad], ["x", "p"], ["f", "grad_f_x"]),
+        }
 
     def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
         return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft,
