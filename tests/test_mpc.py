@@ -367,3 +367,18 @@ def test_default_reference_is_hover_at_the_first_state() -> None:
     np.testing.assert_allclose(ref.position, x0[:3])
     assert ref.yaw == pytest.approx(1.2)
     assert np.linalg.norm(x[:3] - x0[:3]) < 0.01
+
+
+def test_soft_bounds_keep_the_qp_feasible_far_outside_them(mpc: NMPC) -> None:
+    """Speeds and tilt well beyond Table 2's limits: the slacks absorb it, every QP solves."""
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 0.0)))
+    x = V.MPC_STATE.pack(v=[4.0, -3.5, -4.0], eta=[0.8, -0.7, 0.0])
+    for i in range(int(4.0 / DT)):
+        cmd = mpc.step(i * DT, x, np.zeros(3))
+        assert cmd.status is StepStatus.OK
+        _assert_in_bounds(cmd)
+        x = _step_plant(x, cmd, np.zeros(3))
+    v = x[V.MPC_STATE.sl("v")]
+    assert np.all(np.abs(v[:2]) <= LIM.vxy_max_mps) and abs(v[2]) <= LIM.vz_max_mps
+    assert np.all(np.abs(x[V.MPC_STATE.sl("eta")][:2]) <= TILT)
