@@ -382,3 +382,17 @@ def test_soft_bounds_keep_the_qp_feasible_far_outside_them(mpc: NMPC) -> None:
     v = x[V.MPC_STATE.sl("v")]
     assert np.all(np.abs(v[:2]) <= LIM.vxy_max_mps) and abs(v[2]) <= LIM.vz_max_mps
     assert np.all(np.abs(x[V.MPC_STATE.sl("eta")][:2]) <= TILT)
+
+
+def test_px4_quaternion_is_the_same_rotation_in_ned_frd() -> None:
+    enu_to_ned = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    flu_to_frd = np.diag([1.0, -1.0, -1.0])
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        roll, pitch, yaw = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-math.pi, math.pi)
+        cmd = Command(0.0, V.GRAVITY, 0.5, roll, pitch, yaw, StepStatus.OK, 0.0, 0.0, 0)
+        q = cmd.quaternion_ned_frd()
+        assert np.linalg.norm(q) == pytest.approx(1.0)
+        r_enu_flu = V.rotation_matrix(np.array([roll, pitch, yaw]))
+        expected = enu_to_ned @ r_enu_flu @ flu_to_frd.T
+        np.testing.assert_allclose(V.quat_to_rotation(q), expected, atol=1e-12)

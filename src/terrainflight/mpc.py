@@ -57,6 +57,7 @@ from terrainflight.vehicle import (
     PLANNER_INPUT,
     PLANNER_STATE,
     VehicleParams,
+    euler_to_quat,
     mpc_model,
     rk4_step,
 )
@@ -184,6 +185,16 @@ class Command:
     def ekf_input(self) -> np.ndarray:
         """The command as an :data:`EKF_INPUT` vector, shape (4,)."""
         return EKF_INPUT.pack(thrust=self.thrust_mps2, eta_cmd=[self.roll_cmd, self.pitch_cmd, self.yaw_cmd])
+
+    def quaternion_ned_frd(self) -> np.ndarray:
+        """The attitude command as PX4 wants it: quaternion (w, x, y, z), local NED to body FRD.
+
+        With Z-Y-X angles, ENU/FLU -> NED/FRD keeps roll, negates pitch and maps yaw to
+        pi/2 - yaw (heading from north, clockwise).
+        """
+        return euler_to_quat(
+            np.array([self.roll_cmd, -self.pitch_cmd, wrap_angle(math.pi / 2 - self.yaw_cmd)])
+        )
 
 
 @dataclass
