@@ -269,7 +269,7 @@ class ControllerConfig(_Section):
     )
     qp_warm_start: bool = Field(True, description="start HPIPM from the shifted previous solution")
     qp_tol: float = Field(
-        1e-6, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)"
+        1e-5, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)"
     )
     hpipm_mode: Literal["speed_abs", "speed", "balance", "robust"] = Field(
         "speed", description="HPIPM interior-point preset"
