@@ -225,13 +225,17 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+_EKF_TO_MPC = np.array([EKF_STATE.idx(label) for label in MPC_STATE.labels])
+"""Indices of the :data:`MPC_STATE` entries (p, v, eta) inside :data:`EKF_STATE`."""
+
+
 def mpc_state_of(x: np.ndarray) -> np.ndarray:
     """An :data:`MPC_STATE` vector from an MPC or EKF state vector, shape (9,)."""
     x = np.asarray(x, dtype=float).ravel()
     if x.size == MPC_STATE.size:
         return x
     if x.size == EKF_STATE.size:
-        return MPC_STATE.pack(p=x[EKF_STATE.sl("p")], v=x[EKF_STATE.sl("v")], eta=x[EKF_STATE.sl("eta")])
+        return x[_EKF_TO_MPC]
     raise ValueError(f"state of size {x.size}: expected {MPC_STATE.size} (mpc_state) or {EKF_STATE.size}")
 
 
@@ -581,7 +585,7 @@ class NMPC:
         Command
         """
         x = mpc_state_of(x_est)
-        if np.all(np.isfinite(x)):
+        if math.isfinite(float(x.sum())):
             self._last_x = x.copy()
         if self._prepared is None or self._prepared["t"] != t:
             self.prepare(t, f_ext, yaw_now=float(x[self._yaw_i]))
@@ -642,7 +646,7 @@ class NMPC:
         prep = self._prepared
         self._prepared = None
         x = mpc_state_of(x_est)
-        x_ok = bool(np.all(np.isfinite(x)))
+        x_ok = math.isfinite(float(x.sum()))
         if x_ok:
             self._last_x = x.copy()
         qp_in = prep["qp"]
@@ -664,7 +668,7 @@ class NMPC:
             cand_np = np.asarray(cand, dtype=float).ravel()
             if not qst.get("success", False):
                 reason = f"QP solver failed (status {qst.get('return_status', 'unknown')})"
-            elif not np.all(np.isfinite(cand_np)):
+            elif not math.isfinite(float(cand_np.sum())):
                 reason = "QP solution is not finite"
             else:
                 sol_w = cand
@@ -733,7 +737,7 @@ class NMPC:
 
     def normalized_thrust(self, thrust_mps2: float) -> float:
         """Map thrust [m/s^2] to 0..1 with the hover-thrust estimate (linear through hover)."""
-        return float(np.clip(self.config.hover_thrust * thrust_mps2 / GRAVITY, 0.0, 1.0))
+        return min(max(self.config.hover_thrust * thrust_mps2 / GRAVITY, 0.0), 1.0)
 
     def _hover_guess(self, x: np.ndarray) -> np.ndarray:
         """Hover at the position of ``x`` as a full trajectory guess."""
