@@ -449,7 +449,7 @@ class NMPC:
                     "mode": cfg.hpipm_mode,
                     "iter_max": cfg.qp_max_iter,
                     # start the interior point from the shifted previous solution (x0 below):
-                    # 4-5 iterations instead of 11-13 in closed loop
+                    # 3-5 iterations instead of 11-13 in closed loop
                     "warm_start": int(cfg.qp_warm_start),
                     **{f"res_{r}_max": cfg.qp_tol for r in "gbdm"},
                 },
