@@ -1124,11 +1124,22 @@ class TrajectoryPlanner:
         X[:, S.sl("p")] = p
         X[:, S.sl("v")] = v
         X[:, S.sl("v_int")] = v
-        X[:, S.idx("yaw")] = psi[seg]
+        yaw = psi[seg]
+        # attitude and thrust that produce the guessed acceleration (Eq. 5), rates by differences
+        force = acc + np.array([0.0, 0.0, GRAVITY])
+        thrust = np.linalg.norm(force, axis=1)
+        d = force / thrust[:, None]
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        fwd, left = cy * d[:, 0] + sy * d[:, 1], -sy * d[:, 0] + cy * d[:, 1]
+        tilt = math.radians(lim.tilt_max_deg) * 0.95
+        roll = np.clip(-np.arcsin(np.clip(left, -1.0, 1.0)), -tilt, tilt)
+        pitch = np.clip(np.arctan2(fwd, d[:, 2]), -tilt, tilt)
+        X[:, S.sl("eta")] = np.column_stack([roll, pitch, yaw])
         X[0] = x0
+        X[1:, S.sl("w")] = np.diff(X[:, S.sl("eta")], axis=0) / dt[1:, None]
         Uu = np.zeros((M + 1, NU))
-        Uu[:, U.idx("thrust")] = GRAVITY
-        Uu[:, U.idx("yaw_cmd")] = psi[seg] / self.vehicle.planner_attitude.K[2]
+        Uu[:, U.idx("thrust")] = np.clip(thrust, lim.thrust_min_mps2, lim.thrust_max_mps2)
+        Uu[:, U.sl("eta_cmd")] = X[:, S.sl("eta")] / np.asarray(self.vehicle.planner_attitude.K)
         Uu[:, U.sl("a")] = acc
         w0 = np.zeros(nlp.n_w)
         w0[nlp.ix.ravel()] = X.ravel()
