@@ -237,7 +237,9 @@ class EkfConfig(_Section):
     position_noise: float = Field(0.02, gt=0, description="position process noise density [m/sqrt(s)]")
     attitude_noise: float = Field(0.05, gt=0, description="attitude process noise density [rad/sqrt(s)]")
     rate_noise: float = Field(2.0, gt=0, description="angular-rate process noise density [rad/s^1.5]")
-    force_noise: float = Field(1.0, gt=0, description="external-force random-walk density [N/sqrt(s)]")
+    force_noise: float = Field(
+        3.0, gt=0, description="external-force random-walk density [N/sqrt(s)]; follows turbulence"
+    )
     meas_position_std: float = Field(0.01, gt=0, description="position measurement std [m]")
     meas_velocity_std: float = Field(0.02, gt=0, description="velocity measurement std [m/s]")
     meas_attitude_std: float = Field(0.01, gt=0, description="attitude measurement std [rad]")

@@ -381,7 +381,6 @@ POLYNOMIAL_TEST = {
     "name": "polynomial-wind",
     "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
     "waypoints": {"crs": "local", "points": [[0, 0], [8, 8]]},
-    "controller": {"ekf": {"force_noise": 3.0}},
     "wind": {"mean_mps": [4.0, 0.0, 0.0], "turbulence": "light", "seed": 3},
     "simulation": {"seed": 5},
 }
