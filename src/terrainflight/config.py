@@ -193,7 +193,9 @@ class PlannerConfig(_Section):
     min_step_s: float = Field(0.01, gt=0, description="lower bound on the node step dt_k [s]")
     max_step_s: float = Field(1.0, gt=0, description="upper bound on the node step dt_k [s]")
     final_speed_tol_mps: float = Field(0.05, ge=0, description="|v| bound at the final node (Eq. 16) [m/s]")
-    final_rate_tol_rps: float = Field(0.05, ge=0, description="|attitude rate| bound at the final node [rad/s]")
+    final_rate_tol_rps: float = Field(
+        0.05, ge=0, description="|attitude rate| bound at the final node [rad/s]"
+    )
 
     @field_validator("nodes_per_segment")
     @classmethod
