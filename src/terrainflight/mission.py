@@ -261,7 +261,7 @@ def fly_mission(
             "handover",
             Offboard(
                 hover_ctrl,
-                until=lambda s: s.phase_time > 2.0 and _within(s, start, 0.15, 0.15),
+                until=lambda s: s.phase_time > 2.0 and _within(s, start, 0.05, 0.1),
                 max_duration_s=30.0,
             ),
         )
