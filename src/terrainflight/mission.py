@@ -261,7 +261,9 @@ def fly_mission(
             "handover",
             Offboard(
                 hover_ctrl,
-                until=lambda s: s.phase_time > 2.0 and _within(s, start, 0.05, 0.1),
+                # settled at the plan's start, or after 10 s in any case (a controller
+                # without force feed-forward keeps a steady offset in wind)
+                until=lambda s: (s.phase_time > 2.0 and _within(s, start, 0.05, 0.1)) or s.phase_time > 10.0,
                 max_duration_s=30.0,
             ),
         )
