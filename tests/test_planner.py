@@ -153,20 +153,41 @@ def test_costs_by_term_add_up(hills_plan: Plan) -> None:
 
 def test_sample_is_consistent_with_nodes(hills_plan: Plan) -> None:
     plan = hills_plan
+    vel = [S.sl("v"), S.sl("v_int")]
+    keep = np.ones(S.size, dtype=bool)
+    for sl in vel:
+        keep[sl] = False
     for i in (0, 7, plan.t.size - 1):
         xs, us = plan.sample(plan.t[i])
-        np.testing.assert_allclose(xs, plan.x[i], atol=1e-12)
+        # every node is passed exactly; attitude, rates and inputs are the node's
+        np.testing.assert_allclose(xs[keep], plan.x[i][keep], atol=1e-12)
         if i > 0:
             np.testing.assert_allclose(us, plan.u[i], atol=1e-12)
+    # start and end: the node's own velocity (hover, rest)
+    np.testing.assert_allclose(plan.sample(0.0)[0][S.sl("v")], plan.x[0, S.sl("v")], atol=1e-12)
+    np.testing.assert_allclose(plan.sample(plan.duration)[0][S.sl("v")], plan.x[-1, S.sl("v")], atol=1e-12)
     # clamped outside [0, duration]
-    np.testing.assert_allclose(plan.sample(-5.0)[0], plan.x[0])
-    np.testing.assert_allclose(plan.sample(plan.duration + 9.0)[0], plan.x[-1])
-    # between nodes the position is the backward-Euler one: p_{i-1} + s dt v_i
+    np.testing.assert_allclose(plan.sample(-5.0)[0], plan.sample(0.0)[0])
+    np.testing.assert_allclose(plan.sample(plan.duration + 9.0)[0], plan.sample(plan.duration)[0])
+    # the reference velocity is the time derivative of the reference position
+    t = np.linspace(0.01, plan.duration - 0.01, 997)
+    h = 1e-6
+    p_plus = plan.sample_many(t + h)[0][:, S.sl("p")]
+    p_minus = plan.sample_many(t - h)[0][:, S.sl("p")]
+    v = plan.sample_many(t)[0][:, S.sl("v")]
+    np.testing.assert_allclose((p_plus - p_minus) / (2 * h), v, atol=1e-5)
+    # ... and continuous (C1 curve): no jumps between neighbouring samples
+    tt = np.linspace(0.0, plan.duration, 20001)
+    vv = plan.sample_many(tt)[0][:, S.sl("v")]
+    a_max = np.sqrt(3) * LIM.accel_max_mps2
+    assert np.max(np.linalg.norm(np.diff(vv, axis=0), axis=1)) <= 2 * a_max * (tt[1] - tt[0])
+    # between nodes the curve stays close to the backward-Euler polyline (<= a dt^2 / 8)
     i = 12
     tm = 0.5 * (plan.t[i - 1] + plan.t[i])
     xs, _ = plan.sample(tm)
-    p_be = plan.x[i - 1, S.sl("p")] + 0.5 * (plan.t[i] - plan.t[i - 1]) * plan.x[i, S.sl("v")]
-    np.testing.assert_allclose(xs[S.sl("p")], p_be, atol=1e-6)
+    dt = plan.t[i] - plan.t[i - 1]
+    p_be = plan.x[i - 1, S.sl("p")] + 0.5 * dt * plan.x[i, S.sl("v")]
+    assert np.linalg.norm(xs[S.sl("p")] - p_be) <= a_max * dt**2 / 8 + 1e-9
 
 
 def test_write_and_load_round_trip(hills_plan: Plan, tmp_path: Path) -> None:

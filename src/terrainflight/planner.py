@@ -406,9 +406,12 @@ class Plan:
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference state and input at time ``t`` [s] (clamped to [0, duration]).
 
-        States and inputs are interpolated linearly between the nodes; position
-        interpolated this way is exactly the backward-Euler position, whose
-        velocity is constant over each step.
+        Position and velocity come from a C1 cubic Hermite curve through the node
+        positions (:func:`hermite_path`), so the reference velocity is the
+        derivative of the reference position -- also at the start, where the plan
+        leaves hover. The curve passes every node exactly and departs from the
+        backward-Euler polyline by at most ``a_max dt^2 / 8`` between nodes. The
+        other states and the inputs are interpolated linearly.
 
         Returns
         -------
@@ -420,10 +423,15 @@ class Plan:
 
     def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vectorized :meth:`sample`: shapes (m, 15) and (m, 7) for ``t`` (m,)."""
-        k, w = self._weights(np.atleast_1d(t))
+        tq = np.atleast_1d(np.asarray(t, float))
+        k, w = self._weights(tq)
         w = w[:, None]
         xs = (1 - w) * self.x[k] + w * self.x[k + 1]
         us = (1 - w) * self.u[k] + w * self.u[k + 1]
+        p, v = hermite_path(self.t, self.x[:, S.sl("p")], self.x[:, S.sl("v")], tq)
+        xs[:, S.sl("p")] = p
+        xs[:, S.sl("v")] = v
+        xs[:, S.sl("v_int")] = v
         return xs, us
 
     # -- files -------------------------------------------------------------- #
@@ -609,13 +617,69 @@ def _atomic_write_text(path: Path, text: str) -> None:
 # --------------------------------------------------------------------------- #
 # Dense clearance check
 # --------------------------------------------------------------------------- #
+def hermite_path(
+    t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """C1 cubic Hermite curve through the plan's node positions.
+
+    The tangent at an interior node is the weighted mean of the backward-Euler
+    velocities of its two steps (the three-point derivative on an uneven
+    grid); at the first and last node it is the node's own velocity (hover at
+    the start, rest at the end).
+
+    Parameters
+    ----------
+    t_nodes : numpy.ndarray, shape (n,)
+        Node times [s], increasing.
+    p_nodes, v_nodes : numpy.ndarray, shape (n, 3)
+        Node positions [m] and backward-Euler velocities [m/s] (``v_i`` is the
+        velocity over ``(t_{i-1}, t_i]``).
+    t : numpy.ndarray, shape (m,)
+        Query times [s]; clamped to the plan.
+
+    Returns
+    -------
+    p, v : numpy.ndarray, shape (m, 3)
+        Position [m] and its time derivative [m/s].
+    """
+    h = np.diff(t_nodes)
+    tangent = np.array(v_nodes, dtype=float, copy=True)
+    if t_nodes.size > 2:
+        h0, h1 = h[:-1, None], h[1:, None]
+        tangent[1:-1] = (h1 * v_nodes[1:-1] + h0 * v_nodes[2:]) / np.where(h0 + h1 > 0, h0 + h1, 1.0)
+    tc = np.clip(np.asarray(t, float), t_nodes[0], t_nodes[-1])
+    k = np.clip(np.searchsorted(t_nodes, tc, side="right") - 1, 0, t_nodes.size - 2)
+    hk = h[k][:, None]
+    safe = np.where(hk > 0, hk, 1.0)
+    s = np.where(hk > 0, (tc[:, None] - t_nodes[k][:, None]) / safe, 0.0)
+    s2, s3 = s * s, s * s * s
+    p0, p1, m0, m1 = p_nodes[k], p_nodes[k + 1], tangent[k] * hk, tangent[k + 1] * hk
+    p = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
+    dp = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1 + (3 * s2 - 2 * s) * m1
+    return p, dp / safe
+
+
+def dense_path(
+    t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, step_m: float = 0.1
+) -> np.ndarray:
+    """Points on :func:`hermite_path` no more than about ``step_m`` [m] apart, shape (m, 3)."""
+    length = np.linalg.norm(np.diff(p_nodes, axis=0), axis=1)
+    parts = [np.array([t_nodes[0]])]
+    for i, d in enumerate(length):
+        m = max(2, math.ceil(1.5 * d / step_m))
+        parts.append(np.linspace(t_nodes[i], t_nodes[i + 1], m + 1)[1:])
+    p, _ = hermite_path(t_nodes, p_nodes, v_nodes, np.concatenate(parts))
+    return p
+
+
 def dense_clearance(
     terrain: Terrain, positions: np.ndarray, spacing_m: float | None = None
 ) -> tuple[float, np.ndarray]:
     """Minimum height above the raw DEM along a path, footprint included.
 
-    The path between nodes is the straight segment (backward Euler moves with
-    constant velocity over each step); it is resampled every ``spacing_m`` and
+    The path between the given points is the straight segment (pass
+    :func:`dense_path` points to check the curve the reference follows); it is
+    resampled every ``spacing_m`` and
     each sample is compared with :meth:`Terrain.max_height_within` over the
     footprint radius: the highest of the spline surface and the bilinear raw
     DEM anywhere within the vehicle's radius.
@@ -1335,7 +1399,7 @@ class TrajectoryPlanner:
         names = ("terrain", "time", "accel", "yaw", "soft_max_height")
         cost = {n: float(v) for n, v in zip(names, terms, strict=True)}
         cost["total"] = float(np.sum(terms))
-        dense_min, dense_at = dense_clearance(self.terrain, X[:, S.sl("p")])
+        dense_min, dense_at = dense_clearance(self.terrain, dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")]))
         agl = {
             "surface": "clearance" if self.terrain.footprint_radius_m > 0 else "terrain",
             "min_m": float(np.min(agl_c[1:])),
