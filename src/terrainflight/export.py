@@ -32,8 +32,6 @@ import functools
 import itertools
 import json
 import math
-import os
-import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -46,6 +44,7 @@ from pyproj.exceptions import CRSError
 from scipy.interpolate import RectBivariateSpline, RegularGridInterpolator
 
 from terrainflight.errors import InputError
+from terrainflight.files import atomic_write
 
 # --------------------------------------------------------------------------- #
 # file names of the result folder (ARCHITECTURE.md contracts)
@@ -947,26 +946,6 @@ def csv_table(
 # --------------------------------------------------------------------------- #
 # writing
 # --------------------------------------------------------------------------- #
-def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = False) -> Path:
-    """Write a file through a temporary file in the same folder and rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        with os.fdopen(
-            fd, "wb" if binary else "w", **({} if binary else {"newline": "", "encoding": "utf-8"})
-        ) as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _write_csv_table(table: Mapping[str, np.ndarray]) -> Callable[[Any], None]:
     names = list(table)
 

@@ -58,8 +58,6 @@ import io
 import itertools
 import json
 import math
-import os
-import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -72,6 +70,7 @@ import numpy as np
 
 from terrainflight.config import AltitudeConfig, Mission, PlannerConfig
 from terrainflight.errors import InputError, MethodFailure
+from terrainflight.files import atomic_write, atomic_write_text
 from terrainflight.terrain import Surface, Terrain
 from terrainflight.vehicle import (
     GRAVITY,
@@ -491,22 +490,21 @@ class Plan:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         written = [out / "plan.json", out / "trajectory.csv"]
-        _atomic_write_text(written[0], json.dumps(self.summary(), indent=2, allow_nan=False) + "\n")
+        atomic_write_text(written[0], json.dumps(self.summary(), indent=2, allow_nan=False) + "\n")
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
         writer.writerow(TRAJECTORY_COLUMNS)
         for row in self.trajectory_rows():
             writer.writerow([repr(float(v)) for v in row])
-        _atomic_write_text(written[1], buf.getvalue())
+        atomic_write_text(written[1], buf.getvalue())
         if self.terrain is not None:
             g = self.terrain.grid
             xx, yy = np.meshgrid(g.x, g.y)
             cz = self.terrain.clearance_height(xx, yy)
             path = out / "terrain.npz"
-            fd, tmp = tempfile.mkstemp(dir=out, prefix=".terrain.", suffix=".npz")
-            os.close(fd)
-            np.savez_compressed(tmp, x=g.x, y=g.y, z=g.z, clearance_z=cz)
-            os.replace(tmp, path)
+            atomic_write(
+                path, lambda fh: np.savez_compressed(fh, x=g.x, y=g.y, z=g.z, clearance_z=cz), binary=True
+            )
             written.append(path)
         return written
 
@@ -605,13 +603,6 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, (np.integer,)):
         return int(obj)
     return obj
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------- #
@@ -1574,7 +1565,7 @@ def write_failed_iterate(plan: Plan, out_dir: str | Path) -> Path:
         "x": _jsonable(plan.x),
         "u": _jsonable(plan.u),
     }
-    _atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
     return path
 
 

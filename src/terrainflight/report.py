@@ -39,7 +39,8 @@ from matplotlib.patches import Circle, Patch
 
 from terrainflight.data import demo_dem_path, demo_mission_path
 from terrainflight.errors import InputError
-from terrainflight.export import Results, atomic_write, load_results
+from terrainflight.export import Results, load_results
+from terrainflight.files import atomic_write
 
 __all__ = [
     "build_report",

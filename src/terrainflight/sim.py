@@ -42,8 +42,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
-import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -64,6 +62,7 @@ from terrainflight.autopilot import (
     StateEstimate,
 )
 from terrainflight.config import Mission, SimulationConfig
+from terrainflight.files import atomic_write_text
 from terrainflight.terrain import Terrain
 from terrainflight.vehicle import (
     HEXA_STATE,
@@ -289,17 +288,6 @@ _COL = {name: i for i, (name, _, _) in enumerate(LOG_COLUMNS)}
 _TEXT_COLUMNS = ("phase", "mode")
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _finite(a: np.ndarray) -> np.ndarray:
     return a[np.isfinite(a)]
 
@@ -466,7 +454,7 @@ class FlightLog:
         if summary:
             content.update(summary)
         json_path, csv_path = out / "flight.json", out / "flight.csv"
-        _atomic_write(
+        atomic_write_text(
             json_path, json.dumps(_no_nan(content), indent=2, default=_json_default, allow_nan=False) + "\n"
         )
         cols = self.columns
@@ -485,7 +473,7 @@ class FlightLog:
                     v = vals[c]
                     cells.append("" if not math.isfinite(v) else f"{v:.10g}")
             lines.append(",".join(cells))
-        _atomic_write(csv_path, "\n".join(lines) + "\n")
+        atomic_write_text(csv_path, "\n".join(lines) + "\n")
         return json_path, csv_path
 
     @classmethod
@@ -1251,7 +1239,7 @@ class StepResponse:
         path = Path(path)
         arr = np.column_stack([self.t, self.cmd, self.att])
         lines = [",".join(self.COLUMNS)] + [",".join(f"{v:.9g}" for v in row) for row in arr]
-        _atomic_write(path, "\n".join(lines) + "\n")
+        atomic_write_text(path, "\n".join(lines) + "\n")
         return path
 
 

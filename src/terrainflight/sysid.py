@@ -42,9 +42,7 @@ import contextlib
 import csv
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +53,7 @@ import scipy.optimize
 import scipy.signal
 
 from terrainflight.errors import InputError, MethodFailure
+from terrainflight.files import atomic_write, atomic_write_text
 from terrainflight.vehicle import PRESETS, VehicleParams, resolve_vehicle
 
 AXES: tuple[str, str, str] = ("roll", "pitch", "yaw")
@@ -444,7 +443,7 @@ class Identification:
     def write_vehicle_file(self, path: str | Path) -> Path:
         """Write :meth:`vehicle_yaml` atomically (temp file, then rename)."""
         path = Path(path)
-        _atomic_write(path, self.vehicle_yaml())
+        atomic_write_text(path, self.vehicle_yaml())
         return path
 
 
@@ -452,18 +451,6 @@ def _num(x: float) -> float | None:
     """A JSON-friendly float: rounded, NaN as None."""
     x = float(x)
     return None if not math.isfinite(x) else round(x, 6)
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # --------------------------------------------------------------------------- #
@@ -734,7 +721,7 @@ def write_csv_log(path: str | Path, t: np.ndarray, cmd: np.ndarray, att: np.ndar
     rows = np.column_stack([t, cmd, att])
     lines = [",".join(CSV_COLUMNS)] + [",".join(f"{v:.9g}" for v in row) for row in rows]
     path = Path(path)
-    _atomic_write(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -1364,11 +1351,8 @@ def plot_fit(result: Identification, path: str | Path) -> Path:
         f"Attitude inner loop: {Path(log.source).name}, window {result.window_s[0]:.1f}-{result.window_s[1]:.1f} s"
     )
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110), binary=True)
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -1412,7 +1396,7 @@ def run_identify(
     log = load_log(log_path, opt.rate_hz)
     result = identify(log, win, opt, preset)
     result.write_vehicle_file(out)
-    _atomic_write(
+    atomic_write_text(
         out.with_name(f"{out.stem}_fit.json"), json.dumps(result.to_json(detail=True), indent=2) + "\n"
     )
     if plot is not False:

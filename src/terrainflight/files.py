@@ -1,0 +1,56 @@
+"""Writing result files so that nothing is ever half-written.
+
+Every file terrainflight writes goes through :func:`atomic_write`: the content
+is written to a temporary file in the target folder and renamed into place,
+so a crash or an error leaves either the old file or the new one, never a
+fragment. The file gets the usual permissions (``0666`` less the umask), not
+the ``0600`` of a bare temporary file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = False) -> Path:
+    """Write ``path`` by calling ``write(file_object)`` on a temporary file, then rename.
+
+    Parameters
+    ----------
+    path : str or Path
+        Target file; its folder is created.
+    write : callable
+        Receives the open file (text mode, UTF-8, no newline translation; or
+        binary mode with ``binary=True``).
+    binary : bool
+        Open the temporary file in binary mode.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        mode = {"mode": "wb"} if binary else {"mode": "w", "newline": "", "encoding": "utf-8"}
+        with os.fdopen(fd, **mode) as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write the string ``text`` to ``path`` atomically (see :func:`atomic_write`)."""
+    return atomic_write(path, lambda fh: fh.write(text))
