@@ -206,3 +206,21 @@ def test_polynomial_reference_is_flat_consistent():
     dt = t[1] - t[0]
     a_max = np.max(np.linalg.norm(u[:, 4:7], axis=1))
     assert np.max(np.linalg.norm(np.diff(x[:, 3:6], axis=0), axis=1)) <= 1.01 * a_max * dt
+
+
+def test_fly_with_missing_dem_is_bad_input(tmp_path):
+    from typer.testing import CliRunner
+
+    from terrainflight.cli import app
+
+    mission = tmp_path / "m.yaml"
+    mission.write_text(
+        "terrain:\n  dem: nothere.tif\nwaypoints:\n  crs: local\n  points: [[0, 0], [10, 0]]\n"
+    )
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["fly", str(mission), "--out", str(out)])
+    assert result.exit_code == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "nothere.tif" in lines[0] and "not found" in lines[0]
+    assert "Traceback" not in result.output
+    assert not out.exists()  # nothing half-written
