@@ -579,3 +579,21 @@ def test_smoothing_spline_keeps_the_clearance_above_it(tmp_path):
     assert np.std(terrain.height(xx, yy) - g.z) > 0.1  # smoothed, no longer interpolating
     pts = _random_points(terrain, 2000)
     assert np.all(terrain.clearance_height(*pts.T) >= terrain.max_height_within(*pts.T))
+
+
+def test_scalar_height_equals_the_vectorized_spline() -> None:
+    """Surface.height_at (plain-Python de Boor, used in the simulation loop) gives the
+    value of scipy's evaluation everywhere, inside the grid and clamped outside it."""
+    from terrainflight.config import SyntheticTerrain
+    from terrainflight.terrain import Surface, synthetic_grid
+
+    grid = synthetic_grid(SyntheticTerrain(kind="hills", size_m=(60.0, 40.0), resolution_m=1.5, height_m=6.0))
+    surface = Surface(grid)
+    rng = np.random.default_rng(5)
+    x = rng.uniform(grid.x[0] - 3, grid.x[-1] + 3, 3000)
+    y = rng.uniform(grid.y[0] - 3, grid.y[-1] + 3, 3000)
+    scalar = np.array([surface.height_at(a, b) for a, b in zip(x, y, strict=True)])
+    np.testing.assert_allclose(scalar, surface.height(x, y), atol=1e-9)
+    # exactly on knots and nodes too
+    for a, b in ((grid.x[0], grid.y[0]), (grid.x[-1], grid.y[-1]), (grid.x[7], grid.y[3])):
+        assert surface.height_at(float(a), float(b)) == pytest.approx(float(surface.height(a, b)), abs=1e-9)

@@ -135,8 +135,8 @@ class MpcOffboard:
         x_meas = EKF_STATE.pack(p=est.p, v=est.v, eta=est.eta, f_ext=x_est[EKF_STATE.sl("f_ext")])
         t_ref = t - self.t0
         cmd = self.nmpc.step(t_ref, x_meas, f_est if self.use_ekf else None)
-        assert self.reference is not None
-        x_ref, _ = self.reference.sample(t_ref)
+        x_ref = self.nmpc.reference_now
+        assert x_ref is not None
         return OffboardSetpoint(
             roll=cmd.roll_cmd,
             pitch=cmd.pitch_cmd,

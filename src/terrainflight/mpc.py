@@ -273,6 +273,7 @@ class NMPC:
         self.nx = MPC_STATE.size
         self.nu = QP_STAGE_INPUT.size
         self.stats = MpcStats()
+        self._x_ref_now: np.ndarray | None = None
         self._reference: Reference | None = reference
         t0 = time.perf_counter()
         self.nw = self.N * (self.nx + self.nu) + self.nx
@@ -591,6 +592,11 @@ class NMPC:
             self.prepare(t, f_ext, yaw_now=float(x[self._yaw_i]))
         return self.feedback(x)
 
+    @property
+    def reference_now(self) -> np.ndarray | None:
+        """Reference state (:data:`PLANNER_STATE`, shape (15,)) at the last prepared time, or None."""
+        return self._x_ref_now
+
     def prepare(self, t: float, f_ext: np.ndarray | None = None, yaw_now: float | None = None) -> None:
         """Preparation phase: shift the last solution to ``t`` and linearize all stages.
 
@@ -618,6 +624,7 @@ class NMPC:
             pairs = [ref.sample(float(tk)) for tk in times]
             xs, us = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
         yaw0 = float(us[0][self._planner_yaw_cmd_i])
+        self._x_ref_now = xs[0]
         d = self._data
         shift = (t - self._t_w) / self.dt if self._w is not None else math.nan
         reinit = not (0.0 <= shift <= N / 2)

@@ -62,6 +62,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
 
@@ -396,11 +397,15 @@ class Plan:
         return self.x[:, S.sl("p")]
 
     def _weights(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        tc = np.clip(np.asarray(t, float), 0.0, self.duration)
-        k = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, self.t.size - 2)
+        tc = np.minimum(np.maximum(np.asarray(t, float), 0.0), self.duration)
+        k = np.minimum(np.maximum(np.searchsorted(self.t, tc, side="right") - 1, 0), self.t.size - 2)
         h = self.t[k + 1] - self.t[k]
         w = np.where(h > 0, (tc - self.t[k]) / np.where(h > 0, h, 1.0), 0.0)
         return k, w
+
+    @cached_property
+    def _curve(self) -> HermiteCurve:
+        return HermiteCurve(self.t, self.x[:, S.sl("p")], self.x[:, S.sl("v")])
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference state and input at time ``t`` [s] (clamped to [0, duration]).
@@ -427,7 +432,7 @@ class Plan:
         w = w[:, None]
         xs = (1 - w) * self.x[k] + w * self.x[k + 1]
         us = (1 - w) * self.u[k] + w * self.u[k + 1]
-        p, v = hermite_path(self.t, self.x[:, S.sl("p")], self.x[:, S.sl("v")], tq)
+        p, v = self._curve.evaluate(k, w[:, 0])
         xs[:, S.sl("p")] = p
         xs[:, S.sl("v")] = v
         xs[:, S.sl("v_int")] = v
@@ -608,10 +613,8 @@ def _jsonable(obj: Any) -> Any:
 # --------------------------------------------------------------------------- #
 # Dense clearance check
 # --------------------------------------------------------------------------- #
-def hermite_path(
-    t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """C1 cubic Hermite curve through the plan's node positions.
+class HermiteCurve:
+    """C1 cubic Hermite curve through the plan's node positions, precomputed once.
 
     The tangent at an interior node is the weighted mean of the backward-Euler
     velocities of its two steps (the three-point derivative on an uneven
@@ -625,29 +628,42 @@ def hermite_path(
     p_nodes, v_nodes : numpy.ndarray, shape (n, 3)
         Node positions [m] and backward-Euler velocities [m/s] (``v_i`` is the
         velocity over ``(t_{i-1}, t_i]``).
-    t : numpy.ndarray, shape (m,)
-        Query times [s]; clamped to the plan.
-
-    Returns
-    -------
-    p, v : numpy.ndarray, shape (m, 3)
-        Position [m] and its time derivative [m/s].
     """
-    h = np.diff(t_nodes)
-    tangent = np.array(v_nodes, dtype=float, copy=True)
-    if t_nodes.size > 2:
-        h0, h1 = h[:-1, None], h[1:, None]
-        tangent[1:-1] = (h1 * v_nodes[1:-1] + h0 * v_nodes[2:]) / np.where(h0 + h1 > 0, h0 + h1, 1.0)
-    tc = np.clip(np.asarray(t, float), t_nodes[0], t_nodes[-1])
-    k = np.clip(np.searchsorted(t_nodes, tc, side="right") - 1, 0, t_nodes.size - 2)
-    hk = h[k][:, None]
-    safe = np.where(hk > 0, hk, 1.0)
-    s = np.where(hk > 0, (tc[:, None] - t_nodes[k][:, None]) / safe, 0.0)
-    s2, s3 = s * s, s * s * s
-    p0, p1, m0, m1 = p_nodes[k], p_nodes[k + 1], tangent[k] * hk, tangent[k + 1] * hk
-    p = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
-    dp = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1 + (3 * s2 - 2 * s) * m1
-    return p, dp / safe
+
+    def __init__(self, t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray) -> None:
+        t_nodes = np.asarray(t_nodes, float)
+        h = np.diff(t_nodes)
+        tangent = np.array(v_nodes, dtype=float, copy=True)
+        if t_nodes.size > 2:
+            h0, h1 = h[:-1, None], h[1:, None]
+            tangent[1:-1] = (h1 * v_nodes[1:-1] + h0 * v_nodes[2:]) / np.where(h0 + h1 > 0, h0 + h1, 1.0)
+        p0, p1 = p_nodes[:-1], p_nodes[1:]
+        m0, m1 = tangent[:-1] * h[:, None], tangent[1:] * h[:, None]
+        # p(s) = c0 + c1 s + c2 s^2 + c3 s^3 on each step, s in [0, 1]
+        self._c = np.stack([p0, m0, 3 * (p1 - p0) - 2 * m0 - m1, 2 * (p0 - p1) + m0 + m1], axis=1)
+        self._t = t_nodes
+        self._inv_h = np.where(h > 0, 1.0 / np.where(h > 0, h, 1.0), 0.0)
+
+    def evaluate(self, k: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position [m] and velocity [m/s], shapes (m, 3), on steps ``k`` at fractions ``s`` (m,)."""
+        c = self._c[k]
+        sc = s[:, None]
+        p = ((c[:, 3] * sc + c[:, 2]) * sc + c[:, 1]) * sc + c[:, 0]
+        dp = (3 * c[:, 3] * sc + 2 * c[:, 2]) * sc + c[:, 1]
+        return p, dp * self._inv_h[k][:, None]
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity at times ``t`` (m,) [s], clamped to the plan."""
+        tc = np.minimum(np.maximum(np.asarray(t, float), self._t[0]), self._t[-1])
+        k = np.minimum(np.maximum(np.searchsorted(self._t, tc, side="right") - 1, 0), self._t.size - 2)
+        return self.evaluate(k, (tc - self._t[k]) * self._inv_h[k])
+
+
+def hermite_path(
+    t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity at ``t`` on the :class:`HermiteCurve` of the nodes, shapes (m, 3)."""
+    return HermiteCurve(t_nodes, p_nodes, v_nodes)(np.atleast_1d(t))
 
 
 def dense_path(
@@ -659,7 +675,7 @@ def dense_path(
     for i, d in enumerate(length):
         m = max(2, math.ceil(1.5 * d / step_m))
         parts.append(np.linspace(t_nodes[i], t_nodes[i + 1], m + 1)[1:])
-    p, _ = hermite_path(t_nodes, p_nodes, v_nodes, np.concatenate(parts))
+    p, _ = HermiteCurve(t_nodes, p_nodes, v_nodes)(np.concatenate(parts))
     return p
 
 

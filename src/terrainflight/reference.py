@@ -89,14 +89,14 @@ class PolynomialReference:
         jerk by a central difference of the attitude.
         """
         t = np.atleast_1d(np.asarray(t, float))
-        p, v, a, _ = self.derivatives(t)
-        eta = self._attitude(a)
-        h = 1e-3
-        _, _, a_plus, _ = self.derivatives(t + h)
-        _, _, a_minus, _ = self.derivatives(t - h)
-        w = (self._attitude(a_plus) - self._attitude(a_minus)) / (2 * h)
-        thrust = np.linalg.norm(a + np.array([0.0, 0.0, GRAVITY]), axis=1)
         m = t.size
+        h = 1e-3
+        p, v, a, _ = self.derivatives(np.concatenate([t, t + h, t - h]))  # one evaluation for all
+        att = self._attitude(a)
+        eta = att[:m]
+        w = (att[m : 2 * m] - att[2 * m :]) / (2 * h)
+        p, v, a = p[:m], v[:m], a[:m]
+        thrust = np.linalg.norm(a + np.array([0.0, 0.0, GRAVITY]), axis=1)
         x = np.zeros((m, PLANNER_STATE.size))
         x[:, PLANNER_STATE.sl("p")] = p
         x[:, PLANNER_STATE.sl("v")] = v

@@ -783,7 +783,7 @@ class Simulator:
 
     def _clearance(self, x: float, y: float) -> float:
         assert self.terrain is not None
-        return float(self.terrain.clearance_height(x, y))
+        return self.terrain.clearance.height_at(float(x), float(y))
 
     # -- estimate ----------------------------------------------------------------- #
     def _make_estimate(self, t: float) -> StateEstimate:
@@ -1036,7 +1036,7 @@ class Simulator:
         self.plant.p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
         f_true = self.plant.external_force()
         if self.terrain is not None:
-            tz = float(self.terrain.height(x[0], x[1]))
+            tz = self.terrain.surface.height_at(float(x[0]), float(x[1]))
             cz = self._clearance(x[0], x[1])
         else:
             tz = cz = math.nan
