@@ -1,8 +1,8 @@
 """The whole mission in closed loop: plan, take-off, hand-over, follow, land.
 
-The default run flies a short mission over synthetic hills in 4 m/s wind with
-light turbulence (seeded); the full paper mission on the real scenario-1 DEM
-is marked slow.
+Missions over synthetic hills in 4 m/s wind with light turbulence (seeded),
+the paper's polynomial test, the bundled demo (short form) and the full
+paper mission on the real scenario-1 DEM (skipped when the DEMs are absent).
 """
 
 from __future__ import annotations
@@ -158,7 +158,6 @@ def test_demo_short_report_matches_flight_json(tmp_path):
     assert cells["exit_status"][1] == flight["exit_status"] == "complete"
 
 
-@pytest.mark.slow
 def test_full_mission_on_scenario1_dem(tmp_path, dem_dir):
     mission = load_mission(REPO / "examples" / "scenario1_ned.yaml")
     result = run_fly(mission, tmp_path, report=False)
