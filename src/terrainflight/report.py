@@ -167,9 +167,18 @@ def _band(ax: Axes, res: Results) -> None:
         label = (
             f"window h\u207b..h\u207a = {h_min:g}..{h_max:g} m"
             if h_max is not None
-            else f"h\u207b = {h_min:g} m"
+            else f"allowed: above h\u207b = {h_min:g} m (no h\u207a)"
         )
-        ax.axhspan(h_min, top, color=BAND_COLOUR, alpha=0.15, lw=0, label=label, zorder=0)
+        span = ax.axhspan(h_min, top, color=BAND_COLOUR, alpha=0.15, lw=0, label=label, zorder=0)
+        if h_max is None:
+            # no upper bound: the allowed region runs to the top of the axes, whatever the
+            # data later make that; follow the limits instead of freezing today's
+            span.set_height(0.0)
+
+            def follow(axes: Axes) -> None:
+                span.set_height(max(0.0, max(axes.get_ylim()) - h_min))
+
+            ax.callbacks.connect("ylim_changed", follow)
         ax.axhline(h_min, color=BAND_COLOUR, lw=1.0, zorder=1)
         if h_max is not None:
             ax.axhline(h_max, color=BAND_COLOUR, lw=1.0, zorder=1)
