@@ -33,7 +33,7 @@ from terrainflight.config import Mission, load_mission
 from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.mpc import NMPC, HoverReference, Reference, StepStatus
-from terrainflight.planner import Plan, mission_waypoints, plan_mission, write_failed_iterate
+from terrainflight.planner import Plan, mission_waypoints, plan_mission, require_ok
 from terrainflight.sim import (
     AttitudeCommand,
     ExitStatus,
@@ -42,11 +42,12 @@ from terrainflight.sim import (
     Land,
     LogInfo,
     Offboard,
+    PositionOffboard,
     Simulator,
     Takeoff,
 )
 from terrainflight.terrain import Terrain, load_terrain
-from terrainflight.vehicle import EKF_INPUT, EKF_STATE, GRAVITY, PLANNER_STATE, VehicleParams
+from terrainflight.vehicle import EKF_INPUT, EKF_STATE, GRAVITY, MPC_STATE, PLANNER_STATE
 from terrainflight.wind import Wind
 
 Progress = Callable[[str, float, float], None]
@@ -65,8 +66,7 @@ class DisturbanceObserver:
     with the autopilot's estimate), the other finds it done.
     """
 
-    def __init__(self, params: VehicleParams, ekf: DisturbanceEKF) -> None:
-        self.params = params
+    def __init__(self, ekf: DisturbanceEKF) -> None:
         self.ekf = ekf
         self._t: float | None = None
         self._u = EKF_INPUT.pack(thrust=GRAVITY)
@@ -117,11 +117,9 @@ class MpcOffboard:
         self.observer = observer
         self.use_ekf = use_ekf
         self.t0 = 0.0
-        self.reference: Reference | None = None
 
     def track(self, reference: Reference, t0: float) -> MpcOffboard:
         """Track ``reference`` with its time 0 at simulation time ``t0`` [s]."""
-        self.reference = reference
         self.t0 = t0
         self.nmpc.set_reference(reference)
         return self
@@ -130,11 +128,9 @@ class MpcOffboard:
         c0 = time.perf_counter()
         self.observer.advance(t, est)
         f_est = self.observer.ekf.f_ext.copy()
-        x_est = self.observer.ekf.x if self.use_ekf else EKF_STATE.pack(p=est.p, v=est.v, eta=est.eta)
-        # the EKF's own p, v, eta are filtered; the NMPC gets the autopilot's estimate as measured
-        x_meas = EKF_STATE.pack(p=est.p, v=est.v, eta=est.eta, f_ext=x_est[EKF_STATE.sl("f_ext")])
-        t_ref = t - self.t0
-        cmd = self.nmpc.step(t_ref, x_meas, f_est if self.use_ekf else None)
+        # the NMPC gets the autopilot's estimate as measured (the EKF only adds the force)
+        x_meas = MPC_STATE.pack(p=est.p, v=est.v, eta=est.eta)
+        cmd = self.nmpc.step(t - self.t0, x_meas, f_est if self.use_ekf else None)
         x_ref = self.nmpc.reference_now
         assert x_ref is not None
         return OffboardSetpoint(
@@ -223,7 +219,7 @@ def fly_mission(
     wind = Wind.from_config(
         mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
     )
-    observer = DisturbanceObserver(params, DisturbanceEKF(params, ctrl.ekf))
+    observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf))
 
     sim = Simulator(
         params,
@@ -238,21 +234,13 @@ def fly_mission(
         progress_interval_s=0.2,
     )
 
-    if use_mpc:
-        nmpc = NMPC(params, ctrl)
-        hover_ctrl: Any = MpcOffboard(nmpc, observer, use_ekf).track(
+    mpc_ctrl = MpcOffboard(NMPC(params, ctrl), observer, use_ekf) if use_mpc else None
+    if mpc_ctrl is not None:
+        hover_ctrl: Any = mpc_ctrl.track(
             HoverReference((float(start[0]), float(start[1]), float(start[2])), yaw0), 0.0
         )
-        follow_ctrl: Any = None
     else:
-        from terrainflight.sim import PositionOffboard
-
         hover_ctrl = PositionOffboard(params, start)
-        follow_ctrl = PositionOffboard(
-            params,
-            lambda t: _plan_reference(plan, t - follow_t0[0]),
-        )
-    follow_t0 = [0.0]
 
     sim.run_phase("ground", Idle(1.0))
     sim.run_phase("takeoff", Takeoff(height_m=takeoff_h, max_duration_s=60.0))
@@ -268,14 +256,17 @@ def fly_mission(
             ),
         )
     if not sim.finished:
-        follow_t0[0] = sim.t
-        if use_mpc:
-            follow_ctrl = hover_ctrl.track(plan, sim.t)
+        t0 = sim.t
+        follow_ctrl: Any = (
+            mpc_ctrl.track(plan, t0)
+            if mpc_ctrl is not None
+            else PositionOffboard(params, lambda t: _plan_reference(plan, t - t0))
+        )
         sim.run_phase(
             "follow",
             Offboard(
                 follow_ctrl,
-                until=lambda s: s.t - follow_t0[0] >= plan.duration and _within(s, end, 0.3, 0.3),
+                until=lambda s: s.t - t0 >= plan.duration and _within(s, end, 0.3, 0.3),
                 max_duration_s=plan.duration + 20.0,
             ),
         )
@@ -353,18 +344,11 @@ def run_fly(
         if plan.waypoints.shape != wp.shape or not np.allclose(plan.waypoints, wp, atol=1.0):
             raise InputError(f"{plan_path}: the plan's waypoints do not match the mission's")
     else:
-        plan = plan_mission(mission, terrain, progress=plan_progress)
-        if not plan.ok:
-            path = write_failed_iterate(plan, out)
-            diag = plan.diagnosis or {}
-            raise MethodFailure(
-                f"trajectory optimization failed: {diag.get('message', plan.status)}; last iterate in {path}"
-            )
+        plan = require_ok(plan_mission(mission, terrain, progress=plan_progress), out)
     files = plan.write(out)
     log = fly_mission(mission, plan, terrain, progress=progress)
     summary = flight_summary(mission, plan, log)
-    extra = {k: summary[k] for k in ("landing_error_m", "plan", "altitude", "ekf") if k in summary}
-    files.extend(log.write(out, summary=extra, **summary_options(mission)))
+    files.extend(log.write(out, summary=summary))
     if report:
         files.extend(_report(out))
     return FlightResult(plan=plan, log=log, summary=summary, files=files)

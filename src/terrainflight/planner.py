@@ -411,7 +411,7 @@ class Plan:
         """Reference state and input at time ``t`` [s] (clamped to [0, duration]).
 
         Position and velocity come from a C1 cubic Hermite curve through the node
-        positions (:func:`hermite_path`), so the reference velocity is the
+        positions (:class:`HermiteCurve`), so the reference velocity is the
         derivative of the reference position -- also at the start, where the plan
         leaves hover. The curve passes every node exactly and departs from the
         backward-Euler polyline by at most ``a_max dt^2 / 8`` between nodes. The
@@ -659,17 +659,10 @@ class HermiteCurve:
         return self.evaluate(k, (tc - self._t[k]) * self._inv_h[k])
 
 
-def hermite_path(
-    t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Position and velocity at ``t`` on the :class:`HermiteCurve` of the nodes, shapes (m, 3)."""
-    return HermiteCurve(t_nodes, p_nodes, v_nodes)(np.atleast_1d(t))
-
-
 def dense_path(
     t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, step_m: float = 0.1
 ) -> np.ndarray:
-    """Points on :func:`hermite_path` no more than about ``step_m`` [m] apart, shape (m, 3)."""
+    """Points on the :class:`HermiteCurve` of the nodes no more than about ``step_m`` [m] apart, shape (m, 3)."""
     length = np.linalg.norm(np.diff(p_nodes, axis=0), axis=1)
     parts = [np.array([t_nodes[0]])]
     for i, d in enumerate(length):
@@ -1598,14 +1591,25 @@ def run_plan(
         When the solver does not converge; ``failed_iterate.json`` is written
         to ``out_dir`` first and the message carries the diagnosis.
     """
-    plan = plan_mission(mission, progress=progress)
+    plan = require_ok(plan_mission(mission, progress=progress), out_dir)
+    plan.write(out_dir)
+    return plan
+
+
+def require_ok(plan: Plan, out_dir: str | Path) -> Plan:
+    """Return ``plan`` if it can be flown; else save its last iterate and raise.
+
+    Raises
+    ------
+    MethodFailure
+        With the solver's diagnosis, after ``out_dir/failed_iterate.json`` is written.
+    """
     if not plan.ok:
         path = write_failed_iterate(plan, out_dir)
         diag = plan.diagnosis or {}
         raise MethodFailure(
             f"trajectory optimization failed: {diag.get('message', plan.status)}; last iterate in {path}"
         )
-    plan.write(out_dir)
     return plan
 
 
@@ -1620,6 +1624,7 @@ __all__ = [
     "mission_terrain",
     "mission_waypoints",
     "plan_mission",
+    "require_ok",
     "run_plan",
     "write_failed_iterate",
 ]
