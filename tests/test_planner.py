@@ -60,19 +60,8 @@ HILLS = {
 }
 
 
-def _mission(base: dict, **over: object) -> object:
-    d = copy.deepcopy(base)
-    for path, value in over.items():
-        node = d
-        keys = path.split("__")
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
-    return mission_from_dict(d)
-
-
-def _wall(**over: object) -> dict:
-    d = yaml.safe_load((EXAMPLES / "wall_high_ktf.yaml").read_text())
+def _override(d: dict, over: dict[str, object]) -> dict:
+    """Set ``a__b__c=value`` entries of ``over`` into the nested mapping ``d``; returns ``d``."""
     for path, value in over.items():
         node = d
         keys = path.split("__")
@@ -80,6 +69,14 @@ def _wall(**over: object) -> dict:
             node = node.setdefault(k, {})
         node[keys[-1]] = value
     return d
+
+
+def _mission(base: dict, **over: object) -> object:
+    return mission_from_dict(_override(copy.deepcopy(base), over))
+
+
+def _wall(**over: object) -> dict:
+    return _override(yaml.safe_load((EXAMPLES / "wall_high_ktf.yaml").read_text()), over)
 
 
 def _check_bounds(plan: Plan) -> None:

@@ -276,12 +276,7 @@ def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     if win is not None:
         x, y, z = win
         xx, yy = np.meshgrid(x, y)
-        dxg = float(np.mean(np.diff(x))) if x.size > 1 else 1.0
-        dyg = float(np.mean(np.diff(y))) if y.size > 1 else 1.0
-        norm = Normalize(vmin=float(np.nanmin(z)), vmax=float(np.nanmax(z)))
-        rgb = LightSource(azdeg=315, altdeg=45).shade(
-            z, cmap=_MAP_CMAP, norm=norm, blend_mode="soft", vert_exag=1.0, dx=dxg, dy=dyg
-        )
+        rgb = _hillshade(x, y, z)[0]
         ax.plot_surface(
             xx,
             yy,
@@ -334,18 +329,24 @@ def _fig_3d(res: Results, title: str, with_flight: bool) -> Figure:
     return fig
 
 
+def _hillshade(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, Normalize, float, float]:
+    """Hillshaded terrain colours (ny, nx, 4), their elevation scale, and the grid spacing east, north [m]."""
+    dxg = float(np.mean(np.diff(x))) if x.size > 1 else 1.0
+    dyg = float(np.mean(np.diff(y))) if y.size > 1 else 1.0
+    norm = Normalize(vmin=float(np.nanmin(z)), vmax=float(np.nanmax(z)))
+    rgb = LightSource(azdeg=315, altdeg=45).shade(
+        z, cmap=_MAP_CMAP, norm=norm, blend_mode="soft", vert_exag=1.0, dx=dxg, dy=dyg
+    )
+    return rgb, norm, dxg, dyg
+
+
 def _map(ax: Axes, res: Results, colorbar: bool = True) -> None:
     """Hillshade and contours of the terrain window, metres on both axes."""
     win = _terrain_window(res, max_cells=400)
     x0, x1, y0, y1 = _region(res)
     if win is not None:
         x, y, z = win
-        dxg = float(np.mean(np.diff(x))) if x.size > 1 else 1.0
-        dyg = float(np.mean(np.diff(y))) if y.size > 1 else 1.0
-        norm = Normalize(vmin=float(np.nanmin(z)), vmax=float(np.nanmax(z)))
-        rgb = LightSource(azdeg=315, altdeg=45).shade(
-            z, cmap=_MAP_CMAP, norm=norm, blend_mode="soft", vert_exag=1.0, dx=dxg, dy=dyg
-        )
+        rgb, norm, dxg, dyg = _hillshade(x, y, z)
         ax.imshow(
             rgb,
             extent=(x[0] - dxg / 2, x[-1] + dxg / 2, y[0] - dyg / 2, y[-1] + dyg / 2),
