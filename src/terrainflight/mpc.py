@@ -34,11 +34,13 @@ Typical use::
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import casadi as ca
@@ -242,6 +244,176 @@ def mpc_state_of(x: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- #
 # The controller
 # --------------------------------------------------------------------------- #
+# --------------------------------------------------------------------------- #
+# HPIPM's stage-wise QP interface, called directly
+# --------------------------------------------------------------------------- #
+_HPIPM_MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}
+_QP_FIELDS = (
+    *("A", "B", "b", "Q", "S", "R", "q", "r", "idxbx", "lbx", "ubx", "idxbu", "lbu", "ubu"),
+    *("C", "D", "lg", "ug", "Zl", "Zu", "zl", "zu", "idxs", "idxs_rev", "ls", "us"),
+)
+"""Arguments of ``d_ocp_qp_set_all`` in order: one pointer per stage each (column-major data)."""
+_SOL_FIELDS = ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug", "lam_ls", "lam_us")
+"""Arguments of ``d_ocp_qp_sol_set_all`` / ``d_ocp_qp_sol_get_all`` in order."""
+
+
+def _load_hpipm() -> ctypes.CDLL | None:
+    """HPIPM as shipped in the casadi wheel, or None if it is not there or does not load."""
+    folder = Path(ca.__file__).resolve().parent
+    for pattern in ("libhpipm.so*", "libhpipm*.dylib", "libhpipm*.dll", "hpipm*.dll"):
+        for path in sorted(folder.glob(pattern)):
+            try:
+                lib = ctypes.CDLL(str(path))
+                lib.d_ocp_qp_set_all  # noqa: B018 - the entry points used below must exist
+                lib.d_ocp_qp_sol_get_all  # noqa: B018
+                lib.d_ocp_qp_ipm_get_status  # noqa: B018
+                return lib
+            except (OSError, AttributeError):
+                continue
+    return None
+
+
+class HpipmOcpQp:
+    """One structured QP solved by HPIPM's OCP interface (``d_ocp_qp_*``), all memory made once.
+
+    The problem (stages ``k = 0..N``, ``nx[k]`` states, ``nu[k]`` inputs)::
+
+        min  sum_k 1/2 x'Q x + q'x + 1/2 u'R u + r'u  + 1/2 s'Z s + z's
+        s.t. x_{k+1} = A_k x_k + B_k u_k + b_k
+             lbu_k <= u_k[idxbu_k] <= ubu_k,  lbx_k <= x_k[idxbx_k] <= ubx_k
+             (the ``ns[k]`` box rows listed in ``idxs`` soft, with slacks s >= ls/us)
+
+    HPIPM reads the problem data through per-stage pointers into arrays the
+    caller owns and overwrites between solves (no copies in Python); the
+    solution is written into the caller's arrays as well.
+
+    Parameters
+    ----------
+    lib : ctypes.CDLL
+        The HPIPM library (:func:`_load_hpipm`).
+    dims : dict of str to list of int
+        ``nx, nu, nbx, nbu, ng, ns``, each of length N+1.
+    data : dict of str to list of int
+        For every name in :data:`_QP_FIELDS`, N+1 addresses (stage-wise arrays).
+    guess, solution : dict of str to list of int
+        For every name in :data:`_SOL_FIELDS`, N+1 addresses: the warm start read
+        before the solve and where the solution is written after it.
+    mode : str
+        HPIPM preset (``speed_abs``, ``speed``, ``balance``, ``robust``).
+    iter_max : int
+    tol : float
+        Stationarity, equality, inequality and complementarity tolerance.
+    warm_start : int
+        0 cold, 1 from the primal guess, 2 also from the dual guess (see :meth:`set_warm_start`).
+    """
+
+    def __init__(
+        self,
+        lib: ctypes.CDLL,
+        dims: dict[str, list[int]],
+        data: dict[str, list[int]],
+        guess: dict[str, list[int]],
+        solution: dict[str, list[int]],
+        *,
+        mode: str,
+        iter_max: int,
+        tol: float,
+        warm_start: int,
+    ) -> None:
+        vp, sz, ci = ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int
+
+        def fn(name: str, restype: object, *argtypes: object) -> ctypes._CFuncPtr:
+            f = getattr(lib, name)
+            f.restype, f.argtypes = restype, list(argtypes)
+            return f
+
+        n = len(dims["nx"]) - 1
+        self._keep: list[object] = []  # everything HPIPM holds a pointer to
+
+        def mem(size: int) -> int:
+            buf = np.zeros(int(size) + 64, dtype=np.uint8)
+            self._keep.append(buf)
+            return int(buf.ctypes.data)
+
+        def ints(values: list[int]) -> int:
+            arr = np.ascontiguousarray(values, dtype=np.int32)
+            self._keep.append(arr)
+            return int(arr.ctypes.data)
+
+        def ptrs(addresses: list[int]) -> int:
+            arr = (ctypes.c_void_p * (n + 1))(*addresses)
+            self._keep.append(arr)
+            return ctypes.addressof(arr)
+
+        dim = mem(fn("d_ocp_qp_dim_strsize", sz)())
+        fn("d_ocp_qp_dim_create", None, ci, vp, vp)(n, dim, mem(fn("d_ocp_qp_dim_memsize", sz, ci)(n)))
+        fn("d_ocp_qp_dim_set_all", None, vp, vp, vp, vp, vp, vp, vp)(
+            *(ints(dims[k]) for k in ("nx", "nu", "nbx", "nbu", "ng", "ns")), dim
+        )
+        self._qp = mem(fn("d_ocp_qp_strsize", sz)())
+        fn("d_ocp_qp_create", None, vp, vp, vp)(dim, self._qp, mem(fn("d_ocp_qp_memsize", sz, vp)(dim)))
+        self._sol = mem(fn("d_ocp_qp_sol_strsize", sz)())
+        fn("d_ocp_qp_sol_create", None, vp, vp, vp)(
+            dim, self._sol, mem(fn("d_ocp_qp_sol_memsize", sz, vp)(dim))
+        )
+        self._arg = mem(fn("d_ocp_qp_ipm_arg_strsize", sz)())
+        fn("d_ocp_qp_ipm_arg_create", None, vp, vp, vp)(
+            dim, self._arg, mem(fn("d_ocp_qp_ipm_arg_memsize", sz, vp)(dim))
+        )
+        fn("d_ocp_qp_ipm_arg_set_default", None, ci, vp)(_HPIPM_MODES[mode], self._arg)
+        self._iter_max = ctypes.c_int(iter_max)
+        self._warm = ctypes.c_int(warm_start)
+        self._tol = ctypes.c_double(tol)
+        self._fn_iter = fn("d_ocp_qp_ipm_arg_set_iter_max", None, vp, vp)
+        self._fn_iter(ctypes.addressof(self._iter_max), self._arg)
+        self._fn_warm = fn("d_ocp_qp_ipm_arg_set_warm_start", None, vp, vp)
+        self._fn_warm(ctypes.addressof(self._warm), self._arg)
+        for what in ("stat", "eq", "ineq", "comp"):
+            fn(f"d_ocp_qp_ipm_arg_set_tol_{what}", None, vp, vp)(ctypes.addressof(self._tol), self._arg)
+        self._ws = mem(fn("d_ocp_qp_ipm_ws_strsize", sz)())
+        fn("d_ocp_qp_ipm_ws_create", None, vp, vp, vp, vp)(
+            dim, self._arg, self._ws, mem(fn("d_ocp_qp_ipm_ws_memsize", sz, vp, vp)(dim, self._arg))
+        )
+        self._set_all = fn("d_ocp_qp_set_all", None, *([vp] * (len(_QP_FIELDS) + 1)))
+        self._set_args = (*(ptrs(data[k]) for k in _QP_FIELDS), self._qp)
+        self._sol_set = fn("d_ocp_qp_sol_set_all", None, *([vp] * (len(_SOL_FIELDS) + 1)))
+        self._sol_set_args = (*(ptrs(guess[k]) for k in _SOL_FIELDS), self._sol)
+        self._sol_get = fn("d_ocp_qp_sol_get_all", None, *([vp] * (len(_SOL_FIELDS) + 1)))
+        self._sol_get_args = (self._sol, *(ptrs(solution[k]) for k in _SOL_FIELDS))
+        self._solve = fn("d_ocp_qp_ipm_solve", None, vp, vp, vp, vp)
+        self._get_status = fn("d_ocp_qp_ipm_get_status", None, vp, vp)
+        self._get_iter = fn("d_ocp_qp_ipm_get_iter", None, vp, vp)
+        self._status, self._iter = ctypes.c_int(0), ctypes.c_int(0)
+        self._status_p, self._iter_p = ctypes.addressof(self._status), ctypes.addressof(self._iter)
+
+    def set_warm_start(self, level: int) -> None:
+        """0 cold start, 1 from the primal guess, 2 from the primal and the dual guess.
+
+        With 2, HPIPM also keeps its own inequality slacks of the last solve, so use it only
+        after a successful one.
+        """
+        if level != self._warm.value:
+            self._warm.value = level
+            self._fn_warm(ctypes.addressof(self._warm), self._arg)
+
+    def solve(self) -> tuple[int, int]:
+        """Read the data and the guess, solve, write the solution.
+
+        Returns
+        -------
+        status : int
+            HPIPM's status: 0 success, 1 iteration limit, 2 minimum step, 3 NaN.
+        iterations : int
+        """
+        self._set_all(*self._set_args)
+        self._sol_set(*self._sol_set_args)
+        self._solve(self._qp, self._sol, self._arg, self._ws)
+        self._get_status(self._ws, self._status_p)
+        self._get_iter(self._ws, self._iter_p)
+        self._sol_get(*self._sol_get_args)
+        return self._status.value, self._iter.value
+
+
 class NMPC:
     """Real-time-iteration NMPC of the translational dynamics.
 
@@ -257,7 +429,9 @@ class NMPC:
     Notes
     -----
     Everything symbolic is built once here; a control step only evaluates the
-    preparation function and calls the QP solver with new numbers.
+    preparation function and calls the QP solver with new numbers. Both are
+    called through fixed numpy buffers (``casadi.Function.buffer`` and
+    HPIPM's pointers into the same arrays), so nothing is converted per step.
     """
 
     def __init__(
@@ -278,15 +452,15 @@ class NMPC:
         t0 = time.perf_counter()
         self.nw = self.N * (self.nx + self.nu) + self.nx
         self._layout_data()
+        self._data = np.zeros(self._nd)  # per-step data, input of the preparation function
+        self._w_in = np.zeros(self.nw)  # previous solution, the other input
         self._build()
         self.build_time_s = time.perf_counter() - t0
-        self._w: ca.DM | None = None  # last solution (absolute variables), kept as DM
-        self._w_np: np.ndarray | None = None
+        self._w: np.ndarray | None = None  # last solution (absolute variables)
         self._t_w = math.nan  # time of its first node [s]
         self._prepared: dict[str, object] | None = None
+        self._duals_ok = False  # HPIPM's dual guess is the solution of the QP just before
         self._last_x = np.zeros(self.nx)
-        self._data = np.zeros(self._nd)
-        self._zero_w = ca.DM.zeros(self.nw)
         self._yaw_i = MPC_STATE.idx("yaw")
         self._u0_idx = np.arange(self._uo(0), self._uo(0) + MPC_INPUT.size)
         self._node_times = np.arange(self.N + 1) * self.dt
@@ -299,7 +473,7 @@ class NMPC:
         return k * (self.nx + self.nu) + self.nx
 
     def _build(self) -> None:
-        cfg, lim, N, nx, nu = self.config, self.params.mpc_limits, self.N, self.nx, self.nu
+        cfg, N, nx, nu = self.config, self.N, self.nx, self.nu
         ctrl = MPC_INPUT.size
         F = self._F = rk4_step(mpc_model(self.params), self.dt)
         npar = MPC_PARAM.size
@@ -329,15 +503,232 @@ class NMPC:
                 )
         stage_map = stage.map(N)
 
-        # --- the QP's constraint matrix from the stage blocks: [A_k B_k -I] gaps, soft-bound rows
+        # --- cost weights (Eq. 22): diagonal stage weights, terminal weight rotated into the heading
+        wt = cfg.weights
+        q = np.r_[wt.position, wt.velocity, wt.attitude, 1e-6]
+        r = np.r_[wt.thrust, wt.attitude_cmd]
+        self._q_diag, self._r_diag = q, r
+        self._terminal0 = self._terminal_weight(np.diag(q), np.diag(r))
+        yaw_n = ca.SX.sym("yaw_terminal")
+        cy, sy = ca.cos(yaw_n), ca.sin(yaw_n)
+        rz_t = ca.vertcat(ca.horzcat(cy, sy, 0), ca.horzcat(-sy, cy, 0), ca.horzcat(0, 0, 1))
+        to_heading = ca.diagcat(rz_t, rz_t, ca.SX.eye(3))
+        terminal = ca.Function("mpc_terminal", [yaw_n], [to_heading.T @ ca.DM(self._terminal0) @ to_heading])
+
+        # --- hat-function weights that shift a node sequence by `shift` intervals
+        s_sym = ca.SX.sym("shift")
+        hat = ca.SX(N + 2, N + 1)
+        for k in range(N + 1):
+            s_k = ca.fmin(k + s_sym, N + 1)
+            for j in range(N + 2):
+                hat[j, k] = ca.fmax(0, 1 - ca.fabs(s_k - j))
+        hat_fn = ca.Function("mpc_shift_weights", [s_sym], [hat])
+
+        # --- the preparation (MX): shift the last solution, linearize all stages around it
+        w_prev = ca.MX.sym("w_prev", self.nw)
+        d = ca.MX.sym("step_data", self._nd)
+        shift, reinit = d[self._d_shift], d[self._d_reinit]
+        f_ext, x_last = d[self._d_f], d[self._d_x]
+        # the reference as sampled: rows of PLANNER_STATE / PLANNER_INPUT, one column per node
+        xs_ref = ca.reshape(d[self._d_xs], PLANNER_STATE.size, N + 1)
+        us_ref = ca.reshape(d[self._d_us], PLANNER_INPUT.size, N + 1)
+        # yaw commands unwrapped continuously, the first within pi of the current yaw (anchor)
+        raw = us_ref[PLANNER_INPUT.idx("yaw_cmd"), :]
+        steps = ca.horzcat(raw[0] - d[self._d_anchor], raw[1:] - raw[:-1])
+        yaw_cmd = ca.transpose(d[self._d_anchor] + ca.cumsum(ca.atan2(ca.sin(steps), ca.cos(steps))))
+        ps = PLANNER_STATE
+        x_ref = ca.vertcat(
+            xs_ref[ps.sl("p"), :], xs_ref[ps.sl("v"), :], xs_ref[ps.idx("roll") : ps.idx("pitch") + 1, :]
+        )
+        x_ref = ca.vertcat(x_ref, ca.transpose(yaw_cmd))  # (nx, N+1)
+        u_ref = us_ref[self._planner_u_idx.tolist(), :N]  # (3, N)
+        stage_par = ca.vertcat(ca.repmat(f_ext, 1, N), ca.transpose(yaw_cmd[:N]))
+        z = ca.reshape(ca.vertcat(w_prev, ca.MX.zeros(nu)), nx + nu, N + 1)
+        x_prev, u_prev = z[:nx, :], z[nx:, :N]
+        x_after = F(x_prev[:, N], u_prev[:ctrl, N - 1], stage_par[:, N - 1])
+        x_ext = ca.horzcat(x_prev, x_after)
+        u_ext = ca.horzcat(u_prev, u_prev[:, N - 1], u_prev[:, N - 1])
+        hw = hat_fn(shift)
+        z_s = ca.vertcat(ca.mtimes(x_ext, hw), ca.horzcat(ca.mtimes(u_ext, hw[:, :N]), ca.MX.zeros(nu, 1)))
+        shifted = ca.reshape(z_s, -1, 1)[: self.nw]
+        u_ref_w = ca.vertcat(u_ref, ca.MX.zeros(nu - ctrl, N))
+        w_ref = ca.reshape(ca.vertcat(x_ref, ca.horzcat(u_ref_w, ca.MX.zeros(nu, 1))), -1, 1)[: self.nw]
+        w_bar = ca.if_else(reinit > 0.5, ca.vertcat(x_last, w_ref[nx:]), shifted)
+        z_b = ca.reshape(ca.vertcat(w_bar, ca.MX.zeros(nu)), nx + nu, N + 1)
+        a_all, b_all, c_all = stage_map(z_b[:nx, :N], z_b[nx : nx + ctrl, :N], stage_par)
+        p_n = terminal(yaw_cmd[N])
+
+        lib = _load_hpipm() if cfg.qp_solver == "hpipm" else None
+        if cfg.qp_solver == "hpipm" and lib is None:
+            log.warning("NMPC: HPIPM library not found in the casadi wheel; using casadi's HPIPM interface")
+        if lib is not None:
+            self.qp_backend = "hpipm"
+            # x_k' Q x_k - 2 x_ref' Q x_k: gradients q_k = -Q x_ref_k, q_N = -P_N x_ref_N, r_k = -R u_ref_k
+            grad_q = ca.horzcat(-ca.mtimes(ca.DM(np.diag(q)), x_ref[:, :N]), -ca.mtimes(p_n, x_ref[:, N]))
+            grad_r = -ca.mtimes(ca.DM(np.diag(r)), u_ref)
+            parts = {
+                "A": a_all,
+                "B": b_all,
+                "b": -c_all,
+                "q": grad_q,
+                "r": grad_r,
+                "P": p_n,
+                "x_guess": z_b[:nx, :],
+                "u_guess": z_b[nx : nx + ctrl, :N],
+                "w_bar": w_bar,
+            }
+            self._build_hpipm(lib, w_prev, d, parts)
+        else:
+            self.qp_backend = "qpoases" if cfg.qp_solver == "qpoases" else "hpipm-casadi"
+            self._build_conic(w_prev, d, w_ref, w_bar, a_all, b_all, c_all, p_n)
+
+    def _soft_bounds(self) -> np.ndarray:
+        """The soft state bounds of Eq. 23b in :data:`_SOFT` order, shape (5,) (symmetric)."""
+        lim = self.params.mpc_limits
+        tilt = math.radians(lim.tilt_max_deg)
         soft_max = {
             "vx": lim.vxy_max_mps,
             "vy": lim.vxy_max_mps,
             "vz": lim.vz_max_mps,
-            "roll": math.radians(lim.tilt_max_deg),
-            "pitch": math.radians(lim.tilt_max_deg),
+            "roll": tilt,
+            "pitch": tilt,
         }
+        return np.array([soft_max[s] for s, _ in _SOFT])
+
+    def _input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Hard bounds of the inputs (Eq. 23a), shapes (3,)."""
+        lim = self.params.mpc_limits
+        tilt = math.radians(lim.tilt_max_deg)
+        return np.r_[lim.thrust_min_mps2, -tilt, -tilt], np.r_[lim.thrust_max_mps2, tilt, tilt]
+
+    def _build_hpipm(self, lib: ctypes.CDLL, w_prev: ca.MX, d: ca.MX, parts: dict[str, ca.MX]) -> None:
+        """The QP in HPIPM's stage form, x0 eliminated, the soft bounds as HPIPM slacks.
+
+        Stage 0 has no state (``x1 = B_0 u_0 + (A_0 x0 + b_0)``: the feedback
+        only adds ``A_0 x0``); stages 1..N-1 bound vx, vy, vz, roll, pitch
+        softly (L1 + L2 penalty on separate lower and upper slacks); stage N has
+        the terminal weight. The preparation function writes every per-step
+        number into one array HPIPM reads through pointers.
+        """
+        N, nx, ctrl, wt = self.N, self.nx, MPC_INPUT.size, self.config.weights
+        names = list(parts)
+        offsets, o = {}, 0
+        for name in names:
+            offsets[name] = o
+            o += parts[name].numel()
+        self._qpd = np.zeros(o)
+        prep = ca.Function("mpc_prep", [w_prev, d], [ca.vertcat(*(ca.vec(parts[n]) for n in names))])
+        self._prep_buf, self._prep_eval = prep.buffer()
+        self._prep_buf.set_arg(0, memoryview(self._w_in))
+        self._prep_buf.set_arg(1, memoryview(self._data))
+        self._prep_buf.set_res(0, memoryview(self._qpd))
+
+        def view(name: str, size: int) -> np.ndarray:
+            return self._qpd[offsets[name] : offsets[name] + size]
+
+        self._A0 = view("A", nx * nx).reshape(nx, nx, order="F")
+        self._b0_lin = view("b", nx)
+        self._b0 = np.zeros(nx)
+        self._w_bar = view("w_bar", self.nw)
+        self._u_out = np.zeros((N, ctrl))
+        self._x_out = np.zeros((N + 1, nx))
+
         n_soft = len(_SOFT)
+        soft = self._soft_bounds()
+        u_lo, u_hi = self._input_bounds()
+        self._u_lo, self._u_hi = u_lo, u_hi
+        const = {
+            "Q": np.tile(np.diag(self._q_diag).ravel(order="F"), N),
+            "R": np.tile(np.diag(self._r_diag).ravel(order="F"), N),
+            "lbu": u_lo,
+            "ubu": u_hi,
+            "lbx": -soft,
+            "ubx": soft,
+            "Z": np.full(n_soft, wt.slack_l2),
+            "z": np.full(n_soft, wt.slack_l1),
+            "idxbu": np.arange(ctrl, dtype=np.int32),
+            "idxbx": np.array([MPC_STATE.idx(s) for s, _ in _SOFT], dtype=np.int32),
+            "idxs": np.arange(ctrl, ctrl + n_soft, dtype=np.int32),  # soft rows among [u bounds, x bounds]
+            "idxs_rev": np.r_[[-1] * ctrl, np.arange(n_soft)].astype(np.int32),
+            "zero": np.zeros(256),  # read for empty or unused entries; never written
+            "scratch": np.zeros(256),  # HPIPM writes the unused parts of its solution here
+        }
+        self._hpipm_const = const  # HPIPM holds pointers into these arrays
+
+        def at(arr: np.ndarray, offset: int = 0) -> int:
+            return int(arr.ctypes.data) + arr.itemsize * offset
+
+        qpd, zero, scratch = self._qpd, const["zero"], const["scratch"]
+        stages = range(N + 1)
+        inner = [0] + [1] * (N - 1) + [0]  # stages with soft state bounds
+        dims = {
+            "nx": [0] + [nx] * N,
+            "nu": [ctrl] * N + [0],
+            "nbx": [n_soft * i for i in inner],
+            "nbu": [ctrl] * N + [0],
+            "ng": [0] * (N + 1),
+            "ns": [n_soft * i for i in inner],
+        }
+        ab = {"A": nx * nx, "B": nx * ctrl, "b": nx, "r": ctrl, "u_guess": ctrl}
+        data = {
+            k: [at(qpd, offsets[k] + ab[k] * i) if i < N else at(zero) for i in stages]
+            for k in ("A", "B", "r")
+        }
+        data["b"] = [at(self._b0)] + [at(qpd, offsets["b"] + nx * i) for i in range(1, N)] + [at(zero)]
+        data["Q"] = [at(const["Q"], nx * nx * i) for i in range(N)] + [at(qpd, offsets["P"])]
+        data["R"] = [at(const["R"], ctrl * ctrl * i) for i in range(N)] + [at(zero)]
+        data["q"] = [at(qpd, offsets["q"] + nx * i) for i in stages]
+        for k, src in (("Zl", "Z"), ("Zu", "Z"), ("zl", "z"), ("zu", "z")):
+            data[k] = [at(const[src])] * (N + 1)
+        for k in ("lbu", "ubu", "lbx", "ubx", "idxbu", "idxbx", "idxs", "idxs_rev"):
+            data[k] = [at(const[k])] * (N + 1)
+        for k in ("S", "C", "D", "lg", "ug", "ls", "us"):
+            data[k] = [at(zero)] * (N + 1)
+        # the dual guess is the last dual solution (and slacks), as HPIPM wrote it: same arrays
+        dual_size = {"ls": n_soft, "us": n_soft, "pi": nx, "lam_lb": ctrl + n_soft, "lam_ub": ctrl + n_soft}
+        dual_size.update(lam_ls=n_soft, lam_us=n_soft)
+        self._duals = {k: np.zeros((N + 1, size)) for k, size in dual_size.items()}
+        guess = {k: [at(zero)] * (N + 1) for k in _SOL_FIELDS}
+        solution = {k: [at(scratch)] * (N + 1) for k in _SOL_FIELDS}
+        for k, arr in self._duals.items():
+            guess[k] = solution[k] = [at(arr, arr.shape[1] * i) for i in stages]
+        guess["u"] = [at(qpd, offsets["u_guess"] + ctrl * i) for i in range(N)] + [at(zero)]
+        guess["x"] = [at(qpd, offsets["x_guess"] + nx * i) for i in stages]
+        solution["u"] = [at(self._u_out, ctrl * i) for i in range(N)] + [at(scratch)]
+        solution["x"] = [at(self._x_out, nx * i) for i in stages]
+        self._hpipm = HpipmOcpQp(
+            lib,
+            dims,
+            data,
+            guess,
+            solution,
+            mode=self.config.hpipm_mode,
+            iter_max=self.config.qp_max_iter,
+            tol=self.config.qp_tol,
+            warm_start=int(self.config.qp_warm_start),
+        )
+
+    def _build_conic(
+        self,
+        w_prev: ca.MX,
+        d: ca.MX,
+        w_ref: ca.MX,
+        w_bar: ca.MX,
+        a_all: ca.MX,
+        b_all: ca.MX,
+        c_all: ca.MX,
+        p_n: ca.MX,
+    ) -> None:
+        """The QP in one sparse matrix for ``casadi.conic`` (qpOASES, or HPIPM through CasADi).
+
+        Variables ``w = [x0 u0 x1 u1 ... xN]`` with the slacks of the soft
+        bounds among the stage inputs (one per group, shared by its upper and
+        lower row); x0 is embedded as its bound.
+        """
+        cfg, N, nx, nu = self.config, self.N, self.nx, self.nu
+        ctrl = MPC_INPUT.size
+        n_soft = len(_SOFT)
+        soft = self._soft_bounds()
         w = ca.SX.sym("w", self.nw)
         a_blk = ca.SX.sym("a_blk", nx, nx * N)
         b_blk = ca.SX.sym("b_blk", nx, ctrl * N)
@@ -356,68 +747,20 @@ class NMPC:
         jac = ca.jacobian(ca.vertcat(*rows), w)
         assemble = ca.Function("mpc_assemble", [a_blk, b_blk], [jac])
 
-        # --- cost weights: 1/2 (w - w_ref)' H (w - w_ref) + l1 * slacks  (Eq. 22)
+        # cost: 1/2 (w - w_ref)' H (w - w_ref) + l1 * slacks
         wt = cfg.weights
-        q = np.r_[wt.position, wt.velocity, wt.attitude, 1e-6]
-        r = np.r_[wt.thrust, wt.attitude_cmd]
-        self._terminal0 = self._terminal_weight(np.diag(q), np.diag(r))
-        stage_diag = np.r_[q, r, [wt.slack_l2] * len(_SLACKS)]
+        stage_diag = np.r_[self._q_diag, self._r_diag, [wt.slack_l2] * len(_SLACKS)]
         lin_cost = np.zeros(self.nw)
         for k in range(N):
             for s in _SLACKS:
                 lin_cost[self._uo(k) + QP_STAGE_INPUT.idx(s)] = wt.slack_l1
-        yaw_n = ca.SX.sym("yaw_terminal")
+        p_sym = ca.SX.sym("p_n", nx, nx)
         w_ref_s = ca.SX.sym("w_ref", self.nw)
-        cy, sy = ca.cos(yaw_n), ca.sin(yaw_n)
-        rz_t = ca.vertcat(ca.horzcat(cy, sy, 0), ca.horzcat(-sy, cy, 0), ca.horzcat(0, 0, 1))
-        to_heading = ca.diagcat(rz_t, rz_t, ca.SX.eye(3))
-        p_n = to_heading.T @ ca.DM(self._terminal0) @ to_heading
-        hess = ca.diagcat(*([ca.SX(ca.diag(ca.DM(stage_diag)))] * N), p_n)
-        cost = ca.Function("mpc_cost", [yaw_n, w_ref_s], [hess, -ca.mtimes(hess, w_ref_s) + ca.DM(lin_cost)])
+        hess = ca.diagcat(*([ca.SX(ca.diag(ca.DM(stage_diag)))] * N), p_sym)
+        cost = ca.Function("mpc_cost", [p_sym, w_ref_s], [hess, -ca.mtimes(hess, w_ref_s) + ca.DM(lin_cost)])
 
-        # --- hat-function weights that shift a node sequence by `shift` intervals
-        s_sym = ca.SX.sym("shift")
-        hat = ca.SX(N + 2, N + 1)
-        for k in range(N + 1):
-            s_k = ca.fmin(k + s_sym, N + 1)
-            for j in range(N + 2):
-                hat[j, k] = ca.fmax(0, 1 - ca.fabs(s_k - j))
-        hat_fn = ca.Function("mpc_shift_weights", [s_sym], [hat])
-
-        # --- the preparation function (MX): shift, linearize all stages, assemble the QP
-        w_prev = ca.MX.sym("w_prev", self.nw)
-        d = ca.MX.sym("step_data", self._nd)
-        shift, reinit = d[self._d_shift], d[self._d_reinit]
-        f_ext, x_last = d[self._d_f], d[self._d_x]
-        # the reference as sampled: rows of PLANNER_STATE / PLANNER_INPUT, one column per node
-        xs_ref = ca.reshape(d[self._d_xs], PLANNER_STATE.size, N + 1)
-        us_ref = ca.reshape(d[self._d_us], PLANNER_INPUT.size, N + 1)
-        # yaw commands unwrapped continuously, the first within pi of the current yaw (anchor)
-        raw = us_ref[PLANNER_INPUT.idx("yaw_cmd"), :]
-        steps = ca.horzcat(raw[0] - d[self._d_anchor], raw[1:] - raw[:-1])
-        yaw_cmd = ca.transpose(d[self._d_anchor] + ca.cumsum(ca.atan2(ca.sin(steps), ca.cos(steps))))
-        ps = PLANNER_STATE
-        x_ref = ca.vertcat(
-            xs_ref[ps.sl("p"), :], xs_ref[ps.sl("v"), :], xs_ref[ps.idx("roll") : ps.idx("pitch") + 1, :]
-        )
-        x_ref = ca.vertcat(x_ref, ca.transpose(yaw_cmd))
-        u_ref = ca.vertcat(us_ref[self._planner_u_idx.tolist(), :N], ca.MX.zeros(nu - ctrl, N))
-        w_ref = ca.reshape(ca.vertcat(x_ref, ca.horzcat(u_ref, ca.MX.zeros(nu, 1))), -1, 1)[: self.nw]
-        stage_par = ca.vertcat(ca.repmat(f_ext, 1, N), ca.transpose(yaw_cmd[:N]))
-        z = ca.reshape(ca.vertcat(w_prev, ca.MX.zeros(nu)), nx + nu, N + 1)
-        x_prev, u_prev = z[:nx, :], z[nx:, :N]
-        x_after = F(x_prev[:, N], u_prev[:ctrl, N - 1], stage_par[:, N - 1])
-        x_ext = ca.horzcat(x_prev, x_after)
-        u_ext = ca.horzcat(u_prev, u_prev[:, N - 1], u_prev[:, N - 1])
-        hw = hat_fn(shift)
-        z_s = ca.vertcat(ca.mtimes(x_ext, hw), ca.horzcat(ca.mtimes(u_ext, hw[:, :N]), ca.MX.zeros(nu, 1)))
-        shifted = ca.reshape(z_s, -1, 1)[: self.nw]
-        w_bar = ca.if_else(reinit > 0.5, ca.vertcat(x_last, w_ref[nx:]), shifted)
-        z_b = ca.reshape(ca.vertcat(w_bar, ca.MX.zeros(nu)), nx + nu, N + 1)
-        a_all, b_all, c_all = stage_map(z_b[:nx, :N], z_b[nx : nx + ctrl, :N], stage_par)
-        a_qp = assemble(a_all, b_all)
-        soft_lo = ca.DM([-math.inf] * n_soft + [-soft_max[s] for s, _ in _SOFT])
-        soft_hi = ca.DM([soft_max[s] for s, _ in _SOFT] + [math.inf] * n_soft)
+        soft_lo = ca.DM([-math.inf] * n_soft + list(-soft))
+        soft_hi = ca.DM(list(soft) + [math.inf] * n_soft)
         lba_parts: list[ca.MX] = []
         uba_parts: list[ca.MX] = []
         for k in range(N):
@@ -426,8 +769,9 @@ class NMPC:
             if k >= 1:
                 lba_parts.append(soft_lo)
                 uba_parts.append(soft_hi)
-        h_qp, g_qp = cost(yaw_cmd[N], w_ref)
-        self._prep = ca.Function(
+        h_qp, g_qp = cost(p_n, w_ref)
+        a_qp = assemble(a_all, b_all)
+        prep = ca.Function(
             "mpc_prep",
             [w_prev, d],
             [a_qp, h_qp, g_qp, ca.vertcat(*lba_parts), ca.vertcat(*uba_parts), w_bar],
@@ -435,7 +779,7 @@ class NMPC:
             ["a", "h", "g", "lba", "uba", "w_bar"],
         )
 
-        # --- the QP solver, built once for this sparsity
+        # the QP solver, built once for this sparsity
         ng = [0] + [2 * n_soft] * (N - 1) + [0]
         if cfg.qp_solver == "hpipm":
             opts: dict[str, object] = {
@@ -449,8 +793,6 @@ class NMPC:
                 "hpipm": {
                     "mode": cfg.hpipm_mode,
                     "iter_max": cfg.qp_max_iter,
-                    # start the interior point from the shifted previous solution (x0 below):
-                    # 3-5 iterations instead of 11-13 in closed loop
                     "warm_start": int(cfg.qp_warm_start),
                     **{f"res_{r}_max": cfg.qp_tol for r in "gbdm"},
                 },
@@ -460,26 +802,46 @@ class NMPC:
         opts["error_on_fail"] = False
         self._qp = ca.conic("mpc_qp", cfg.qp_solver, {"h": hess.sparsity(), "a": jac.sparsity()}, opts)
 
-        # --- variable bounds: inputs hard (Eq. 23a), slacks >= 0, x0 embedded per step
+        # variable bounds: inputs hard (Eq. 23a), slacks >= 0, x0 overwritten per step
+        u_lo, u_hi = self._input_bounds()
+        self._u_lo, self._u_hi = u_lo, u_hi
         lbx = np.full(self.nw, -math.inf)
         ubx = np.full(self.nw, math.inf)
-        tilt = math.radians(lim.tilt_max_deg)
-        u_lo = np.r_[lim.thrust_min_mps2, -tilt, -tilt, 0.0, 0.0, 0.0]
-        u_hi = np.r_[lim.thrust_max_mps2, tilt, tilt, math.inf, math.inf, math.inf]
         for k in range(N):
-            lbx[self._uo(k) : self._uo(k) + nu] = u_lo
-            ubx[self._uo(k) : self._uo(k) + nu] = u_hi
+            lbx[self._uo(k) : self._uo(k) + nu] = np.r_[u_lo, 0.0, 0.0, 0.0]
+            ubx[self._uo(k) : self._uo(k) + nu] = np.r_[u_hi, math.inf, math.inf, math.inf]
         for s in _SLACKS:  # node 0 has no state bound, hence no slack
             lbx[self._uo(0) + QP_STAGE_INPUT.idx(s)] = ubx[self._uo(0) + QP_STAGE_INPUT.idx(s)] = 0.0
-        x0 = ca.SX.sym("x0", nx)
-        self._embed = ca.Function(
-            "mpc_embed",
-            [x0],
-            [ca.vertcat(x0, ca.DM(lbx[nx:])), ca.vertcat(x0, ca.DM(ubx[nx:]))],
-            ["x0"],
-            ["lbx", "ubx"],
-        )
-        self._u_lo, self._u_hi = u_lo[:ctrl], u_hi[:ctrl]
+        self._lbx, self._ubx = lbx, ubx
+
+        # numpy buffers: the preparation writes the QP data, the QP reads them in place
+        out = {name: np.zeros(prep.nnz_out(i)) for i, name in enumerate(prep.name_out())}
+        self._prep_buf, self._prep_eval = prep.buffer()
+        self._prep_buf.set_arg(0, memoryview(self._w_in))
+        self._prep_buf.set_arg(1, memoryview(self._data))
+        for i, name in enumerate(prep.name_out()):
+            self._prep_buf.set_res(i, memoryview(out[name]))
+        self._w_bar = out["w_bar"]
+        qp_in = {
+            **{k: out[k] for k in ("h", "g", "a", "lba", "uba")},
+            "lbx": lbx,
+            "ubx": ubx,
+            "x0": out["w_bar"],
+        }
+        self._qp_x = np.zeros(self.nw)
+        self._qp_arrays = [out, qp_in]  # the buffers hold pointers into these
+        self._qp_buf, self._qp_eval = self._qp.buffer()
+        for i, name in enumerate(self._qp.name_in()):
+            arr = qp_in.get(name)
+            if arr is None:
+                arr = np.zeros(self._qp.nnz_in(i))
+                self._qp_arrays.append(arr)
+            assert arr.size == self._qp.nnz_in(i), name
+            self._qp_buf.set_arg(i, memoryview(arr))
+        for i, name in enumerate(self._qp.name_out()):
+            arr = self._qp_x if name == "x" else np.zeros(self._qp.nnz_out(i))
+            self._qp_arrays.append(arr)
+            self._qp_buf.set_res(i, memoryview(arr))
 
     def _layout_data(self) -> None:
         """Offsets of the per-step data vector.
@@ -543,17 +905,13 @@ class NMPC:
     def reset(self) -> None:
         """Forget the warm start and the counters."""
         self._w = None
-        self._w_np = None
         self._t_w = math.nan
         self._prepared = None
+        self._duals_ok = False
         self.stats = MpcStats()
 
     def _solution(self) -> np.ndarray | None:
-        if self._w is None:
-            return None
-        if self._w_np is None:
-            self._w_np = np.asarray(self._w, dtype=float).ravel()
-        return self._w_np
+        return self._w
 
     def predicted_states(self) -> np.ndarray:
         """States of the last solution, shape (N+1, 9) in :data:`MPC_STATE` (NaN before any step)."""
@@ -600,6 +958,8 @@ class NMPC:
     def prepare(self, t: float, f_ext: np.ndarray | None = None, yaw_now: float | None = None) -> None:
         """Preparation phase: shift the last solution to ``t`` and linearize all stages.
 
+        Nothing here depends on the state estimate the feedback will get.
+
         Parameters
         ----------
         t : float
@@ -615,8 +975,7 @@ class NMPC:
             lx = self._last_x
             self._reference = HoverReference(tuple(lx[MPC_STATE.sl("p")]), float(lx[self._yaw_i]))
         ref = self._reference
-        t_end = ref.duration
-        times = np.minimum(t + self._node_times, t_end)
+        times = np.minimum(t + self._node_times, ref.duration)
         many = getattr(ref, "sample_many", None)
         if many is not None:  # vectorized sampling (the planner's Plan has it)
             xs, us = many(times)
@@ -628,22 +987,61 @@ class NMPC:
         d = self._data
         shift = (t - self._t_w) / self.dt if self._w is not None else math.nan
         reinit = not (0.0 <= shift <= N / 2)
+        if reinit:
+            self._duals_ok = False
         d[self._d_shift] = 0.0 if reinit else shift
         d[self._d_reinit] = 1.0 if reinit else 0.0
-        d[self._d_f] = np.zeros(3) if f_ext is None else np.asarray(f_ext, dtype=float).ravel()[:3]
+        if f_ext is None:
+            d[self._d_f] = 0.0
+        else:
+            d[self._d_f] = np.ravel(f_ext)[:3]
         d[self._d_x] = self._last_x
         d[self._d_anchor] = yaw_now if yaw_now is not None and math.isfinite(yaw_now) else yaw0
         d[self._d_xs] = np.ravel(xs)
         d[self._d_us] = np.ravel(us)
         finite = math.isfinite(float(d.sum()))  # NaN and inf propagate into the sum
-        w_prev = self._w if (self._w is not None and not reinit) else self._zero_w
-        out = self._prep(w_prev, d.reshape(-1, 1)) if finite else None
+        if finite:
+            if self._w is not None and not reinit:
+                self._w_in[:] = self._w
+            else:
+                self._w_in.fill(0.0)
+            self._prep_eval()  # writes the QP data into the buffers the solver reads
         self._prepared = {
             "t": t,
-            "qp": out,
+            "ok": finite,
             "yaw_cmd": wrap_angle(yaw0),
             "time": time.perf_counter() - tic,
         }
+
+    def _solve_qp(self, x: np.ndarray) -> tuple[np.ndarray | None, int, str]:
+        """Embed ``x`` and solve the prepared QP: (solution ``w`` or None, iterations, failure reason)."""
+        if self.qp_backend == "hpipm":
+            np.matmul(self._A0, x, out=self._b0)
+            self._b0 += self._b0_lin  # x1 = B0 u0 + (A0 x0 + b0)
+            # warm start: primal from the shifted solution; duals from the last QP if that one solved
+            warm = int(self.config.qp_warm_start)
+            self._hpipm.set_warm_start(2 if warm and self._duals_ok else warm)
+            status, iters = self._hpipm.solve()
+            self._duals_ok = status == 0
+            if status != 0:
+                return None, iters, f"QP solver failed (HPIPM status {status})"
+            self._x_out[0] = x
+            w = np.zeros(self.nw)
+            w[self._ref_x_idx] = self._x_out.ravel()
+            w[self._ref_u_idx] = self._u_out.ravel()
+        else:
+            nx = self.nx
+            self._lbx[:nx] = x
+            self._ubx[:nx] = x
+            self._qp_eval()
+            qst = self._qp_buf.stats()
+            iters = int(qst.get("iter_count", 0) or 0)
+            if not qst.get("success", False):
+                return None, iters, f"QP solver failed (status {qst.get('return_status', 'unknown')})"
+            w = self._qp_x.copy()
+        if not math.isfinite(float(w.sum())):
+            return None, iters, "QP solution is not finite"
+        return w, iters, ""
 
     def feedback(self, x_est: np.ndarray) -> Command:
         """Feedback phase: embed ``x_est`` (shape (9,) or (15,)) and solve the prepared QP."""
@@ -656,35 +1054,21 @@ class NMPC:
         x_ok = math.isfinite(float(x.sum()))
         if x_ok:
             self._last_x = x.copy()
-        qp_in = prep["qp"]
         self.stats.steps += 1
         iters = 0
-        reason = ""
         sol_w = None
         if not x_ok:
             reason = "non-finite state estimate"
-        elif qp_in is None:
+        elif not prep["ok"]:
             reason = "non-finite QP data (external force or reference)"
         else:
-            a, h, g, lba, uba, w_bar = qp_in  # type: ignore[misc]
-            lbx, ubx = self._embed(x.reshape(-1, 1))
-            sol = self._qp(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx, x0=w_bar)
-            qst = self._qp.stats()
-            iters = int(qst.get("iter_count", 0) or 0)
-            cand = sol["x"]
-            cand_np = np.asarray(cand, dtype=float).ravel()
-            if not qst.get("success", False):
-                reason = f"QP solver failed (status {qst.get('return_status', 'unknown')})"
-            elif not math.isfinite(float(cand_np.sum())):
-                reason = "QP solution is not finite"
-            else:
-                sol_w = cand
+            sol_w, iters, reason = self._solve_qp(x)
         t = float(prep["t"])  # type: ignore[arg-type]
         if sol_w is not None:
             status = StepStatus.OK
             self.stats.consecutive_failures = 0
-            self._w, self._w_np, self._t_w = sol_w, cand_np, t
-            u = cand_np[self._u0_idx]
+            self._w, self._t_w = sol_w, t
+            u = sol_w[self._u0_idx]
         else:
             self.stats.qp_failures += 1
             self.stats.consecutive_failures += 1
@@ -699,8 +1083,7 @@ class NMPC:
                     self.config.max_consecutive_failures,
                     self.stats.reinits,
                 )
-                hover = self._hover_guess(self._last_x)
-                self._w, self._w_np, self._t_w = ca.DM(hover), hover, t
+                self._w, self._t_w = self._hover_guess(self._last_x), t
                 u = MPC_INPUT.pack(thrust=GRAVITY)
             else:
                 status = StepStatus.FALLBACK
@@ -712,12 +1095,11 @@ class NMPC:
                     self.stats.fallbacks,
                     self.stats.consecutive_failures,
                 )
-                w_bar_np = None if qp_in is None else np.asarray(qp_in[5], dtype=float).ravel()  # type: ignore[index]
-                if w_bar_np is not None and np.all(np.isfinite(w_bar_np)):
-                    self._w, self._w_np, self._t_w = qp_in[5], w_bar_np, t  # type: ignore[index]
-                    u = w_bar_np[self._u0_idx]
+                if prep["ok"] and math.isfinite(float(self._w_bar.sum())):
+                    self._w, self._t_w = self._w_bar.copy(), t
+                    u = self._w[self._u0_idx]
                 else:  # nothing usable this step: hold the previous solution, shifted next time
-                    prev = self._solution()
+                    prev = self._w
                     shift = (t - self._t_w) / self.dt if prev is not None else math.nan
                     if prev is not None and 0.0 <= shift < self.N - 1:
                         k = min(round(shift), self.N - 1)
