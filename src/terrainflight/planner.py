@@ -25,7 +25,12 @@ initial state (hover at the first waypoint, ``desired_m`` above the terrain)
 and bounds the final one (at rest); Eq. 17 limits the horizontal speed; Eq. 18
 are the box bounds of :class:`~terrainflight.vehicle.PlannerLimits`. The
 velocity integrator of Eq. 6 is tied to the velocity by ``v_int = v`` at every
-node, so the acceleration input is the true acceleration.
+node, so the acceleration input is the true acceleration. That tie is
+substituted rather than imposed: ``v_int`` is not a variable (its entries of
+the state read ``v``'s), and the integrator's rows of Eq. 9 become the path
+constraint ``a_i = dv/dt(X_i, U_i)`` -- the same NLP with three variables and
+three equality constraints fewer per node (a smaller system to factorize in
+every iteration).
 
 Stage structure
 ---------------
@@ -34,10 +39,11 @@ Backward Euler read from the last node to the first is an explicit recursion
 control problem in *reversed* time: stage ``j`` holds node ``i = M - j``, its
 state is ``(X_i, dt)``, its control ``U_i`` (plus the slack of a soft h+, and,
 at the first node after a waypoint, the node step of the previous segment),
-and the gap-closing constraint maps it onto stage ``j + 1``. Node steps are
-thus states that stay constant along a segment. The variables and
-constraints are ordered stage by stage, which is what fatrop needs; IPOPT gets
-the very same NLP.
+and the gap-closing constraint maps it onto stage ``j + 1``. For fatrop the
+node steps are thus states that stay constant along a segment. IPOPT, which
+needs no stage structure, gets one step variable per segment instead (Eq. 13
+as written) and no equality chain between the node steps; the variables and
+constraints are ordered stage by stage for both.
 
 The terrain below all nodes enters as one call node of a mapped B-spline
 function (:class:`TerrainEvaluator`: ``casadi.interpolant('bspline')`` on the
@@ -85,6 +91,13 @@ S = PLANNER_STATE
 U = PLANNER_INPUT
 NX = S.size
 NU = U.size
+X_VARS = np.array([j for j in range(NX) if j not in range(*S.sl("v_int").indices(NX))])
+"""Entries of :data:`PLANNER_STATE` that are NLP variables: all but ``v_int``, which equals ``v``."""
+_X_SRC = np.arange(NX)
+_X_SRC[S.sl("v_int")] = _X_SRC[S.sl("v")]
+_X_POS = np.searchsorted(X_VARS, _X_SRC)
+"""For each state entry, its position among the state variables (``v_int`` entries read ``v``'s)."""
+NXV = X_VARS.size
 
 TRAJECTORY_COLUMNS = (
     "t,x,y,z,vx,vy,vz,roll,pitch,yaw,thrust,roll_cmd,pitch_cmd,yaw_cmd,ax,ay,az,terrain_z,agl"
@@ -131,7 +144,7 @@ class _Nlp:
     n_g: int
     ix: np.ndarray  # (M+1, NX) indices of X_i in w
     iu: np.ndarray  # (M+1, NU) indices of U_i (row 0 unused, -1)
-    idt: np.ndarray  # (M+1,) index of the node step carried by node i (-1 at node 0)
+    idt: np.ndarray  # (M+1,) index of the step of node i (-1 at node 0; IPOPT: shared per segment)
     idtn: dict[int, int]  # node -> index of the "next segment" step control
     isl: np.ndarray  # (M+1,) slack index (-1 when hard)
     lbx: np.ndarray
@@ -141,7 +154,7 @@ class _Nlp:
     g_kind: np.ndarray  # (n_g,) constraint names
     g_node: np.ndarray  # (n_g,) node of each constraint row
     g_height: np.ndarray  # rows of the height window
-    g_initial: np.ndarray  # rows fixing X_0
+    g_initial: np.ndarray  # rows fixing X_0 (its entries X_VARS)
     build_time_s: float
     bounds_nodes: np.ndarray  # waypoint nodes b_0..b_K
     terms: ca.Function  # (w, p) -> costs by term
@@ -831,14 +844,24 @@ class TrajectoryPlanner:
         k_tf, k_time, k_a, k_psi, rho = (ca.SX.sym(n) for n in ("k_tf", "k_time", "k_a", "k_psi", "rho"))
         P = ca.vertcat(ca.vec(p_wp), p_psi, p_hdes, k_tf, k_time, k_a, k_psi, rho)
 
-        # variables, node by node from the last (stage 0) to the first
-        X = [ca.SX.sym(f"x_{i}", NX) for i in range(M + 1)]
+        # variables, node by node from the last (stage 0) to the first; the state
+        # variables leave out v_int (= v), XF[i] is the full PLANNER_STATE of node i
+        X = [ca.SX.sym(f"x_{i}", NXV) for i in range(M + 1)]
+        XF = [x[_X_POS.tolist()] for x in X]
         Uv: list[ca.SX | None] = [None] + [ca.SX.sym(f"u_{i}", NU) for i in range(1, M + 1)]
-        DT: list[ca.SX | None] = [None] + [ca.SX.sym(f"dt_{i}") for i in range(1, M + 1)]
+        # node steps: fatrop carries them as stage states (constant along a segment,
+        # free at a segment's first node); IPOPT has one variable per segment (Eq. 13)
+        stagewise = shape.solver == "fatrop"
+        if stagewise:
+            DT: list[ca.SX | None] = [None] + [ca.SX.sym(f"dt_{i}") for i in range(1, M + 1)]
+            DTN: dict[int, ca.SX] = {i: ca.SX.sym(f"dtn_{i}") for i in first_after}
+        else:
+            seg_dt = [ca.SX.sym(f"dt_seg_{k}") for k in range(K)]
+            DT = [None] + [seg_dt[seg_of[i]] for i in range(1, M + 1)]
+            DTN = {}
         SL: list[ca.SX | None] = [None] * (M + 1)
         if shape.soft:
             SL = [None] + [ca.SX.sym(f"s_{i}") for i in range(1, M + 1)]
-        DTN: dict[int, ca.SX] = {i: ca.SX.sym(f"dtn_{i}") for i in first_after}
 
         w_parts: list[ca.SX] = []
         lbx: list[np.ndarray] = []
@@ -884,18 +907,25 @@ class TrajectoryPlanner:
         nx_st: list[int] = []
         nu_st: list[int] = []
         ng_st: list[int] = []
+        dt_index: dict[int, int] = {}  # segment -> index of its step (IPOPT)
         for i in range(M, -1, -1):
             if i == M:
-                ix[i] = add(X[i], xf_lo, xf_hi)
+                ix[i] = add(X[i], xf_lo[X_VARS], xf_hi[X_VARS])[_X_POS]
             elif i == 0:
-                ix[i] = add(X[i], -big, big)
+                ix[i] = add(X[i], -big, big)[_X_POS]
             else:
-                ix[i] = add(X[i], x_lo, x_hi)
-            nx_i = NX
+                ix[i] = add(X[i], x_lo[X_VARS], x_hi[X_VARS])[_X_POS]
+            nx_i = NXV
             nu_i = 0
             if i >= 1:
-                idt[i] = add(DT[i], cfg.min_step_s, cfg.max_step_s)[0]
-                nx_i += 1
+                if stagewise:
+                    idt[i] = add(DT[i], cfg.min_step_s, cfg.max_step_s)[0]
+                    nx_i += 1
+                else:
+                    k = int(seg_of[i])
+                    if k not in dt_index:
+                        dt_index[k] = int(add(DT[i], cfg.min_step_s, cfg.max_step_s)[0])
+                    idt[i] = dt_index[k]
                 iu[i] = add(Uv[i], u_lo, u_hi)
                 nu_i += NU
                 if shape.soft:
@@ -943,16 +973,24 @@ class TrajectoryPlanner:
         for i in range(M, -1, -1):
             ng_i = 0
             if i >= 1:
-                xi, ui, dti = X[i], Uv[i], DT[i]
+                xi, ui, dti = XF[i], Uv[i], DT[i]
                 # gap-closing constraint to node i-1 (explicit in reversed time)
-                gap = X[i - 1] - (xi - dti * self._f(xi, ui))
-                con(gap, 0.0, 0.0, [f"dynamics[{lab}]" for lab in S.labels], i)
-                if i - 1 >= 1:
+                fi = self._f(xi, ui)
+                gap = X[i - 1] - (X[i] - dti * fi[X_VARS.tolist()])
+                con(gap, 0.0, 0.0, [f"dynamics[{S.labels[j]}]" for j in X_VARS], i)
+                if stagewise and i - 1 >= 1:
                     nxt = DTN[i] if i in DTN else dti
                     con(DT[i - 1] - nxt, 0.0, 0.0, "segment_step", i)
-                # path constraints of node i
-                v, vint = xi[S.sl("v")], xi[S.sl("v_int")]
-                con(vint - v, 0.0, 0.0, [f"v_int=v[{lab}]" for lab in ("vx", "vy", "vz")], i)
+                # path constraints of node i: with v_int = v, the integrator's input is
+                # the model's acceleration (Eq. 6)
+                v = xi[S.sl("v")]
+                con(
+                    ui[U.sl("a")] - fi[S.sl("v")],
+                    0.0,
+                    0.0,
+                    [f"a=dv/dt[{lab}]" for lab in U.labels[U.sl("a")]],
+                    i,
+                )
                 ng_i += 3
                 pz = xi[S.idx("z")]
                 hgt = pz - h_all[i - 1]
@@ -976,8 +1014,8 @@ class TrajectoryPlanner:
                 if shape.soft:
                     J_terms["soft_max_height"] += rho * SL[i]
             else:
-                init_rows.append(con(X[0], 0.0, 0.0, [f"initial_state[{lab}]" for lab in S.labels], 0))
-                ng_i += NX
+                init_rows.append(con(X[0], 0.0, 0.0, [f"initial_state[{S.labels[j]}]" for j in X_VARS], 0))
+                ng_i += NXV
             ng_st.append(ng_i)
 
         w = ca.vertcat(*w_parts)
@@ -1041,7 +1079,7 @@ class TrajectoryPlanner:
             g_kind=np.asarray(kinds),
             g_node=np.asarray(gnode),
             g_height=np.asarray(height_rows, int),
-            g_initial=np.arange(init_rows[0], init_rows[0] + NX),
+            g_initial=np.arange(init_rows[0], init_rows[0] + NXV),
             build_time_s=time.perf_counter() - t_start,
             bounds_nodes=b,
             terms=terms,
@@ -1321,8 +1359,8 @@ class TrajectoryPlanner:
             w0 = self.initial_guess(nlp, wp, x0)
         p = self._params(wp, self.config.soft_penalty)
         lbg, ubg = nlp.lbg.copy(), nlp.ubg.copy()
-        lbg[nlp.g_initial] = x0
-        ubg[nlp.g_initial] = x0
+        lbg[nlp.g_initial] = x0[X_VARS]
+        ubg[nlp.g_initial] = x0[X_VARS]
         if nlp.callback is not None:
             nlp.callback.target = self.progress
             nlp.callback.lbg, nlp.callback.ubg = lbg, ubg
