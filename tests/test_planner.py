@@ -362,10 +362,12 @@ def test_cli_plan_writes_files(tmp_path: Path) -> None:
 
 
 def test_cli_plan_failure_exits_1_with_diagnosis(tmp_path: Path) -> None:
-    # 10 nodes of at most 0.5 s cannot cover 45 m at 1 m/s: infeasible with or without slack
+    # 45 m along a 60 deg slope climbs about 78 m at vz <= 1 m/s, but 50 nodes of at most
+    # 1 s allow 50 s: infeasible with or without slack (the horizontal distance alone fits)
     d = copy.deepcopy(HILLS)
+    d["terrain"]["synthetic"] = {"kind": "slope", "size_m": [120, 120], "resolution_m": 2.0, "slope_deg": 60}
     d["waypoints"]["points"] = [[-20, 0], [25, 0]]
-    d["planner"].update({"nodes_per_segment": 10, "max_step_s": 0.5, "max_iter": 200})
+    d["planner"].update({"nodes_per_segment": 50, "max_step_s": 1.0, "max_iter": 60})
     mission = tmp_path / "bad.yaml"
     mission.write_text(yaml.safe_dump(d))
     out = tmp_path / "out"
@@ -377,8 +379,34 @@ def test_cli_plan_failure_exits_1_with_diagnosis(tmp_path: Path) -> None:
     data = json.loads((out / "failed_iterate.json").read_text())
     diag = data["diagnosis"]
     assert diag["constraint"] and diag["violation"] > 1e-3 and len(diag["position_m"]) == 3
-    assert np.asarray(data["x"]).shape == (11, S.size)
+    assert np.asarray(data["x"]).shape == (51, S.size)
     assert not (out / "plan.json").exists()
+
+
+def test_cli_plan_too_few_fixed_nodes_is_input_error(tmp_path: Path) -> None:
+    # 10 nodes of at most 0.5 s reach 5 m at 1 m/s; the segment is 45 m: refused before solving
+    d = copy.deepcopy(HILLS)
+    d["waypoints"]["points"] = [[-20, 0], [0, 0], [25, 0]]
+    d["planner"].update({"nodes_per_segment": 10, "max_step_s": 0.5})
+    mission = tmp_path / "few.yaml"
+    mission.write_text(yaml.safe_dump(d))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["plan", str(mission), "--out", str(out), "--quiet"])
+    assert res.exit_code == 2
+    msg = res.stderr.strip()
+    assert len(msg.splitlines()) == 1 and "Traceback" not in res.output
+    assert (
+        "planner.nodes_per_segment" in msg
+        and "segment 1 (waypoint 0 -> 1" in msg
+        and "at least 39 nodes" in msg
+    )
+    assert not out.exists() or not any(out.iterdir())
+    # the number it asks for passes the check
+    m = _mission(
+        HILLS, waypoints__points=[[-20, 0], [0, 0]], planner__nodes_per_segment=39, planner__max_step_s=0.5
+    )
+    pl = TrajectoryPlanner(load_terrain(m), FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    assert pl.nodes_per_segment(load_terrain(m).waypoints_local) == (39,)
 
 
 def test_config_step_bounds_validated() -> None:

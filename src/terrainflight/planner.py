@@ -782,9 +782,11 @@ class TrajectoryPlanner:
         """
         cfg = self.config
         k = waypoints.shape[0] - 1
-        if cfg.nodes_per_segment != "auto":
-            return (int(cfg.nodes_per_segment),) * k
         lim = self.vehicle.planner_limits
+        if cfg.nodes_per_segment != "auto":
+            n = int(cfg.nodes_per_segment)
+            self._check_fixed_nodes(waypoints, n)
+            return (n,) * k
         out = []
         for a, b in itertools.pairwise(waypoints):
             d = float(np.linalg.norm(b - a))
@@ -798,6 +800,27 @@ class TrajectoryPlanner:
             n = max(math.ceil(length * cfg.nodes_per_metre), feasible)
             out.append(int(np.clip(n, cfg.min_nodes, max(cfg.max_nodes, feasible))))
         return tuple(out)
+
+    def _check_fixed_nodes(self, waypoints: np.ndarray, n: int) -> None:
+        """Refuse a fixed N that cannot fly a segment within ``N * max_step_s`` at ``vxy_max``.
+
+        The node at a waypoint lies within the tolerance of it (the start is
+        fixed), so segment k is at least ``d_k - tol_(k-1) - tol_k`` long
+        horizontally; if that exceeds ``N * max_step_s * vxy_max`` no plan exists.
+        """
+        cfg = self.config
+        reach = n * cfg.max_step_s * self.vehicle.planner_limits.vxy_max_mps
+        tol = cfg.waypoint_tolerance_m
+        for k, (a, b) in enumerate(itertools.pairwise(waypoints), start=1):
+            shortest = float(np.linalg.norm(b - a)) - tol - (tol if k > 1 else 0.0)
+            if shortest > reach:
+                need = math.ceil(shortest / (cfg.max_step_s * self.vehicle.planner_limits.vxy_max_mps))
+                raise InputError(
+                    f"planner.nodes_per_segment: {n} nodes cannot fly segment {k} (waypoint {k - 1} -> {k}, "
+                    f"at least {shortest:.1f} m) within {n} x max_step_s {cfg.max_step_s:g} s at "
+                    f"{self.vehicle.planner_limits.vxy_max_mps:g} m/s ({reach:.1f} m); use at least {need} "
+                    "nodes, a larger planner.max_step_s, or 'auto'"
+                )
 
     @staticmethod
     def headings(waypoints: np.ndarray) -> np.ndarray:
