@@ -3,8 +3,8 @@
 A 60 s closed loop at 50 Hz: the plant is the MPC model itself (RK4) under a
 constant external force, measured with seeded noise; the EKF estimates the
 force and the NMPC tracks a plan from the planner (5 deg slope, three
-waypoints; held at its end). Timed per step: ``ekf.predict + ekf.update +
-nmpc.step``.
+waypoints; held at its end). Timed per step: ``ekf.step`` (predict, then
+update) ``+ nmpc.step``.
 
 Beside it, the same optimal control problem -- the same RK4 shooting model,
 Eq. 22 weights with the same terminal weight, the same input bounds, soft
@@ -16,6 +16,7 @@ tracking RMS of both, and the ratio of the medians.
 Usage::
 
     python benchmarks/bench_mpc.py [--duration 60] [--dompc-duration 60] [--no-dompc] [--repeat 3]
+                                   [--dompc-repeat 3]
 
 Writes ``bench-results/mpc.json``. do-mpc is the optional ``bench`` extra
 (``pip install -e '.[bench]'``); without it that part is skipped.
@@ -69,11 +70,18 @@ def make_plan():
 
 
 def closed_loop(
-    control: Callable[[float, DisturbanceEKF], tuple[np.ndarray, float]], plan, duration: float, seed: int = 0
+    control: Callable[[float, DisturbanceEKF], tuple[np.ndarray, float]],
+    plan,
+    duration: float,
+    seed: int = 0,
+    jit: bool = True,
 ) -> dict[str, float]:
-    """Fly ``duration`` [s]; ``control(t, ekf) -> (mpc_input, yaw_cmd)`` is timed with the EKF."""
+    """Fly ``duration`` [s]; ``control(t, ekf) -> (mpc_input, yaw_cmd)`` is timed with the EKF.
+
+    ``jit``: the EKF's fused step compiled (as the NMPC's stage linearization with ``jit``).
+    """
     plant = V.rk4_step(V.mpc_model(P), DT, 2)
-    ekf = DisturbanceEKF(P, ControllerConfig().ekf)
+    ekf = DisturbanceEKF(P, ControllerConfig().ekf, jit=jit)
     rng = np.random.default_rng(seed)
     xr0, _ = plan.sample(0.0)
     x = np.r_[xr0[V.PLANNER_STATE.sl("p")], xr0[V.PLANNER_STATE.sl("v")], xr0[V.PLANNER_STATE.sl("eta")]]
@@ -85,8 +93,9 @@ def closed_loop(
         z = x + rng.normal(0.0, NOISE)
         tic, tic_cpu = time.perf_counter(), time.process_time()
         if u_prev is not None:
-            ekf.predict(u_prev, DT)
-        ekf.update(z)
+            ekf.step(u_prev, DT, z)  # predict over DT with the last command, then update with z
+        else:
+            ekf.update(z)
         u, yaw_cmd = control(t, ekf)
         times.append(time.perf_counter() - tic)
         cpu.append(time.process_time() - tic_cpu)
@@ -114,15 +123,17 @@ def closed_loop(
     }
 
 
-def rti_controller(config: ControllerConfig, plan) -> tuple[Callable, NMPC]:
-    """The NMPC as a closed-loop controller."""
+def rti_controller(config: ControllerConfig, plan) -> tuple[Callable, NMPC, list[int]]:
+    """The NMPC as a closed-loop controller (and the list its QP iteration counts go to)."""
     mpc = NMPC(P, config, plan)
+    iterations: list[int] = []
 
     def control(t: float, ekf: DisturbanceEKF) -> tuple[np.ndarray, float]:
         cmd = mpc.step(t, ekf.x, ekf.f_ext)
+        iterations.append(cmd.qp_iterations)
         return cmd.mpc_input(), cmd.yaw_cmd
 
-    return control, mpc
+    return control, mpc, iterations
 
 
 def dompc_controller(config: ControllerConfig, plan, terminal: np.ndarray) -> tuple[Callable, dict]:
@@ -221,6 +232,12 @@ def main() -> None:
         default=3,
         help="RTI runs per variant; the one with the lowest median is reported",
     )
+    ap.add_argument(
+        "--dompc-repeat",
+        type=int,
+        default=3,
+        help="do-mpc runs; the one with the lowest median is reported (as for the RTI)",
+    )
     args = ap.parse_args()
 
     plan = make_plan()
@@ -239,9 +256,9 @@ def main() -> None:
     ):
         runs = []
         for _ in range(args.repeat):  # fresh controller per run; the least disturbed run is reported
-            control, mpc = rti_controller(cfg, plan)
-            runs.append((closed_loop(control, plan, args.duration), mpc))
-        res, mpc = min(runs, key=lambda r: r[0]["p50_ms"])
+            control, mpc, iters = rti_controller(cfg, plan)
+            runs.append((closed_loop(control, plan, args.duration, jit=cfg.jit), mpc, iters))
+        res, mpc, iters = min(runs, key=lambda r: r[0]["p50_ms"])
         res = dict(
             res,
             all_runs_p50_ms=[r[0]["p50_ms"] for r in runs],
@@ -250,6 +267,9 @@ def main() -> None:
         res.update(
             build_time_s=mpc.build_time_s,
             jit=mpc.jit_active,
+            qp_backend=mpc.qp_backend,
+            qp_iterations_median=float(np.median(iters)),
+            qp_iterations_max=int(max(iters)),
             qp_failures=mpc.stats.qp_failures,
             fallbacks=mpc.stats.fallbacks,
             reinits=mpc.stats.reinits,
@@ -260,7 +280,8 @@ def main() -> None:
             f"{name:14s} EKF+RTI per step: p50 {res['p50_ms']:.3f} ms  p99 {res['p99_ms']:.3f} ms  "
             f"max {res['max_ms']:.3f} ms (CPU p50 {res['cpu_p50_ms']:.3f} p99 {res['cpu_p99_ms']:.3f} ms) "
             f"| tracking RMS {100 * res['tracking_rms_m']:.2f} cm "
-            f"(max {100 * res['tracking_max_m']:.1f} cm) | QP failures {res['qp_failures']}"
+            f"(max {100 * res['tracking_max_m']:.1f} cm) | QP failures {res['qp_failures']}, "
+            f"{res['qp_backend']} median {res['qp_iterations_median']:.0f} it"
         )
         print(
             f"{'':14s} p50 of the {args.repeat} runs: "
@@ -279,10 +300,14 @@ def main() -> None:
         else:
             cfg = ControllerConfig()
             ref_mpc = NMPC(P, cfg, plan)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                control, stats = dompc_controller(cfg, plan, ref_mpc.terminal_weight)
-            res = closed_loop(control, plan, args.dompc_duration)
+            runs = []
+            for _ in range(args.dompc_repeat):  # fresh controller per run, best median: as for the RTI
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    control, stats = dompc_controller(cfg, plan, ref_mpc.terminal_weight)
+                runs.append((closed_loop(control, plan, args.dompc_duration), stats))
+            res, stats = min(runs, key=lambda r: r[0]["p50_ms"])
+            res = dict(res, all_runs_p50_ms=[r[0]["p50_ms"] for r in runs])
             res.update(
                 solver_failures=stats["failures"],
                 ipopt_iterations_median=float(np.median(stats["iterations"])),

@@ -11,7 +11,13 @@ leave, which removes the steady-state tracking error.
 Numerics:
 
 * prediction by one RK4 step of the model over the elapsed time, its
-  Jacobian taken by CasADi (one compiled function gives both);
+  Jacobian taken by CasADi (one function gives both);
+* :meth:`DisturbanceEKF.step` does prediction and update in ONE CasADi
+  function (JIT-compiled with the system C compiler if there is one, built
+  once per vehicle and settings in a process), called through a fixed numpy
+  buffer; anything unusual (NaN entries, a bad input, a rejected measurement)
+  takes the separate :meth:`~DisturbanceEKF.predict` / :meth:`~DisturbanceEKF.update`
+  path, so the result is always that of predict-then-update;
 * Joseph-form covariance update, symmetrized;
 * innovation gating on the squared Mahalanobis distance; after too many
   rejections in a row the filter re-initializes from the measurement;
@@ -24,13 +30,13 @@ Typical use::
 
     ekf = DisturbanceEKF(params)
     ekf.reset(measurement)                   # p, v, eta of the autopilot estimate
-    ekf.predict(cmd.ekf_input(), dt)
-    ekf.update(measurement)
+    ekf.step(cmd.ekf_input(), dt, measurement)   # = predict(u, dt), then update(measurement)
     mpc.step(t, ekf.x, ekf.f_ext)
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -77,6 +83,138 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def _wrap_sx(a: ca.SX) -> ca.SX:
+    """:func:`_wrap` in CasADi: ``a`` mapped to [-pi, pi)."""
+    return a - 2 * math.pi * ca.floor((a + math.pi) / (2 * math.pi))
+
+
+_H_IDX = np.r_[
+    np.arange(EKF_STATE.sl("p").start, EKF_STATE.sl("p").stop),
+    np.arange(EKF_STATE.sl("v").start, EKF_STATE.sl("v").stop),
+    np.arange(EKF_STATE.sl("eta").start, EKF_STATE.sl("eta").stop),
+]
+"""Indices of the :data:`EKF_MEASUREMENT` entries inside :data:`EKF_STATE`."""
+
+
+def _noise(config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Process noise density (15,) [per s] and measurement variance (9,) of ``config``."""
+    c, ones = config, np.ones(3)
+    q = np.r_[
+        c.position_noise**2 * ones,
+        c.accel_noise**2 * ones,
+        c.attitude_noise**2 * ones,
+        c.rate_noise**2 * ones,
+        c.force_noise**2 * ones,
+    ]
+    r = np.r_[c.meas_position_std**2 * ones, c.meas_velocity_std**2 * ones, c.meas_attitude_std**2 * ones]
+    return q, r
+
+
+def _limits(config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper clamp of the state (15,) (infinite where there is none)."""
+    n = EKF_STATE.size
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    for grp, lim in (("v", config.speed_max_mps), ("w", config.rate_max_rps), ("f_ext", config.force_max_n)):
+        lo[EKF_STATE.sl(grp)], hi[EKF_STATE.sl(grp)] = -lim, lim
+    for ang in ("roll", "pitch"):
+        lo[EKF_STATE.idx(ang)], hi[EKF_STATE.idx(ang)] = -_TILT_LIMIT, _TILT_LIMIT
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class _FilterFunctions:
+    """The CasADi functions of a filter (see :func:`_filter_functions`)."""
+
+    predict: ca.Function
+    """``[x; u; dt] -> [x_next; vec(F)]``: one RK4 step and its Jacobian."""
+    step: ca.Function
+    """``([x; vec(P); u; dt; z], [q; r; lo; hi]) -> [x_pred; vec(P_pred); x_upd; vec(P_upd); d2]``."""
+    jit: bool
+    """``step`` is compiled C code."""
+
+
+def _settings(config: EkfConfig) -> np.ndarray:
+    """The second input of the fused step: noise densities, measurement variances, clamp."""
+    return np.concatenate([*_noise(config), *_limits(config)])
+
+
+@functools.lru_cache(maxsize=8)
+def _filter_functions(params: VehicleParams, jit: bool) -> _FilterFunctions:
+    """Build (once per vehicle in a process) the prediction and the fused step.
+
+    The fused step is the same arithmetic as :meth:`DisturbanceEKF.predict`
+    followed by :meth:`DisturbanceEKF.update` with every measurement entry
+    finite and the measurement accepted: RK4 prediction, ``F P F' + Q dt``,
+    clamp and symmetrize, innovation with wrapped angles, one linear solve for
+    gain and Mahalanobis distance, Joseph-form covariance, clamp and symmetrize.
+    The filter settings are an input (:func:`_settings`), so one compilation
+    serves every configuration.
+    """
+    n, m = EKF_STATE.size, EKF_MEASUREMENT.size
+    # one RK4 step over a variable dt: integrate dt * f over unit time
+    xs = ca.SX.sym("x", n)
+    us = ca.SX.sym("u", EKF_INPUT.size)
+    dt = ca.SX.sym("dt")
+    f = ekf_model(params)
+    scaled = ca.Function("ekf_ode_scaled", [xs, us, dt], [dt * f(xs, us)], ["x", "u", "dt"], ["xdot"])
+    x_next = rk4_step(scaled, 1.0)(xs, us, dt)
+    jac = ca.jacobian(x_next, xs)
+    # one packed input and one packed output, called through a buffer
+    predict = ca.Function(
+        "ekf_predict",
+        [ca.vertcat(xs, us, dt)],
+        [ca.vertcat(x_next, ca.vec(ca.densify(jac)))],
+        ["x_u_dt"],
+        ["x_next_F"],
+    )
+
+    settings = ca.SX.sym("settings", 2 * n + m + n)
+    q_density, r_diag = settings[:n], settings[n : n + m]
+    lo, hi = settings[n + m : 2 * n + m], settings[2 * n + m :]
+    yaw_i = EKF_STATE.idx("yaw")
+
+    def clamp(x: ca.SX) -> ca.SX:
+        c = ca.fmin(ca.fmax(x, lo), hi)
+        return ca.vertcat(c[:yaw_i], _wrap_sx(c[yaw_i]), c[yaw_i + 1 :])
+
+    p_s = ca.SX.sym("P", n, n)
+    z_s = ca.SX.sym("z", m)
+    idx = _H_IDX.tolist()
+    sel = ca.DM.zeros(m, n)  # H
+    for row, col in enumerate(idx):
+        sel[row, col] = 1.0
+    r_mat = ca.diag(r_diag)
+    p_pred = ca.mtimes([jac, p_s, jac.T]) + ca.diag(q_density) * dt
+    p_pred = 0.5 * (p_pred + p_pred.T)
+    x_pred = clamp(x_next)
+    y = z_s - x_pred[idx]
+    eta = EKF_MEASUREMENT.sl("eta")
+    y = ca.vertcat(y[: eta.start], _wrap_sx(y[eta]), y[eta.stop :])
+    pht = p_pred[:, idx]
+    sol = ca.solve(pht[idx, :] + r_mat, ca.horzcat(pht.T, y))  # S^-1 [H P, y]
+    gain = sol[:, :-1].T
+    d2 = ca.dot(y, sol[:, -1])
+    i_kh = ca.DM.eye(n) - ca.mtimes(gain, sel)
+    p_upd = ca.mtimes([i_kh, p_pred, i_kh.T]) + ca.mtimes([gain, r_mat, gain.T])  # Joseph form
+    p_upd = 0.5 * (p_upd + p_upd.T)
+    x_upd = clamp(x_pred + ca.mtimes(gain, y))
+    args = [ca.vertcat(xs, ca.vec(p_s), us, dt, z_s), settings]
+    outs = [ca.vertcat(x_pred, ca.vec(p_pred), x_upd, ca.vec(p_upd), d2)]
+    names = (["x_P_u_dt_z", "settings"], ["pred_upd_d2"])
+    step = ca.Function("ekf_step", args, outs, *names, {"cse": True})
+    if jit:
+        try:
+            # -O0 compiles in ~1.5 s and runs in ~15-40 us (interpreted: ~70-100 us);
+            # -O1 is faster by a third but takes ~6 s to compile
+            opts = {"cse": True, "jit": True, "compiler": "shell", "jit_options": {"flags": ["-O0"]}}
+            step_jit = ca.Function("ekf_step", args, outs, *names, opts)
+            step_jit(np.zeros(step.nnz_in(0)), np.zeros(step.nnz_in(1)))
+            return _FilterFunctions(predict, step_jit, True)
+        except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
+            log.warning("EKF: JIT compilation unavailable (%s); using the interpreted step function", exc)
+    return _FilterFunctions(predict, step, False)
+
+
 class DisturbanceEKF:
     """Extended Kalman filter of the translational state and the external force.
 
@@ -90,38 +228,22 @@ class DisturbanceEKF:
         Initial state in :data:`EKF_STATE`; default hover at the origin.
     """
 
-    def __init__(self, params: VehicleParams, config: EkfConfig | None = None, x0: np.ndarray | None = None):
+    def __init__(
+        self,
+        params: VehicleParams,
+        config: EkfConfig | None = None,
+        x0: np.ndarray | None = None,
+        jit: bool = True,
+    ):
         self.params = params
         self.config = config if config is not None else EkfConfig()
-        n = EKF_STATE.size
+        n, m = EKF_STATE.size, EKF_MEASUREMENT.size
         self.n = n
-        # one RK4 step over a variable dt: integrate dt * f over unit time
-        xs = ca.SX.sym("x", n)
-        us = ca.SX.sym("u", EKF_INPUT.size)
-        dt = ca.SX.sym("dt")
-        f = ekf_model(params)
-        scaled = ca.Function("ekf_ode_scaled", [xs, us, dt], [dt * f(xs, us)], ["x", "u", "dt"], ["xdot"])
-        x_next = rk4_step(scaled, 1.0)(xs, us, dt)
-        # one packed input and one packed output: each numpy <-> CasADi conversion costs ~15 us
-        self._predict_fn = ca.Function(
-            "ekf_predict",
-            [ca.vertcat(xs, us, dt)],
-            [ca.vertcat(x_next, ca.vec(ca.densify(ca.jacobian(x_next, xs))))],
-            ["x_u_dt"],
-            ["x_next_F"],
-        )
+        fns = _filter_functions(params, jit)
+        self.jit_active = fns.jit
         c = self.config
         ones = np.ones(3)
-        self._q_density = np.r_[
-            c.position_noise**2 * ones,
-            c.accel_noise**2 * ones,
-            c.attitude_noise**2 * ones,
-            c.rate_noise**2 * ones,
-            c.force_noise**2 * ones,
-        ]
-        self._r_diag = np.r_[
-            c.meas_position_std**2 * ones, c.meas_velocity_std**2 * ones, c.meas_attitude_std**2 * ones
-        ]
+        self._q_density, self._r_diag = _noise(c)
         self._p0_diag = np.r_[
             c.meas_position_std**2 * ones,
             c.meas_velocity_std**2 * ones,
@@ -129,25 +251,33 @@ class DisturbanceEKF:
             1.0 * ones,
             c.init_force_std**2 * ones,
         ]
-        self._h_idx = np.r_[
-            np.arange(EKF_STATE.sl("p").start, EKF_STATE.sl("p").stop),
-            np.arange(EKF_STATE.sl("v").start, EKF_STATE.sl("v").stop),
-            np.arange(EKF_STATE.sl("eta").start, EKF_STATE.sl("eta").stop),
-        ]
+        self._h_idx = _H_IDX
         self._q_diag = np.diag(self._q_density)
         self._R = np.diag(self._r_diag)
         self._eye = np.eye(n)
-        self._xud = np.zeros((n + EKF_INPUT.size + 1, 1))
-        self._angle_mask = np.zeros(EKF_MEASUREMENT.size, dtype=bool)
+        self._angle_mask = np.zeros(m, dtype=bool)
         self._angle_mask[EKF_MEASUREMENT.sl("eta")] = True
-        lo = np.full(n, -np.inf)
-        hi = np.full(n, np.inf)
-        for grp, lim in (("v", c.speed_max_mps), ("w", c.rate_max_rps), ("f_ext", c.force_max_n)):
-            lo[EKF_STATE.sl(grp)], hi[EKF_STATE.sl(grp)] = -lim, lim
-        for ang in ("roll", "pitch"):
-            lo[EKF_STATE.idx(ang)], hi[EKF_STATE.idx(ang)] = -_TILT_LIMIT, _TILT_LIMIT
-        self._lo, self._hi = lo, hi
+        self._lo, self._hi = _limits(c)
         self._yaw_i = EKF_STATE.idx("yaw")
+        # the CasADi functions are called through fixed numpy buffers (no conversions)
+        self._xud = np.zeros(n + EKF_INPUT.size + 1)
+        self._pred_out = np.zeros(n + n * n)
+        self._pred_buf, self._pred_eval = fns.predict.buffer()
+        self._pred_buf.set_arg(0, memoryview(self._xud))
+        self._pred_buf.set_res(0, memoryview(self._pred_out))
+        self._step_in = np.zeros(n + n * n + EKF_INPUT.size + 1 + m)
+        self._step_out = np.zeros(2 * (n + n * n) + 1)
+        self._step_buf, self._step_eval = fns.step.buffer()
+        self._step_settings = _settings(c)
+        self._step_buf.set_arg(0, memoryview(self._step_in))
+        self._step_buf.set_arg(1, memoryview(self._step_settings))
+        self._step_buf.set_res(0, memoryview(self._step_out))
+        si, so = self._step_in, self._step_out
+        self._in_x, self._in_P = si[:n], si[n : n + n * n].reshape(n, n, order="F")
+        self._in_u, self._in_z = si[n + n * n : n + n * n + EKF_INPUT.size], si[-m:]
+        self._in_dt = n + n * n + EKF_INPUT.size
+        o = 2 * n + n * n
+        self._out_x, self._out_P = so[n + n * n : o], so[o : o + n * n].reshape(n, n, order="F")
         self.n_predict_skipped = 0
         self.n_rejected = 0
         self.n_reinit = 0
@@ -238,10 +368,11 @@ class DisturbanceEKF:
         """
         n = self.n
         buf = self._xud
-        buf[:n, 0] = x
-        buf[n:-1, 0] = u
-        buf[-1, 0] = dt
-        out = np.asarray(self._predict_fn(buf), dtype=float).ravel()
+        buf[:n] = x
+        buf[n:-1] = u
+        buf[-1] = dt
+        self._pred_eval()
+        out = self._pred_out.copy()
         return out[:n], out[n:].reshape(n, n, order="F")
 
     def predict(self, u: np.ndarray, dt: float) -> bool:
@@ -307,3 +438,45 @@ class DisturbanceEKF:
         P_new = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
         accepted = self._accept(x, P_new)
         return UpdateResult(accepted, m, d2)
+
+    def step(self, u: np.ndarray, dt: float, measurement: np.ndarray) -> UpdateResult:
+        """:meth:`predict` over ``dt`` [s] with ``u``, then :meth:`update` with ``measurement``.
+
+        The usual case -- valid input and ``dt``, every measurement entry finite,
+        the measurement accepted -- is one call of a compiled CasADi function;
+        otherwise (or if its result is not finite) the two methods run one after
+        the other. Either way the result is the same.
+
+        Parameters
+        ----------
+        u : numpy.ndarray, shape (4,)
+            :data:`EKF_INPUT` applied since the last step.
+        dt : float
+            Time since the last step [s].
+        measurement : numpy.ndarray, shape (9,)
+            :data:`EKF_MEASUREMENT`.
+
+        Returns
+        -------
+        UpdateResult
+            That of the update.
+        """
+        u = np.asarray(u, dtype=float).ravel()
+        z = np.asarray(measurement, dtype=float).ravel()
+        if u.size == EKF_INPUT.size and z.size == EKF_MEASUREMENT.size and dt > 0:
+            self._in_x[:] = self._x
+            self._in_P[:] = self._P
+            self._in_u[:] = u
+            self._step_in[self._in_dt] = dt
+            self._in_z[:] = z
+            if math.isfinite(float(self._step_in.sum())):  # NaN and inf propagate into the sum
+                self._step_eval()
+                d2 = float(self._step_out[-1])
+                if math.isfinite(float(self._step_out.sum())) and d2 <= self.config.gate_chi2:
+                    self._x = self._out_x.copy()
+                    self._P = self._out_P.copy()
+                    self._good = (self._x, self._P)
+                    self._consecutive_rejections = 0
+                    return UpdateResult(True, EKF_MEASUREMENT.size, d2)
+        self.predict(u, dt)
+        return self.update(z)

@@ -84,8 +84,7 @@ class DisturbanceObserver:
             x0 = EKF_STATE.pack(p=est.p, v=est.v, eta=est.eta)
             self.ekf.reset(x=x0)
         else:
-            self.ekf.predict(self._u, t - self._t)
-            self.ekf.update(self.measurement(est))
+            self.ekf.step(self._u, t - self._t, self.measurement(est))
         self._t = t
 
     def __call__(self, t: float, est: StateEstimate, cmd: AttitudeCommand) -> LogInfo:
