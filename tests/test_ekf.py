@@ -180,3 +180,87 @@ def test_reset_restores_initial_covariance() -> None:
     np.testing.assert_allclose(ekf.P, p0)
     np.testing.assert_allclose(ekf.x[[S.idx(lab) for lab in EKF_MEASUREMENT.labels]], z)
     np.testing.assert_array_equal(ekf.f_ext, np.zeros(3))
+
+
+def _twin_filters(
+    x0: np.ndarray, cfg: EkfConfig | None = None, jit: bool = True
+) -> tuple[DisturbanceEKF, DisturbanceEKF]:
+    fused, plain = DisturbanceEKF(P, cfg, jit=jit), DisturbanceEKF(P, cfg, jit=jit)
+    fused.reset(x=x0)
+    plain.reset(x=x0)
+    return fused, plain
+
+
+def _assert_same(fused: DisturbanceEKF, plain: DisturbanceEKF) -> None:
+    np.testing.assert_allclose(fused.x, plain.x, rtol=0, atol=1e-10)
+    scale = np.abs(plain.P).max()
+    np.testing.assert_allclose(fused.P, plain.P, rtol=0, atol=1e-10 * scale)
+
+
+@pytest.mark.parametrize("jit", [True, False])
+def test_fused_step_equals_predict_then_update(jit: bool) -> None:
+    """step() (one compiled function) gives predict() then update() to 1e-10, accepted or not."""
+    plant = V.rk4_step(V.ekf_model(P), DT, 2)
+    x = S.pack(p=[1.0, -2.0, 3.0], eta=[0.0, 0.0, 3.0], f_ext=[2.0, -1.0, 0.5])
+    fused, plain = _twin_filters(x, jit=jit)
+    rng = np.random.default_rng(3)
+    accepted = 0
+    for i in range(300):
+        roll, pitch = 0.1 * math.sin(0.5 * i * DT), 0.08 * math.cos(0.4 * i * DT)
+        u = V.EKF_INPUT.pack(
+            thrust=V.GRAVITY + 0.5 * math.sin(i * DT), eta_cmd=[roll, pitch, 3.1 + 0.1 * i * DT]
+        )
+        x = np.asarray(plant(x, u), dtype=float).ravel()
+        z = _measure(x) + rng.normal(0.0, [0.01] * 3 + [0.02] * 3 + [0.01] * 3)
+        z[EKF_MEASUREMENT.idx("yaw")] = (z[EKF_MEASUREMENT.idx("yaw")] + math.pi) % (2 * math.pi) - math.pi
+        res_f = fused.step(u, DT, z)
+        plain.predict(u, DT)
+        res_p = plain.update(z)
+        assert res_f.accepted == res_p.accepted
+        assert res_f.mahalanobis2 == pytest.approx(res_p.mahalanobis2, rel=1e-8)
+        _assert_same(fused, plain)
+        accepted += res_f.accepted
+    assert accepted >= 295  # the fused path, not the fallback, was compared
+    # the heading went across pi: wrapped yaw and wrapped innovations were exercised
+    assert fused.x[S.idx("yaw")] < 0.0 and x[S.idx("yaw")] > math.pi
+    np.testing.assert_allclose(fused.f_ext, [2.0, -1.0, 0.5], atol=0.5)
+    if not jit:
+        assert not fused.jit_active
+
+
+def test_fused_step_with_bad_data_takes_the_separate_path() -> None:
+    """NaN entries, a NaN input, a bad dt and a run of outliers: same states and counters either way."""
+    cfg = EkfConfig(max_rejections=4)
+    fused, plain = _twin_filters(V.hover_state(S, [1.0, -2.0, 3.0]), cfg)
+    z = _measure(V.hover_state(S, [1.0, -2.0, 3.0]))
+    outlier = z.copy()
+    outlier[EKF_MEASUREMENT.idx("y")] += 4.0
+    partial = z.copy()
+    partial[[EKF_MEASUREMENT.idx("vx"), EKF_MEASUREMENT.idx("roll")]] = np.nan
+    steps = [(HOVER_U, DT, z)] * 5 + [(HOVER_U, DT, partial), (np.full(4, np.nan), DT, z), (HOVER_U, 0.0, z)]
+    steps += [(HOVER_U, DT, outlier)] * 5 + [(HOVER_U, DT, z)] * 3
+    for u, dt, meas in steps:
+        res_f = fused.step(u, dt, meas)
+        plain.predict(u, dt)
+        res_p = plain.update(meas)
+        assert (res_f.accepted, res_f.n_used, res_f.reinitialized) == (
+            res_p.accepted,
+            res_p.n_used,
+            res_p.reinitialized,
+        )
+        _assert_same(fused, plain)
+    for counter in ("n_predict_skipped", "n_rejected", "n_reinit", "n_restored"):
+        assert getattr(fused, counter) == getattr(plain, counter), counter
+    assert fused.n_reinit == 1 and fused.n_predict_skipped == 2
+
+
+def test_prediction_turns_the_short_way_across_pi() -> None:
+    """Yaw 3.1 rad, command -3.1 rad (0.08 rad ahead across the cut): no 6 rad swing."""
+    ekf = DisturbanceEKF(P)
+    x = S.pack(eta=[0.0, 0.0, 3.1])
+    u = V.EKF_INPUT.pack(thrust=V.GRAVITY, eta_cmd=[0.0, 0.0, -3.1])
+    x1, _ = ekf.transition(x, u, 0.1)
+    u_same = V.EKF_INPUT.pack(thrust=V.GRAVITY, eta_cmd=[0.0, 0.0, 2 * math.pi - 3.1])
+    ref = np.asarray(V.rk4_step(V.ekf_model(P), 0.1)(x, u_same), dtype=float).ravel()
+    np.testing.assert_allclose(x1, ref, atol=1e-12)
+    assert 0.0 < x1[S.idx("yaw_rate")] < 1.0  # yaw rate toward +pi, small

@@ -396,3 +396,84 @@ def test_px4_quaternion_is_the_same_rotation_in_ned_frd() -> None:
         r_enu_flu = V.rotation_matrix(np.array([roll, pitch, yaw]))
         expected = enu_to_ned @ r_enu_flu @ flu_to_frd.T
         np.testing.assert_allclose(V.quat_to_rotation(q), expected, atol=1e-12)
+
+
+def test_direct_hpipm_agrees_with_casadi_conic_hpipm(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stage-wise QP HPIPM solves directly and the sparse QP through casadi.conic: one solution.
+
+    (Soft bounds inactive here; there the two formulations are the same QP.)
+    """
+    import terrainflight.mpc as mpc_mod
+
+    ref = HoverReference((0.2, -0.1, 0.1), yaw=0.3)
+    direct = NMPC(P, ControllerConfig(), ref)
+    monkeypatch.setattr(mpc_mod, "_load_hpipm", lambda: None)
+    conic = NMPC(P, ControllerConfig(), ref)
+    assert (direct.qp_backend, conic.qp_backend) == ("hpipm", "hpipm-casadi")
+    x = V.MPC_STATE.pack(v=[0.3, 0.0, -0.2], eta=[0.02, -0.03, 0.1])
+    for i in range(30):
+        a = direct.step(i * DT, x, np.array([0.5, -0.3, 0.0]))
+        b = conic.step(i * DT, x, np.array([0.5, -0.3, 0.0]))
+        assert a.status is StepStatus.OK and b.status is StepStatus.OK
+        np.testing.assert_allclose(a.mpc_input(), b.mpc_input(), atol=1e-4)
+        assert np.all(np.abs(direct.predicted_states()[1:, 6:8]) < TILT - 0.05)  # soft bounds inactive
+        x = _step_plant(x, a, np.zeros(3))
+    np.testing.assert_allclose(direct.predicted_states(), conic.predicted_states(), atol=1e-4)
+    np.testing.assert_allclose(direct.predicted_inputs(), conic.predicted_inputs(), atol=1e-4)
+
+
+def test_direct_hpipm_solution_obeys_the_prepared_qp(mpc: NMPC) -> None:
+    """The QP data HPIPM reads through its pointers is the QP solved: gaps closed, bounds kept."""
+    mpc.reset()
+    mpc.set_reference(HoverReference((2.0, 0.0, 1.0)))
+    x = V.MPC_STATE.pack(v=[0.5, -0.2, 0.1])
+    for i in range(5):
+        cmd = mpc.step(i * DT, x, np.array([0.3, 0.0, 0.0]))
+        x = _step_plant(x, cmd, np.zeros(3))
+    mpc.prepare(5 * DT, np.array([0.3, 0.0, 0.0]), float(x[V.MPC_STATE.idx("yaw")]))
+    blocks = {name: mpc._qpd[off : off + size] for name, (off, size) in mpc._qp_layout.items()}
+    assert mpc.feedback(x).status is StepStatus.OK
+    X, U = mpc.predicted_states(), mpc.predicted_inputs()
+    N, nx, nu = mpc.N, mpc.nx, V.MPC_INPUT.size
+    A = blocks["A"].reshape(N, nx, nx).transpose(0, 2, 1)  # column-major blocks
+    B = blocks["B"].reshape(N, nu, nx).transpose(0, 2, 1)
+    b = blocks["b"].reshape(N, nx)
+    np.testing.assert_allclose(X[0], x, atol=1e-12)
+    gaps = [X[k + 1] - (A[k] @ X[k] + B[k] @ U[k] + b[k]) for k in range(N)]
+    assert np.abs(gaps).max() < 1e-6
+    lo, hi = mpc._input_bounds()
+    assert np.all(U >= lo - 1e-6) and np.all(U <= hi + 1e-6)
+    # the terminal weight HPIPM got is the Riccati weight rotated into the terminal heading
+    p_n = blocks["P"].reshape(nx, nx)
+    np.testing.assert_allclose(p_n, p_n.T, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.eigvalsh(p_n), np.linalg.eigvalsh(mpc.terminal_weight), rtol=1e-9)
+
+
+def test_reference_table_lookups_equal_direct_samples() -> None:
+    """A reference with sample_many is sampled once on the control grid; lookups equal samples."""
+
+    @dataclass(frozen=True)
+    class Vectorized:
+        inner: RolloutReference
+
+        @property
+        def duration(self) -> float:
+            return self.inner.duration
+
+        def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+            return self.inner.sample(t)
+
+        def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            pairs = [self.inner.sample(float(tk)) for tk in np.atleast_1d(t)]
+            return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+    ref = Vectorized(RolloutReference.build(duration=4.0))
+    ctrl = NMPC(P, ControllerConfig(jit=False), ref)
+    for t in (0.0, 0.02 * 37, 3.0, 3.9, 0.013):  # on the 50 Hz grid, near the end, and off the grid
+        times = np.minimum(t + ctrl._node_times, ref.duration)
+        xs, us = ctrl._sample_reference(ref, times, ref.duration)
+        xs_direct, us_direct = ref.sample_many(times)
+        np.testing.assert_allclose(xs, xs_direct, atol=1e-12)
+        np.testing.assert_allclose(us, us_direct, atol=1e-12)
+    table = ctrl._reference_table
+    assert table is not None and table[0] is ref and table[1].shape == (int(4.0 * 50) + 2, 15)

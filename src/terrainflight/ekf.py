@@ -11,7 +11,9 @@ leave, which removes the steady-state tracking error.
 Numerics:
 
 * prediction by one RK4 step of the model over the elapsed time, its
-  Jacobian taken by CasADi (one function gives both);
+  Jacobian taken by CasADi (one function gives both); the yaw command is
+  taken within pi of the estimated yaw, so a heading across +-pi turns the
+  short way;
 * :meth:`DisturbanceEKF.step` does prediction and update in ONE CasADi
   function (JIT-compiled with the system C compiler if there is one, built
   once per vehicle and settings in a process), called through a fixed numpy
@@ -157,7 +159,11 @@ def _filter_functions(params: VehicleParams, jit: bool) -> _FilterFunctions:
     dt = ca.SX.sym("dt")
     f = ekf_model(params)
     scaled = ca.Function("ekf_ode_scaled", [xs, us, dt], [dt * f(xs, us)], ["x", "u", "dt"], ["xdot"])
-    x_next = rk4_step(scaled, 1.0)(xs, us, dt)
+    # the yaw command taken within pi of the yaw (the attitude loop turns the short way;
+    # both angles are wrapped, so across the cut they can be nearly 2 pi apart)
+    yaw_i, cmd_i = EKF_STATE.idx("yaw"), EKF_INPUT.idx("yaw_cmd")
+    u_near = ca.vertcat(us[:cmd_i], xs[yaw_i] + _wrap_sx(us[cmd_i] - xs[yaw_i]), us[cmd_i + 1 :])
+    x_next = rk4_step(scaled, 1.0)(xs, u_near, dt)
     jac = ca.jacobian(x_next, xs)
     # one packed input and one packed output, called through a buffer
     predict = ca.Function(
@@ -171,7 +177,6 @@ def _filter_functions(params: VehicleParams, jit: bool) -> _FilterFunctions:
     settings = ca.SX.sym("settings", 2 * n + m + n)
     q_density, r_diag = settings[:n], settings[n : n + m]
     lo, hi = settings[n + m : 2 * n + m], settings[2 * n + m :]
-    yaw_i = EKF_STATE.idx("yaw")
 
     def clamp(x: ca.SX) -> ca.SX:
         c = ca.fmin(ca.fmax(x, lo), hi)

@@ -182,7 +182,7 @@ class Command:
 
     def mpc_input(self) -> np.ndarray:
         """The command as an :data:`MPC_INPUT` vector, shape (3,)."""
-        return MPC_INPUT.pack(thrust=self.thrust_mps2, att_cmd=[self.roll_cmd, self.pitch_cmd])
+        return np.array((self.thrust_mps2, self.roll_cmd, self.pitch_cmd))  # order checked below
 
     def ekf_input(self) -> np.ndarray:
         """The command as an :data:`EKF_INPUT` vector, shape (4,)."""
@@ -197,6 +197,9 @@ class Command:
         return euler_to_quat(
             np.array([self.roll_cmd, -self.pitch_cmd, wrap_angle(math.pi / 2 - self.yaw_cmd)])
         )
+
+
+assert MPC_INPUT.labels == ("thrust", "roll_cmd", "pitch_cmd"), "Command.mpc_input assumes this order"
 
 
 @dataclass
@@ -226,6 +229,9 @@ def wrap_angle(a: float) -> float:
     """``a`` wrapped to [-pi, pi) [rad]."""
     return (a + math.pi) % (2 * math.pi) - math.pi
 
+
+_MAX_TABLE_ROWS = 500_000
+"""Longest reference the NMPC keeps sampled on its control grid (~3 h at 50 Hz, 88 MB)."""
 
 _EKF_TO_MPC = np.array([EKF_STATE.idx(label) for label in MPC_STATE.labels])
 """Indices of the :data:`MPC_STATE` entries (p, v, eta) inside :data:`EKF_STATE`."""
@@ -459,6 +465,7 @@ class NMPC:
         self._w: np.ndarray | None = None  # last solution (absolute variables)
         self._t_w = math.nan  # time of its first node [s]
         self._prepared: dict[str, object] | None = None
+        self._reference_table: tuple[Reference, np.ndarray | None, np.ndarray | None] | None = None
         self._duals_ok = False  # HPIPM's dual guess is the solution of the QP just before
         self._last_x = np.zeros(self.nx)
         self._yaw_i = MPC_STATE.idx("yaw")
@@ -617,6 +624,7 @@ class NMPC:
             offsets[name] = o
             o += parts[name].numel()
         self._qpd = np.zeros(o)
+        self._qp_layout = {name: (offsets[name], parts[name].numel()) for name in names}
         prep = ca.Function("mpc_prep", [w_prev, d], [ca.vertcat(*(ca.vec(parts[n]) for n in names))])
         self._prep_buf, self._prep_eval = prep.buffer()
         self._prep_buf.set_arg(0, memoryview(self._w_in))
@@ -828,20 +836,10 @@ class NMPC:
             "ubx": ubx,
             "x0": out["w_bar"],
         }
-        self._qp_x = np.zeros(self.nw)
-        self._qp_arrays = [out, qp_in]  # the buffers hold pointers into these
-        self._qp_buf, self._qp_eval = self._qp.buffer()
-        for i, name in enumerate(self._qp.name_in()):
-            arr = qp_in.get(name)
-            if arr is None:
-                arr = np.zeros(self._qp.nnz_in(i))
-                self._qp_arrays.append(arr)
-            assert arr.size == self._qp.nnz_in(i), name
-            self._qp_buf.set_arg(i, memoryview(arr))
-        for i, name in enumerate(self._qp.name_out()):
-            arr = self._qp_x if name == "x" else np.zeros(self._qp.nnz_out(i))
-            self._qp_arrays.append(arr)
-            self._qp_buf.set_res(i, memoryview(arr))
+        # the QP is called the ordinary way: through a Function.buffer, casadi 3.8's HPIPM
+        # interface keeps returning its first solution (qpOASES does not; this path is not hot)
+        self._qp_in = qp_in
+        self._qp_sparse = {k: self._qp.sparsity_in(k) for k in ("h", "a")}
 
     def _layout_data(self) -> None:
         """Offsets of the per-step data vector.
@@ -901,6 +899,44 @@ class NMPC:
     def set_reference(self, reference: Reference) -> None:
         """Track ``reference`` from the next step on (the warm start is kept)."""
         self._reference = reference
+
+    def _sample_reference(
+        self, ref: Reference, times: np.ndarray, t_end: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reference states (N+1, 15) and inputs (N+1, 7) at the node ``times`` [s].
+
+        A reference of finite length with ``sample_many`` (a planner ``Plan``) is
+        sampled once, on the control grid ``j / rate_hz`` and at its end; node
+        times on that grid (every step of a loop at ``rate_hz`` from t = 0) are
+        then looked up, not sampled again. Other times are sampled directly.
+        """
+        many = getattr(ref, "sample_many", None)
+        if many is None:
+            pairs = [ref.sample(float(tk)) for tk in times]
+            return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+        table = self._reference_table
+        if table is None or table[0] is not ref:
+            table = self._reference_table = self._tabulate(ref, t_end)
+        if table[1] is not None:
+            grid = times * self.config.rate_hz
+            rows = np.rint(grid)
+            at_end = times >= t_end
+            rows[at_end] = table[1].shape[0] - 1
+            if not np.any(np.abs(grid - rows)[~at_end] > 1e-6):
+                rows = rows.astype(np.intp)
+                return table[1][rows], table[2][rows]
+        return many(times)
+
+    def _tabulate(
+        self, ref: Reference, t_end: float
+    ) -> tuple[Reference, np.ndarray | None, np.ndarray | None]:
+        """``(ref, states, inputs)`` on the control grid up to ``t_end``, then at ``t_end``; None if unbounded."""
+        n_rows = math.floor(t_end * self.config.rate_hz) + 1 if math.isfinite(t_end) else 0
+        if not 0 < n_rows <= _MAX_TABLE_ROWS:
+            return ref, None, None
+        times = np.r_[np.arange(n_rows) / self.config.rate_hz, t_end]
+        xs, us = ref.sample_many(times)  # type: ignore[attr-defined]
+        return ref, np.asarray(xs, dtype=float), np.asarray(us, dtype=float)
 
     def reset(self) -> None:
         """Forget the warm start and the counters."""
@@ -975,13 +1011,8 @@ class NMPC:
             lx = self._last_x
             self._reference = HoverReference(tuple(lx[MPC_STATE.sl("p")]), float(lx[self._yaw_i]))
         ref = self._reference
-        times = np.minimum(t + self._node_times, ref.duration)
-        many = getattr(ref, "sample_many", None)
-        if many is not None:  # vectorized sampling (the planner's Plan has it)
-            xs, us = many(times)
-        else:
-            pairs = [ref.sample(float(tk)) for tk in times]
-            xs, us = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+        t_end = ref.duration
+        xs, us = self._sample_reference(ref, np.minimum(t + self._node_times, t_end), t_end)
         yaw0 = float(us[0][self._planner_yaw_cmd_i])
         self._x_ref_now = xs[0]
         d = self._data
@@ -1033,12 +1064,15 @@ class NMPC:
             nx = self.nx
             self._lbx[:nx] = x
             self._ubx[:nx] = x
-            self._qp_eval()
-            qst = self._qp_buf.stats()
+            args = {
+                k: ca.DM(self._qp_sparse[k], v) if k in self._qp_sparse else v for k, v in self._qp_in.items()
+            }
+            sol = self._qp(**args)
+            qst = self._qp.stats()
             iters = int(qst.get("iter_count", 0) or 0)
             if not qst.get("success", False):
                 return None, iters, f"QP solver failed (status {qst.get('return_status', 'unknown')})"
-            w = self._qp_x.copy()
+            w = np.asarray(sol["x"], dtype=float).ravel()
         if not math.isfinite(float(w.sum())):
             return None, iters, "QP solution is not finite"
         return w, iters, ""
