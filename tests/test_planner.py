@@ -419,11 +419,11 @@ def test_hand_assembled_derivatives_match_casadi() -> None:
     """IPOPT gets the terrain chain rule written out; it must equal casadi's own AD."""
     import casadi as ca
 
-    m = _mission(HILLS, planner__nodes_per_segment=8)
+    m = _mission(HILLS)
     terrain = load_terrain(m)
     pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
     wp = terrain.waypoints_local
-    nlp = pl.nlp_for(pl.nodes_per_segment(wp), soft=True)
+    nlp = pl.nlp_for((8,) * (len(wp) - 1), soft=True)  # small, and never solved
     rng = np.random.default_rng(7)
     w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
     p = pl._params(wp, 1000.0)

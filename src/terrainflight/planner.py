@@ -1058,7 +1058,11 @@ class TrajectoryPlanner:
                     "tol": cfg.tol,
                     "acceptable_tol": max(cfg.tol * 100, 1e-4),
                     "acceptable_iter": 10,
-                    "mu_strategy": "adaptive",
+                    # Fiacco-McCormick from mu = 1e-3: one factorization per iteration (the adaptive
+                    # oracle's extra solves cost more than they save here); measured on the paper's
+                    # scenarios: wall, low k_TF 42 -> 31 iterations at half the time, the others alike
+                    "mu_strategy": "monotone",
+                    "mu_init": 1e-3,
                     "linear_solver": "mumps",
                     "min_refinement_steps": 0,  # measured: -10..15 % solve time, same iterations
                     "sb": "yes",
