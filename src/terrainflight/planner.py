@@ -1082,7 +1082,7 @@ class TrajectoryPlanner:
                 "nu": nu_st,
                 "ng": ng_st,
                 "print_time": False,
-                "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-1},
+                "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-3},
             }
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:  # pragma: no cover - validated by config
