@@ -597,3 +597,27 @@ def test_scalar_height_equals_the_vectorized_spline() -> None:
     # exactly on knots and nodes too
     for a, b in ((grid.x[0], grid.y[0]), (grid.x[-1], grid.y[-1]), (grid.x[7], grid.y[3])):
         assert surface.height_at(float(a), float(b)) == pytest.approx(float(surface.height(a, b)), abs=1e-9)
+
+
+def test_vectorized_derivatives_equal_scipys_spline(loaded) -> None:
+    """Surface.derivatives (the planner's terrain chain rule) equals scipy's evaluation of the
+    same spline: height, gradient and Hessian, inside the grid, on its nodes, and clamped
+    outside it (where the derivatives across the edge are zero)."""
+    _, terrain = loaded
+    surface = terrain.clearance
+    g = surface.grid
+    x0, y0, x1, y1 = g.bounds
+    rng = np.random.default_rng(RNG_SEED)
+    x = np.r_[rng.uniform(x0, x1, 1500), g.x[:: max(1, g.x.size // 7)][:7], x0 - 4.0, x1 + 4.0, x0 + 1.0]
+    y = np.r_[rng.uniform(y0, y1, 1500), g.y[:: max(1, g.y.size // 7)][:7], y0 + 1.0, y1 - 1.0, y1 + 4.0]
+    got = surface.derivatives(x, y)
+    xc, yc = np.clip(x, x0, x1), np.clip(y, y0, y1)
+    sp = surface._spline
+    orders = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+    ref = np.column_stack([sp.ev(xc, yc, dx=a, dy=b) for a, b in orders])
+    ref[np.ix_((x < x0) | (x > x1), [1, 3, 4])] = 0.0
+    ref[np.ix_((y < y0) | (y > y1), [2, 4, 5])] = 0.0
+    scale = np.maximum(np.abs(ref).max(axis=0), 1e-9)
+    assert np.all(np.abs(got - ref).max(axis=0) <= 1e-9 * np.maximum(scale, 1.0))
+    # the clamped points really are clamped: zero slope across the edge, not the edge's slope
+    assert got[-3, 1] == 0.0 and got[-2, 1] == 0.0 and got[-1, 2] == 0.0

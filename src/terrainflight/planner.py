@@ -236,6 +236,45 @@ class _Progress(ca.Callback):
         return [ca.DM(0)]
 
 
+class _TerrainDerivatives(ca.Callback):
+    """Heights and first and second derivatives below ``m`` nodes, from NumPy.
+
+    ``xy`` (2, m) -> (rows, m) with rows ``h, dh/dx, dh/dy[, d2h/dx2, d2h/dxdy,
+    d2h/dy2]``, evaluated by :meth:`Surface.derivatives` (vectorized de Boor)
+    through casadi's buffer interface. The last evaluation is shared by all
+    instances of one :class:`TerrainEvaluator`: IPOPT asks for the Hessian,
+    the constraint Jacobian and the cost gradient at the same point, which
+    then costs one evaluation. Not differentiable (meant for hand-assembled
+    derivatives only).
+    """
+
+    def __init__(self, name: str, evaluator: TerrainEvaluator, m: int, rows: int) -> None:
+        ca.Callback.__init__(self)
+        self._ev, self._m, self._rows = evaluator, m, rows
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(2, self._m)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._rows, self._m)
+
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: list[memoryview], res: list[memoryview]) -> int:
+        xy = np.frombuffer(arg[0], dtype=float).reshape(self._m, 2)  # column-major (2, m)
+        d = self._ev.evaluate(xy)
+        np.frombuffer(res[0], dtype=float).reshape(self._m, self._rows)[:] = d[:, : self._rows]
+        return 0
+
+
 INTERPOLANT_MAX_NODES = 80_000
 """Largest grid fitted with ``casadi.interpolant`` under ``terrain_eval='auto'`` (its fit is slow)."""
 
@@ -283,24 +322,9 @@ class TerrainEvaluator:
             raise ValueError(f"unknown terrain evaluation {how!r}; use 'auto', 'interpolant' or 'bspline'")
         self.build_time_s = time.perf_counter() - t0
         self._maps: dict[int, ca.Function] = {}
-        self._dmaps: dict[tuple[int, int], ca.Function] = {}
-        xy = ca.MX.sym("xy", 2)
-        x0, y0, x1, y1 = self.bounds
-        h = self._f(ca.vertcat(ca.fmin(ca.fmax(xy[0], x0), x1), ca.fmin(ca.fmax(xy[1], y0), y1)))
-        hess, grad = ca.hessian(h, xy)
-        self._d = {
-            2: ca.Function(
-                "clearance_d2",
-                [xy],
-                [ca.vertcat(h, grad, hess[0, 0], hess[0, 1], hess[1, 1])],
-                ["xy"],
-                ["h_dh_d2h"],
-                {"never_inline": True},
-            ),
-            1: ca.Function(
-                "clearance_d1", [xy], [ca.vertcat(h, grad)], ["xy"], ["h_dh"], {"never_inline": True}
-            ),
-        }
+        self._surface = surface
+        self._dmaps: dict[tuple[int, int], _TerrainDerivatives] = {}
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def __call__(self, px: ca.SX, py: ca.SX) -> ca.SX:
         """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m]."""
@@ -311,8 +335,22 @@ class TerrainEvaluator:
         xy = ca.vertcat(ca.fmin(ca.fmax(px, x0), x1), ca.fmin(ca.fmax(py, y0), y1))
         return self._maps[m](xy)
 
+    def evaluate(self, xy: np.ndarray) -> np.ndarray:
+        """Heights and derivatives (n, 6) at points ``xy`` (n, 2) [m]; the last result is reused."""
+        last = self._last
+        if last is not None and last[0].shape == xy.shape and np.array_equal(last[0], xy):
+            return last[1]
+        d = self._surface.derivatives(xy[:, 0], xy[:, 1])
+        self._last = (xy.copy(), d)
+        return d
+
     def derivatives(self, px: ca.SX, py: ca.SX, order: int = 2) -> ca.SX:
         """Heights and their exact derivatives at SX rows ``px``, ``py`` (1, m) [m].
+
+        The same spline as the value (the surface's, which the interpolant
+        reproduces to 1e-12 m), evaluated in NumPy by :meth:`Surface.derivatives`:
+        about 5x faster than casadi's derivatives of the interpolant, and one
+        evaluation serves the Hessian, the Jacobian and the gradient at a point.
 
         Returns
         -------
@@ -322,7 +360,9 @@ class TerrainEvaluator:
         """
         key = (int(px.numel()), order)
         if key not in self._dmaps:
-            self._dmaps[key] = self._d[order].map(key[0])
+            self._dmaps[key] = _TerrainDerivatives(
+                f"clearance_d{order}_{key[0]}", self, key[0], 6 if order == 2 else 3
+            )
         return self._dmaps[key](ca.vertcat(px, py))
 
 

@@ -161,6 +161,40 @@ def _cubic_basis(knots: list[float], u: float) -> tuple[int, tuple[float, float,
     return i, (b[0], b[1], b[2], b[3])
 
 
+def _span_polynomials(knots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Power-basis coefficients of the four cubic B-splines that are non-zero on each span.
+
+    Returns
+    -------
+    lo, width : numpy.ndarray, shape (S,)
+        Left knot and width of each span ``i = 3 .. n`` (the valid spans of the spline).
+    poly : numpy.ndarray, shape (S, 4, 4)
+        ``poly[s, a, k]``: basis function ``i - 3 + a`` on span ``s`` is
+        ``sum_k poly[s, a, k] * sigma**k`` with ``sigma = (u - lo[s]) / width[s]``
+        (found from four exact de Boor evaluations per span; the local scaling keeps
+        the fit well conditioned). Zero-width spans get zero polynomials.
+    """
+    tk = knots.tolist()
+    n = len(tk) - 5
+    spans = np.arange(3, n + 1)
+    lo = knots[spans]
+    width = knots[spans + 1] - lo
+    sig = np.array([0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0])
+    vander_inv = np.linalg.inv(np.vander(sig, 4, increasing=True))
+    poly = np.zeros((spans.size, 4, 4))
+    for s_i, (i, a, w) in enumerate(zip(spans, lo, width, strict=True)):
+        if w <= 0.0:
+            continue
+        vals = np.empty((4, 4))  # (sample, basis)
+        for r, sg in enumerate(sig):
+            u = min(a + sg * w, float(np.nextafter(a + w, a)))  # stay inside span i at its right end
+            j, b = _cubic_basis(tk, u)
+            assert j == i
+            vals[r] = b
+        poly[s_i] = (vander_inv @ vals).T
+    return lo, np.where(width > 0.0, width, 1.0), poly
+
+
 class Surface:
     """Tensor-product cubic B-spline surface ``h(x, y)`` fitted to a :class:`Grid`.
 
@@ -189,6 +223,8 @@ class Surface:
         self._coeffs = np.asarray(c).reshape(ncx, ncy)
         self._casadi: dict[str, ca.Function] = {}
         self._scalar: tuple | None = None
+        self._poly: tuple | None = None
+        self._four = np.arange(4)
 
     # -- numeric ------------------------------------------------------------ #
     def _clip(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -228,6 +264,65 @@ class Surface:
             row = c[i - 3 + a]
             h += bx[a] * (by[0] * row[j - 3] + by[1] * row[j - 2] + by[2] * row[j - 1] + by[3] * row[j])
         return h
+
+    def derivatives(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Height and its first and second derivatives at many points at once.
+
+        Vectorized de Boor on the fitted knots and coefficients through per-span
+        power-basis polynomials: one gather of the 4 x 4 coefficient patch per
+        point, the same spline as :meth:`height` (to rounding). Points outside
+        the grid are clamped to its edge and get zero derivatives across it, as
+        clamping the inputs does in CasADi.
+
+        Parameters
+        ----------
+        x, y : numpy.ndarray, shape (n,)
+            Points [m].
+
+        Returns
+        -------
+        numpy.ndarray, shape (n, 6)
+            Columns ``h`` [m], ``dh/dx``, ``dh/dy`` [m/m], ``d2h/dx2``,
+            ``d2h/dxdy``, ``d2h/dy2`` [1/m].
+        """
+        if self._poly is None:
+            self._poly = (_span_polynomials(self._tx), _span_polynomials(self._ty))
+        sx, sy = self._poly
+        x = np.asarray(x, float).ravel()
+        y = np.asarray(y, float).ravel()
+        xc, yc = self._clip(x, y)
+        bx, ix = self._basis(*sx, xc)  # 3 x (n, 4): value, d/dx, d2/dx2 of the 4 basis functions
+        by, iy = self._basis(*sy, yc)
+        ncy = self._coeffs.shape[1]
+        flat = (ix[:, None, None] + self._four[None, :, None]) * ncy + (
+            iy[:, None, None] + self._four[None, None, :]
+        )
+        patch = self._coeffs.ravel().take(flat)  # (n, 4, 4)
+        cy = [np.einsum("nab,nb->na", patch, b) for b in by]  # patch contracted with the y basis
+        out = np.empty((x.size, 6))
+        for col, (dx, dy) in enumerate(((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))):
+            out[:, col] = np.einsum("na,na->n", bx[dx], cy[dy])
+        x0, y0, x1, y1 = self.grid.bounds
+        outside_x = (x < x0) | (x > x1)
+        outside_y = (y < y0) | (y > y1)
+        out[np.ix_(outside_x, [1, 3, 4])] = 0.0
+        out[np.ix_(outside_y, [2, 4, 5])] = 0.0
+        return out
+
+    @staticmethod
+    def _basis(
+        lo: np.ndarray, width: np.ndarray, poly: np.ndarray, u: np.ndarray
+    ) -> tuple[list[np.ndarray], np.ndarray]:
+        """Basis values and derivatives (three arrays (n, 4)) at ``u``, and the first coefficient index."""
+        s = np.clip(np.searchsorted(lo, u, side="right") - 1, 0, lo.size - 1)
+        w = width[s][:, None]
+        sg = ((u - lo[s]) / width[s])[:, None]
+        p = poly[s]  # (n, 4 basis, 4 powers)
+        p1, p2, p3 = p[..., 1], p[..., 2], p[..., 3]
+        value = p[..., 0] + sg * (p1 + sg * (p2 + sg * p3))
+        d1 = (p1 + sg * (2.0 * p2 + 3.0 * sg * p3)) / w
+        d2 = (2.0 * p2 + 6.0 * sg * p3) / (w * w)
+        return [value, d1, d2], s
 
     def gradient(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Partial derivatives ``(dh/dx, dh/dy)`` [m/m] at ``(x, y)`` [m]."""
