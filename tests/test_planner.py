@@ -428,7 +428,7 @@ def test_hand_assembled_derivatives_match_casadi() -> None:
     w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
     p = pl._params(wp, 1000.0)
     lam_g = rng.standard_normal(nlp.n_g)
-    x, par, f, g = (nlp.problem[k] for k in ("x", "p", "f", "g"))
+    x, par, f, g = (nlp.reference[k] for k in ("x", "p", "f", "g"))
     lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
     ref = ca.Function(
         "ref",
@@ -443,3 +443,11 @@ def test_hand_assembled_derivatives_match_casadi() -> None:
     assert np.abs(j - j_ref).max() <= 1e-12 * max(1.0, np.abs(j_ref).max())
     assert np.abs(gr - g_ref).max() <= 1e-12 * max(1.0, np.abs(g_ref).max())
     assert np.abs(h_ref).max() > 0 and np.abs(np.diag(h_ref)).sum() > 0
+    # IPOPT's own cost and constraints (heights from NumPy) equal the differentiable NLP's
+    fg = ca.Function("fg", [x, par], [f, g])
+    fg_ipopt = ca.Function(
+        "fg_ipopt", [nlp.problem["x"], nlp.problem["p"]], [nlp.problem["f"], nlp.problem["g"]]
+    )
+    (f_ref, g_ref_v), (f_num, g_num) = fg(w, p), fg_ipopt(w, p)
+    assert abs(float(f_num) - float(f_ref)) <= 1e-10 * max(1.0, abs(float(f_ref)))
+    assert np.abs(g_num.full() - g_ref_v.full()).max() <= 1e-10

@@ -161,6 +161,7 @@ class _Nlp:
     n_p: int = 0
     callback: Any = None
     problem: dict[str, Any] = field(default_factory=dict, repr=False)
+    reference: dict[str, Any] = field(default_factory=dict, repr=False)  # differentiable (fatrop's) NLP
     options: dict[str, Any] = field(default_factory=dict, repr=False)
     warm_solver: ca.Function | None = None
     warm_build_time_s: float = 0.0
@@ -239,11 +240,11 @@ class _Progress(ca.Callback):
 class _TerrainDerivatives(ca.Callback):
     """Heights and first and second derivatives below ``m`` nodes, from NumPy.
 
-    ``xy`` (2, m) -> (rows, m) with rows ``h, dh/dx, dh/dy[, d2h/dx2, d2h/dxdy,
-    d2h/dy2]``, evaluated by :meth:`Surface.derivatives` (vectorized de Boor)
+    ``xy`` (2, m) -> (rows, m) with rows ``h[, dh/dx, dh/dy[, d2h/dx2, d2h/dxdy,
+    d2h/dy2]]``, evaluated by :meth:`Surface.derivatives` (vectorized de Boor)
     through casadi's buffer interface. The last evaluation is shared by all
-    instances of one :class:`TerrainEvaluator`: IPOPT asks for the Hessian,
-    the constraint Jacobian and the cost gradient at the same point, which
+    instances of one :class:`TerrainEvaluator`: IPOPT asks for the cost, the
+    constraints, their derivatives and the Hessian at the same point, which
     then costs one evaluation. Not differentiable (meant for hand-assembled
     derivatives only).
     """
@@ -354,15 +355,14 @@ class TerrainEvaluator:
 
         Returns
         -------
-        casadi.SX, shape (6, m) or (3, m) for ``order=1``
+        casadi.SX, shape (6, m), or (3, m) for ``order=1``, (1, m) for ``order=0``
             Rows ``h, dh/dx, dh/dy, d2h/dx2, d2h/dxdy, d2h/dy2``, one call node
             (meant for hand-assembled derivatives: it is not differentiated further).
         """
         key = (int(px.numel()), order)
         if key not in self._dmaps:
-            self._dmaps[key] = _TerrainDerivatives(
-                f"clearance_d{order}_{key[0]}", self, key[0], 6 if order == 2 else 3
-            )
+            rows = {0: 1, 1: 3, 2: 6}[order]
+            self._dmaps[key] = _TerrainDerivatives(f"clearance_d{order}_{key[0]}", self, key[0], rows)
         return self._dmaps[key](ca.vertcat(px, py))
 
 
@@ -1088,9 +1088,16 @@ class TrajectoryPlanner:
         J, g = ca.substitute([J_h, g_h], [h_all], [h_call])
         terms_h = ca.substitute([ca.vertcat(*J_terms.values())], [h_all], [h_call])[0]
         nlp = {"x": w, "p": P, "f": J, "g": g}
+        reference = nlp
         opts: dict[str, Any] = {}
         callback = None
         if shape.solver == "ipopt":
+            # IPOPT differentiates nothing itself (the derivatives are assembled below), so its
+            # cost and constraints take the heights from the NumPy evaluation too: one
+            # evaluation then serves f, g and the derivatives at a point
+            h_num = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 0)
+            J_num, g_num = ca.substitute([J_h, g_h], [h_all], [h_num])
+            nlp = {"x": w, "p": P, "f": J_num, "g": g_num}
             opts = {
                 "ipopt": {
                     "print_level": 0,
@@ -1108,6 +1115,9 @@ class TrajectoryPlanner:
                     "sb": "yes",
                 },
                 "print_time": False,
+                # no parameter sensitivities, no nlp_grad: nothing may differentiate the heights
+                "calc_lam_p": False,
+                "no_nlp_grad": True,
             }
             opts.update(self._derivatives(w, P, J_h, g_h, h_all, pxy, ix))
             if self.progress is not None:
@@ -1153,6 +1163,7 @@ class TrajectoryPlanner:
             n_p=int(P.numel()),
             callback=callback,
             problem=nlp,
+            reference=reference,
             options=opts,
         )
 
