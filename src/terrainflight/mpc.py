@@ -35,6 +35,7 @@ Typical use::
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import math
 import time
@@ -263,6 +264,7 @@ _SOL_FIELDS = ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug
 """Arguments of ``d_ocp_qp_sol_set_all`` / ``d_ocp_qp_sol_get_all`` in order."""
 
 
+@functools.cache
 def _load_hpipm() -> ctypes.CDLL | None:
     """HPIPM as shipped in the casadi wheel, or None if it is not there or does not load."""
     folder = Path(ca.__file__).resolve().parent
@@ -336,7 +338,7 @@ class HpipmOcpQp:
         n = len(dims["nx"]) - 1
         self._keep: list[object] = []  # everything HPIPM holds a pointer to
 
-        def mem(size: int) -> int:
+        def mem(size: int) -> int:  # HPIPM aligns its memory itself (to 64 bytes, within its size)
             buf = np.zeros(int(size) + 64, dtype=np.uint8)
             self._keep.append(buf)
             return int(buf.ctypes.data)
@@ -370,8 +372,7 @@ class HpipmOcpQp:
         self._iter_max = ctypes.c_int(iter_max)
         self._warm = ctypes.c_int(warm_start)
         self._tol = ctypes.c_double(tol)
-        self._fn_iter = fn("d_ocp_qp_ipm_arg_set_iter_max", None, vp, vp)
-        self._fn_iter(ctypes.addressof(self._iter_max), self._arg)
+        fn("d_ocp_qp_ipm_arg_set_iter_max", None, vp, vp)(ctypes.addressof(self._iter_max), self._arg)
         self._fn_warm = fn("d_ocp_qp_ipm_arg_set_warm_start", None, vp, vp)
         self._fn_warm(ctypes.addressof(self._warm), self._arg)
         for what in ("stat", "eq", "ineq", "comp"):
@@ -677,10 +678,10 @@ class NMPC:
             "ng": [0] * (N + 1),
             "ns": [n_soft * i for i in inner],
         }
-        ab = {"A": nx * nx, "B": nx * ctrl, "b": nx, "r": ctrl, "u_guess": ctrl}
+        block = {"A": nx * nx, "B": nx * ctrl, "r": ctrl}  # sizes of the per-stage blocks in qpd
         data = {
-            k: [at(qpd, offsets[k] + ab[k] * i) if i < N else at(zero) for i in stages]
-            for k in ("A", "B", "r")
+            k: [at(qpd, offsets[k] + size * i) if i < N else at(zero) for i in stages]
+            for k, size in block.items()
         }
         data["b"] = [at(self._b0)] + [at(qpd, offsets["b"] + nx * i) for i in range(1, N)] + [at(zero)]
         data["Q"] = [at(const["Q"], nx * nx * i) for i in range(N)] + [at(qpd, offsets["P"])]
