@@ -264,9 +264,21 @@ _SOL_FIELDS = ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug
 """Arguments of ``d_ocp_qp_sol_set_all`` / ``d_ocp_qp_sol_get_all`` in order."""
 
 
+_HPIPM_CASADI_VERSIONS = ("3.8.",)
+"""casadi releases whose ``libhpipm`` has the C interface used here (``d_ocp_qp_set_all`` with
+``idxs_rev``): checked by the tests; HPIPM has no version symbol to check at run time."""
+
+
 @functools.cache
 def _load_hpipm() -> ctypes.CDLL | None:
-    """HPIPM as shipped in the casadi wheel, or None if it is not there or does not load."""
+    """HPIPM as shipped in the casadi wheel, or None if it is not there, does not load, or is untested."""
+    if not ca.__version__.startswith(_HPIPM_CASADI_VERSIONS):
+        log.warning(
+            "NMPC: direct HPIPM calls are tested with casadi %s, found %s",
+            "/".join(v + "x" for v in _HPIPM_CASADI_VERSIONS),
+            ca.__version__,
+        )
+        return None
     folder = Path(ca.__file__).resolve().parent
     for pattern in ("libhpipm.so*", "libhpipm*.dylib", "libhpipm*.dll", "hpipm*.dll"):
         for path in sorted(folder.glob(pattern)):
@@ -568,7 +580,7 @@ class NMPC:
 
         lib = _load_hpipm() if cfg.qp_solver == "hpipm" else None
         if cfg.qp_solver == "hpipm" and lib is None:
-            log.warning("NMPC: HPIPM library not found in the casadi wheel; using casadi's HPIPM interface")
+            log.warning("NMPC: HPIPM cannot be called directly; using casadi's HPIPM interface (slower)")
         if lib is not None:
             self.qp_backend = "hpipm"
             # x_k' Q x_k - 2 x_ref' Q x_k: gradients q_k = -Q x_ref_k, q_N = -P_N x_ref_N, r_k = -R u_ref_k
