@@ -415,6 +415,35 @@ def test_config_step_bounds_validated() -> None:
     assert PlannerWeights().terrain > 0 and AltitudeConfig().max_m == 3.5
 
 
+def test_fatrop_differentiates_the_numpy_heights_like_the_interpolant() -> None:
+    """fatrop's NLP takes the heights from NumPy with derivatives from the cached gradient and
+    Hessian; casadi's AD through it must give what it gives through the interpolant."""
+    import casadi as ca
+
+    m = _mission(HILLS, planner__solver="fatrop")
+    terrain = load_terrain(m)
+    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    wp = terrain.waypoints_local
+    nlp = pl.nlp_for((8,) * (len(wp) - 1), soft=True)  # small, and never solved
+    rng = np.random.default_rng(11)
+    w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
+    p = pl._params(wp, 1000.0)
+    lam_g = rng.standard_normal(nlp.n_g)
+    lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
+    out = []
+    for prob in (nlp.problem, nlp.reference):
+        x, par, f, g = (prob[k] for k in ("x", "p", "f", "g"))
+        fn = ca.Function(
+            "d",
+            [x, par, lf, lg],
+            [f, g, ca.gradient(f, x), ca.jacobian(g, x), ca.hessian(lf * f + ca.dot(lg, g), x)[0]],
+        )
+        out.append([a.full() for a in fn(w, p, 0.7, lam_g)])
+    for got, ref in zip(*out, strict=True):
+        assert np.abs(got - ref).max() <= 1e-9 * max(1.0, np.abs(ref).max())
+    assert np.abs(out[1][4]).max() > 0
+
+
 def test_hand_assembled_derivatives_match_casadi() -> None:
     """IPOPT gets the terrain chain rule written out; it must equal casadi's own AD."""
     import casadi as ca

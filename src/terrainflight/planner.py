@@ -238,20 +238,33 @@ class _Progress(ca.Callback):
 
 
 class _TerrainDerivatives(ca.Callback):
-    """Heights and first and second derivatives below ``m`` nodes, from NumPy.
+    """Heights or their derivatives below ``m`` nodes, from NumPy.
 
-    ``xy`` (2, m) -> (rows, m) with rows ``h[, dh/dx, dh/dy[, d2h/dx2, d2h/dxdy,
-    d2h/dy2]]``, evaluated by :meth:`Surface.derivatives` (vectorized de Boor)
-    through casadi's buffer interface. The last evaluation is shared by all
-    instances of one :class:`TerrainEvaluator`: IPOPT asks for the cost, the
-    constraints, their derivatives and the Hessian at the same point, which
-    then costs one evaluation. Not differentiable (meant for hand-assembled
-    derivatives only).
+    ``xy`` (2, m) -> (len(rows), m): the ``rows`` of ``h, dh/dx, dh/dy,
+    d2h/dx2, d2h/dxdy, d2h/dy2``, evaluated by :meth:`Surface.derivatives`
+    (vectorized de Boor) through casadi's buffer interface. The last
+    evaluation is shared by all instances of one :class:`TerrainEvaluator`:
+    a solver asks for the cost, the constraints, their derivatives and the
+    Hessian at the same point, which then costs one evaluation.
+
+    With ``next_order`` (the callback of the next derivatives) it is
+    differentiable: the height through the gradient, the gradient through
+    the Hessian, as products of the cached derivatives with the seeds, so
+    casadi's own AD (fatrop's Hessian and Jacobian) never evaluates the spline
+    once per direction.
     """
 
-    def __init__(self, name: str, evaluator: TerrainEvaluator, m: int, rows: int) -> None:
+    def __init__(
+        self,
+        name: str,
+        evaluator: TerrainEvaluator,
+        m: int,
+        rows: tuple[int, ...],
+        next_order: _TerrainDerivatives | None = None,
+    ) -> None:
         ca.Callback.__init__(self)
-        self._ev, self._m, self._rows = evaluator, m, rows
+        self._ev, self._m, self._rows, self._next = evaluator, m, list(rows), next_order
+        self._derivs: list[ca.Function] = []  # keep the derivative functions alive
         self.construct(name, {})
 
     def get_n_in(self) -> int:
@@ -264,7 +277,7 @@ class _TerrainDerivatives(ca.Callback):
         return ca.Sparsity.dense(2, self._m)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(self._rows, self._m)
+        return ca.Sparsity.dense(len(self._rows), self._m)
 
     def has_eval_buffer(self) -> bool:
         return True
@@ -272,8 +285,61 @@ class _TerrainDerivatives(ca.Callback):
     def eval_buffer(self, arg: list[memoryview], res: list[memoryview]) -> int:
         xy = np.frombuffer(arg[0], dtype=float).reshape(self._m, 2)  # column-major (2, m)
         d = self._ev.evaluate(xy)
-        np.frombuffer(res[0], dtype=float).reshape(self._m, self._rows)[:] = d[:, : self._rows]
+        np.frombuffer(res[0], dtype=float).reshape(self._m, len(self._rows))[:] = d[:, self._rows]
         return 0
+
+    def has_jac_sparsity(self, oind: int, iind: int) -> bool:
+        return True
+
+    def get_jac_sparsity(self, oind: int, iind: int, symmetric: bool) -> ca.Sparsity:
+        """Node j's outputs depend on node j's x and y only (so casadi colours the derivatives)."""
+        r, m = len(self._rows), self._m
+        node_of_out = np.arange(r * m) // r  # column-major (r, m): entry k belongs to node k // r
+        rows = np.repeat(np.arange(r * m), 2)
+        cols = (2 * np.repeat(node_of_out, 2) + np.tile([0, 1], r * m)).astype(int)
+        return ca.Sparsity.triplet(r * m, 2 * m, rows.tolist(), cols.tolist())
+
+    def _jacobian_times(self, xy: ca.MX, seed: ca.MX, n: int) -> ca.MX:
+        """Directional derivatives for ``n`` seeds (2, m*n); the Jacobian is symmetric in xy."""
+        assert self._next is not None
+        d = ca.repmat(self._next(xy), 1, n)
+        sx, sy = seed[0, :], seed[1, :]
+        if len(self._rows) == 1:  # height: gradient . seed
+            return d[0, :] * sx + d[1, :] * sy
+        # gradient: the (symmetric) Hessian times the seed
+        return ca.vertcat(d[0, :] * sx + d[1, :] * sy, d[1, :] * sx + d[2, :] * sy)
+
+    def has_forward(self, nfwd: int) -> bool:
+        return self._next is not None
+
+    def get_forward(
+        self, nfwd: int, name: str, inames: list[str], onames: list[str], opts: dict
+    ) -> ca.Function:
+        xy = ca.MX.sym("xy", 2, self._m)
+        out = ca.MX.sym("out", len(self._rows), self._m)
+        seed = ca.MX.sym("fwd_xy", 2, self._m * nfwd)
+        f = ca.Function(name, [xy, out, seed], [self._jacobian_times(xy, seed, nfwd)], inames, onames, opts)
+        self._derivs.append(f)
+        return f
+
+    def has_reverse(self, nadj: int) -> bool:
+        return self._next is not None
+
+    def get_reverse(
+        self, nadj: int, name: str, inames: list[str], onames: list[str], opts: dict
+    ) -> ca.Function:
+        xy = ca.MX.sym("xy", 2, self._m)
+        out = ca.MX.sym("out", len(self._rows), self._m)
+        adj = ca.MX.sym("adj_out", len(self._rows), self._m * nadj)
+        if len(self._rows) == 1:  # the transpose of (1 x 2) per node: the gradient times the seed
+            assert self._next is not None
+            d = ca.repmat(self._next(xy), 1, nadj)
+            res = ca.vertcat(d[0, :] * adj, d[1, :] * adj)
+        else:  # the Hessian is symmetric
+            res = self._jacobian_times(xy, adj, nadj)
+        f = ca.Function(name, [xy, out, adj], [res], inames, onames, opts)
+        self._derivs.append(f)
+        return f
 
 
 INTERPOLANT_MAX_NODES = 80_000
@@ -326,6 +392,21 @@ class TerrainEvaluator:
         self._surface = surface
         self._dmaps: dict[tuple[int, int], _TerrainDerivatives] = {}
         self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._diff: dict[int, tuple[_TerrainDerivatives, ...]] = {}
+
+    def differentiable(self, px: ca.SX, py: ca.SX) -> ca.SX:
+        """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m] from NumPy, differentiable twice.
+
+        One call node whose derivatives are the cached gradient and Hessian
+        times the seeds (see :class:`_TerrainDerivatives`); what fatrop's
+        casadi-generated derivatives go through.
+        """
+        m = int(px.numel())
+        if m not in self._diff:
+            hess = _TerrainDerivatives(f"clearance_hess_{m}", self, m, (3, 4, 5))
+            grad = _TerrainDerivatives(f"clearance_grad_{m}", self, m, (1, 2), hess)
+            self._diff[m] = (_TerrainDerivatives(f"clearance_h_{m}", self, m, (0,), grad), grad, hess)
+        return self._diff[m][0](ca.vertcat(px, py))
 
     def __call__(self, px: ca.SX, py: ca.SX) -> ca.SX:
         """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m]."""
@@ -361,7 +442,7 @@ class TerrainEvaluator:
         """
         key = (int(px.numel()), order)
         if key not in self._dmaps:
-            rows = {0: 1, 1: 3, 2: 6}[order]
+            rows = tuple(range({0: 1, 1: 3, 2: 6}[order]))
             self._dmaps[key] = _TerrainDerivatives(f"clearance_d{order}_{key[0]}", self, key[0], rows)
         return self._dmaps[key](ca.vertcat(px, py))
 
@@ -1087,8 +1168,14 @@ class TrajectoryPlanner:
         h_call = hc(pxy[0, :], pxy[1, :])
         J, g = ca.substitute([J_h, g_h], [h_all], [h_call])
         terms_h = ca.substitute([ca.vertcat(*J_terms.values())], [h_all], [h_call])[0]
-        nlp = {"x": w, "p": P, "f": J, "g": g}
-        reference = nlp
+        reference = {"x": w, "p": P, "f": J, "g": g}
+        nlp = reference
+        if shape.solver == "fatrop":
+            # fatrop differentiates the NLP itself: through the NumPy heights whose
+            # derivatives are the cached gradient and Hessian
+            h_diff = self._hc_sx.differentiable(pxy[0, :], pxy[1, :])
+            J_d, g_d = ca.substitute([J_h, g_h], [h_all], [h_diff])
+            nlp = {"x": w, "p": P, "f": J_d, "g": g_d}
         opts: dict[str, Any] = {}
         callback = None
         if shape.solver == "ipopt":
