@@ -93,7 +93,6 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
         "solver": solver,
         "nodes": int(sum(first.nodes_per_segment)),
         "variables": first.solver["variables"],
-        "terrain_eval": first.solver["terrain_eval"],
         "build_time_s": first.solver["build_time_s"],
         "first_solve_wall_s": first_wall,
         "cold_solve_s": cold,
@@ -112,37 +111,55 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
     }
 
 
-def bench_terrain_eval(name: str, solves: int) -> list[dict]:
-    """``casadi.interpolant('bspline')`` vs the surface's ``Function.bspline`` inside the NLP."""
+def bench_terrain_eval(name: str, nodes: int = 240, repeats: int = 200) -> dict:
+    """Heights, gradients and Hessians below ``nodes`` points: NumPy (what the solvers use) vs casadi.
+
+    The casadi side is what the planner used before: the derivatives of the mapped
+    ``casadi.interpolant`` (second order for the Hessian, first order for the
+    Jacobian and the gradient) evaluated separately.
+    """
+    import casadi as ca
+
+    from terrainflight.planner import TerrainEvaluator
+
     mission = load_mission(EXAMPLES / SCENARIOS[name][0])
     terrain = load_terrain(mission)
-    wp = terrain.waypoints_local
-    rows = []
-    for how in ("interpolant", "bspline"):
+    surface = terrain.clearance
+    x0, y0, x1, y1 = surface.grid.bounds
+    rng = np.random.default_rng(0)
+    xy = np.vstack([rng.uniform(x0, x1, nodes), rng.uniform(y0, y1, nodes)])
+    ev = TerrainEvaluator(surface, "interpolant")
+    p = ca.MX.sym("xy", 2)
+    h = ev._casadi_spline()(p)
+    hess, grad = ca.hessian(h, p)
+    d2 = ca.Function("d2", [p], [ca.vertcat(h, grad, hess[0, 0], hess[0, 1], hess[1, 1])]).map(nodes)
+    d1 = ca.Function("d1", [p], [ca.vertcat(h, grad)]).map(nodes)
+
+    def timed(fn) -> float:
+        fn()
         t0 = time.perf_counter()
-        planner = TrajectoryPlanner(
-            terrain, mission.vehicle_params(), mission.altitude, mission.planner, terrain_eval=how
-        )
-        first = planner.solve(wp)
-        setup = time.perf_counter() - t0
-        cpu = [planner.solve(wp).solver["solve_cpu_s"] for _ in range(solves)]
-        rows.append(
-            {
-                "scenario": name,
-                "terrain_eval": how,
-                "grid_nodes": int(terrain.clearance.grid.z.size),
-                "setup_and_first_solve_s": setup,
-                "build_time_s": first.solver["build_time_s"],
-                "solve_cpu_median_s": float(np.median(cpu)),
-                "iterations": first.solver["iterations"],
-            }
-        )
-        print(
-            f"  {name:14s} {how:11s} grid {terrain.clearance.grid.z.size:6d} nodes  "
-            f"set-up + first solve {setup:6.2f} s  solve CPU median {np.median(cpu):6.3f} s",
-            flush=True,
-        )
-    return rows
+        for _ in range(repeats):
+            fn()
+        return (time.perf_counter() - t0) / repeats
+
+    t_np = timed(lambda: surface.derivatives(xy[0], xy[1]))
+    t_ca = timed(lambda: (d2(xy), d1(xy), d1(xy)))
+    ref = np.asarray(d2(xy)).T
+    err = float(np.abs(surface.derivatives(xy[0], xy[1]) - ref).max())
+    print(
+        f"  {name:14s} grid {surface.grid.z.size:6d} nodes, {nodes} points: NumPy {t_np * 1e3:6.3f} ms, "
+        f"casadi interpolant derivatives {t_ca * 1e3:6.3f} ms per iteration's evaluations "
+        f"({t_ca / t_np:4.1f}x); largest difference {err:.1e}",
+        flush=True,
+    )
+    return {
+        "scenario": name,
+        "grid_nodes": int(surface.grid.z.size),
+        "points": nodes,
+        "numpy_s": t_np,
+        "casadi_interpolant_s": t_ca,
+        "max_abs_difference": err,
+    }
 
 
 def zigzag_mission(segments: int, nodes: int) -> object:
@@ -260,12 +277,12 @@ def main() -> None:
                 f"{verdict} {r['statuses']}",
                 flush=True,
             )
-    print("terrain evaluation inside the NLP (IPOPT)")
+    print("terrain evaluation per solver iteration: heights, gradients, Hessians below the nodes")
     terrain_eval: list[dict] = []
     for name in () if args.scaling_only else ("scenario1", "wall_high_ktf"):
         m = load_mission(EXAMPLES / SCENARIOS[name][0])
         if m.dem_path() is None or m.dem_path().is_file():
-            terrain_eval += bench_terrain_eval(name, max(3, solves // 5))
+            terrain_eval.append(bench_terrain_eval(name))
     print("scaling (20 nodes per segment, solve time per segment; target: no worse than linear growth)")
     scaling: list[dict] = []
     for solver in solvers:

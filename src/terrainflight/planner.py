@@ -45,10 +45,12 @@ needs no stage structure, gets one step variable per segment instead (Eq. 13
 as written) and no equality chain between the node steps; the variables and
 constraints are ordered stage by stage for both.
 
-The terrain below all nodes enters as one call node of a mapped B-spline
-function (:class:`TerrainEvaluator`: ``casadi.interpolant('bspline')`` on the
-clearance grid, or the surface's own ``Function.bspline``), so the rest of the
-NLP is pure SX with exact first and second derivatives.
+The terrain below all nodes enters as one call node (:class:`TerrainEvaluator`)
+that evaluates the clearance surface's B-spline at all nodes at once in NumPy,
+with its exact gradient and Hessian; the rest of the NLP is pure SX. IPOPT gets
+the derivatives of the NLP assembled by hand around that one evaluation;
+fatrop, which differentiates the NLP itself, goes through the same cached
+evaluation by the call node's own forward and reverse derivatives.
 
 The NLP is built once per problem shape (nodes per segment, solver, soft or
 hard h+) and re-solved with parameters (waypoints, yaw targets, desired
@@ -131,7 +133,6 @@ class _Shape:
     nodes: tuple[int, ...]
     solver: str
     soft: bool
-    terrain_eval: str
 
 
 @dataclass
@@ -161,10 +162,17 @@ class _Nlp:
     n_p: int = 0
     callback: Any = None
     problem: dict[str, Any] = field(default_factory=dict, repr=False)
-    reference: dict[str, Any] = field(default_factory=dict, repr=False)  # differentiable (fatrop's) NLP
+    heights: tuple = field(default=(), repr=False)  # (J, g in symbolic heights, heights, node xy, evaluator)
     options: dict[str, Any] = field(default_factory=dict, repr=False)
     warm_solver: ca.Function | None = None
     warm_build_time_s: float = 0.0
+
+    @cached_property
+    def reference(self) -> dict[str, Any]:
+        """The same NLP with the heights from casadi's own spline (the reference for tests)."""
+        J_h, g_h, h_all, pxy, hc = self.heights
+        J, g = ca.substitute([J_h, g_h], [h_all], [hc(pxy[0, :], pxy[1, :])])
+        return {"x": self.problem["x"], "p": self.problem["p"], "f": J, "g": g}
 
     def warm(self) -> ca.Function:
         """A second solver of the same NLP tuned for warm starts (built on first use).
@@ -343,56 +351,59 @@ class _TerrainDerivatives(ca.Callback):
 
 
 INTERPOLANT_MAX_NODES = 80_000
-"""Largest grid fitted with ``casadi.interpolant`` under ``terrain_eval='auto'`` (its fit is slow)."""
+"""Largest grid fitted with ``casadi.interpolant`` by ``TerrainEvaluator(how='auto')`` (its fit is slow)."""
 
 
 class TerrainEvaluator:
     """Clearance height below many nodes at once, callable inside SX graphs.
+
+    The solvers get the heights from NumPy (:meth:`Surface.derivatives`, one
+    vectorized evaluation per point shared by every function a solver calls
+    there): :meth:`derivatives` for IPOPT's hand-assembled chain rule and
+    :meth:`differentiable` for fatrop, which differentiates the NLP itself.
+    Calling the evaluator gives the same heights from casadi's own spline
+    (the reference the tests check those against).
 
     Parameters
     ----------
     surface : Surface
         The surface to evaluate.
     how : {'auto', 'interpolant', 'bspline'}
-        ``'interpolant'`` fits ``casadi.interpolant('bspline')`` to the
-        surface's grid: the same interpolating cubic spline as scipy's (checked
-        to 1e-12 m), evaluated by a compiled function with exact derivatives,
-        about 3x faster inside the NLP than ``'bspline'``, which wraps the
-        surface's own ``Function.bspline`` (an MX function, so each call runs
-        through the MX virtual machine). The interpolant's fit grows steeply
-        with the grid (about 1 s at 64 000 nodes), so ``'auto'`` takes it up to
-        :data:`INTERPOLANT_MAX_NODES` grid nodes and ``'bspline'`` beyond.
-
-    Notes
-    -----
-    ``Function.bspline`` cannot be expanded to SX in casadi 3.8; both variants
-    enter the SX graph as one call node of a function mapped over all nodes,
-    inputs clamped to the grid in SX.
+        casadi's spline for the reference: ``'interpolant'`` fits
+        ``casadi.interpolant('bspline')`` to the surface's grid (the same
+        interpolating cubic spline as scipy's, to 1e-12 m; its fit grows
+        steeply with the grid, about 1 s at 64 000 nodes), ``'bspline'`` wraps
+        the surface's own ``Function.bspline``; ``'auto'`` takes the
+        interpolant up to :data:`INTERPOLANT_MAX_NODES` grid nodes. Built on
+        first use.
     """
 
     def __init__(self, surface: Surface, how: str = "auto") -> None:
-        g = surface.grid
         if how == "auto":
-            how = "interpolant" if g.z.size <= INTERPOLANT_MAX_NODES else "bspline"
-        self.how = how
-        self.bounds = g.bounds
-        t0 = time.perf_counter()
-        if how == "interpolant":
-            self._f = ca.interpolant("clearance", "bspline", [g.x, g.y], g.z.T.ravel(order="F"))
-        elif how == "bspline":
-            xs, ys = ca.MX.sym("x"), ca.MX.sym("y")
-            inner = surface.casadi_function("clearance_surface")
-            self._f = ca.Function(
-                "clearance", [ca.vertcat(xs, ys)], [inner(xs, ys)], ["xy"], ["h"], {"never_inline": True}
-            )
-        else:
+            how = "interpolant" if surface.grid.z.size <= INTERPOLANT_MAX_NODES else "bspline"
+        if how not in ("interpolant", "bspline"):
             raise ValueError(f"unknown terrain evaluation {how!r}; use 'auto', 'interpolant' or 'bspline'")
-        self.build_time_s = time.perf_counter() - t0
-        self._maps: dict[int, ca.Function] = {}
+        self.how = how
+        self.bounds = surface.grid.bounds
         self._surface = surface
+        self._f: ca.Function | None = None
+        self._maps: dict[int, ca.Function] = {}
         self._dmaps: dict[tuple[int, int], _TerrainDerivatives] = {}
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._diff: dict[int, tuple[_TerrainDerivatives, ...]] = {}
+
+    def _casadi_spline(self) -> ca.Function:
+        if self._f is None:
+            g = self._surface.grid
+            if self.how == "interpolant":
+                self._f = ca.interpolant("clearance", "bspline", [g.x, g.y], g.z.T.ravel(order="F"))
+            else:
+                xs, ys = ca.MX.sym("x"), ca.MX.sym("y")
+                inner = self._surface.casadi_function("clearance_surface")
+                self._f = ca.Function(
+                    "clearance", [ca.vertcat(xs, ys)], [inner(xs, ys)], ["xy"], ["h"], {"never_inline": True}
+                )
+        return self._f
 
     def differentiable(self, px: ca.SX, py: ca.SX) -> ca.SX:
         """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m] from NumPy, differentiable twice.
@@ -409,10 +420,10 @@ class TerrainEvaluator:
         return self._diff[m][0](ca.vertcat(px, py))
 
     def __call__(self, px: ca.SX, py: ca.SX) -> ca.SX:
-        """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m]."""
+        """Heights (1, m) [m] at SX rows ``px``, ``py`` (1, m) [m] from casadi's spline (one mapped call)."""
         m = int(px.numel())
         if m not in self._maps:
-            self._maps[m] = self._f.map(m)
+            self._maps[m] = self._casadi_spline().map(m)
         x0, y0, x1, y1 = self.bounds
         xy = ca.vertcat(ca.fmin(ca.fmax(px, x0), x1), ca.fmin(ca.fmax(py, y0), y1))
         return self._maps[m](xy)
@@ -870,8 +881,6 @@ class TrajectoryPlanner:
     progress : callable, optional
         ``progress(iteration, objective, constraint_violation)`` called at every
         IPOPT iteration (adds a callback to the solver; leave None for speed).
-    terrain_eval : {'auto', 'interpolant', 'bspline'}
-        How the terrain is evaluated inside the NLP (see :class:`TerrainEvaluator`).
     """
 
     def __init__(
@@ -881,16 +890,14 @@ class TrajectoryPlanner:
         altitude: AltitudeConfig,
         config: PlannerConfig,
         progress: Callable[[int, float, float], None] | None = None,
-        terrain_eval: str = "auto",
     ) -> None:
         self.terrain = terrain
         self.vehicle = vehicle
         self.altitude = altitude
         self.config = config
         self.progress = progress
-        self.terrain_eval = terrain_eval
         self._f = planner_model(vehicle)
-        self._hc_sx = TerrainEvaluator(terrain.clearance, terrain_eval)
+        self._hc_sx = TerrainEvaluator(terrain.clearance)
         self._cache: dict[_Shape, _Nlp] = {}
 
     # -- problem data ------------------------------------------------------- #
@@ -1165,26 +1172,20 @@ class TrajectoryPlanner:
         w = ca.vertcat(*w_parts)
         g_h = ca.vertcat(*g_parts)
         J_h = sum(J_terms.values())
-        h_call = hc(pxy[0, :], pxy[1, :])
-        J, g = ca.substitute([J_h, g_h], [h_all], [h_call])
-        terms_h = ca.substitute([ca.vertcat(*J_terms.values())], [h_all], [h_call])[0]
-        reference = {"x": w, "p": P, "f": J, "g": g}
-        nlp = reference
         if shape.solver == "fatrop":
             # fatrop differentiates the NLP itself: through the NumPy heights whose
             # derivatives are the cached gradient and Hessian
-            h_diff = self._hc_sx.differentiable(pxy[0, :], pxy[1, :])
-            J_d, g_d = ca.substitute([J_h, g_h], [h_all], [h_diff])
-            nlp = {"x": w, "p": P, "f": J_d, "g": g_d}
+            h_solve = hc.differentiable(pxy[0, :], pxy[1, :])
+        else:
+            # IPOPT differentiates nothing itself (the derivatives are assembled below), so
+            # its cost and constraints take the heights from the NumPy evaluation too: one
+            # evaluation then serves f, g and the derivatives at a point
+            h_solve = hc.derivatives(pxy[0, :], pxy[1, :], 0)
+        J, g, terms_h = ca.substitute([J_h, g_h, ca.vertcat(*J_terms.values())], [h_all], [h_solve])
+        nlp = {"x": w, "p": P, "f": J, "g": g}
         opts: dict[str, Any] = {}
         callback = None
         if shape.solver == "ipopt":
-            # IPOPT differentiates nothing itself (the derivatives are assembled below), so its
-            # cost and constraints take the heights from the NumPy evaluation too: one
-            # evaluation then serves f, g and the derivatives at a point
-            h_num = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 0)
-            J_num, g_num = ca.substitute([J_h, g_h], [h_all], [h_num])
-            nlp = {"x": w, "p": P, "f": J_num, "g": g_num}
             opts = {
                 "ipopt": {
                     "print_level": 0,
@@ -1250,8 +1251,8 @@ class TrajectoryPlanner:
             n_p=int(P.numel()),
             callback=callback,
             problem=nlp,
-            reference=reference,
             options=opts,
+            heights=(J_h, g_h, h_all, pxy, hc),
         )
 
     def _derivatives(
@@ -1326,8 +1327,7 @@ class TrajectoryPlanner:
         }
 
     def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
-        return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft,
-                      terrain_eval=self._hc_sx.how)  # fmt: skip
+        return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft)
 
     def nlp_for(self, nodes: tuple[int, ...], soft: bool) -> _Nlp:
         """The NLP for this shape, built on first use and cached."""
@@ -1646,7 +1646,6 @@ class TrajectoryPlanner:
                 "soft_max_height": nlp.shape.soft,
                 "variables": nlp.n_w,
                 "constraints": nlp.n_g,
-                "terrain_eval": nlp.shape.terrain_eval,
             },
             agl=agl,
             altitude={
