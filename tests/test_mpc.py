@@ -431,20 +431,18 @@ def test_direct_hpipm_solution_obeys_the_prepared_qp(mpc: NMPC) -> None:
         cmd = mpc.step(i * DT, x, np.array([0.3, 0.0, 0.0]))
         x = _step_plant(x, cmd, np.zeros(3))
     mpc.prepare(5 * DT, np.array([0.3, 0.0, 0.0]), float(x[V.MPC_STATE.idx("yaw")]))
-    blocks = {name: mpc._qpd[off : off + size] for name, (off, size) in mpc._qp_layout.items()}
+    qp = mpc.prepared_qp()
+    assert qp is not None
     assert mpc.feedback(x).status is StepStatus.OK
     X, U = mpc.predicted_states(), mpc.predicted_inputs()
-    N, nx, nu = mpc.N, mpc.nx, V.MPC_INPUT.size
-    A = blocks["A"].reshape(N, nx, nx).transpose(0, 2, 1)  # column-major blocks
-    B = blocks["B"].reshape(N, nu, nx).transpose(0, 2, 1)
-    b = blocks["b"].reshape(N, nx)
     np.testing.assert_allclose(X[0], x, atol=1e-12)
-    gaps = [X[k + 1] - (A[k] @ X[k] + B[k] @ U[k] + b[k]) for k in range(N)]
+    gaps = [X[k + 1] - (qp["A"][k] @ X[k] + qp["B"][k] @ U[k] + qp["b"][k]) for k in range(mpc.N)]
     assert np.abs(gaps).max() < 1e-6
-    lo, hi = mpc._input_bounds()
-    assert np.all(U >= lo - 1e-6) and np.all(U <= hi + 1e-6)
+    np.testing.assert_allclose(qp["u_lo"], [LIM.thrust_min_mps2, -TILT, -TILT])
+    np.testing.assert_allclose(qp["u_hi"], [LIM.thrust_max_mps2, TILT, TILT])
+    assert np.all(U >= qp["u_lo"] - 1e-6) and np.all(U <= qp["u_hi"] + 1e-6)
     # the terminal weight HPIPM got is the Riccati weight rotated into the terminal heading
-    p_n = blocks["P"].reshape(nx, nx)
+    p_n = qp["P"]
     np.testing.assert_allclose(p_n, p_n.T, atol=1e-12)
     np.testing.assert_allclose(np.linalg.eigvalsh(p_n), np.linalg.eigvalsh(mpc.terminal_weight), rtol=1e-9)
 
@@ -452,9 +450,10 @@ def test_direct_hpipm_solution_obeys_the_prepared_qp(mpc: NMPC) -> None:
 def test_reference_table_lookups_equal_direct_samples() -> None:
     """A reference with sample_many is sampled once on the control grid; lookups equal samples."""
 
-    @dataclass(frozen=True)
+    @dataclass
     class Vectorized:
         inner: RolloutReference
+        calls: int = 0
 
         @property
         def duration(self) -> float:
@@ -464,16 +463,19 @@ def test_reference_table_lookups_equal_direct_samples() -> None:
             return self.inner.sample(t)
 
         def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            self.calls += 1
             pairs = [self.inner.sample(float(tk)) for tk in np.atleast_1d(t)]
             return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
 
     ref = Vectorized(RolloutReference.build(duration=4.0))
     ctrl = NMPC(P, ControllerConfig(jit=False), ref)
-    for t in (0.0, 0.02 * 37, 3.0, 3.9, 0.013):  # on the 50 Hz grid, near the end, and off the grid
-        times = np.minimum(t + ctrl._node_times, ref.duration)
-        xs, us = ctrl._sample_reference(ref, times, ref.duration)
-        xs_direct, us_direct = ref.sample_many(times)
+    node_times = np.arange(ctrl.N + 1) * ctrl.dt
+    for t, on_grid in ((0.0, True), (0.02 * 37, True), (3.0, True), (3.9, True), (0.013, False)):
+        calls = ref.calls
+        xs, us = ctrl.reference_nodes(t)
+        # the first call builds the table; then only off-grid times are sampled again
+        assert ref.calls - calls == (1 if calls == 0 else 0) + (0 if on_grid else 1)
+        pairs = [ref.inner.sample(float(tk)) for tk in np.minimum(t + node_times, ref.duration)]
+        xs_direct, us_direct = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
         np.testing.assert_allclose(xs, xs_direct, atol=1e-12)
         np.testing.assert_allclose(us, us_direct, atol=1e-12)
-    table = ctrl._reference_table
-    assert table is not None and table[0] is ref and table[1].shape == (int(4.0 * 50) + 2, 15)

@@ -999,6 +999,48 @@ class NMPC:
             self.prepare(t, f_ext, yaw_now=float(x[self._yaw_i]))
         return self.feedback(x)
 
+    def reference_nodes(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The reference over the horizon from ``t`` [s], as the preparation uses it.
+
+        Returns
+        -------
+        states : numpy.ndarray, shape (N+1, 15)
+            :data:`PLANNER_STATE` at ``t + k dt`` (held after the reference's end).
+        inputs : numpy.ndarray, shape (N+1, 7)
+            :data:`PLANNER_INPUT` at the same times.
+        """
+        ref = self._reference
+        if ref is None:
+            raise RuntimeError("NMPC.reference_nodes: no reference yet (set_reference or a first step)")
+        t_end = ref.duration
+        return self._sample_reference(ref, np.minimum(t + self._node_times, t_end), t_end)
+
+    def prepared_qp(self) -> dict[str, np.ndarray] | None:
+        """The QP the last :meth:`prepare` made, for inspection (direct HPIPM only, else None).
+
+        Stage-wise, before the feedback embeds the state: ``x_{k+1} = A[k] x_k + B[k] u_k + b[k]``
+        (x0 the state estimate), gradients ``q`` (N+1, 9) and ``r`` (N, 3), terminal weight
+        ``P`` (9, 9), input bounds ``u_lo``/``u_hi`` (3,). Copies.
+        """
+        if self.qp_backend != "hpipm":
+            return None
+        N, nx, nu = self.N, self.nx, MPC_INPUT.size
+        shapes = {
+            "A": (N, nx, nx),
+            "B": (N, nu, nx),
+            "b": (N, nx),
+            "q": (N + 1, nx),
+            "r": (N, nu),
+            "P": (nx, nx),
+        }
+        out = {}
+        for name, shape in shapes.items():
+            o, size = self._qp_layout[name]
+            block = self._qpd[o : o + size].reshape(shape)
+            out[name] = np.swapaxes(block, -1, -2).copy() if name in ("A", "B", "P") else block.copy()
+        out["u_lo"], out["u_hi"] = self._u_lo.copy(), self._u_hi.copy()
+        return out
+
     @property
     def reference_now(self) -> np.ndarray | None:
         """Reference state (:data:`PLANNER_STATE`, shape (15,)) at the last prepared time, or None."""
@@ -1023,9 +1065,7 @@ class NMPC:
         if self._reference is None:
             lx = self._last_x
             self._reference = HoverReference(tuple(lx[MPC_STATE.sl("p")]), float(lx[self._yaw_i]))
-        ref = self._reference
-        t_end = ref.duration
-        xs, us = self._sample_reference(ref, np.minimum(t + self._node_times, t_end), t_end)
+        xs, us = self.reference_nodes(t)
         yaw0 = float(us[0][self._planner_yaw_cmd_i])
         self._x_ref_now = xs[0]
         d = self._data
