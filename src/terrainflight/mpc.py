@@ -231,8 +231,8 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-_MAX_TABLE_ROWS = 500_000
-"""Longest reference the NMPC keeps sampled on its control grid (~3 h at 50 Hz, 88 MB)."""
+_MAX_TABLE_ROWS = 200_000
+"""Longest reference the NMPC keeps sampled on its control grid (66 min at 50 Hz, 35 MB)."""
 
 _EKF_TO_MPC = np.array([EKF_STATE.idx(label) for label in MPC_STATE.labels])
 """Indices of the :data:`MPC_STATE` entries (p, v, eta) inside :data:`EKF_STATE`."""
