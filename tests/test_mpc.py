@@ -479,3 +479,51 @@ def test_reference_table_lookups_equal_direct_samples() -> None:
         xs_direct, us_direct = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
         np.testing.assert_allclose(xs, xs_direct, atol=1e-12)
         np.testing.assert_allclose(us, us_direct, atol=1e-12)
+
+
+def test_absurd_finite_estimate_fails_once_then_recovers(mpc: NMPC) -> None:
+    """A finite but absurd estimate (1e300 m) makes one QP fail; its NaN must not outlive it.
+
+    HPIPM writes its (NaN) solution, slacks and multipliers into the arrays it starts the next
+    solve from; unless they are cleared every later QP fails too.
+    """
+    mpc.reset()
+    mpc.set_reference(HoverReference((0.0, 0.0, 1.0)))
+    x = V.hover_state(V.MPC_STATE, [0.1, 0.0, 1.0])
+    statuses = []
+    for i in range(30):
+        x_est = x.copy()
+        if i == 5:
+            x_est[V.MPC_STATE.idx("x")] = 1e300
+        cmd = mpc.step(i * DT, x_est, np.zeros(3))
+        statuses.append(cmd.status)
+        _assert_in_bounds(cmd)
+        x = _step_plant(x, cmd, np.zeros(3))
+    assert statuses[:5] == [StepStatus.OK] * 5
+    assert statuses[5] is not StepStatus.OK
+    first_ok = next(i for i in range(6, 30) if statuses[i] is StepStatus.OK)
+    assert first_ok <= 5 + mpc.config.max_consecutive_failures + 1
+    assert all(s is StepStatus.OK for s in statuses[first_ok:])
+    # and reset() right after such a failure leaves a controller whose next step solves
+    mpc.step(30 * DT, np.r_[1e300, x[1:]], np.zeros(3))
+    mpc.reset()
+    assert mpc.step(0.0, x, np.zeros(3)).status is StepStatus.OK
+
+
+def test_reset_forgets_the_dual_warm_start() -> None:
+    """After reset() (taken with soft bounds active) the first QP is solved exactly as by a fresh controller."""
+    ref = HoverReference((1.0, -0.5, 0.5), yaw=0.2)
+    used = NMPC(P, ControllerConfig(jit=False), ref)
+    x = V.MPC_STATE.pack(v=[3.5, 0.0, 0.0], eta=[0.3, 0.0, 0.0])  # soft bounds active: slacks > 0
+    for i in range(3):
+        cmd = used.step(i * DT, x, np.zeros(3))
+        assert cmd.status is StepStatus.OK
+        x = _step_plant(x, cmd, np.zeros(3))
+    assert used.predicted_states()[1, V.MPC_STATE.idx("vx")] > LIM.vxy_max_mps  # the reset comes mid-way
+    used.reset()
+    fresh = NMPC(P, ControllerConfig(jit=False), ref)
+    a, b = used.step(0.0, x, np.zeros(3)), fresh.step(0.0, x, np.zeros(3))
+    assert a.status is StepStatus.OK and b.status is StepStatus.OK
+    assert a.qp_iterations == b.qp_iterations
+    np.testing.assert_allclose(used.predicted_inputs(), fresh.predicted_inputs(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(used.predicted_states(), fresh.predicted_states(), rtol=0, atol=1e-12)

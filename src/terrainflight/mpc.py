@@ -473,6 +473,7 @@ class NMPC:
         self._layout_data()
         self._data = np.zeros(self._nd)  # per-step data, input of the preparation function
         self._w_in = np.zeros(self.nw)  # previous solution, the other input
+        self._duals: dict[str, np.ndarray] = {}  # HPIPM's dual guess and solution (direct HPIPM only)
         self._build()
         self.build_time_s = time.perf_counter() - t0
         self._w: np.ndarray | None = None  # last solution (absolute variables)
@@ -956,8 +957,23 @@ class NMPC:
         self._w = None
         self._t_w = math.nan
         self._prepared = None
-        self._duals_ok = False
+        self._clear_warm_start()
         self.stats = MpcStats()
+
+    def _clear_warm_start(self) -> None:
+        """Zero HPIPM's dual guess (multipliers and slacks) and start the next QP from the primal only.
+
+        HPIPM writes its solution, NaN included, into the arrays it reads its next guess from,
+        and takes its starting slacks from there even when warm-started from the primal only:
+        after a failed solve they must be cleared, or the failure repeats forever.
+        """
+        self._duals_ok = False
+        for arr in self._duals.values():
+            arr.fill(0.0)
+
+    def _duals_sum(self) -> float:
+        """Sum of every entry of HPIPM's dual solution (NaN or inf if any is)."""
+        return sum(float(arr.sum()) for arr in self._duals.values())
 
     def _solution(self) -> np.ndarray | None:
         return self._w
@@ -1072,7 +1088,7 @@ class NMPC:
         shift = (t - self._t_w) / self.dt if self._w is not None else math.nan
         reinit = not (0.0 <= shift <= N / 2)
         if reinit:
-            self._duals_ok = False
+            self._clear_warm_start()
         d[self._d_shift] = 0.0 if reinit else shift
         d[self._d_reinit] = 1.0 if reinit else 0.0
         if f_ext is None:
@@ -1106,13 +1122,17 @@ class NMPC:
             warm = int(self.config.qp_warm_start)
             self._hpipm.set_warm_start(2 if warm and self._duals_ok else warm)
             status, iters = self._hpipm.solve()
-            self._duals_ok = status == 0
             if status != 0:
+                self._clear_warm_start()
                 return None, iters, f"QP solver failed (HPIPM status {status})"
+            self._duals_ok = True
             self._x_out[0] = x
             w = np.zeros(self.nw)
             w[self._ref_x_idx] = self._x_out.ravel()
             w[self._ref_u_idx] = self._u_out.ravel()
+            if not math.isfinite(float(w.sum()) + self._duals_sum()):
+                self._clear_warm_start()
+                return None, iters, "QP solution is not finite"
         else:
             nx = self.nx
             self._lbx[:nx] = x
