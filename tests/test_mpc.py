@@ -398,28 +398,71 @@ def test_px4_quaternion_is_the_same_rotation_in_ned_frd() -> None:
         np.testing.assert_allclose(V.quat_to_rotation(q), expected, atol=1e-12)
 
 
-def test_direct_hpipm_agrees_with_casadi_conic_hpipm(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The stage-wise QP HPIPM solves directly and the sparse QP through casadi.conic: one solution.
+_TIGHT = ControllerConfig(qp_tol=1e-8, qp_max_iter=200, jit=False)
+"""Settings for comparing QP backends: every solver converged far below the compared 1e-6."""
 
-    (Soft bounds inactive here; there the two formulations are the same QP.)
-    """
+_SOFT_ACTIVE = V.MPC_STATE.pack(v=[2.6, -2.4, 0.3], eta=[0.7, -0.65, 0.2])
+"""vx, vy above 2 m/s, roll and pitch above 30 deg: several soft bounds active at once."""
+
+
+def _conic_hpipm(config: ControllerConfig, ref: HoverReference, monkeypatch: pytest.MonkeyPatch) -> NMPC:
+    """An NMPC whose HPIPM runs through casadi.conic (as when libhpipm cannot be called directly)."""
     import terrainflight.mpc as mpc_mod
 
+    with monkeypatch.context() as m:
+        m.setattr(mpc_mod, "_load_hpipm", lambda: None)
+        return NMPC(P, config, ref)
+
+
+def _assert_soft_bounds_active(ctrl: NMPC) -> None:
+    X = ctrl.predicted_states()[1:-1]  # nodes with soft bounds
+    assert np.any(np.abs(X[:, V.MPC_STATE.idx("vx")]) > LIM.vxy_max_mps + 0.05)
+    assert np.any(np.abs(X[:, V.MPC_STATE.idx("vy")]) > LIM.vxy_max_mps + 0.05)
+    assert np.any(np.abs(X[:, V.MPC_STATE.idx("roll")]) > TILT + 1e-3)
+    assert np.any(np.abs(X[:, V.MPC_STATE.idx("pitch")]) > TILT + 1e-3)
+
+
+def test_every_qp_backend_solves_the_same_qp_with_soft_bounds_active(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Direct HPIPM, qpOASES and casadi-conic HPIPM on the same prepared QP: one solution.
+
+    Several soft bounds are violated at once, where penalizing each row's violation (HPIPM's soft
+    bounds) and penalizing one shared slack per group would be different problems.
+    """
+    ref = HoverReference((0.0, 0.0, 0.0), yaw=0.4)
+    ctrls = {
+        "hpipm": NMPC(P, _TIGHT, ref),
+        "qpoases": NMPC(P, _TIGHT.model_copy(update={"qp_solver": "qpoases"}), ref),
+        "hpipm-casadi": _conic_hpipm(_TIGHT, ref, monkeypatch),
+    }
+    for backend, ctrl in ctrls.items():
+        assert ctrl.qp_backend == backend
+        assert ctrl.step(0.0, _SOFT_ACTIVE, np.array([0.5, -0.3, 0.0])).status is StepStatus.OK
+    direct = ctrls["hpipm"]
+    _assert_soft_bounds_active(direct)
+    for backend in ("qpoases", "hpipm-casadi"):
+        other = ctrls[backend]
+        np.testing.assert_allclose(other.predicted_states(), direct.predicted_states(), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(other.predicted_inputs(), direct.predicted_inputs(), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("x0", [V.MPC_STATE.pack(v=[0.3, 0.0, -0.2], eta=[0.02, -0.03, 0.1]), _SOFT_ACTIVE])
+def test_direct_hpipm_agrees_with_casadi_conic_hpipm(x0: np.ndarray, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stage-wise QP HPIPM solves directly and the sparse QP through casadi.conic: one solution
+    at every step of a closed loop, every state and input, soft bounds inactive or active."""
     ref = HoverReference((0.2, -0.1, 0.1), yaw=0.3)
-    direct = NMPC(P, ControllerConfig(), ref)
-    monkeypatch.setattr(mpc_mod, "_load_hpipm", lambda: None)
-    conic = NMPC(P, ControllerConfig(), ref)
+    direct = NMPC(P, _TIGHT, ref)
+    conic = _conic_hpipm(_TIGHT, ref, monkeypatch)
     assert (direct.qp_backend, conic.qp_backend) == ("hpipm", "hpipm-casadi")
-    x = V.MPC_STATE.pack(v=[0.3, 0.0, -0.2], eta=[0.02, -0.03, 0.1])
+    x = x0.copy()
     for i in range(30):
         a = direct.step(i * DT, x, np.array([0.5, -0.3, 0.0]))
         b = conic.step(i * DT, x, np.array([0.5, -0.3, 0.0]))
         assert a.status is StepStatus.OK and b.status is StepStatus.OK
-        np.testing.assert_allclose(a.mpc_input(), b.mpc_input(), atol=1e-4)
-        assert np.all(np.abs(direct.predicted_states()[1:, 6:8]) < TILT - 0.05)  # soft bounds inactive
+        if i == 0 and x0 is _SOFT_ACTIVE:
+            _assert_soft_bounds_active(direct)
+        np.testing.assert_allclose(direct.predicted_states(), conic.predicted_states(), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(direct.predicted_inputs(), conic.predicted_inputs(), rtol=0, atol=1e-6)
         x = _step_plant(x, a, np.zeros(3))
-    np.testing.assert_allclose(direct.predicted_states(), conic.predicted_states(), atol=1e-4)
-    np.testing.assert_allclose(direct.predicted_inputs(), conic.predicted_inputs(), atol=1e-4)
 
 
 def test_direct_hpipm_solution_obeys_the_prepared_qp(mpc: NMPC) -> None:

@@ -17,9 +17,11 @@ The per-stage linearization is JIT-compiled with the system C compiler when
 ``ControllerConfig.jit`` is set and a compiler exists (else interpreted).
 
 The QP is written in absolute variables ``w = [x0 u0 x1 u1 ... x_N]`` with the
-stage input ``u = [thrust, roll_cmd, pitch_cmd, s_vxy, s_vz, s_tilt]``, where
-the ``s_*`` are slacks of the soft state bounds (Eq. 23b), so the QP stays
-feasible whatever the state. The cost is Eq. 22 (times 1/2): diagonal state
+stage input ``u = [thrust, roll_cmd, pitch_cmd, s_lo_vx, ..., s_hi_pitch]``
+(:data:`QP_STAGE_INPUT`), the ``s_*`` being slacks of the lower and upper soft
+state bounds on vx, vy, vz, roll and pitch (Eq. 23b), so the QP stays feasible
+whatever the state; HPIPM, called directly, keeps the same slacks as its own
+soft bounds. The cost is Eq. 22 (times 1/2): diagonal state
 and input weights, a terminal weight from a discrete Riccati solution at hover
 (rotated into the heading of the terminal reference, so it is yaw invariant),
 and L1 + L2 penalties on the slacks. Yaw is not optimized: it follows the
@@ -67,20 +69,31 @@ from terrainflight.vehicle import (
 
 log = logging.getLogger(__name__)
 
+_SOFT_STATES = (("vx", "m/s"), ("vy", "m/s"), ("vz", "m/s"), ("roll", "rad"), ("pitch", "rad"))
+"""The state entries with soft bounds (Eq. 23b) and their units; each has a lower and an upper row."""
+
+_SOFT = tuple((s, f"s_lo_{s}", f"s_hi_{s}") for s, _ in _SOFT_STATES)
+"""(state entry, slack of its lower row, slack of its upper row) of every soft bound."""
+
 QP_STAGE_INPUT = Layout(
     "mpc_qp_stage_input",
     (
         *MPC_INPUT.groups,
-        Group("s_vxy", ("s_vxy",), "m/s", "slack of the horizontal speed bound"),
-        Group("s_vz", ("s_vz",), "m/s", "slack of the vertical speed bound"),
-        Group("s_tilt", ("s_tilt",), "rad", "slack of the roll and pitch bound"),
+        *(
+            Group(f"s_lo_{s}", (f"s_lo_{s}",), unit, f"slack of the lower {s} bound")
+            for s, unit in _SOFT_STATES
+        ),
+        *(
+            Group(f"s_hi_{s}", (f"s_hi_{s}",), unit, f"slack of the upper {s} bound")
+            for s, unit in _SOFT_STATES
+        ),
     ),
 )
-"""Decision variables of one QP stage besides the state: the inputs of Eq. 20 and three slacks."""
+"""Decision variables of one stage of the ``casadi.conic`` QP besides the state: the inputs of
+Eq. 20 and one slack per soft row (ten), the slacks HPIPM's soft bounds have in the direct form."""
 
-_SLACKS = ("s_vxy", "s_vz", "s_tilt")
-_SOFT = (("vx", "s_vxy"), ("vy", "s_vxy"), ("vz", "s_vz"), ("roll", "s_tilt"), ("pitch", "s_tilt"))
-"""(state entry, slack) pairs of the soft state bounds; each gives an upper and a lower row."""
+_SLACKS = tuple(lab for _, lo, hi in _SOFT for lab in (lo, hi))
+"""Labels of all slacks in :data:`QP_STAGE_INPUT`."""
 
 
 # --------------------------------------------------------------------------- #
@@ -614,7 +627,7 @@ class NMPC:
             "roll": tilt,
             "pitch": tilt,
         }
-        return np.array([soft_max[s] for s, _ in _SOFT])
+        return np.array([soft_max[s] for s, _, _ in _SOFT])
 
     def _input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Hard bounds of the inputs (Eq. 23a), shapes (3,)."""
@@ -669,7 +682,7 @@ class NMPC:
             "Z": np.full(n_soft, wt.slack_l2),
             "z": np.full(n_soft, wt.slack_l1),
             "idxbu": np.arange(ctrl, dtype=np.int32),
-            "idxbx": np.array([MPC_STATE.idx(s) for s, _ in _SOFT], dtype=np.int32),
+            "idxbx": np.array([MPC_STATE.idx(s) for s, _, _ in _SOFT], dtype=np.int32),
             "idxs": np.arange(ctrl, ctrl + n_soft, dtype=np.int32),  # soft rows among [u bounds, x bounds]
             "idxs_rev": np.r_[[-1] * ctrl, np.arange(n_soft)].astype(np.int32),
             "zero": np.zeros(256),  # read for empty or unused entries; never written
@@ -744,8 +757,9 @@ class NMPC:
         """The QP in one sparse matrix for ``casadi.conic`` (qpOASES, or HPIPM through CasADi).
 
         Variables ``w = [x0 u0 x1 u1 ... xN]`` with the slacks of the soft
-        bounds among the stage inputs (one per group, shared by its upper and
-        lower row); x0 is embedded as its bound.
+        bounds among the stage inputs (:data:`QP_STAGE_INPUT`: one per row, with
+        the L1 and L2 weights of the direct form, so both are the same QP); x0 is
+        embedded as its bound.
         """
         cfg, N, nx, nu = self.config, self.N, self.nx, self.nu
         ctrl = MPC_INPUT.size
@@ -764,8 +778,9 @@ class NMPC:
                 - xk1
             )
             if k >= 1:  # soft state bounds on nodes 1..N-1: x - s <= max and x + s >= -max
-                rows.append(ca.vertcat(*[xk[MPC_STATE.idx(s)] - uk[QP_STAGE_INPUT.idx(c)] for s, c in _SOFT]))
-                rows.append(ca.vertcat(*[xk[MPC_STATE.idx(s)] + uk[QP_STAGE_INPUT.idx(c)] for s, c in _SOFT]))
+                i_x, i_in = MPC_STATE.idx, QP_STAGE_INPUT.idx
+                rows.append(ca.vertcat(*[xk[i_x(s)] - uk[i_in(hi)] for s, _, hi in _SOFT]))
+                rows.append(ca.vertcat(*[xk[i_x(s)] + uk[i_in(lo)] for s, lo, _ in _SOFT]))
         jac = ca.jacobian(ca.vertcat(*rows), w)
         assemble = ca.Function("mpc_assemble", [a_blk, b_blk], [jac])
 
@@ -830,8 +845,8 @@ class NMPC:
         lbx = np.full(self.nw, -math.inf)
         ubx = np.full(self.nw, math.inf)
         for k in range(N):
-            lbx[self._uo(k) : self._uo(k) + nu] = np.r_[u_lo, 0.0, 0.0, 0.0]
-            ubx[self._uo(k) : self._uo(k) + nu] = np.r_[u_hi, math.inf, math.inf, math.inf]
+            lbx[self._uo(k) : self._uo(k) + nu] = np.r_[u_lo, np.zeros(len(_SLACKS))]
+            ubx[self._uo(k) : self._uo(k) + nu] = np.r_[u_hi, np.full(len(_SLACKS), math.inf)]
         for s in _SLACKS:  # node 0 has no state bound, hence no slack
             lbx[self._uo(0) + QP_STAGE_INPUT.idx(s)] = ubx[self._uo(0) + QP_STAGE_INPUT.idx(s)] = 0.0
         self._lbx, self._ubx = lbx, ubx
