@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -200,6 +201,8 @@ def _assert_same(fused: DisturbanceEKF, plain: DisturbanceEKF) -> None:
 @pytest.mark.parametrize("jit", [True, False])
 def test_fused_step_equals_predict_then_update(jit: bool) -> None:
     """step() (one compiled function) gives predict() then update() to 1e-10, accepted or not."""
+    if jit and shutil.which("gcc") is None:
+        pytest.skip("no C compiler (gcc): the EKF step cannot be JIT-compiled here")
     plant = V.rk4_step(V.ekf_model(P), DT, 2)
     x = S.pack(p=[1.0, -2.0, 3.0], eta=[0.0, 0.0, 3.0], f_ext=[2.0, -1.0, 0.5])
     fused, plain = _twin_filters(x, jit=jit)
@@ -224,8 +227,7 @@ def test_fused_step_equals_predict_then_update(jit: bool) -> None:
     # the heading went across pi: wrapped yaw and wrapped innovations were exercised
     assert fused.x[S.idx("yaw")] < 0.0 and x[S.idx("yaw")] > math.pi
     np.testing.assert_allclose(fused.f_ext, [2.0, -1.0, 0.5], atol=0.5)
-    if not jit:
-        assert not fused.jit_active
+    assert fused.jit_active is jit  # the compiled step was the one compared
 
 
 def test_fused_step_with_bad_data_takes_the_separate_path() -> None:

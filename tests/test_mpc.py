@@ -466,9 +466,11 @@ def test_direct_hpipm_agrees_with_casadi_conic_hpipm(x0: np.ndarray, monkeypatch
 
 
 def test_direct_hpipm_solution_obeys_the_prepared_qp(mpc: NMPC) -> None:
-    """The QP data HPIPM reads through its pointers is the QP solved: gaps closed, bounds kept."""
+    """The QP data HPIPM reads through its pointers is the QP solved: gaps closed, input bounds
+    of Table 2 kept and reached, the terminal weight rotated into the terminal heading."""
+    yaw_ref = 0.7
     mpc.reset()
-    mpc.set_reference(HoverReference((2.0, 0.0, 1.0)))
+    mpc.set_reference(HoverReference((6.0, -4.0, 1.0), yaw=yaw_ref))  # far: the tilt saturates
     x = V.MPC_STATE.pack(v=[0.5, -0.2, 0.1])
     for i in range(5):
         cmd = mpc.step(i * DT, x, np.array([0.3, 0.0, 0.0]))
@@ -481,13 +483,19 @@ def test_direct_hpipm_solution_obeys_the_prepared_qp(mpc: NMPC) -> None:
     np.testing.assert_allclose(X[0], x, atol=1e-12)
     gaps = [X[k + 1] - (qp["A"][k] @ X[k] + qp["B"][k] @ U[k] + qp["b"][k]) for k in range(mpc.N)]
     assert np.abs(gaps).max() < 1e-6
-    np.testing.assert_allclose(qp["u_lo"], [LIM.thrust_min_mps2, -TILT, -TILT])
-    np.testing.assert_allclose(qp["u_hi"], [LIM.thrust_max_mps2, TILT, TILT])
-    assert np.all(U >= qp["u_lo"] - 1e-6) and np.all(U <= qp["u_hi"] + 1e-6)
-    # the terminal weight HPIPM got is the Riccati weight rotated into the terminal heading
-    p_n = qp["P"]
-    np.testing.assert_allclose(p_n, p_n.T, atol=1e-12)
-    np.testing.assert_allclose(np.linalg.eigvalsh(p_n), np.linalg.eigvalsh(mpc.terminal_weight), rtol=1e-9)
+    # the bounds HPIPM enforced are Table 2's: the tilt commands run into them, not past them
+    tilt_cmd = np.abs(U[:, 1:])
+    assert tilt_cmd.max() == pytest.approx(TILT, abs=1e-6)
+    assert np.all(U[:, 0] >= LIM.thrust_min_mps2 - 1e-6) and np.all(U[:, 0] <= LIM.thrust_max_mps2 + 1e-6)
+    # terminal weight: x' P x with the horizontal position and velocity errors taken in the heading frame
+    c, s = math.cos(yaw_ref), math.sin(yaw_ref)
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # world -> heading
+    to_heading = np.zeros((9, 9))
+    to_heading[0:3, 0:3] = to_heading[3:6, 3:6] = rot
+    to_heading[6:9, 6:9] = np.eye(3)
+    p0 = mpc.terminal_weight
+    np.testing.assert_allclose(qp["P"], to_heading.T @ p0 @ to_heading, rtol=0, atol=1e-9 * np.abs(p0).max())
+    assert np.abs(qp["P"] - p0).max() > 1e-2 * np.abs(p0).max()  # the rotation did something
 
 
 def test_reference_table_lookups_equal_direct_samples() -> None:
