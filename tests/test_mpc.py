@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -578,3 +581,25 @@ def test_reset_forgets_the_dual_warm_start() -> None:
     assert a.qp_iterations == b.qp_iterations
     np.testing.assert_allclose(used.predicted_inputs(), fresh.predicted_inputs(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(used.predicted_states(), fresh.predicted_states(), rtol=0, atol=1e-12)
+
+
+def test_jit_scratch_files_stay_out_of_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """CasADi's JIT sources and objects go to a private temporary folder, removed once compiled."""
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler (gcc): nothing is JIT-compiled here")
+    work, scratch = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    scratch.mkdir()
+    monkeypatch.chdir(work)
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    params = P.model_copy(update={"name": "jit-scratch-test"})  # not in the EKF's per-vehicle cache
+    ekf = DisturbanceEKF(params)
+    ctrl = NMPC(params, ControllerConfig(), HoverReference((0.0, 0.0, 1.0)))
+    assert ekf.jit_active and ctrl.jit_active
+    assert list(work.iterdir()) == [] and list(scratch.iterdir()) == []
+    x = V.hover_state(V.MPC_STATE, [0.0, 0.0, 1.0])
+    ekf.reset(measurement=x)
+    assert ekf.step(V.EKF_INPUT.pack(thrust=V.GRAVITY), DT, x).accepted  # the loaded code still runs
+    assert ctrl.step(0.0, ekf.x, ekf.f_ext).status is StepStatus.OK

@@ -38,9 +38,14 @@ Typical use::
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import casadi as ca
@@ -121,6 +126,33 @@ def _limits(config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
     for ang in ("roll", "pitch"):
         lo[EKF_STATE.idx(ang)], hi[EKF_STATE.idx(ang)] = -_TILT_LIMIT, _TILT_LIMIT
     return lo, hi
+
+
+@contextlib.contextmanager
+def jit_options(flags: list[str]) -> Iterator[dict[str, object]]:
+    """Options of a CasADi ``Function`` JIT-compiled by the system C compiler with ``flags``.
+
+    Build (and call once) the function inside the ``with`` block: CasADi writes its
+    scratch files (``jit_tmp*.c``, ``tmp_casadi_compiler_shell*``) into a private
+    temporary folder instead of the current directory, and the folder is removed when
+    the block ends -- the compiled library is loaded by then, so nothing is left
+    behind, even by a process that is killed later. Used by the EKF and the NMPC.
+    """
+    folder = tempfile.mkdtemp(prefix="terrainflight-jit-")
+    try:
+        yield {
+            "jit": True,
+            "compiler": "shell",
+            "jit_cleanup": False,  # the folder goes as a whole (CasADi would warn on exit)
+            "jit_options": {
+                "flags": list(flags),
+                "verbose": False,
+                "directory": folder + os.sep,
+                "cleanup": False,
+            },
+        }
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @dataclass(frozen=True)
@@ -211,12 +243,13 @@ def _filter_functions(params: VehicleParams, jit: bool) -> _FilterFunctions:
         try:
             # -O0 compiles in ~1.5 s and runs in ~15-40 us (interpreted: ~70-100 us);
             # -O1 is faster by a third but takes ~6 s to compile
-            opts = {"cse": True, "jit": True, "compiler": "shell", "jit_options": {"flags": ["-O0"]}}
-            step_jit = ca.Function("ekf_step", args, outs, *names, opts)
-            step_jit(np.zeros(step.nnz_in(0)), np.zeros(step.nnz_in(1)))
+            with jit_options(["-O0"]) as opts:
+                step_jit = ca.Function("ekf_step", args, outs, *names, {"cse": True, **opts})
+                step_jit(np.zeros(step.nnz_in(0)), np.zeros(step.nnz_in(1)))
             return _FilterFunctions(predict, step_jit, True)
         except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
-            log.warning("EKF: JIT compilation unavailable (%s); using the interpreted step function", exc)
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            log.warning("EKF: JIT compilation unavailable (%s); using the interpreted step function", reason)
     return _FilterFunctions(predict, step, False)
 
 

@@ -51,6 +51,7 @@ import numpy as np
 import scipy.linalg
 
 from terrainflight.config import ControllerConfig
+from terrainflight.ekf import jit_options
 from terrainflight.layout import Group, Layout
 from terrainflight.vehicle import (
     EKF_INPUT,
@@ -522,18 +523,16 @@ class NMPC:
         self.jit_active = False
         if cfg.jit:
             try:
-                jit_opts = {"flags": ["-O2"], "verbose": False}
-                stage_jit = ca.Function(
-                    "mpc_stage_lin",
-                    [xs_, us_, ps_],
-                    stage_outs,
-                    {"cse": True, "jit": True, "compiler": "shell", "jit_options": jit_opts},
-                )
-                stage_jit(MPC_STATE.pack(), MPC_INPUT.pack(thrust=GRAVITY), MPC_PARAM.pack())
+                with jit_options(["-O2"]) as opts:
+                    stage_jit = ca.Function(
+                        "mpc_stage_lin", [xs_, us_, ps_], stage_outs, {"cse": True, **opts}
+                    )
+                    stage_jit(MPC_STATE.pack(), MPC_INPUT.pack(thrust=GRAVITY), MPC_PARAM.pack())
                 stage, self.jit_active = stage_jit, True
             except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
+                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 log.warning(
-                    "NMPC: JIT compilation unavailable (%s); using the interpreted stage function", exc
+                    "NMPC: JIT compilation unavailable (%s); using the interpreted stage function", reason
                 )
         stage_map = stage.map(N)
 
