@@ -269,7 +269,7 @@ class ControllerConfig(_Section):
     hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
     jit: bool = Field(
-        True, description="compile the stage linearization with the system C compiler (falls back if none)"
+        True, description="compile NMPC linearization and EKF step with the C compiler (falls back if none)"
     )
     qp_warm_start: bool = Field(True, description="start HPIPM from the shifted previous solution")
     qp_tol: float = Field(

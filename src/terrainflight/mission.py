@@ -218,7 +218,7 @@ def fly_mission(
     wind = Wind.from_config(
         mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
     )
-    observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf))
+    observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf, jit=ctrl.jit))
 
     sim = Simulator(
         params,
