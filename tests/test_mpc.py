@@ -603,3 +603,34 @@ def test_jit_scratch_files_stay_out_of_the_working_directory(
     ekf.reset(measurement=x)
     assert ekf.step(V.EKF_INPUT.pack(thrust=V.GRAVITY), DT, x).accepted  # the loaded code still runs
     assert ctrl.step(0.0, ekf.x, ekf.f_ext).status is StepStatus.OK
+
+
+def test_hpipm_library_lacking_an_entry_point_falls_back_to_casadi_conic(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A libhpipm without one of the functions the direct path calls: a warning, not a crash."""
+    import terrainflight.mpc as mpc_mod
+
+    real = mpc_mod._load_hpipm()
+    if real is None:
+        pytest.skip("libhpipm cannot be called directly here")
+
+    class Lacking:
+        """The real library with one entry point taken away (as in another HPIPM release)."""
+
+        def __getattr__(self, name: str) -> object:
+            if name == "d_ocp_qp_ipm_arg_set_tol_comp":
+                raise AttributeError(name)
+            return getattr(real, name)
+
+    monkeypatch.setattr(mpc_mod, "_load_hpipm", Lacking)
+    with caplog.at_level(logging.WARNING, logger="terrainflight.mpc"):
+        ctrl = NMPC(P, ControllerConfig(jit=False), HoverReference((0.0, 0.0, 1.0)))
+    assert ctrl.qp_backend == "hpipm-casadi"
+    warnings = [r.getMessage() for r in caplog.records if r.name == "terrainflight.mpc"]
+    assert len(warnings) == 1 and "\n" not in warnings[0] and "casadi's HPIPM" in warnings[0]
+    x = V.hover_state(V.MPC_STATE, [0.3, 0.0, 1.0])
+    for i in range(5):
+        cmd = ctrl.step(i * DT, x, np.zeros(3))
+        assert cmd.status is StepStatus.OK
+        x = _step_plant(x, cmd, np.zeros(3))

@@ -278,6 +278,21 @@ _SOL_FIELDS = ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug
 """Arguments of ``d_ocp_qp_sol_set_all`` / ``d_ocp_qp_sol_get_all`` in order."""
 
 
+_HPIPM_SYMBOLS = (
+    *(
+        f"d_ocp_qp_{obj}_{what}"
+        for obj in ("dim", "sol", "ipm_arg", "ipm_ws")
+        for what in ("strsize", "memsize")
+    ),
+    *("d_ocp_qp_strsize", "d_ocp_qp_memsize"),
+    *(f"d_ocp_qp{obj}_create" for obj in ("_dim", "", "_sol", "_ipm_arg", "_ipm_ws")),
+    *("d_ocp_qp_dim_set_all", "d_ocp_qp_set_all", "d_ocp_qp_sol_set_all", "d_ocp_qp_sol_get_all"),
+    *("d_ocp_qp_ipm_arg_set_default", "d_ocp_qp_ipm_arg_set_iter_max", "d_ocp_qp_ipm_arg_set_warm_start"),
+    *(f"d_ocp_qp_ipm_arg_set_tol_{what}" for what in ("stat", "eq", "ineq", "comp")),
+    *("d_ocp_qp_ipm_solve", "d_ocp_qp_ipm_get_status", "d_ocp_qp_ipm_get_iter"),
+)
+"""Every HPIPM entry point :class:`HpipmOcpQp` calls (a library lacking one is not used)."""
+
 _HPIPM_CASADI_VERSIONS = ("3.8.",)
 """casadi releases whose ``libhpipm`` has the C interface used here (``d_ocp_qp_set_all`` with
 ``idxs_rev``): checked by the tests; HPIPM has no version symbol to check at run time."""
@@ -298,12 +313,12 @@ def _load_hpipm() -> ctypes.CDLL | None:
         for path in sorted(folder.glob(pattern)):
             try:
                 lib = ctypes.CDLL(str(path))
-                lib.d_ocp_qp_set_all  # noqa: B018 - the entry points used below must exist
-                lib.d_ocp_qp_sol_get_all  # noqa: B018
-                lib.d_ocp_qp_ipm_get_status  # noqa: B018
-                return lib
-            except (OSError, AttributeError):
+            except OSError:
                 continue
+            missing = [name for name in _HPIPM_SYMBOLS if not hasattr(lib, name)]
+            if not missing:
+                return lib
+            log.warning("NMPC: %s lacks %s", path.name, ", ".join(missing))
     return None
 
 
@@ -357,6 +372,8 @@ class HpipmOcpQp:
         vp, sz, ci = ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int
 
         def fn(name: str, restype: object, *argtypes: object) -> ctypes._CFuncPtr:
+            if name not in _HPIPM_SYMBOLS:  # the list _load_hpipm checks must be complete
+                raise RuntimeError(f"HpipmOcpQp: {name} is missing from _HPIPM_SYMBOLS")
             f = getattr(lib, name)
             f.restype, f.argtypes = restype, list(argtypes)
             return f
@@ -595,7 +612,6 @@ class NMPC:
         if cfg.qp_solver == "hpipm" and lib is None:
             log.warning("NMPC: HPIPM cannot be called directly; using casadi's HPIPM interface (slower)")
         if lib is not None:
-            self.qp_backend = "hpipm"
             # x_k' Q x_k - 2 x_ref' Q x_k: gradients q_k = -Q x_ref_k, q_N = -P_N x_ref_N, r_k = -R u_ref_k
             grad_q = ca.horzcat(-ca.mtimes(ca.DM(np.diag(q)), x_ref[:, :N]), -ca.mtimes(p_n, x_ref[:, N]))
             grad_r = -ca.mtimes(ca.DM(np.diag(r)), u_ref)
@@ -610,8 +626,15 @@ class NMPC:
                 "u_guess": z_b[nx : nx + ctrl, :N],
                 "w_bar": w_bar,
             }
-            self._build_hpipm(lib, w_prev, d, parts)
-        else:
+            try:
+                self._build_hpipm(lib, w_prev, d, parts)
+                self.qp_backend = "hpipm"
+            except (AttributeError, OSError, ValueError, ctypes.ArgumentError) as exc:
+                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                log.warning("NMPC: direct HPIPM set-up failed (%s); using casadi's HPIPM interface", reason)
+                self._duals = {}
+                lib = None
+        if lib is None:
             self.qp_backend = "qpoases" if cfg.qp_solver == "qpoases" else "hpipm-casadi"
             self._build_conic(w_prev, d, w_ref, w_bar, a_all, b_all, c_all, p_n)
 
