@@ -523,16 +523,21 @@ def test_reference_table_lookups_equal_direct_samples() -> None:
 
     ref = Vectorized(RolloutReference.build(duration=4.0))
     ctrl = NMPC(P, ControllerConfig(jit=False), ref)
+    assert ref.calls == 1  # the table is built with the reference, not in the first (timed) step
     node_times = np.arange(ctrl.N + 1) * ctrl.dt
     for t, on_grid in ((0.0, True), (0.02 * 37, True), (3.0, True), (3.9, True), (0.013, False)):
         calls = ref.calls
         xs, us = ctrl.reference_nodes(t)
-        # the first call builds the table; then only off-grid times are sampled again
-        assert ref.calls - calls == (1 if calls == 0 else 0) + (0 if on_grid else 1)
+        assert ref.calls - calls == (0 if on_grid else 1)  # only off-grid times are sampled again
         pairs = [ref.inner.sample(float(tk)) for tk in np.minimum(t + node_times, ref.duration)]
         xs_direct, us_direct = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
         np.testing.assert_allclose(xs, xs_direct, atol=1e-12)
         np.testing.assert_allclose(us, us_direct, atol=1e-12)
+    other = Vectorized(RolloutReference.build(duration=2.0))
+    ctrl.set_reference(other)
+    assert other.calls == 1
+    ctrl.step(0.0, np.zeros(V.MPC_STATE.size))
+    assert other.calls == 1
 
 
 def test_absurd_finite_estimate_fails_once_then_recovers(mpc: NMPC) -> None:

@@ -264,6 +264,10 @@ class DisturbanceEKF:
         Noise densities, gate and limits.
     x0 : numpy.ndarray, shape (15,), optional
         Initial state in :data:`EKF_STATE`; default hover at the origin.
+    jit : bool, optional
+        JIT-compile the fused :meth:`step` with the system C compiler (default True; without
+        a compiler, or with False, it is interpreted: same results, slower). ``jit_active``
+        tells which one runs.
     """
 
     def __init__(

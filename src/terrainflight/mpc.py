@@ -214,7 +214,8 @@ class Command:
         )
 
 
-assert MPC_INPUT.labels == ("thrust", "roll_cmd", "pitch_cmd"), "Command.mpc_input assumes this order"
+if MPC_INPUT.labels != ("thrust", "roll_cmd", "pitch_cmd"):  # pragma: no cover - layout guard
+    raise ImportError(f"terrainflight.mpc: Command.mpc_input assumes MPC_INPUT = {MPC_INPUT.labels}")
 
 
 @dataclass
@@ -381,10 +382,10 @@ class HpipmOcpQp:
         n = len(dims["nx"]) - 1
         self._keep: list[object] = []  # everything HPIPM holds a pointer to
 
-        def mem(size: int) -> int:  # HPIPM aligns its memory itself (to 64 bytes, within its size)
+        def mem(size: int) -> int:  # zeroed memory, its address aligned to 64 bytes (HPIPM needs >= 8)
             buf = np.zeros(int(size) + 64, dtype=np.uint8)
             self._keep.append(buf)
-            return int(buf.ctypes.data)
+            return (int(buf.ctypes.data) + 63) & ~63
 
         def ints(values: list[int]) -> int:
             arr = np.ascontiguousarray(values, dtype=np.int32)
@@ -452,7 +453,8 @@ class HpipmOcpQp:
         Returns
         -------
         status : int
-            HPIPM's status: 0 success, 1 iteration limit, 2 minimum step, 3 NaN.
+            HPIPM's status: 0 success, 1 iteration limit, 2 minimum step, 3 NaN,
+            4 inconsistent equality constraints.
         iterations : int
         """
         self._set_all(*self._set_args)
@@ -516,6 +518,8 @@ class NMPC:
         self._yaw_i = MPC_STATE.idx("yaw")
         self._u0_idx = np.arange(self._uo(0), self._uo(0) + MPC_INPUT.size)
         self._node_times = np.arange(self.N + 1) * self.dt
+        if reference is not None:
+            self.set_reference(reference)
 
     # ----------------------------------------------------------------- build
     def _xo(self, k: int) -> int:
@@ -948,8 +952,14 @@ class NMPC:
         return self._reference
 
     def set_reference(self, reference: Reference) -> None:
-        """Track ``reference`` from the next step on (the warm start is kept)."""
+        """Track ``reference`` from the next step on (the warm start is kept).
+
+        A reference of finite length with ``sample_many`` is sampled on the control grid
+        here, once, not inside the first control step.
+        """
         self._reference = reference
+        if getattr(reference, "sample_many", None) is not None:
+            self._reference_table = self._tabulate(reference, reference.duration)
 
     def _sample_reference(
         self, ref: Reference, times: np.ndarray, t_end: float
