@@ -639,3 +639,21 @@ def test_hpipm_library_lacking_an_entry_point_falls_back_to_casadi_conic(
         cmd = ctrl.step(i * DT, x, np.zeros(3))
         assert cmd.status is StepStatus.OK
         x = _step_plant(x, cmd, np.zeros(3))
+
+
+def test_without_a_c_compiler_both_fall_back_with_one_line_warnings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """No compiler on PATH: the EKF step and the NMPC linearization run interpreted, each says so in
+    one line (not CasADi's multi-line trace), and no scratch file is left behind."""
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    params = P.model_copy(update={"name": "no-compiler-test"})  # not in the EKF's per-vehicle cache
+    with caplog.at_level(logging.WARNING):
+        ekf = DisturbanceEKF(params)
+        ctrl = NMPC(params, ControllerConfig(), HoverReference((0.0, 0.0, 1.0)))
+    assert not ekf.jit_active and not ctrl.jit_active
+    msgs = [r.getMessage() for r in caplog.records if "JIT compilation unavailable" in r.getMessage()]
+    assert len(msgs) == 2 and all("\n" not in m and "Compilation failed" in m for m in msgs)
+    assert list(tmp_path.iterdir()) == []
+    assert ctrl.step(0.0, V.hover_state(V.MPC_STATE, [0.0, 0.0, 1.0])).status is StepStatus.OK

@@ -43,6 +43,7 @@ import functools
 import logging
 import math
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -155,6 +156,15 @@ def jit_options(flags: list[str]) -> Iterator[dict[str, object]]:
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def jit_failure_reason(exc: Exception) -> str:
+    """One line saying why a CasADi JIT build failed: the innermost line of CasADi's trace,
+    without its source-location prefix (e.g. ``Compilation failed. Tried "gcc ..."``)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    return re.sub(r"^\S*\.(?:cpp|hpp|h):\d+:\s*", "", lines[-1])
+
+
 @dataclass(frozen=True)
 class _FilterFunctions:
     """The CasADi functions of a filter (see :func:`_filter_functions`)."""
@@ -248,7 +258,7 @@ def _filter_functions(params: VehicleParams, jit: bool) -> _FilterFunctions:
                 step_jit(np.zeros(step.nnz_in(0)), np.zeros(step.nnz_in(1)))
             return _FilterFunctions(predict, step_jit, True)
         except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            reason = jit_failure_reason(exc)
             log.warning("EKF: JIT compilation unavailable (%s); using the interpreted step function", reason)
     return _FilterFunctions(predict, step, False)
 

@@ -51,7 +51,7 @@ import numpy as np
 import scipy.linalg
 
 from terrainflight.config import ControllerConfig
-from terrainflight.ekf import jit_options
+from terrainflight.ekf import jit_failure_reason, jit_options
 from terrainflight.layout import Group, Layout
 from terrainflight.vehicle import (
     EKF_INPUT,
@@ -551,9 +551,9 @@ class NMPC:
                     stage_jit(MPC_STATE.pack(), MPC_INPUT.pack(thrust=GRAVITY), MPC_PARAM.pack())
                 stage, self.jit_active = stage_jit, True
             except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
-                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 log.warning(
-                    "NMPC: JIT compilation unavailable (%s); using the interpreted stage function", reason
+                    "NMPC: JIT compilation unavailable (%s); using the interpreted stage function",
+                    jit_failure_reason(exc),
                 )
         stage_map = stage.map(N)
 
@@ -634,7 +634,7 @@ class NMPC:
                 self._build_hpipm(lib, w_prev, d, parts)
                 self.qp_backend = "hpipm"
             except (AttributeError, OSError, ValueError, ctypes.ArgumentError) as exc:
-                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                reason = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]}"
                 log.warning("NMPC: direct HPIPM set-up failed (%s); using casadi's HPIPM interface", reason)
                 self._duals = {}
                 lib = None
