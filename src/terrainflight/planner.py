@@ -1200,6 +1200,11 @@ class TrajectoryPlanner:
                     "mu_init": 1e-3,
                     "linear_solver": "mumps",
                     "min_refinement_steps": 0,  # measured: -10..15 % solve time, same iterations
+                    # no MUMPS row/column scaling before each factorization: 4 % fewer instructions
+                    # per solve on scenario 1, 1.5 % on the walls (callgrind), same iterations and
+                    # optima (IPOPT's own gradient-based NLP scaling stays on)
+                    "mumps_scaling": 0,
+                    "mumps_permuting_scaling": 0,
                     "sb": "yes",
                 },
                 "print_time": False,
