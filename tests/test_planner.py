@@ -230,6 +230,9 @@ def test_warm_start_and_fatrop_agree_with_ipopt(hills_plan: Plan) -> None:
     assert p_f.ok
     assert p_f.cost["total"] == pytest.approx(hills_plan.cost["total"], rel=1e-3)
     assert p_f.duration == pytest.approx(hills_plan.duration, rel=1e-3)
+    w_f = fat.solve(wp, warm_start=p_f)  # fatrop re-solves from the plan with its cold settings
+    assert w_f.ok and w_f.solver["iterations"] < p_f.solver["iterations"]
+    assert w_f.cost["total"] == pytest.approx(p_f.cost["total"], rel=1e-6)
     ip = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
     cold = ip.solve(wp)
     warm = ip.solve(wp, warm_start=cold)

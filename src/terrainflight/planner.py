@@ -175,30 +175,33 @@ class _Nlp:
         return {"x": self.problem["x"], "p": self.problem["p"], "f": J, "g": g}
 
     def warm(self) -> ca.Function:
-        """A second solver of the same NLP tuned for warm starts (built on first use).
+        """The solver for warm starts (built on first use).
 
-        IPOPT: ``warm_start_init_point`` with the previous multipliers, small
-        ``mu_init`` and bound pushes; fatrop: small ``mu_init`` and ``bound_push``.
+        IPOPT: a second solver of the same NLP with ``warm_start_init_point``
+        and the previous multipliers, small ``mu_init`` and bound pushes.
+        fatrop: the cold solver itself, started from the previous plan: a
+        small ``mu_init`` and ``bound_push`` took more iterations and time
+        (scenario 1, re-plans with waypoints moved by up to 0.2 m: 10
+        iterations, 0.122 s median against 8 and 0.075 s).
         """
+        if self.warm_solver is None and self.shape.solver == "fatrop":
+            self.warm_solver = self.solver
         if self.warm_solver is None:
             t0 = time.perf_counter()
             opts = copy.deepcopy(self.options)
             opts.pop("iteration_callback", None)
-            if self.shape.solver == "ipopt":
-                opts["ipopt"].update(
-                    {
-                        "warm_start_init_point": "yes",
-                        "mu_init": 1e-5,
-                        "mu_strategy": "monotone",
-                        "warm_start_bound_push": 1e-8,
-                        "warm_start_bound_frac": 1e-8,
-                        "warm_start_slack_bound_push": 1e-8,
-                        "warm_start_slack_bound_frac": 1e-8,
-                        "warm_start_mult_bound_push": 1e-8,
-                    }
-                )
-            else:
-                opts["fatrop"].update({"mu_init": 1e-5, "bound_push": 1e-8})
+            opts["ipopt"].update(
+                {
+                    "warm_start_init_point": "yes",
+                    "mu_init": 1e-5,
+                    "mu_strategy": "monotone",
+                    "warm_start_bound_push": 1e-8,
+                    "warm_start_bound_frac": 1e-8,
+                    "warm_start_slack_bound_push": 1e-8,
+                    "warm_start_slack_bound_frac": 1e-8,
+                    "warm_start_mult_bound_push": 1e-8,
+                }
+            )
             self.warm_solver = ca.nlpsol("planner_warm", self.shape.solver, self.problem, opts)
             self.warm_build_time_s = time.perf_counter() - t0
         return self.warm_solver
