@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import time
@@ -233,6 +234,26 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
             f"{'ok' if all(ok) else 'FAILED'}",
             flush=True,
         )
+    if len(rows) >= 2:
+        a, b = rows[1] if len(rows) > 2 else rows[0], rows[-1]  # from 4 segments (2 is start-up dominated)
+        span = math.log(b["segments"] / a["segments"])
+        expo = math.log(b["solve_median_s"] / a["solve_median_s"]) / span
+        expo_it = (
+            math.log(
+                (b["solve_median_s"] / b["iterations_median"])
+                / (a["solve_median_s"] / a["iterations_median"])
+            )
+            / span
+        )
+        verdict = "meets" if expo <= 1.1 else "MISSES"
+        print(
+            f"  {solver:6s} growth {a['segments']} -> {b['segments']} segments: time ~ segments^{expo:.2f}, "
+            f"per iteration ~ segments^{expo_it:.2f} (target: linear, exponent <= 1; up to 1.1 taken as timing noise) {verdict}",
+            flush=True,
+        )
+        for r in rows:
+            r["growth_exponent"] = expo
+            r["growth_exponent_per_iteration"] = expo_it
     return rows
 
 
