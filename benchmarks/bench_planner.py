@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import time
@@ -234,21 +233,18 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
             f"{'ok' if all(ok) else 'FAILED'}",
             flush=True,
         )
-    if len(rows) >= 2:
-        a, b = rows[1] if len(rows) > 2 else rows[0], rows[-1]  # from 4 segments (2 is start-up dominated)
-        span = math.log(b["segments"] / a["segments"])
-        expo = math.log(b["solve_median_s"] / a["solve_median_s"]) / span
-        expo_it = (
-            math.log(
-                (b["solve_median_s"] / b["iterations_median"])
-                / (a["solve_median_s"] / a["iterations_median"])
-            )
-            / span
-        )
+    fit = [r for r in rows if r["segments"] >= 4] or rows  # 2 segments are start-up dominated
+    if len(fit) >= 2:
+        # least-squares slope of log(time) over log(segments): 1 is linear growth
+        lk = np.log([r["segments"] for r in fit])
+        expo = float(np.polyfit(lk, np.log([r["solve_median_s"] for r in fit]), 1)[0])
+        per_it = [r["solve_median_s"] / r["iterations_median"] for r in fit]
+        expo_it = float(np.polyfit(lk, np.log(per_it), 1)[0])
         verdict = "meets" if expo <= 1.1 else "MISSES"
         print(
-            f"  {solver:6s} growth {a['segments']} -> {b['segments']} segments: time ~ segments^{expo:.2f}, "
-            f"per iteration ~ segments^{expo_it:.2f} (target: linear, exponent <= 1; up to 1.1 taken as timing noise) {verdict}",
+            f"  {solver:6s} growth {fit[0]['segments']} -> {fit[-1]['segments']} segments (log-log fit): "
+            f"time ~ segments^{expo:.2f}, per iteration ~ segments^{expo_it:.2f} "
+            f"(target: linear, exponent <= 1; up to 1.1 taken as timing noise) {verdict}",
             flush=True,
         )
         for r in rows:
