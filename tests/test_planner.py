@@ -418,20 +418,25 @@ def test_config_step_bounds_validated() -> None:
     assert PlannerWeights().terrain > 0 and AltitudeConfig().max_m == 3.5
 
 
+def _small_nlp_at_a_random_point(solver: str, seed: int) -> tuple:
+    """A small soft-h+ NLP of the hills mission (never solved), a seeded point near its
+    initial guess, its parameters and random constraint multipliers."""
+    m = _mission(HILLS, planner__solver=solver)
+    terrain = load_terrain(m)
+    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
+    wp = terrain.waypoints_local
+    nlp = pl.nlp_for((8,) * (len(wp) - 1), soft=True)
+    rng = np.random.default_rng(seed)
+    w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
+    return nlp, w, pl._params(wp, 1000.0), rng.standard_normal(nlp.n_g)
+
+
 def test_fatrop_differentiates_the_numpy_heights_like_the_interpolant() -> None:
     """fatrop's NLP takes the heights from NumPy with derivatives from the cached gradient and
     Hessian; casadi's AD through it must give what it gives through the interpolant."""
     import casadi as ca
 
-    m = _mission(HILLS, planner__solver="fatrop")
-    terrain = load_terrain(m)
-    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
-    wp = terrain.waypoints_local
-    nlp = pl.nlp_for((8,) * (len(wp) - 1), soft=True)  # small, and never solved
-    rng = np.random.default_rng(11)
-    w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
-    p = pl._params(wp, 1000.0)
-    lam_g = rng.standard_normal(nlp.n_g)
+    nlp, w, p, lam_g = _small_nlp_at_a_random_point("fatrop", seed=11)
     lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
     out = []
     for prob in (nlp.problem, nlp.reference):
@@ -451,15 +456,7 @@ def test_hand_assembled_derivatives_match_casadi() -> None:
     """IPOPT gets the terrain chain rule written out; it must equal casadi's own AD."""
     import casadi as ca
 
-    m = _mission(HILLS)
-    terrain = load_terrain(m)
-    pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
-    wp = terrain.waypoints_local
-    nlp = pl.nlp_for((8,) * (len(wp) - 1), soft=True)  # small, and never solved
-    rng = np.random.default_rng(7)
-    w = pl.initial_guess(nlp, wp, pl.initial_state(wp)) + 0.05 * rng.standard_normal(nlp.n_w)
-    p = pl._params(wp, 1000.0)
-    lam_g = rng.standard_normal(nlp.n_g)
+    nlp, w, p, lam_g = _small_nlp_at_a_random_point("ipopt", seed=7)
     x, par, f, g = (nlp.reference[k] for k in ("x", "p", "f", "g"))
     lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
     ref = ca.Function(

@@ -320,18 +320,30 @@ class _TerrainDerivatives(ca.Callback):
         # gradient: the (symmetric) Hessian times the seed
         return ca.vertcat(d[0, :] * sx + d[1, :] * sy, d[1, :] * sx + d[2, :] * sy)
 
+    def _derivative(
+        self, name: str, n: int, names: tuple[list[str], list[str]], opts: dict, reverse: bool
+    ) -> ca.Function:
+        """Forward or reverse derivative function for ``n`` seeds, on the cached next derivatives."""
+        assert self._next is not None
+        xy = ca.MX.sym("xy", 2, self._m)
+        out = ca.MX.sym("out", len(self._rows), self._m)
+        seed = ca.MX.sym("seed", len(self._rows) if reverse else 2, self._m * n)
+        if reverse and len(self._rows) == 1:  # the transpose of (1 x 2) per node
+            d = ca.repmat(self._next(xy), 1, n)
+            res = ca.vertcat(d[0, :] * seed, d[1, :] * seed)
+        else:  # the height's forward derivative, or the gradient's (its Jacobian is symmetric)
+            res = self._jacobian_times(xy, seed, n)
+        f = ca.Function(name, [xy, out, seed], [res], *names, opts)
+        self._derivs.append(f)
+        return f
+
     def has_forward(self, nfwd: int) -> bool:
         return self._next is not None
 
     def get_forward(
         self, nfwd: int, name: str, inames: list[str], onames: list[str], opts: dict
     ) -> ca.Function:
-        xy = ca.MX.sym("xy", 2, self._m)
-        out = ca.MX.sym("out", len(self._rows), self._m)
-        seed = ca.MX.sym("fwd_xy", 2, self._m * nfwd)
-        f = ca.Function(name, [xy, out, seed], [self._jacobian_times(xy, seed, nfwd)], inames, onames, opts)
-        self._derivs.append(f)
-        return f
+        return self._derivative(name, nfwd, (inames, onames), opts, reverse=False)
 
     def has_reverse(self, nadj: int) -> bool:
         return self._next is not None
@@ -339,18 +351,7 @@ class _TerrainDerivatives(ca.Callback):
     def get_reverse(
         self, nadj: int, name: str, inames: list[str], onames: list[str], opts: dict
     ) -> ca.Function:
-        xy = ca.MX.sym("xy", 2, self._m)
-        out = ca.MX.sym("out", len(self._rows), self._m)
-        adj = ca.MX.sym("adj_out", len(self._rows), self._m * nadj)
-        if len(self._rows) == 1:  # the transpose of (1 x 2) per node: the gradient times the seed
-            assert self._next is not None
-            d = ca.repmat(self._next(xy), 1, nadj)
-            res = ca.vertcat(d[0, :] * adj, d[1, :] * adj)
-        else:  # the Hessian is symmetric
-            res = self._jacobian_times(xy, adj, nadj)
-        f = ca.Function(name, [xy, out, adj], [res], inames, onames, opts)
-        self._derivs.append(f)
-        return f
+        return self._derivative(name, nadj, (inames, onames), opts, reverse=True)
 
 
 INTERPOLANT_MAX_NODES = 80_000
@@ -940,16 +941,17 @@ class TrajectoryPlanner:
         horizontally; if that exceeds ``N * max_step_s * vxy_max`` no plan exists.
         """
         cfg = self.config
-        reach = n * cfg.max_step_s * self.vehicle.planner_limits.vxy_max_mps
+        vmax = self.vehicle.planner_limits.vxy_max_mps
+        reach = n * cfg.max_step_s * vmax
         tol = cfg.waypoint_tolerance_m
         for k, (a, b) in enumerate(itertools.pairwise(waypoints), start=1):
             shortest = float(np.linalg.norm(b - a)) - tol - (tol if k > 1 else 0.0)
             if shortest > reach:
-                need = math.ceil(shortest / (cfg.max_step_s * self.vehicle.planner_limits.vxy_max_mps))
+                need = math.ceil(shortest / (cfg.max_step_s * vmax))
                 raise InputError(
                     f"planner.nodes_per_segment: {n} nodes cannot fly segment {k} (waypoint {k - 1} -> {k}, "
                     f"at least {shortest:.1f} m) within {n} x max_step_s {cfg.max_step_s:g} s at "
-                    f"{self.vehicle.planner_limits.vxy_max_mps:g} m/s ({reach:.1f} m); use at least {need} "
+                    f"{vmax:g} m/s ({reach:.1f} m); use at least {need} "
                     "nodes, a larger planner.max_step_s, or 'auto'"
                 )
 
@@ -1278,10 +1280,10 @@ class TrajectoryPlanner:
 
         Everything but one call of the mapped terrain derivatives
         (:meth:`TerrainEvaluator.derivatives`) is SX. Letting casadi
-        differentiate through the terrain call node instead evaluates the
-        terrain derivatives once per colour of the Jacobian and Hessian: the
-        Hessian took about 2.5x longer on scenario 1. Checked against casadi's
-        own Hessian to 1e-13 in the tests.
+        differentiate through casadi's interpolant instead evaluated the
+        terrain derivatives once per colour of the Jacobian and Hessian (the
+        Hessian took about 2.5x longer on scenario 1). Checked against casadi's
+        own AD through its spline to 1e-10 in the tests.
 
         Returns
         -------
