@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo-output
 
-.PHONY: demo test test-slow bench lint format setup clean
+.PHONY: demo test test-slow bench bench-instructions lint format setup clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,11 @@ $(BENCH_STAMP): $(STAMP)
 bench: $(BENCH_STAMP)
 	@mkdir -p bench-results
 	@set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b; done
+
+# deterministic instruction counts of the planner's solves (needs valgrind; about 20 min)
+bench-instructions: $(STAMP)
+	@mkdir -p bench-results
+	$(BIN)/python benchmarks/instructions_planner.py --scenarios scenario1,wall_low_ktf,wall_high_ktf
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks examples scripts

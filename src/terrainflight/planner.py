@@ -1210,6 +1210,11 @@ class TrajectoryPlanner:
                     # optima (IPOPT's own gradient-based NLP scaling stays on)
                     "mumps_scaling": 0,
                     "mumps_permuting_scaling": 0,
+                    # approximate minimum fill: MUMPS' automatic choice switches to METIS above
+                    # 10^4 KKT rows, where the time per segment and iteration doubled (8 -> 16
+                    # segments of 20 nodes); with AMF it stays flat from 4 to 64 segments, at
+                    # 2 % more on scenario 1 than the automatic choice (QAMD there)
+                    "mumps_pivot_order": 2,
                     "sb": "yes",
                 },
                 "print_time": False,
