@@ -30,9 +30,10 @@ from terrainflight.planner import (
     Plan,
     SoftMaxHeightWarning,
     TrajectoryPlanner,
+    dense_clearance,
     plan_mission,
 )
-from terrainflight.terrain import load_terrain
+from terrainflight.terrain import Grid, Surface, Terrain, load_terrain
 from terrainflight.vehicle import FRIENDS_HEXACOPTER, PLANNER_INPUT, PLANNER_STATE, planner_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -480,3 +481,20 @@ def test_hand_assembled_derivatives_match_casadi() -> None:
     (f_ref, g_ref_v), (f_num, g_num) = fg(w, p), fg_ipopt(w, p)
     assert abs(float(f_num) - float(f_ref)) <= 1e-10 * max(1.0, abs(float(f_ref)))
     assert np.abs(g_num.full() - g_ref_v.full()).max() <= 1e-10
+
+
+def test_dense_clearance_takes_the_higher_of_the_spline_and_the_raw_dem() -> None:
+    """Between DEM nodes the cubic spline and the bilinear raw DEM differ; the check takes the higher."""
+    z = np.zeros((6, 9))
+    z[:, 4] = 8.0  # a ridge along y at x = 20 m on a 5 m grid
+    grid = Grid(np.arange(9) * 5.0, np.arange(6) * 5.0, z)
+    surface = Surface(grid)
+    terrain = Terrain(grid, surface, surface, source="ridge")
+    # at x = 12.5 m the spline undershoots below the flat raw DEM, at 17.5 m it overshoots the flank
+    assert surface.height(12.5, 12.5) < -0.5 and grid.bilinear(12.5, 12.5) == 0.0
+    assert surface.height(17.5, 12.5) > grid.bilinear(17.5, 12.5) + 0.5
+    for x, top in ((12.5, 0.0), (17.5, float(surface.height(17.5, 12.5)))):
+        path = np.array([[x, 2.0, 3.0], [x, 23.0, 3.0]])
+        agl, where = dense_clearance(terrain, path)
+        assert agl == pytest.approx(3.0 - top, abs=1e-6)
+        assert where[0] == pytest.approx(x)

@@ -852,15 +852,12 @@ def dense_clearance(
     res = min(grid.resolution)
     step = spacing_m if spacing_m is not None else min(0.25, res / 4)
     seg = np.diff(positions, axis=0)
-    length = np.linalg.norm(seg, axis=1)
-    pts = [positions[:1]]
-    for i in range(seg.shape[0]):
-        m = max(1, math.ceil(length[i] / step))
-        s = np.arange(1, m + 1)[:, None] / m
-        pts.append(positions[i] + s * seg[i])
-    p = np.vstack(pts)
-    h = terrain.max_height_within(p[:, 0], p[:, 1])
-    agl = p[:, 2] - h
+    m = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / step)).astype(int)
+    # sample j of segment i at the fraction (j + 1) / m_i, all segments at once
+    i = np.repeat(np.arange(seg.shape[0]), m)
+    frac = (np.arange(i.size) - np.repeat(np.cumsum(m) - m, m) + 1) / m[i]
+    p = np.vstack([positions[:1], positions[i] + frac[:, None] * seg[i]])
+    agl = p[:, 2] - terrain.max_height_within(p[:, 0], p[:, 1], raw=True)
     k = int(np.argmin(agl))
     return float(agl[k]), p[k]
 
