@@ -195,6 +195,14 @@ def zigzag_mission(segments: int, nodes: int) -> object:
     )
 
 
+def _growth(rows: list[dict]) -> tuple[float, float]:
+    """Least-squares slopes of log(solve time) and log(time per iteration) over log(segments)."""
+    lk = np.log([r["segments"] for r in rows])
+    t = np.array([r["solve_median_s"] for r in rows])
+    it = np.array([r["iterations_median"] for r in rows])
+    return float(np.polyfit(lk, np.log(t), 1)[0]), float(np.polyfit(lk, np.log(t / it), 1)[0])
+
+
 def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> list[dict]:
     rows = []
     for k in sizes:
@@ -235,21 +243,29 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
         )
     fit = [r for r in rows if r["segments"] >= 4] or rows  # 2 segments are start-up dominated
     if len(fit) >= 2:
-        # least-squares slope of log(time) over log(segments): 1 is linear growth
-        lk = np.log([r["segments"] for r in fit])
-        expo = float(np.polyfit(lk, np.log([r["solve_median_s"] for r in fit]), 1)[0])
-        per_it = [r["solve_median_s"] / r["iterations_median"] for r in fit]
-        expo_it = float(np.polyfit(lk, np.log(per_it), 1)[0])
-        verdict = "meets" if expo <= 1.1 else "MISSES"
+        expo, expo_it = _growth(fit)
+        # from 16 segments on the working set is far beyond the 2 MB L2 cache for both solvers
+        # (the instructions per segment and iteration are constant from 4 segments on,
+        # benchmarks/instructions_planner.py); the time there shows the asymptotic growth
+        late = [r for r in fit if r["segments"] >= 16]
+        expo_late, expo_it_late = _growth(late) if len(late) >= 2 else (float("nan"), float("nan"))
+        verdict = ", ".join(
+            f"{what} {'meets' if e <= 1.1 else 'MISSES'}"
+            for what, e in (("per iteration", expo_it), ("solve", expo))
+        )
         print(
             f"  {solver:6s} growth {fit[0]['segments']} -> {fit[-1]['segments']} segments (log-log fit): "
-            f"time ~ segments^{expo:.2f}, per iteration ~ segments^{expo_it:.2f} "
-            f"(target: linear, exponent <= 1; up to 1.1 taken as timing noise) {verdict}",
+            f"time per iteration ~ segments^{expo_it:.2f}, solve time ~ segments^{expo:.2f} (iterations "
+            f"{fit[0]['iterations_median']:.0f} -> {fit[-1]['iterations_median']:.0f}); from 16 segments on "
+            f"^{expo_it_late:.2f} and ^{expo_late:.2f} (target: linear, exponent <= 1; up to 1.1 taken "
+            f"as timing noise): {verdict}",
             flush=True,
         )
         for r in rows:
             r["growth_exponent"] = expo
             r["growth_exponent_per_iteration"] = expo_it
+            r["growth_exponent_from_16"] = expo_late
+            r["growth_exponent_per_iteration_from_16"] = expo_it_late
     return rows
 
 
@@ -303,7 +319,7 @@ def main() -> None:
     print("scaling (20 nodes per segment, solve time per segment; target: no worse than linear growth)")
     scaling: list[dict] = []
     for solver in solvers:
-        scaling += bench_scaling(solver, sizes, 20, 5)
+        scaling += bench_scaling(solver, sizes, 20, 7)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(
         json.dumps(
