@@ -498,3 +498,24 @@ def test_dense_clearance_takes_the_higher_of_the_spline_and_the_raw_dem() -> Non
         agl, where = dense_clearance(terrain, path)
         assert agl == pytest.approx(3.0 - top, abs=1e-6)
         assert where[0] == pytest.approx(x)
+
+
+def test_mumps_blas_runs_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The planner sets the casadi wheel's OpenBLAS (MUMPS' BLAS) to one thread."""
+    import ctypes
+    import os
+
+    import casadi as ca
+
+    from terrainflight import planner as planner_module
+
+    paths = sorted(Path(ca.__file__).resolve().parent.glob("libcasadi-tp-openblas*"))
+    if not paths:
+        pytest.skip("this casadi wheel has no bundled OpenBLAS")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    planner_module._single_threaded_mumps_blas.cache_clear()
+    lib = ctypes.CDLL(str(paths[0]))
+    lib.openblas_set_num_threads(2)
+    assert lib.openblas_get_num_threads() == (2 if (os.cpu_count() or 1) >= 2 else 1)
+    assert planner_module._single_threaded_mumps_blas()
+    assert lib.openblas_get_num_threads() == 1

@@ -62,15 +62,17 @@ from __future__ import annotations
 
 import copy
 import csv
+import ctypes
 import io
 import itertools
 import json
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cache, cached_property
 from pathlib import Path
 from typing import Any, Literal
 
@@ -865,6 +867,35 @@ def dense_clearance(
 # --------------------------------------------------------------------------- #
 # The planner
 # --------------------------------------------------------------------------- #
+@cache
+def _single_threaded_mumps_blas() -> bool:
+    """Run the OpenBLAS in the casadi wheel, MUMPS' BLAS, on one thread.
+
+    MUMPS' fronts are far too small here for a second thread to pay: from
+    32 segments on OpenBLAS used both cores for the same wall time, at twice
+    the CPU time (measured on the scaling run of ``bench_planner.py``). Left
+    alone when ``OPENBLAS_NUM_THREADS`` is set or the library is not there.
+
+    Returns
+    -------
+    bool
+        Whether the thread count was set.
+    """
+    if "OPENBLAS_NUM_THREADS" in os.environ:
+        return False
+    for path in sorted(Path(ca.__file__).resolve().parent.glob("libcasadi-tp-openblas*")):
+        try:
+            lib = ctypes.CDLL(str(path))
+        except OSError:
+            continue
+        set_threads = getattr(lib, "openblas_set_num_threads", None)
+        if set_threads is not None:
+            set_threads.argtypes = [ctypes.c_int]
+            set_threads(1)
+            return True
+    return False
+
+
 class TrajectoryPlanner:
     """Time-elastic-band terrain-following trajectory optimizer.
 
@@ -1223,6 +1254,7 @@ class TrajectoryPlanner:
             if self.progress is not None:
                 callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
                 opts["iteration_callback"] = callback
+            _single_threaded_mumps_blas()
             solver = ca.nlpsol("planner", "ipopt", nlp, opts)
         elif shape.solver == "fatrop":
             opts = {
