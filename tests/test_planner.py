@@ -498,10 +498,16 @@ def test_dense_clearance_takes_the_higher_of_the_spline_and_the_raw_dem() -> Non
         agl, where = dense_clearance(terrain, path)
         assert agl == pytest.approx(3.0 - top, abs=1e-6)
         assert where[0] == pytest.approx(x)
+    # a list of points is taken as well; nothing to check is refused with a clear message
+    assert dense_clearance(terrain, [[12.5, 2.0, 3.0], [12.5, 23.0, 3.0]])[0] == pytest.approx(3.0, abs=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        dense_clearance(terrain, np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="spacing_m"):
+        dense_clearance(terrain, [[12.5, 2.0, 3.0], [12.5, 23.0, 3.0]], spacing_m=0.0)
 
 
 def test_mumps_blas_runs_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The planner sets the casadi wheel's OpenBLAS (MUMPS' BLAS) to one thread."""
+    """The setter reaches the OpenBLAS copy MUMPS calls, even when a plugin loaded it before."""
     import ctypes
     import os
 
@@ -509,13 +515,37 @@ def test_mumps_blas_runs_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
 
     from terrainflight import planner as planner_module
 
-    paths = sorted(Path(ca.__file__).resolve().parent.glob("libcasadi-tp-openblas*"))
-    if not paths:
-        pytest.skip("this casadi wheel has no bundled OpenBLAS")
-    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    lib_path = Path(ca.__file__).resolve().parent / planner_module._CASADI_OPENBLAS
+    if not lib_path.is_file() or not hasattr(os, "RTLD_NOLOAD"):
+        pytest.skip("no bundled OpenBLAS of the Linux casadi wheel")
+    for var in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    x = ca.SX.sym("x")  # IPOPT's plugin loads MUMPS and, with it, the OpenBLAS copy it calls
+    ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt.print_level": 0, "print_time": False})
+    mumps_blas = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
+    before = mumps_blas.openblas_get_num_threads()
+    try:
+        mumps_blas.openblas_set_num_threads(2)
+        planner_module._single_threaded_mumps_blas.cache_clear()
+        assert planner_module._single_threaded_mumps_blas()
+        assert mumps_blas.openblas_get_num_threads() == 1
+        maps = Path("/proc/self/maps")
+        if maps.is_file():  # one copy of the library in the process, not a second one loaded beside it
+            copies = {
+                line.split()[-1] for line in maps.read_text().splitlines() if "libcasadi-tp-openblas" in line
+            }
+            assert len(copies) == 1
+    finally:
+        mumps_blas.openblas_set_num_threads(before)
+        planner_module._single_threaded_mumps_blas.cache_clear()
+
+
+def test_mumps_blas_left_alone_when_the_user_sets_threads(monkeypatch: pytest.MonkeyPatch) -> None:
+    from terrainflight import planner as planner_module
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
     planner_module._single_threaded_mumps_blas.cache_clear()
-    lib = ctypes.CDLL(str(paths[0]))
-    lib.openblas_set_num_threads(2)
-    assert lib.openblas_get_num_threads() == (2 if (os.cpu_count() or 1) >= 2 else 1)
-    assert planner_module._single_threaded_mumps_blas()
-    assert lib.openblas_get_num_threads() == 1
+    try:
+        assert not planner_module._single_threaded_mumps_blas()
+    finally:
+        planner_module._single_threaded_mumps_blas.cache_clear()

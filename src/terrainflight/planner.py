@@ -849,10 +849,23 @@ def dense_clearance(
         Smallest height above the terrain within the footprint [m].
     where : numpy.ndarray, shape (3,)
         Position of that minimum [m].
+
+    Raises
+    ------
+    ValueError
+        No positions, a shape other than (n, 3), non-finite positions or
+        ``spacing_m <= 0``.
     """
+    positions = np.asarray(positions, float)
+    if positions.ndim != 2 or positions.shape[0] < 1 or positions.shape[1] != 3:
+        raise ValueError(f"dense_clearance: positions must have shape (n >= 1, 3), got {positions.shape}")
+    if not np.all(np.isfinite(positions)):
+        raise ValueError("dense_clearance: positions must be finite")
     grid = terrain.raw_grid if terrain.raw_grid is not None else terrain.grid
     res = min(grid.resolution)
     step = spacing_m if spacing_m is not None else min(0.25, res / 4)
+    if not step > 0:
+        raise ValueError(f"dense_clearance: spacing_m must be > 0, got {spacing_m}")
     seg = np.diff(positions, axis=0)
     m = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / step)).astype(int)
     # sample j of segment i at the fraction (j + 1) / m_i, all segments at once
@@ -867,33 +880,44 @@ def dense_clearance(
 # --------------------------------------------------------------------------- #
 # The planner
 # --------------------------------------------------------------------------- #
+_CASADI_OPENBLAS = "libcasadi-tp-openblas.so.0"
+"""The soname MUMPS (and casadi's other plugins) link to in the Linux casadi wheel."""
+
+
 @cache
 def _single_threaded_mumps_blas() -> bool:
     """Run the OpenBLAS in the casadi wheel, MUMPS' BLAS, on one thread.
 
     MUMPS' fronts are far too small here for a second thread to pay: from
     32 segments on OpenBLAS used both cores for the same wall time, at twice
-    the CPU time (measured on the scaling run of ``bench_planner.py``). Left
-    alone when ``OPENBLAS_NUM_THREADS`` is set or the library is not there.
+    the CPU time (the scaling run of ``bench_planner.py``). The setting is
+    process-wide: it holds for every casadi plugin using that library
+    (IPOPT/MUMPS, qpOASES, the LAPACK linear solvers). The copy already in
+    the process is found by its soname, so the setting reaches the library
+    MUMPS calls; left alone when ``OPENBLAS_NUM_THREADS``,
+    ``GOTO_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set, or off Linux.
 
     Returns
     -------
     bool
         Whether the thread count was set.
     """
-    if "OPENBLAS_NUM_THREADS" in os.environ:
+    if any(v in os.environ for v in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
         return False
-    for path in sorted(Path(ca.__file__).resolve().parent.glob("libcasadi-tp-openblas*")):
+    path = Path(ca.__file__).resolve().parent / _CASADI_OPENBLAS
+    try:  # the loaded copy if there is one, else the one MUMPS will be given when IPOPT loads
+        lib = ctypes.CDLL(_CASADI_OPENBLAS, mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL)
+    except (OSError, AttributeError):
         try:
-            lib = ctypes.CDLL(str(path))
+            lib = ctypes.CDLL(str(path)) if path.is_file() else None
         except OSError:
-            continue
-        set_threads = getattr(lib, "openblas_set_num_threads", None)
-        if set_threads is not None:
-            set_threads.argtypes = [ctypes.c_int]
-            set_threads(1)
-            return True
-    return False
+            lib = None
+    set_threads = getattr(lib, "openblas_set_num_threads", None)
+    if set_threads is None:
+        return False
+    set_threads.argtypes = [ctypes.c_int]
+    set_threads(1)
+    return True
 
 
 class TrajectoryPlanner:
