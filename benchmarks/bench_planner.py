@@ -244,11 +244,16 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
     fit = [r for r in rows if r["segments"] >= 4] or rows  # 2 segments are start-up dominated
     if len(fit) >= 2:
         expo, expo_it = _growth(fit)
-        # from 16 segments on the working set is far beyond the 2 MB L2 cache for both solvers
-        # (the instructions per segment and iteration are constant from 4 segments on,
-        # benchmarks/instructions_planner.py); the time there shows the asymptotic growth
+        # the larger sizes alone: the instructions per segment and iteration are constant
+        # from 4 segments on (benchmarks/instructions_planner.py), the time per segment is
+        # not, where the working set outgrows the CPU's caches
         late = [r for r in fit if r["segments"] >= 16]
-        expo_late, expo_it_late = _growth(late) if len(late) >= 2 else (float("nan"), float("nan"))
+        expo_late, expo_it_late = _growth(late) if len(late) >= 2 else (None, None)
+        late_txt = (
+            f"^{expo_it_late:.2f} and ^{expo_late:.2f}"
+            if expo_late is not None and expo_it_late is not None
+            else "n/a (needs two sizes)"
+        )
         verdict = ", ".join(
             f"{what} {'meets' if e <= 1.1 else 'MISSES'}"
             for what, e in (("per iteration", expo_it), ("solve", expo))
@@ -257,8 +262,8 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
             f"  {solver:6s} growth {fit[0]['segments']} -> {fit[-1]['segments']} segments (log-log fit): "
             f"time per iteration ~ segments^{expo_it:.2f}, solve time ~ segments^{expo:.2f} (iterations "
             f"{fit[0]['iterations_median']:.0f} -> {fit[-1]['iterations_median']:.0f}); from 16 segments on "
-            f"^{expo_it_late:.2f} and ^{expo_late:.2f} (target: linear, exponent <= 1; up to 1.1 taken "
-            f"as timing noise): {verdict}",
+            f"{late_txt} (target: linear, exponent <= 1; up to 1.1 taken as timing noise); "
+            f"{fit[0]['segments']} -> {fit[-1]['segments']} fit: {verdict}",
             flush=True,
         )
         for r in rows:
@@ -272,7 +277,7 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--solves", type=int, default=50, help="solves per scenario and mode")
-    ap.add_argument("--quick", action="store_true", help="5 solves, scaling up to 16 segments")
+    ap.add_argument("--quick", action="store_true", help="5 solves per scenario, scaling up to 16 segments")
     ap.add_argument("--solvers", default="ipopt,fatrop")
     ap.add_argument("--scaling-only", action="store_true", help="run only the segment scaling")
     args = ap.parse_args()

@@ -1,8 +1,8 @@
 """Instructions per planner solve, counted by valgrind's callgrind (deterministic).
 
-The wall clock of this shared 2-core machine drifts by up to 1.5x within
-minutes, which hides changes of a few per cent and mixes the memory
-hierarchy into the scaling. Callgrind counts the instructions executed
+Wall-clock times on a shared machine drift (by up to 1.5x within minutes on
+the development machine), which hides changes of a few per cent and mixes
+the memory hierarchy into the scaling. Callgrind counts the instructions executed
 inside the solver call (``casadi::Nlpsol::eval``: the solver, its linear
 algebra and every function it evaluates; not the NLP build), the same on
 every run of the same code.
@@ -37,6 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_planner import EXAMPLES, SCENARIOS, zigzag_mission
+from terrainflight.config import load_mission
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench-results" / "planner_instructions.json"
@@ -44,7 +45,6 @@ OUT = REPO / "bench-results" / "planner_instructions.json"
 
 def child(solver: str, case: str) -> None:
     """Build the NLP of ``case`` (a scenario name or a segment count), solve it once, print JSON."""
-    from terrainflight.config import load_mission
     from terrainflight.planner import TrajectoryPlanner
     from terrainflight.terrain import load_terrain
 
@@ -72,13 +72,25 @@ def child(solver: str, case: str) -> None:
 
 
 def count(solver: str, case: str) -> dict:
-    """Run :func:`child` under callgrind; the instructions executed inside the solver call."""
+    """Run :func:`child` under callgrind.
+
+    Returns
+    -------
+    dict
+        ``instructions`` (executed inside ``casadi::Nlpsol::eval``, a count),
+        ``iterations``, ``status``, ``nodes``, ``cost``, ``solver``, ``case``.
+
+    Raises
+    ------
+    RuntimeError
+        The run failed or counted nothing (the solver call was not found).
+    """
     with tempfile.TemporaryDirectory(prefix="tf-callgrind-") as tmp:
         cmd = [
             "valgrind",
             "--tool=callgrind",
             "--collect-atstart=no",
-            "--toggle-collect=*Nlpsol::eval*",
+            "--toggle-collect=casadi::Nlpsol::eval(*",
             f"--callgrind-out-file={Path(tmp) / 'callgrind.out'}",
             sys.executable,
             str(Path(__file__).resolve()),
@@ -86,13 +98,15 @@ def count(solver: str, case: str) -> dict:
             solver,
             case,
         ]
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")  # one thread: the same work on every run
+        # one BLAS thread and a fixed hash seed: the same work on every run
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONHASHSEED="0")
         run = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     result = re.search(r"^RESULT (.*)$", run.stdout, re.M)
-    collected = re.search(r"Collected\s*:\s*(\d+)", run.stderr)
-    if run.returncode != 0 or result is None or collected is None:
-        tail = (run.stderr or run.stdout).strip().splitlines()[-5:]
-        raise RuntimeError(f"{solver} {case}: callgrind run failed: " + " | ".join(tail))
+    collected = re.search(r"^==\d+== Collected : (\d+)", run.stderr, re.M)
+    if run.returncode != 0 or result is None or collected is None or int(collected.group(1)) == 0:
+        own = [line for line in run.stderr.splitlines() if not re.match(r"^==\d+==", line)]
+        tail = (own or run.stdout.splitlines())[-5:]
+        raise RuntimeError(f"{solver} {case}: callgrind run failed or counted nothing: " + " | ".join(tail))
     out = json.loads(result.group(1))
     out.update(solver=solver, case=case, instructions=int(collected.group(1)))
     return out
@@ -119,6 +133,10 @@ def main() -> None:
     print("instructions inside the solver call (callgrind), one solve from the initial guess")
     for solver in args.solvers.split(","):
         for name in scenarios:
+            dem = load_mission(EXAMPLES / SCENARIOS[name][0]).dem_path()
+            if dem is not None and not dem.is_file():
+                print(f"  {solver:6s} {name:14s} skipped: {dem} not found", flush=True)
+                continue
             r = count(solver, name)
             rows.append(r)
             print(
