@@ -884,6 +884,31 @@ _CASADI_OPENBLAS = "libcasadi-tp-openblas.so.0"
 """The soname MUMPS (and casadi's other plugins) link to in the Linux casadi wheel."""
 
 
+MUMPS_QAMD_MAX_ROWS = 10_000
+"""Largest KKT system (rows) ordered by QAMD; larger ones by AMF (see :func:`_mumps_ordering`)."""
+
+
+def _mumps_ordering(n_w: int, lbg: np.ndarray, ubg: np.ndarray) -> int:
+    """MUMPS fill-reducing ordering (ICNTL(7)) for IPOPT's KKT system of this NLP.
+
+    The KKT system has a row per variable and equality, two per inequality
+    (its slack and multiplier). MUMPS' automatic choice takes QAMD up to
+    10^4 rows and METIS above, where the time per segment and iteration
+    doubled on the scaling run (8 -> 16 segments of 20 nodes). Approximate
+    minimum fill (AMF) keeps it flat from 4 to 64 segments; QAMD does not
+    (twice AMF's time at 16 segments), but on the paper's scenarios, all
+    below 10^4 rows, it takes 6 % fewer instructions than AMF (callgrind).
+
+    Returns
+    -------
+    int
+        6 (QAMD) up to :data:`MUMPS_QAMD_MAX_ROWS` rows, else 2 (AMF).
+    """
+    n_ineq = int(np.count_nonzero(lbg < ubg))
+    rows = n_w + (lbg.size - n_ineq) + 2 * n_ineq
+    return 6 if rows <= MUMPS_QAMD_MAX_ROWS else 2
+
+
 @cache
 def _single_threaded_mumps_blas() -> bool:
     """Run the OpenBLAS in the casadi wheel, MUMPS' BLAS, on one thread.
@@ -1262,11 +1287,7 @@ class TrajectoryPlanner:
                     # optima (IPOPT's own gradient-based NLP scaling stays on)
                     "mumps_scaling": 0,
                     "mumps_permuting_scaling": 0,
-                    # approximate minimum fill: MUMPS' automatic choice switches to METIS above
-                    # 10^4 KKT rows, where the time per segment and iteration doubled (8 -> 16
-                    # segments of 20 nodes); with AMF it stays flat from 4 to 64 segments, at
-                    # 2 % more on scenario 1 than the automatic choice (QAMD there)
-                    "mumps_pivot_order": 2,
+                    "mumps_pivot_order": _mumps_ordering(int(w.numel()), np.asarray(lbg), np.asarray(ubg)),
                     "sb": "yes",
                 },
                 "print_time": False,
