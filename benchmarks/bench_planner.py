@@ -244,7 +244,7 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
     fit = [r for r in rows if r["segments"] >= 4] or rows  # 2 segments are start-up dominated
     if len(fit) >= 2:
         expo, expo_it = _growth(fit)
-        # the larger sizes alone: the instructions per segment and iteration are constant
+        # the larger sizes alone: the instructions per segment and iteration do not grow
         # from 4 segments on (benchmarks/instructions_planner.py), the time per segment is
         # not, where the working set outgrows the CPU's caches
         late = [r for r in fit if r["segments"] >= 16]

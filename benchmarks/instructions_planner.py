@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import shutil
@@ -108,6 +109,9 @@ def count(solver: str, case: str) -> dict:
         tail = (own or run.stdout.splitlines())[-5:]
         raise RuntimeError(f"{solver} {case}: callgrind run failed or counted nothing: " + " | ".join(tail))
     out = json.loads(result.group(1))
+    if not out["iterations"] > 0:
+        raise RuntimeError(f"{solver} {case}: the solver made no iteration ({out['status']})")
+    out["cost"] = out["cost"] if math.isfinite(out["cost"]) else None
     out.update(solver=solver, case=case, instructions=int(collected.group(1)))
     return out
 
@@ -169,7 +173,9 @@ def main() -> None:
                 flush=True,
             )
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps({"benchmark": "planner_instructions", "runs": rows}, indent=2) + "\n")
+    OUT.write_text(
+        json.dumps({"benchmark": "planner_instructions", "runs": rows}, indent=2, allow_nan=False) + "\n"
+    )
     print(f"wrote {OUT}")
 
 

@@ -526,6 +526,8 @@ def test_mumps_blas_runs_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
     before = mumps_blas.openblas_get_num_threads()
     try:
         mumps_blas.openblas_set_num_threads(2)
+        if mumps_blas.openblas_get_num_threads() != 2:
+            pytest.skip("OpenBLAS runs on one thread here anyway")
         planner_module._single_threaded_mumps_blas.cache_clear()
         assert planner_module._single_threaded_mumps_blas()
         assert mumps_blas.openblas_get_num_threads() == 1
@@ -541,11 +543,30 @@ def test_mumps_blas_runs_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_mumps_blas_left_alone_when_the_user_sets_threads(monkeypatch: pytest.MonkeyPatch) -> None:
+    import ctypes
+    import os
+
+    import casadi as ca
+
     from terrainflight import planner as planner_module
 
+    x = ca.SX.sym("x")
+    ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt.print_level": 0, "print_time": False})
+    try:
+        mumps_blas = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
+    except (OSError, AttributeError):
+        mumps_blas = None
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
     planner_module._single_threaded_mumps_blas.cache_clear()
+    before = mumps_blas.openblas_get_num_threads() if mumps_blas is not None else None
     try:
+        if mumps_blas is not None:
+            mumps_blas.openblas_set_num_threads(2)
+            threads = mumps_blas.openblas_get_num_threads()
         assert not planner_module._single_threaded_mumps_blas()
+        if mumps_blas is not None:
+            assert mumps_blas.openblas_get_num_threads() == threads
     finally:
+        if mumps_blas is not None:
+            mumps_blas.openblas_set_num_threads(before)
         planner_module._single_threaded_mumps_blas.cache_clear()

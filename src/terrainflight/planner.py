@@ -68,6 +68,7 @@ import itertools
 import json
 import math
 import os
+import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -838,10 +839,10 @@ def dense_clearance(
     Parameters
     ----------
     terrain : Terrain
-    positions : numpy.ndarray, shape (n, 3)
-        Node positions [m].
+    positions : array_like, shape (n, 3)
+        Points of the path [m], e.g. :func:`dense_path`'s.
     spacing_m : float, optional
-        Resampling distance; default a quarter of the grid spacing, at most 0.25 m.
+        Resampling distance [m]; default a quarter of the grid spacing, at most 0.25 m.
 
     Returns
     -------
@@ -892,12 +893,23 @@ def _mumps_ordering(n_w: int, lbg: np.ndarray, ubg: np.ndarray) -> int:
     """MUMPS fill-reducing ordering (ICNTL(7)) for IPOPT's KKT system of this NLP.
 
     The KKT system has a row per variable and equality, two per inequality
-    (its slack and multiplier). MUMPS' automatic choice takes QAMD up to
-    10^4 rows and METIS above, where the time per segment and iteration
-    doubled on the scaling run (8 -> 16 segments of 20 nodes). Approximate
-    minimum fill (AMF) keeps it flat from 4 to 64 segments; QAMD does not
-    (twice AMF's time at 16 segments), but on the paper's scenarios, all
-    below 10^4 rows, it takes 6 % fewer instructions than AMF (callgrind).
+    (its slack and multiplier). MUMPS' own choice is QAMD where it finds
+    quasi-dense rows (the per-segment steps of a mission with several
+    segments), AMF otherwise, and METIS above 10^4 rows, where the time per
+    segment rose from 8.9 to 18.5 ms from 8 to 16 segments of 20 nodes on the
+    scaling run. Above 10^4 rows AMF is taken: its work per segment and
+    iteration stays flat to 64 segments (QAMD took 14.2 ms per segment
+    against AMF's 8.0 at 16 segments). Up to 10^4 rows QAMD is taken: on the
+    paper's scenarios (7 600-9 200 rows) it does less work than AMF (scenario
+    1 0.983 G instructions per solve against 1.052 G, callgrind; the walls
+    11-25 % faster by interleaved wall-clock timings).
+
+    Parameters
+    ----------
+    n_w : int
+        Number of NLP variables.
+    lbg, ubg : numpy.ndarray, shape (n_g,)
+        Constraint bounds as built (equal for equalities, +-inf where unbounded).
 
     Returns
     -------
@@ -920,18 +932,21 @@ def _single_threaded_mumps_blas() -> bool:
     (IPOPT/MUMPS, qpOASES, the LAPACK linear solvers). The copy already in
     the process is found by its soname, so the setting reaches the library
     MUMPS calls; left alone when ``OPENBLAS_NUM_THREADS``,
-    ``GOTO_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set, or off Linux.
+    ``GOTO_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set, or off Linux. Called
+    when an IPOPT planner NLP is built.
 
     Returns
     -------
     bool
         Whether the thread count was set.
     """
-    if any(v in os.environ for v in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+    if any(os.environ.get(v) for v in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+        return False
+    if not sys.platform.startswith("linux"):
         return False
     path = Path(ca.__file__).resolve().parent / _CASADI_OPENBLAS
-    try:  # the loaded copy if there is one, else the one MUMPS will be given when IPOPT loads
-        lib = ctypes.CDLL(_CASADI_OPENBLAS, mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL)
+    try:  # the loaded copy if there is one (its symbols stay local), else the one MUMPS will be given
+        lib = ctypes.CDLL(_CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
     except (OSError, AttributeError):
         try:
             lib = ctypes.CDLL(str(path)) if path.is_file() else None
