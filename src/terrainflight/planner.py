@@ -901,8 +901,8 @@ def _mumps_ordering(n_w: int, lbg: np.ndarray, ubg: np.ndarray) -> int:
     iteration stays flat to 64 segments (QAMD took 14.2 ms per segment
     against AMF's 8.0 at 16 segments). Up to 10^4 rows QAMD is taken: on the
     paper's scenarios (7 600-9 200 rows) it does less work than AMF (scenario
-    1 0.983 G instructions per solve against 1.052 G, callgrind; the walls
-    11-25 % faster by interleaved wall-clock timings).
+    1 0.983 G instructions per solve against 1.052 G, the walls 1.919 and
+    1.286 G against 2.224 and 1.651 G; callgrind).
 
     Parameters
     ----------
