@@ -250,9 +250,7 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
         late = [r for r in fit if r["segments"] >= 16]
         expo_late, expo_it_late = _growth(late) if len(late) >= 2 else (None, None)
         late_txt = (
-            f"^{expo_it_late:.2f} and ^{expo_late:.2f}"
-            if expo_late is not None and expo_it_late is not None
-            else "n/a (needs two sizes)"
+            "n/a (needs two sizes)" if expo_late is None else f"^{expo_it_late:.2f} and ^{expo_late:.2f}"
         )
         verdict = ", ".join(
             f"{what} {'meets' if e <= 1.1 else 'MISSES'}"

@@ -7,8 +7,10 @@ Every test solves a real NLP (IPOPT or fatrop); none is timed (speed lives in
 from __future__ import annotations
 
 import copy
+import ctypes
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -506,67 +508,62 @@ def test_dense_clearance_takes_the_higher_of_the_spline_and_the_raw_dem() -> Non
         dense_clearance(terrain, [[12.5, 2.0, 3.0], [12.5, 23.0, 3.0]], spacing_m=0.0)
 
 
-def test_mumps_blas_runs_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The setter reaches the OpenBLAS copy MUMPS calls, even when a plugin loaded it before."""
-    import ctypes
+@pytest.fixture
+def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
+    """The OpenBLAS copy MUMPS calls (loaded by IPOPT's plugin), or None off the Linux wheel.
+
+    No thread variable set; the thread count and the setter's cache are restored afterwards.
+    """
     import os
 
     import casadi as ca
 
     from terrainflight import planner as planner_module
 
-    lib_path = Path(ca.__file__).resolve().parent / planner_module._CASADI_OPENBLAS
-    if not lib_path.is_file() or not hasattr(os, "RTLD_NOLOAD"):
-        pytest.skip("no bundled OpenBLAS of the Linux casadi wheel")
     for var in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
         monkeypatch.delenv(var, raising=False)
     x = ca.SX.sym("x")  # IPOPT's plugin loads MUMPS and, with it, the OpenBLAS copy it calls
     ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt.print_level": 0, "print_time": False})
-    mumps_blas = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
-    before = mumps_blas.openblas_get_num_threads()
     try:
-        mumps_blas.openblas_set_num_threads(2)
-        if mumps_blas.openblas_get_num_threads() != 2:
-            pytest.skip("OpenBLAS runs on one thread here anyway")
-        planner_module._single_threaded_mumps_blas.cache_clear()
-        assert planner_module._single_threaded_mumps_blas()
-        assert mumps_blas.openblas_get_num_threads() == 1
-        maps = Path("/proc/self/maps")
-        if maps.is_file():  # one copy of the library in the process, not a second one loaded beside it
-            copies = {
-                line.split()[-1] for line in maps.read_text().splitlines() if "libcasadi-tp-openblas" in line
-            }
-            assert len(copies) == 1
-    finally:
-        mumps_blas.openblas_set_num_threads(before)
-        planner_module._single_threaded_mumps_blas.cache_clear()
+        lib = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
+    except (OSError, AttributeError):
+        lib = None
+    before = lib.openblas_get_num_threads() if lib is not None else None
+    planner_module._single_threaded_mumps_blas.cache_clear()
+    yield lib
+    if lib is not None:
+        lib.openblas_set_num_threads(before)
+    planner_module._single_threaded_mumps_blas.cache_clear()
 
 
-def test_mumps_blas_left_alone_when_the_user_sets_threads(monkeypatch: pytest.MonkeyPatch) -> None:
-    import ctypes
-    import os
-
-    import casadi as ca
-
+def test_mumps_blas_runs_on_one_thread(mumps_blas: ctypes.CDLL | None) -> None:
+    """The setter reaches the OpenBLAS copy MUMPS calls, even when a plugin loaded it before."""
     from terrainflight import planner as planner_module
 
-    x = ca.SX.sym("x")
-    ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt.print_level": 0, "print_time": False})
-    try:
-        mumps_blas = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
-    except (OSError, AttributeError):
-        mumps_blas = None
+    if mumps_blas is None:
+        pytest.skip("no bundled OpenBLAS of the Linux casadi wheel")
+    mumps_blas.openblas_set_num_threads(2)
+    if mumps_blas.openblas_get_num_threads() != 2:
+        pytest.skip("OpenBLAS runs on one thread here anyway")
+    assert planner_module._single_threaded_mumps_blas()
+    assert mumps_blas.openblas_get_num_threads() == 1
+    maps = Path("/proc/self/maps")
+    if maps.is_file():  # one copy of the library in the process, not a second one loaded beside it
+        copies = {
+            line.split()[-1] for line in maps.read_text().splitlines() if "libcasadi-tp-openblas" in line
+        }
+        assert len(copies) == 1
+
+
+def test_mumps_blas_left_alone_when_the_user_sets_threads(
+    mumps_blas, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from terrainflight import planner as planner_module
+
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
-    planner_module._single_threaded_mumps_blas.cache_clear()
-    before = mumps_blas.openblas_get_num_threads() if mumps_blas is not None else None
-    try:
-        if mumps_blas is not None:
-            mumps_blas.openblas_set_num_threads(2)
-            threads = mumps_blas.openblas_get_num_threads()
-        assert not planner_module._single_threaded_mumps_blas()
-        if mumps_blas is not None:
-            assert mumps_blas.openblas_get_num_threads() == threads
-    finally:
-        if mumps_blas is not None:
-            mumps_blas.openblas_set_num_threads(before)
-        planner_module._single_threaded_mumps_blas.cache_clear()
+    if mumps_blas is not None:
+        mumps_blas.openblas_set_num_threads(2)
+        threads = mumps_blas.openblas_get_num_threads()
+    assert not planner_module._single_threaded_mumps_blas()
+    if mumps_blas is not None:
+        assert mumps_blas.openblas_get_num_threads() == threads
