@@ -37,11 +37,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from terrainflight import vehicle as V
+from terrainflight import vehicles as V
 from terrainflight.config import ControllerConfig, mission_from_dict
-from terrainflight.ekf import DisturbanceEKF
-from terrainflight.mpc import NMPC
-from terrainflight.planner import plan_mission
+from terrainflight.control.ekf import DisturbanceEKF
+from terrainflight.control.nmpc import NMPC
+from terrainflight.planning.mission import plan_mission
 
 P = V.FRIENDS_HEXACOPTER
 DT = 0.02

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from terrainflight.config import load_mission, mission_from_dict
-from terrainflight.planner import TrajectoryPlanner
-from terrainflight.terrain import load_terrain
+from terrainflight.planning.nlp import TrajectoryPlanner
+from terrainflight.terrain.dem import load_terrain
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
@@ -120,7 +120,7 @@ def bench_terrain_eval(name: str, nodes: int = 240, repeats: int = 200) -> dict:
     """
     import casadi as ca
 
-    from terrainflight.planner import TerrainEvaluator
+    from terrainflight.planning.terrain_eval import TerrainEvaluator
 
     mission = load_mission(EXAMPLES / SCENARIOS[name][0])
     terrain = load_terrain(mission)

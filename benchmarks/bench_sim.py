@@ -16,10 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from terrainflight.config import SimulationConfig, SyntheticTerrain, WindConfig
-from terrainflight.sim import Hold, Land, Offboard, Plant, PositionOffboard, Simulator, Takeoff
-from terrainflight.terrain import Surface, Terrain, synthetic_grid
-from terrainflight.vehicle import FRIENDS_HEXACOPTER, HEXA_STATE, hover_state
-from terrainflight.wind import Wind
+from terrainflight.sim.simulator import Hold, Land, Offboard, Plant, PositionOffboard, Simulator, Takeoff
+from terrainflight.sim.wind import Wind
+from terrainflight.terrain.model import Terrain
+from terrainflight.terrain.surface import Surface
+from terrainflight.terrain.synthetic import synthetic_grid
+from terrainflight.vehicles.dynamics import HEXA_STATE, hover_state
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER
 
 P = FRIENDS_HEXACOPTER
 REPEAT = 3

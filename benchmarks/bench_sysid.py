@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
-from terrainflight import sysid
+from terrainflight.vehicles import sysid
 
 REPO = Path(__file__).resolve().parents[1]
 ULOG_DIR = REPO.parent / "shared" / "data" / "ulog"

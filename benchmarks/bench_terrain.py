@@ -39,7 +39,7 @@ def _one_run() -> dict[str, float]:
     import numpy as np
 
     from terrainflight.config import mission_from_dict
-    from terrainflight.terrain import load_terrain
+    from terrainflight.terrain.dem import load_terrain
 
     t0 = time.perf_counter()
     mission = mission_from_dict(
@@ -71,7 +71,7 @@ def _eval_speed() -> dict[str, float]:
     import numpy as np
 
     from terrainflight.config import mission_from_dict
-    from terrainflight.terrain import load_terrain
+    from terrainflight.terrain.dem import load_terrain
 
     mission = mission_from_dict(
         {"terrain": {"dem": str(DEM)}, "waypoints": {"crs": "local", "points": WAYPOINTS}}

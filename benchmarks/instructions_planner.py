@@ -46,8 +46,8 @@ OUT = REPO / "bench-results" / "planner_instructions.json"
 
 def child(solver: str, case: str) -> None:
     """Build the NLP of ``case`` (a scenario name or a segment count), solve it once, print JSON."""
-    from terrainflight.planner import TrajectoryPlanner
-    from terrainflight.terrain import load_terrain
+    from terrainflight.planning.nlp import TrajectoryPlanner
+    from terrainflight.terrain.dem import load_terrain
 
     warnings.simplefilter("ignore")
     if case.isdigit():

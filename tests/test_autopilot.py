@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from terrainflight.autopilot import (
+from terrainflight._util.rotations import euler_to_quat, quat_to_euler, quat_to_rotation
+from terrainflight.sim.autopilot import (
     Autopilot,
     Mixer,
     Mode,
@@ -17,16 +18,9 @@ from terrainflight.autopilot import (
     body_z_to_quat,
     rotation_to_quat,
 )
-from terrainflight.sim import attitude_response, attitude_step_response
-from terrainflight.vehicle import (
-    FRIENDS_HEXACOPTER,
-    GRAVITY,
-    euler_to_quat,
-    quat_to_euler,
-    quat_to_rotation,
-    rotor_speeds_to_wrench,
-    wrench_to_rotor_speeds,
-)
+from terrainflight.sim.experiments import attitude_response, attitude_step_response
+from terrainflight.vehicles.airframes import rotor_speeds_to_wrench, wrench_to_rotor_speeds
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER, GRAVITY
 
 P = FRIENDS_HEXACOPTER
 AF = P.airframe
@@ -182,8 +176,8 @@ def test_attitude_authority_kept_at_full_thrust() -> None:
     def command(t: float) -> tuple[float, float, float]:
         return (0.25 if t >= 0.3 else 0.0, 0.0, 0.0)
 
-    from terrainflight.sim import Offboard, Simulator
-    from terrainflight.vehicle import HEXA_STATE, hover_state
+    from terrainflight.sim.simulator import Offboard, Simulator
+    from terrainflight.vehicles.dynamics import HEXA_STATE, hover_state
 
     x0 = hover_state(HEXA_STATE, np.array([0.0, 0.0, 100.0]), 0.0, P)
     sim = Simulator(P, None, None, control_rate_hz=100.0, start_state=x0)
@@ -204,7 +198,7 @@ def test_attitude_authority_kept_at_full_thrust() -> None:
 
 
 def test_identification_command_excites_every_axis_throughout() -> None:
-    from terrainflight.sim import identification_command
+    from terrainflight.sim.experiments import identification_command
 
     cmd = identification_command(30.0, amplitude_rad=(0.1, 0.2, 0.3), seed=4)
     t = np.arange(0.0, 30.0, 0.01)
@@ -220,8 +214,8 @@ def test_identification_command_excites_every_axis_throughout() -> None:
 
 def test_sysid_identifies_table_2_time_constants_from_the_simulation() -> None:
     """The autopilot + plant, identified with sysid.py, gives the MPC's first-order loop (Table 2)."""
-    from terrainflight import sysid
-    from terrainflight.sim import identification_command
+    from terrainflight.sim.experiments import identification_command
+    from terrainflight.vehicles import sysid
 
     r = attitude_response(P, identification_command(30.0, seed=1), 30.0, rate_hz=100.0)
     ident = sysid.identify(r.attitude_log(), window=(0.0, 30.0))

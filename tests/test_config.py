@@ -9,7 +9,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from terrainflight.cli import app
+from terrainflight.app.cli import app
 from terrainflight.config import load_mission
 from terrainflight.errors import InputError
 

@@ -8,9 +8,9 @@ import shutil
 import numpy as np
 import pytest
 
-from terrainflight import vehicle as V
+from terrainflight import vehicles as V
 from terrainflight.config import EkfConfig
-from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
+from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
 
 P = V.FRIENDS_HEXACOPTER
 S = V.EKF_STATE

@@ -14,18 +14,16 @@ from pyproj import Transformer
 from typer.testing import CliRunner
 
 from resultdata import Folder, make_result_folder
-from terrainflight.cli import app
+from terrainflight.app.cli import app
 from terrainflight.errors import InputError
-from terrainflight.export import (
+from terrainflight.io.export import (
     MAV_CMD_NAV_LAND,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
-    Georef,
-    load_results,
-    read_csv_columns,
     run_export,
     thin_path,
 )
+from terrainflight.io.results import Georef, load_results, read_csv_columns
 
 NAV = (MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LAND)
 KML = "{http://www.opengis.net/kml/2.2}"

@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from terrainflight.files import atomic_write, atomic_write_text
+from terrainflight._util.files import atomic_write, atomic_write_text
 
 
 def test_failed_write_leaves_the_old_file_and_no_fragment(tmp_path):

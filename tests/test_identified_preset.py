@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from terrainflight import sysid
-from terrainflight.sim import attitude_response, identification_command
-from terrainflight.vehicle import FRIENDS_HEXACOPTER as P
-from terrainflight.vehicle import FRIENDS_PAPER
+from terrainflight.sim.experiments import attitude_response, identification_command
+from terrainflight.vehicles import sysid
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER as P
+from terrainflight.vehicles.params import FRIENDS_PAPER
 
 AXES = ("roll", "pitch", "yaw")
 

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from terrainflight.app.mission import flight_summary, fly_mission, run_demo, run_fly
 from terrainflight.config import Mission, load_mission, mission_from_dict
-from terrainflight.mission import flight_summary, fly_mission, run_demo, run_fly
-from terrainflight.planner import plan_mission
-from terrainflight.sim import ExitStatus
-from terrainflight.terrain import load_terrain
+from terrainflight.planning.mission import plan_mission
+from terrainflight.sim.log import ExitStatus
+from terrainflight.terrain.dem import load_terrain
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -171,7 +171,7 @@ def test_full_mission_on_scenario1_dem(tmp_path, dem_dir):
 def test_polynomial_path_with_sharp_corners_in_wind():
     """Paper Sec. 5.3: a polynomial path with sharp corners under 4 m/s wind with light
     turbulence. The paper reports 20 cm maximum error; we require max <= 10 cm, RMS <= 3 cm."""
-    from terrainflight.mission import polynomial_test
+    from terrainflight.app.mission import polynomial_test
 
     log, ref = polynomial_test()
     assert log.exit_status is ExitStatus.COMPLETE, log.reason
@@ -187,8 +187,8 @@ def test_polynomial_path_with_sharp_corners_in_wind():
 def test_polynomial_reference_is_flat_consistent():
     """The reference's thrust and attitude reproduce its own acceleration through the
     planner model (differential flatness), and its pieces join smoothly at the corners."""
-    from terrainflight import vehicle as V
-    from terrainflight.reference import PolynomialReference
+    from terrainflight import vehicles as V
+    from terrainflight.control.references import PolynomialReference
 
     ref = PolynomialReference.paper_test()
     t = np.linspace(0.0, ref.duration, 2001)
@@ -210,7 +210,7 @@ def test_polynomial_reference_is_flat_consistent():
 def test_fly_with_missing_dem_is_bad_input(tmp_path):
     from typer.testing import CliRunner
 
-    from terrainflight.cli import app
+    from terrainflight.app.cli import app
 
     mission = tmp_path / "m.yaml"
     mission.write_text(

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from terrainflight import vehicle as V
+from terrainflight import vehicles as V
 from terrainflight.config import ControllerConfig
-from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
-from terrainflight.mpc import NMPC, Command, HoverReference, StepStatus
+from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
+from terrainflight.control.nmpc import NMPC, Command, HoverReference, StepStatus
 
 P = V.FRIENDS_HEXACOPTER
 LIM = P.mpc_limits
@@ -198,7 +198,7 @@ def test_nan_force_falls_back_then_recovers(mpc: NMPC, caplog: pytest.LogCapture
     mpc.set_reference(HoverReference((0.0, 0.0, 0.0)))
     x = V.MPC_STATE.pack(p=[0.5, 0.0, 0.0])
     statuses = []
-    with caplog.at_level(logging.WARNING, logger="terrainflight.mpc"):
+    with caplog.at_level(logging.WARNING, logger="terrainflight.control.nmpc"):
         for i in range(int(5.0 / DT)):
             f = np.full(3, np.nan) if 20 <= i < 23 else np.zeros(3)
             cmd = mpc.step(i * DT, x, f)
@@ -218,7 +218,7 @@ def test_forced_qp_failure_reinitializes_and_run_continues(caplog: pytest.LogCap
     ctrl = NMPC(P, cfg, HoverReference((0.0, 0.0, 1.0)))
     x = V.hover_state(V.MPC_STATE, [0.2, 0.0, 1.0])
     statuses = []
-    with caplog.at_level(logging.WARNING, logger="terrainflight.mpc"):
+    with caplog.at_level(logging.WARNING, logger="terrainflight.control.nmpc"):
         for i in range(40):
             cmd = ctrl.step(i * DT, x, np.zeros(3))
             statuses.append(cmd.status)
@@ -230,7 +230,7 @@ def test_forced_qp_failure_reinitializes_and_run_continues(caplog: pytest.LogCap
     hover = [c for c, s in enumerate(statuses) if s is StepStatus.HOVER]
     assert len(hover) == 10 and ctrl.stats.reinits == 10
     assert ctrl.stats.fallbacks == 30 and ctrl.stats.qp_failures == 40
-    assert len([r for r in caplog.records if r.name == "terrainflight.mpc"]) == 40
+    assert len([r for r in caplog.records if r.name == "terrainflight.control.nmpc"]) == 40
     assert np.all(np.isfinite(x))
 
 
@@ -313,7 +313,7 @@ def test_terminal_weight_is_symmetric_positive_definite(mpc: NMPC) -> None:
 def test_tracking_planned_trajectory_rms_below_2cm(mpc: NMPC) -> None:
     """The planner's own Plan (5 deg slope, three waypoints) as the reference."""
     from terrainflight.config import mission_from_dict
-    from terrainflight.planner import plan_mission
+    from terrainflight.planning.mission import plan_mission
 
     mission = mission_from_dict(
         {
@@ -410,7 +410,7 @@ _SOFT_ACTIVE = V.MPC_STATE.pack(v=[2.6, -2.4, 0.3], eta=[0.7, -0.65, 0.2])
 
 def _conic_hpipm(config: ControllerConfig, ref: HoverReference, monkeypatch: pytest.MonkeyPatch) -> NMPC:
     """An NMPC whose HPIPM runs through casadi.conic (as when libhpipm cannot be called directly)."""
-    import terrainflight.mpc as mpc_mod
+    from terrainflight.control import nmpc as mpc_mod
 
     with monkeypatch.context() as m:
         m.setattr(mpc_mod, "_load_hpipm", lambda: None)
@@ -614,7 +614,7 @@ def test_hpipm_library_lacking_an_entry_point_falls_back_to_casadi_conic(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     """A libhpipm without one of the functions the direct path calls: a warning, not a crash."""
-    import terrainflight.mpc as mpc_mod
+    from terrainflight.control import nmpc as mpc_mod
 
     real = mpc_mod._load_hpipm()
     if real is None:
@@ -629,10 +629,10 @@ def test_hpipm_library_lacking_an_entry_point_falls_back_to_casadi_conic(
             return getattr(real, name)
 
     monkeypatch.setattr(mpc_mod, "_load_hpipm", Lacking)
-    with caplog.at_level(logging.WARNING, logger="terrainflight.mpc"):
+    with caplog.at_level(logging.WARNING, logger="terrainflight.control.nmpc"):
         ctrl = NMPC(P, ControllerConfig(jit=False), HoverReference((0.0, 0.0, 1.0)))
     assert ctrl.qp_backend == "hpipm-casadi"
-    warnings = [r.getMessage() for r in caplog.records if r.name == "terrainflight.mpc"]
+    warnings = [r.getMessage() for r in caplog.records if r.name == "terrainflight.control.nmpc"]
     assert len(warnings) == 1 and "\n" not in warnings[0] and "casadi's HPIPM" in warnings[0]
     x = V.hover_state(V.MPC_STATE, [0.3, 0.0, 1.0])
     for i in range(5):

@@ -18,7 +18,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from terrainflight.cli import app
+from terrainflight.app.cli import app
 from terrainflight.config import (
     AltitudeConfig,
     PlannerConfig,
@@ -27,16 +27,15 @@ from terrainflight.config import (
     mission_from_dict,
 )
 from terrainflight.errors import InputError
-from terrainflight.planner import (
-    TRAJECTORY_COLUMNS,
-    Plan,
-    SoftMaxHeightWarning,
-    TrajectoryPlanner,
-    dense_clearance,
-    plan_mission,
-)
-from terrainflight.terrain import Grid, Surface, Terrain, load_terrain
-from terrainflight.vehicle import FRIENDS_HEXACOPTER, PLANNER_INPUT, PLANNER_STATE, planner_model
+from terrainflight.planning.clearance import dense_clearance
+from terrainflight.planning.mission import plan_mission
+from terrainflight.planning.nlp import SoftMaxHeightWarning, TrajectoryPlanner
+from terrainflight.planning.plan import TRAJECTORY_COLUMNS, Plan
+from terrainflight.terrain.dem import load_terrain
+from terrainflight.terrain.model import Terrain
+from terrainflight.terrain.surface import Grid, Surface
+from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE, planner_model
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
@@ -518,7 +517,7 @@ def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
 
     import casadi as ca
 
-    from terrainflight import planner as planner_module
+    from terrainflight.planning import linsolve as planner_module
 
     for var in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
         monkeypatch.delenv(var, raising=False)
@@ -526,7 +525,7 @@ def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
     ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt.print_level": 0, "print_time": False})
     try:
         lib = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
-    except (OSError, AttributeError):
+    except OSError:
         lib = None
     before = lib.openblas_get_num_threads() if lib is not None else None
     planner_module._single_threaded_mumps_blas.cache_clear()
@@ -538,7 +537,7 @@ def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
 
 def test_mumps_blas_runs_on_one_thread(mumps_blas: ctypes.CDLL | None) -> None:
     """The setter reaches the OpenBLAS copy MUMPS calls, even when a plugin loaded it before."""
-    from terrainflight import planner as planner_module
+    from terrainflight.planning import linsolve as planner_module
 
     if mumps_blas is None:
         pytest.skip("no bundled OpenBLAS of the Linux casadi wheel")
@@ -558,7 +557,7 @@ def test_mumps_blas_runs_on_one_thread(mumps_blas: ctypes.CDLL | None) -> None:
 def test_mumps_blas_left_alone_when_the_user_sets_threads(
     mumps_blas, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from terrainflight import planner as planner_module
+    from terrainflight.planning import linsolve as planner_module
 
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
     if mumps_blas is not None:

@@ -14,10 +14,11 @@ import pytest
 from typer.testing import CliRunner
 
 from resultdata import Folder, make_result_folder
-from terrainflight.cli import app
+from terrainflight.app.cli import app
 from terrainflight.config import load_mission
+from terrainflight.data import demo_mission_path
 from terrainflight.errors import InputError
-from terrainflight.report import build_report, demo_mission_path, flight_figures, plan_figures
+from terrainflight.io.report import build_report, flight_figures, plan_figures
 
 PLAN_PNGS = {"plan_3d.png", "plan_topdown.png", "plan_agl.png", "plan_limits.png"}
 FLIGHT_PNGS = {
@@ -213,7 +214,7 @@ def test_synthetic_plan_without_crs_or_terrain_grid(tmp_path: Path) -> None:
 
 def test_plan_height_above_clearance_matches_plan_json(folder: Folder) -> None:
     """The report's height above the clearance surface (from terrain.npz) reproduces plan.json's figures."""
-    from terrainflight.export import load_results
+    from terrainflight.io.results import load_results
 
     res = load_results(folder.path)
     tr = res.trajectory

@@ -8,25 +8,25 @@ import math
 import numpy as np
 import pytest
 
-from terrainflight.autopilot import Mode, OffboardSetpoint, StateEstimate
 from terrainflight.config import SimulationConfig, SyntheticTerrain, WindConfig
-from terrainflight.sim import (
-    LOG_COLUMNS,
+from terrainflight.sim.autopilot import Mode, OffboardSetpoint, StateEstimate
+from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo
+from terrainflight.sim.simulator import (
     AttitudeCommand,
-    ExitStatus,
-    FlightLog,
     Hold,
     Idle,
     Land,
-    LogInfo,
     Offboard,
     PositionOffboard,
     Simulator,
     Takeoff,
 )
-from terrainflight.terrain import Surface, Terrain, synthetic_grid
-from terrainflight.vehicle import FRIENDS_HEXACOPTER, GRAVITY, HEXA_STATE, hover_state, rotation_matrix
-from terrainflight.wind import Wind
+from terrainflight.sim.wind import Wind
+from terrainflight.terrain.model import Terrain
+from terrainflight.terrain.surface import Surface
+from terrainflight.terrain.synthetic import synthetic_grid
+from terrainflight.vehicles.dynamics import HEXA_STATE, hover_state, rotation_matrix
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER, GRAVITY
 
 P = FRIENDS_HEXACOPTER
 STILL = SimulationConfig()  # default estimate noise (5 mm, 1 cm/s, 2 mrad)
@@ -425,7 +425,7 @@ def test_terrain_following_over_the_scenario_1_dem(dem_dir) -> None:
     from pathlib import Path
 
     from terrainflight.config import load_mission
-    from terrainflight.terrain import load_terrain
+    from terrainflight.terrain.dem import load_terrain
 
     mission = load_mission(Path(__file__).resolve().parents[1] / "examples" / "scenario1_ned.yaml")
     mission = mission.model_copy(update={"wind": WindConfig(mean_mps=(3.0, 0.0, 0.0), turbulence="light")})

@@ -24,12 +24,11 @@ import scipy.signal
 import yaml
 from typer.testing import CliRunner
 
-from terrainflight import sysid
-from terrainflight.cli import app
+from terrainflight.app.cli import app
 from terrainflight.config import load_mission
 from terrainflight.errors import InputError
-from terrainflight.vehicle import (
-    FRIENDS_HEXACOPTER,
+from terrainflight.vehicles import sysid
+from terrainflight.vehicles.dynamics import (
     MPC_INPUT,
     MPC_PARAM,
     MPC_STATE,
@@ -39,6 +38,7 @@ from terrainflight.vehicle import (
     planner_model,
     rk4_step,
 )
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER
 
 DEG = math.pi / 180
 
@@ -600,7 +600,7 @@ def test_closed_form_zoh_matches_matrix_exponential(omega, xi, dt):
 def test_numerics_do_not_import_matplotlib():
     code = (
         "import sys, numpy as np\n"
-        "from terrainflight import sysid\n"
+        "from terrainflight.vehicles import sysid\n"
         "t = np.arange(0, 10, 0.02); u = np.sign(np.sin(t))[:, None] * np.array([0.2, 0.1, 0.3])\n"
         "y = np.column_stack([sysid.simulate_first_order(u[:, i], 0.0, 0.02, 1.0, 0.2) for i in range(3)])\n"
         "log = sysid.AttitudeLog(t=t, cmd=u, att=y, airborne=np.ones(len(t), bool), source='mem')\n"
@@ -631,7 +631,6 @@ def test_automatic_window_trims_quiet_ends(tmp_path):
 
 
 def test_terrainflight_plan_accepts_the_identified_file(simulated_csv, tmp_path):
-    pytest.importorskip("terrainflight.planner")
     path, truth = simulated_csv
     runner = CliRunner()
     res = runner.invoke(app, ["identify", str(path), "--out", str(tmp_path / "sim.yaml"), "--no-plot"])
@@ -656,9 +655,8 @@ def test_terrainflight_plan_accepts_the_identified_file(simulated_csv, tmp_path)
 
 def test_simulator_step_responses_identify_to_the_preset(tmp_path):
     """The simulated autopilot is tuned to the paper's Table 2; identify should find that again."""
-    sim = pytest.importorskip("terrainflight.sim")
-    if not hasattr(sim, "attitude_step_response"):
-        pytest.skip("simulator has no attitude_step_response")
+    from terrainflight import sim
+
     for i, axis in enumerate(sysid.AXES):
         csv_path = sim.attitude_step_response(FRIENDS_HEXACOPTER, axis, 0.2).write_csv(
             tmp_path / f"{axis}.csv"

@@ -585,7 +585,8 @@ def test_scalar_height_equals_the_vectorized_spline() -> None:
     """Surface.height_at (plain-Python de Boor, used in the simulation loop) gives the
     value of scipy's evaluation everywhere, inside the grid and clamped outside it."""
     from terrainflight.config import SyntheticTerrain
-    from terrainflight.terrain import Surface, synthetic_grid
+    from terrainflight.terrain.surface import Surface
+    from terrainflight.terrain.synthetic import synthetic_grid
 
     grid = synthetic_grid(SyntheticTerrain(kind="hills", size_m=(60.0, 40.0), resolution_m=1.5, height_m=6.0))
     surface = Surface(grid)

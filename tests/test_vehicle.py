@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from terrainflight import vehicle as V
+from terrainflight import vehicles as V
 
 P = V.FRIENDS_HEXACOPTER
 RNG = np.random.default_rng(42)

@@ -9,7 +9,7 @@ import pytest
 from scipy import integrate, signal
 
 from terrainflight.config import GustConfig, WindConfig
-from terrainflight.wind import FT, KNOT, DrydenParams, DrydenTurbulence, Gust, Wind
+from terrainflight.sim.wind import FT, KNOT, DrydenParams, DrydenTurbulence, Gust, Wind
 
 LIGHT_W20 = 15 * KNOT
 

@@ -1,5 +1,5 @@
 """``python -m terrainflight`` runs the command line."""
 
-from terrainflight.cli import main
+from terrainflight.app.cli import main
 
 main()

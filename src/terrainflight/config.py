@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from terrainflight.errors import InputError
-from terrainflight.vehicle import VehicleParams, load_vehicle_file, resolve_vehicle
+from terrainflight.vehicles.params import VehicleParams, load_vehicle_file, resolve_vehicle
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 

@@ -6,7 +6,7 @@ a minimum-snap-like 7th-order polynomial in time, so the path has sharp
 corners while position, velocity, acceleration and jerk stay continuous. It
 gives the full planner state and input at any time through differential
 flatness (thrust and attitude from the acceleration), the same interface as
-:class:`~terrainflight.planner.Plan` (``sample``, ``sample_many``,
+:class:`~terrainflight.planning.plan.Plan` (``sample``, ``sample_many``,
 ``duration``), so the NMPC tracks it unchanged.
 """
 
@@ -17,7 +17,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from terrainflight.vehicle import GRAVITY, PLANNER_INPUT, PLANNER_STATE
+from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
+from terrainflight.vehicles.params import GRAVITY
 
 # 7th-order rest-to-rest blend s(tau), tau in [0, 1]: s, s', s'', s''' vanish at both ends
 _BLEND = np.array([0.0, 0.0, 0.0, 0.0, 35.0, -84.0, 70.0, -20.0])

@@ -25,7 +25,7 @@ detect touchdown, disarm to ``landed``).
 
 The attitude loop gains make the closed loop roughly first-order with the
 time constants of Table 2 of the paper (about 0.14-0.17 s roll/pitch, 0.3 s
-yaw); :func:`terrainflight.sim.attitude_step_response` measures it.
+yaw); :func:`terrainflight.sim.experiments.attitude_step_response` measures it.
 
 Frames: ENU inertial, FLU body, quaternions ``(w, x, y, z)`` body to ENU.
 """
@@ -39,7 +39,9 @@ from enum import StrEnum
 
 import numpy as np
 
-from terrainflight.vehicle import GRAVITY, VehicleParams, allocation_matrix, euler_to_quat, quat_to_euler
+from terrainflight._util.rotations import euler_to_quat, quat_to_euler
+from terrainflight.vehicles.airframes import allocation_matrix
+from terrainflight.vehicles.params import GRAVITY, VehicleParams
 
 Vec3 = tuple[float, float, float]
 

@@ -39,21 +39,19 @@ Example
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from enum import StrEnum
-from pathlib import Path
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import casadi as ca
 import numpy as np
 
-from terrainflight.autopilot import (
+from terrainflight._util.rotations import euler_to_quat, quat_to_euler
+from terrainflight.config import Mission, SimulationConfig
+from terrainflight.sim.autopilot import (
     Autopilot,
     AutopilotGains,
     Mode,
@@ -61,22 +59,14 @@ from terrainflight.autopilot import (
     PositionController,
     StateEstimate,
 )
-from terrainflight.config import Mission, SimulationConfig
-from terrainflight.files import atomic_write_text
-from terrainflight.terrain import Terrain
-from terrainflight.vehicle import (
-    HEXA_STATE,
-    VehicleParams,
-    euler_to_quat,
-    hexarotor_model,
-    hover_state,
-    quat_to_euler,
-    rk4_step,
-)
-from terrainflight.wind import Wind
+from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo, PhaseRecord
+from terrainflight.sim.wind import Wind
+from terrainflight.terrain.model import Terrain
+from terrainflight.vehicles.dynamics import HEXA_STATE, hexarotor_model, hover_state, rk4_step
+from terrainflight.vehicles.params import VehicleParams
 
 if TYPE_CHECKING:
-    from terrainflight.sysid import AttitudeLog
+    pass
 
 S = HEXA_STATE
 _P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
@@ -85,21 +75,6 @@ _P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
 NEAR_GROUND_M = 1.0
 """Within this height above the clearance surface contact is checked every plant step [m];
 higher up it is checked at the estimate rate (at most one estimate period late, ~2 cm at 2 m/s)."""
-
-
-class ExitStatus(StrEnum):
-    """Why a simulated flight ended."""
-
-    COMPLETE = "complete"
-    """every phase ran to its end."""
-    CRASHED = "crashed"
-    """the vehicle hit the terrain."""
-    ABORTED = "aborted"
-    """stopped by the caller or a phase could not start (e.g. no setpoint at hand-over)."""
-    TIMEOUT = "timeout"
-    """a phase or the whole flight exceeded its time limit."""
-    UNSTABLE = "unstable"
-    """the state became non-finite or the vehicle turned over."""
 
 
 class OffboardController(Protocol):
@@ -130,15 +105,6 @@ class AttitudeCommand:
     thrust_mps2: float
     eta: np.ndarray
     mode: Mode
-
-
-@dataclass(frozen=True)
-class LogInfo:
-    """Diagnostics an observer (e.g. an EKF running in every phase) adds to a log row."""
-
-    reference: np.ndarray | None = None
-    force_estimate: np.ndarray | None = None
-    extra: Mapping[str, float] = field(default_factory=dict)
 
 
 Observer = Callable[[float, StateEstimate, AttitudeCommand], LogInfo | None]
@@ -206,329 +172,6 @@ class Land:
 
 
 Phase = Takeoff | Offboard | Hold | Land | Idle
-
-
-@dataclass
-class PhaseRecord:
-    """One phase of a flight: name, kind, start, end [s], status and reason."""
-
-    name: str
-    kind: str
-    start: float
-    end: float = math.nan
-    status: str = "running"
-    reason: str = ""
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready form."""
-        return {
-            "name": self.name,
-            "kind": self.kind,
-            "start": self.start,
-            "end": self.end,
-            "status": self.status,
-            "reason": self.reason,
-        }
-
-
-# --------------------------------------------------------------------------- #
-# Log
-# --------------------------------------------------------------------------- #
-LOG_COLUMNS: tuple[tuple[str, str, str], ...] = (
-    ("t", "s", "time"),
-    ("x", "m", "true position east"),
-    ("y", "m", "true position north"),
-    ("z", "m", "true height (terrain datum)"),
-    ("vx", "m/s", "true velocity east"),
-    ("vy", "m/s", "true velocity north"),
-    ("vz", "m/s", "true velocity up"),
-    ("roll", "rad", "true roll"),
-    ("pitch", "rad", "true pitch"),
-    ("yaw", "rad", "true yaw"),
-    ("p_rate", "rad/s", "true body roll rate"),
-    ("q_rate", "rad/s", "true body pitch rate"),
-    ("r_rate", "rad/s", "true body yaw rate"),
-    ("x_est", "m", "estimated position east"),
-    ("y_est", "m", "estimated position north"),
-    ("z_est", "m", "estimated height"),
-    ("vx_est", "m/s", "estimated velocity east"),
-    ("vy_est", "m/s", "estimated velocity north"),
-    ("vz_est", "m/s", "estimated velocity up"),
-    ("roll_est", "rad", "estimated roll"),
-    ("pitch_est", "rad", "estimated pitch"),
-    ("yaw_est", "rad", "estimated yaw"),
-    ("x_ref", "m", "reference east (from the controller)"),
-    ("y_ref", "m", "reference north"),
-    ("z_ref", "m", "reference height"),
-    ("thrust_cmd", "m/s^2", "collective thrust setpoint per unit mass"),
-    ("roll_cmd", "rad", "roll setpoint"),
-    ("pitch_cmd", "rad", "pitch setpoint"),
-    ("yaw_cmd", "rad", "yaw setpoint"),
-    ("fx_est", "N", "estimated external force east (from the controller)"),
-    ("fy_est", "N", "estimated external force north"),
-    ("fz_est", "N", "estimated external force up"),
-    ("fx_true", "N", "true external force east (wind through drag + extra force)"),
-    ("fy_true", "N", "true external force north"),
-    ("fz_true", "N", "true external force up"),
-    ("wind_x", "m/s", "air velocity east"),
-    ("wind_y", "m/s", "air velocity north"),
-    ("wind_z", "m/s", "air velocity up"),
-    ("terrain_z", "m", "terrain height under the vehicle"),
-    ("clearance_z", "m", "footprint clearance height under the vehicle"),
-    ("agl", "m", "height above the footprint clearance surface"),
-    ("airborne", "-", "1 in the air, 0 on the ground"),
-    ("solve_time_ms", "ms", "controller time for this setpoint"),
-    ("controller_ok", "-", "1 setpoint ok, 0 controller fallback, empty no setpoint"),
-    ("rotor_min", "rad/s", "slowest rotor"),
-    ("rotor_max", "rad/s", "fastest rotor"),
-)
-"""Numeric columns of ``flight.csv``: name, unit, meaning (``phase`` and ``mode`` are text)."""
-
-_COL = {name: i for i, (name, _, _) in enumerate(LOG_COLUMNS)}
-_TEXT_COLUMNS = ("phase", "mode")
-
-
-def _finite(a: np.ndarray) -> np.ndarray:
-    return a[np.isfinite(a)]
-
-
-def _stat(values: np.ndarray, fn: Callable[[np.ndarray], float]) -> float | None:
-    v = _finite(np.asarray(values, float))
-    return float(fn(v)) if v.size else None
-
-
-class FlightLog:
-    """Everything recorded about one simulated flight.
-
-    Attributes
-    ----------
-    data : dict of str to numpy.ndarray
-        Numeric columns (:data:`LOG_COLUMNS` plus controller extras), one entry per control step.
-    phase, mode : list of str
-        Phase name and autopilot mode per row.
-    phases : list of PhaseRecord
-    events : list of dict
-        Mode changes, offboard losses, the crash (``t``, ``kind``, ``detail``).
-    exit_status : ExitStatus
-    reason : str
-        One-line diagnosis of why the flight ended.
-    meta : dict
-        Rates, wall time, real-time factor, wind, vehicle.
-    """
-
-    def __init__(
-        self,
-        data: dict[str, np.ndarray],
-        phase: list[str],
-        mode: list[str],
-        phases: list[PhaseRecord],
-        events: list[dict[str, Any]],
-        exit_status: ExitStatus,
-        reason: str,
-        meta: dict[str, Any],
-    ) -> None:
-        self.data = data
-        self.phase = phase
-        self.mode = mode
-        self.phases = phases
-        self.events = events
-        self.exit_status = exit_status
-        self.reason = reason
-        self.meta = meta
-
-    def __len__(self) -> int:
-        return len(self.phase)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.data[name]
-
-    @property
-    def columns(self) -> list[str]:
-        """All column names in CSV order."""
-        return ["t", *_TEXT_COLUMNS, *[c for c in self.data if c != "t"]]
-
-    def rows_in(self, phases: Sequence[str] | None) -> np.ndarray:
-        """Boolean mask of the rows whose phase is in ``phases`` (all rows for None)."""
-        if phases is None:
-            return np.ones(len(self), dtype=bool)
-        wanted = set(phases)
-        return np.array([p in wanted for p in self.phase], dtype=bool)
-
-    def tracking_error(self) -> np.ndarray:
-        """Distance from the true position to the reference [m] per row (NaN without reference)."""
-        d = np.column_stack([self.data[a] - self.data[f"{a}_ref"] for a in ("x", "y", "z")])
-        return np.linalg.norm(d, axis=1)
-
-    def summary(
-        self,
-        desired_agl_m: float | None = None,
-        tracking_phases: Sequence[str] | None = None,
-        agl_phases: Sequence[str] | None = None,
-    ) -> dict[str, Any]:
-        """The content of ``flight.json``.
-
-        Parameters
-        ----------
-        desired_agl_m : float, optional
-            Desired height above terrain for ``agl.rms_error_m`` [m].
-        tracking_phases : sequence of str, optional
-            Phases whose rows enter the tracking statistics (default: all rows with a reference).
-        agl_phases : sequence of str, optional
-            Phases whose rows enter the height statistics (default: all airborne rows).
-        """
-        d = self.data
-        err = self.tracking_error()
-        track_rows = self.rows_in(tracking_phases) & np.isfinite(err)
-        agl_rows = self.rows_in(agl_phases) & (d["airborne"] > 0.5)
-        agl = d["agl"][agl_rows]
-        agl_rms = None
-        if desired_agl_m is not None and np.isfinite(agl).any():
-            agl_rms = float(np.sqrt(np.mean((_finite(agl) - desired_agl_m) ** 2)))
-        solve = _finite(d["solve_time_ms"])
-        f_err = np.linalg.norm(
-            np.column_stack([d[f"f{a}_est"] - d[f"f{a}_true"] for a in ("x", "y", "z")]), axis=1
-        )
-        f_err = _finite(f_err)
-        ok = _finite(d["controller_ok"])
-        flying = d["airborne"] > 0.5
-        vmax = self.meta.get("rotor_speed_max")
-        saturated = float(np.mean(d["rotor_max"][flying] >= 0.99 * vmax)) if vmax and flying.any() else None
-        last = {k: float(d[k][-1]) if len(self) else None for k in ("x", "y", "z")}
-        return {
-            "exit_status": self.exit_status.value,
-            "reason": self.reason,
-            "phases": [p.as_dict() for p in self.phases],
-            "tracking": {
-                "rms_m": float(np.sqrt(np.mean(err[track_rows] ** 2))) if track_rows.any() else None,
-                "max_m": float(np.max(err[track_rows])) if track_rows.any() else None,
-                "samples": int(track_rows.sum()),
-            },
-            "agl": {
-                "min_m": _stat(agl, np.min),
-                "max_m": _stat(agl, np.max),
-                "rms_error_m": agl_rms,
-                "desired_m": desired_agl_m,
-            },
-            "mpc": {
-                "solve_time_ms": {
-                    "p50": float(np.percentile(solve, 50)) if solve.size else None,
-                    "p99": float(np.percentile(solve, 99)) if solve.size else None,
-                    "max": float(np.max(solve)) if solve.size else None,
-                },
-                "failures": int(np.sum(ok < 0.5)),
-                "setpoints": int(ok.size),
-            },
-            "ekf": {
-                "force_rms_error_n": float(np.sqrt(np.mean(f_err**2))) if f_err.size else None,
-                "samples": int(f_err.size),
-            },
-            "sim": {k: self.meta[k] for k in self.meta if k not in ("wind", "vehicle")},
-            "rotors": {"saturated_fraction": saturated},
-            "wind": self.meta.get("wind"),
-            "vehicle": self.meta.get("vehicle"),
-            "final_position_m": last,
-            "events": self.events,
-        }
-
-    def write(
-        self, out_dir: str | Path, summary: Mapping[str, Any] | None = None, **summary_kwargs: Any
-    ) -> tuple[Path, Path]:
-        """Write ``flight.json`` and ``flight.csv`` into ``out_dir`` (created), atomically.
-
-        Parameters
-        ----------
-        out_dir : str or Path
-        summary : mapping, optional
-            Extra top-level keys merged into ``flight.json`` (e.g. the mission's own figures).
-        **summary_kwargs
-            Passed to :meth:`summary`.
-
-        Returns
-        -------
-        (Path, Path)
-            The JSON and CSV files.
-        """
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        content = self.summary(**summary_kwargs)
-        if summary:
-            content.update(summary)
-        json_path, csv_path = out / "flight.json", out / "flight.csv"
-        atomic_write_text(
-            json_path, json.dumps(_no_nan(content), indent=2, default=_json_default, allow_nan=False) + "\n"
-        )
-        cols = self.columns
-        numeric = [c for c in cols if c not in _TEXT_COLUMNS]
-        arr = np.column_stack([self.data[c] for c in numeric]) if len(self) else np.zeros((0, len(numeric)))
-        lines = [",".join(cols)]
-        for i in range(len(self)):
-            vals = {c: arr[i, j] for j, c in enumerate(numeric)}
-            cells = []
-            for c in cols:
-                if c == "phase":
-                    cells.append(self.phase[i])
-                elif c == "mode":
-                    cells.append(self.mode[i])
-                else:
-                    v = vals[c]
-                    cells.append("" if not math.isfinite(v) else f"{v:.10g}")
-            lines.append(",".join(cells))
-        atomic_write_text(csv_path, "\n".join(lines) + "\n")
-        return json_path, csv_path
-
-    @classmethod
-    def read(cls, out_dir: str | Path) -> FlightLog:
-        """Load a log written by :meth:`write` (``flight.csv`` + ``flight.json``)."""
-        out = Path(out_dir)
-        meta_json = json.loads((out / "flight.json").read_text())
-        with (out / "flight.csv").open(newline="") as fh:
-            rows = list(csv.reader(fh))
-        header, body = rows[0], rows[1:]
-        data: dict[str, np.ndarray] = {}
-        phase = [r[header.index("phase")] for r in body]
-        mode = [r[header.index("mode")] for r in body]
-        for j, c in enumerate(header):
-            if c in _TEXT_COLUMNS:
-                continue
-            data[c] = np.array([float(r[j]) if r[j] != "" else math.nan for r in body])
-        phases = [
-            PhaseRecord(**{**p, "end": math.nan if p.get("end") is None else p["end"]})
-            for p in meta_json.get("phases", [])
-        ]
-        meta = dict(meta_json.get("sim", {}))
-        meta["wind"] = meta_json.get("wind")
-        meta["vehicle"] = meta_json.get("vehicle")
-        return cls(
-            data,
-            phase,
-            mode,
-            phases,
-            meta_json.get("events", []),
-            ExitStatus(meta_json["exit_status"]),
-            meta_json.get("reason", ""),
-            meta,
-        )
-
-
-def _no_nan(o: Any) -> Any:
-    """Replace non-finite floats by None (strict JSON) throughout a nested structure."""
-    if isinstance(o, dict):
-        return {k: _no_nan(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_no_nan(v) for v in o]
-    if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
-    if isinstance(o, np.ndarray):
-        return _no_nan(o.tolist())
-    return o
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 # --------------------------------------------------------------------------- #
@@ -1150,7 +793,7 @@ class PositionOffboard:
 
     The baseline without MPC and EKF (and the test controller): it sends
     thrust + attitude setpoints like the MPC does, computed by
-    :class:`~terrainflight.autopilot.PositionController`.
+    :class:`~terrainflight.sim.autopilot.PositionController`.
 
     Parameters
     ----------
@@ -1191,198 +834,3 @@ class PositionOffboard:
             reference=np.asarray(p_ref, float),
             solve_time_s=time.perf_counter() - c0,
         )
-
-
-# --------------------------------------------------------------------------- #
-# Attitude step responses (for system identification)
-# --------------------------------------------------------------------------- #
-@dataclass(frozen=True)
-class StepResponse:
-    """Attitude commands and the true attitude of the autopilot + plant, on a uniform grid.
-
-    Attributes
-    ----------
-    t : numpy.ndarray, shape (n,)
-        Time [s].
-    cmd : numpy.ndarray, shape (n, 3)
-        Roll, pitch, yaw commands [rad].
-    att : numpy.ndarray, shape (n, 3)
-        True roll, pitch, yaw [rad] (yaw unwrapped).
-    """
-
-    t: np.ndarray
-    cmd: np.ndarray
-    att: np.ndarray
-
-    COLUMNS = ("t", "roll_cmd", "pitch_cmd", "yaw_cmd", "roll", "pitch", "yaw")
-
-    def as_dict(self) -> dict[str, np.ndarray]:
-        """Columns by name (``t, roll_cmd, pitch_cmd, yaw_cmd, roll, pitch, yaw``)."""
-        arr = np.column_stack([self.t, self.cmd, self.att])
-        return {c: arr[:, i] for i, c in enumerate(self.COLUMNS)}
-
-    def attitude_log(self) -> AttitudeLog:
-        """The response as a :class:`terrainflight.sysid.AttitudeLog` (airborne throughout)."""
-        from terrainflight.sysid import AttitudeLog
-
-        return AttitudeLog(
-            t=self.t - self.t[0],
-            cmd=self.cmd.copy(),
-            att=self.att.copy(),
-            airborne=np.ones(self.t.size, dtype=bool),
-            source="simulation",
-            airborne_from="simulation",
-        )
-
-    def write_csv(self, path: str | Path) -> Path:
-        """Write the columns as CSV (the format ``sysid.read_csv`` reads)."""
-        path = Path(path)
-        arr = np.column_stack([self.t, self.cmd, self.att])
-        lines = [",".join(self.COLUMNS)] + [",".join(f"{v:.9g}" for v in row) for row in arr]
-        atomic_write_text(path, "\n".join(lines) + "\n")
-        return path
-
-
-def attitude_response(
-    params: VehicleParams,
-    command: Callable[[float], Sequence[float]],
-    duration_s: float,
-    *,
-    gains: AutopilotGains | None = None,
-    rate_hz: float = 100.0,
-    config: SimulationConfig | None = None,
-) -> StepResponse:
-    """Fly attitude commands open-loop in the air and record the response.
-
-    The vehicle starts in hover 100 m up in still air; ``command(t)`` gives
-    roll, pitch, yaw [rad]; the collective thrust keeps the vertical thrust at
-    the weight (``g / (cos roll cos pitch)``).
-
-    Parameters
-    ----------
-    params : VehicleParams
-    command : callable
-        ``t -> (roll, pitch, yaw)`` [rad].
-    duration_s : float
-        Length of the record [s].
-    gains : AutopilotGains, optional
-    rate_hz : float
-        Sample and setpoint rate [Hz]; must divide the plant rate.
-    config : SimulationConfig, optional
-        Plant rate and seed (estimate errors are switched off).
-    """
-    base = config or SimulationConfig()
-    cfg = base.model_copy(
-        update={
-            "position_noise_m": 0.0,
-            "velocity_noise_mps": 0.0,
-            "attitude_noise_rad": 0.0,
-            "estimate_delay_s": 0.0,
-            "max_duration_s": duration_s + 1.0,
-            "estimate_rate_hz": rate_hz,
-        }
-    )
-    x0 = hover_state(S, np.array([0.0, 0.0, 100.0]), 0.0, params)
-    sim = Simulator(params, None, None, cfg, control_rate_hz=rate_hz, start_state=x0, gains=gains)
-    g = 9.81
-
-    def ctrl(t: float, est: StateEstimate) -> OffboardSetpoint:
-        r, p, y = (float(a) for a in command(t))
-        return OffboardSetpoint(roll=r, pitch=p, yaw=y, thrust_mps2=g / max(math.cos(r) * math.cos(p), 0.5))
-
-    sim.run_phase("response", Offboard(ctrl, duration_s=duration_s))
-    log = sim.finish()
-    att = np.column_stack([log["roll"], log["pitch"], np.unwrap(log["yaw"])])
-    cmd = np.column_stack([log["roll_cmd"], log["pitch_cmd"], log["yaw_cmd"]])
-    return StepResponse(log["t"].copy(), cmd, att)
-
-
-def attitude_step_response(
-    params: VehicleParams,
-    axis: str,
-    amplitude_rad: float = 0.2,
-    *,
-    t_step_s: float = 0.5,
-    hold_s: float = 2.0,
-    gains: AutopilotGains | None = None,
-    rate_hz: float = 100.0,
-) -> StepResponse:
-    """Step of one attitude axis from 0 to ``amplitude_rad`` and back.
-
-    Parameters
-    ----------
-    axis : {"roll", "pitch", "yaw"}
-    amplitude_rad : float
-        Step size [rad].
-    t_step_s : float
-        Time of the step [s].
-    hold_s : float
-        How long the step is held before returning to zero [s]; the record
-        lasts ``t_step_s + 2 hold_s``.
-    """
-    if axis not in ("roll", "pitch", "yaw"):
-        raise ValueError(f"axis must be roll, pitch or yaw, got {axis!r}")
-    i = ("roll", "pitch", "yaw").index(axis)
-
-    def command(t: float) -> list[float]:
-        c = [0.0, 0.0, 0.0]
-        if t_step_s <= t < t_step_s + hold_s:
-            c[i] = amplitude_rad
-        return c
-
-    return attitude_response(params, command, t_step_s + 2 * hold_s, gains=gains, rate_hz=rate_hz)
-
-
-def identification_command(
-    duration_s: float,
-    amplitude_rad: Sequence[float] = (0.15, 0.15, 0.3),
-    dwell_s: tuple[float, float] = (0.8, 2.0),
-    seed: int = 0,
-) -> Callable[[float], tuple[float, float, float]]:
-    """Random step sequences on all three axes at once, for :func:`attitude_response`.
-
-    Each axis jumps between ``-amplitude``, ``0`` and ``+amplitude`` after
-    random dwell times drawn uniformly from ``dwell_s``, independently of the
-    other axes, for the whole record, so any part of it (e.g. a held-back
-    validation window) excites every axis.
-
-    Parameters
-    ----------
-    duration_s : float
-        Length of the sequence [s].
-    amplitude_rad : (float, float, float)
-        Step size of roll, pitch, yaw [rad].
-    dwell_s : (float, float)
-        Shortest and longest time between steps [s].
-    seed : int
-        Random seed.
-
-    Returns
-    -------
-    callable
-        ``t -> (roll, pitch, yaw)`` [rad]; zero for the first half second.
-    """
-    rng = np.random.default_rng(seed)
-    times: list[np.ndarray] = []
-    values: list[np.ndarray] = []
-    for amp in amplitude_rad:
-        t = [0.0, 0.5]
-        while t[-1] < duration_s:
-            t.append(t[-1] + rng.uniform(*dwell_s))
-        levels = rng.choice([-1.0, 0.0, 1.0], size=len(t))
-        levels[0] = 0.0
-        # every switch changes the level
-        for i in range(2, len(levels)):
-            while levels[i] == levels[i - 1]:
-                levels[i] = rng.choice([-1.0, 0.0, 1.0])
-        times.append(np.asarray(t))
-        values.append(amp * levels)
-
-    def command(t: float) -> tuple[float, float, float]:
-        out = [
-            float(v[max(np.searchsorted(ts, t, side="right") - 1, 0)])
-            for ts, v in zip(times, values, strict=True)
-        ]
-        return out[0], out[1], out[2]
-
-    return command

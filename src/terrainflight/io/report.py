@@ -2,7 +2,7 @@
 
 Everything here only *reads* result files (``plan.json``, ``trajectory.csv``,
 ``terrain.npz``, ``flight.json``, ``flight.csv``; see ARCHITECTURE.md) through
-:func:`terrainflight.export.load_results`; numerical modules never import this
+:func:`terrainflight.io.results.load_results`; numerical modules never import this
 one, so matplotlib stays out of planning and flying.
 
 * :func:`plan_figures` -- 3-D path over the terrain, top-down map with the
@@ -37,18 +37,9 @@ from matplotlib.colors import LightSource, LinearSegmentedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch
 
-from terrainflight.data import demo_dem_path, demo_mission_path
+from terrainflight._util.files import atomic_write
 from terrainflight.errors import InputError
-from terrainflight.export import Results, load_results
-from terrainflight.files import atomic_write
-
-__all__ = [
-    "build_report",
-    "demo_dem_path",
-    "demo_mission_path",
-    "flight_figures",
-    "plan_figures",
-]
+from terrainflight.io.results import Results, load_results
 
 REPORT_HTML = "report.html"
 DPI = 110
@@ -89,7 +80,7 @@ def _limits(res: Results) -> _Limits:
     if vehicle is None:
         return _Limits()
     try:
-        from terrainflight.vehicle import resolve_vehicle
+        from terrainflight.vehicles.params import resolve_vehicle
 
         lim = resolve_vehicle(vehicle).planner_limits
     except Exception:  # a vehicle file that moved, or an older preset name: plot without limits

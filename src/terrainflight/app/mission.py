@@ -11,7 +11,7 @@ Phases of a flight, as in the paper:
    fed by the external-force EKF;
 5. ``land`` -- the autopilot lands at the last waypoint and disarms.
 
-:func:`fly_mission` runs them and returns the :class:`~terrainflight.sim.FlightLog`;
+:func:`fly_mission` runs them and returns the :class:`~terrainflight.sim.log.FlightLog`;
 :func:`run_fly` and :func:`run_demo` are what the ``fly`` and ``demo`` commands call.
 """
 
@@ -28,27 +28,28 @@ from typing import Any
 
 import numpy as np
 
-from terrainflight.autopilot import Mode, OffboardSetpoint, StateEstimate
 from terrainflight.config import Mission, load_mission
-from terrainflight.ekf import EKF_MEASUREMENT, DisturbanceEKF
+from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
+from terrainflight.control.nmpc import NMPC, HoverReference, Reference, StepStatus
 from terrainflight.errors import InputError, MethodFailure
-from terrainflight.mpc import NMPC, HoverReference, Reference, StepStatus
-from terrainflight.planner import Plan, mission_waypoints, plan_mission, require_ok
-from terrainflight.sim import (
+from terrainflight.planning.mission import mission_waypoints, plan_mission, require_ok
+from terrainflight.planning.plan import Plan
+from terrainflight.sim.autopilot import Mode, OffboardSetpoint, StateEstimate
+from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo
+from terrainflight.sim.simulator import (
     AttitudeCommand,
-    ExitStatus,
-    FlightLog,
     Idle,
     Land,
-    LogInfo,
     Offboard,
     PositionOffboard,
     Simulator,
     Takeoff,
 )
-from terrainflight.terrain import Terrain, load_terrain
-from terrainflight.vehicle import EKF_INPUT, EKF_STATE, GRAVITY, MPC_STATE, PLANNER_STATE
-from terrainflight.wind import Wind
+from terrainflight.sim.wind import Wind
+from terrainflight.terrain.dem import load_terrain
+from terrainflight.terrain.model import Terrain
+from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, MPC_STATE, PLANNER_STATE
+from terrainflight.vehicles.params import GRAVITY
 
 Progress = Callable[[str, float, float], None]
 """``progress(phase, t_sim, t_total_estimate)``: called every 0.2 s of simulated time [s]."""
@@ -185,7 +186,7 @@ def fly_mission(
         Vehicle, controller, wind and simulation settings.
     plan : Plan or Reference
         A successful plan (``plan.ok``), or any reference trajectory with
-        ``sample``/``duration`` (e.g. :class:`~terrainflight.reference.PolynomialReference`).
+        ``sample``/``duration`` (e.g. :class:`~terrainflight.control.references.PolynomialReference`).
     terrain : Terrain
     use_mpc : bool
         False flies the hand-over and the plan with the autopilot's PID
@@ -354,7 +355,7 @@ def run_fly(
 
 
 def _report(out: Path) -> list[Path]:
-    from terrainflight.report import build_report
+    from terrainflight.io.report import build_report
 
     return [build_report(out)]
 
@@ -381,7 +382,7 @@ def polynomial_test(use_ekf: bool = True) -> tuple[FlightLog, Any]:
         The flight (tracking statistics over the ``follow`` phase) and the path.
     """
     from terrainflight.config import mission_from_dict
-    from terrainflight.reference import PolynomialReference
+    from terrainflight.control.references import PolynomialReference
 
     mission = mission_from_dict(POLYNOMIAL_TEST)
     reference = PolynomialReference.paper_test(height_m=mission.altitude.desired_m)
@@ -431,17 +432,3 @@ def run_demo(
 ) -> FlightResult:
     """Plan, fly and report the bundled demo mission into ``out_dir``."""
     return run_fly(demo_mission(short), out_dir, progress=progress, plan_progress=plan_progress)
-
-
-__all__ = [
-    "DisturbanceObserver",
-    "FlightResult",
-    "MpcOffboard",
-    "demo_mission",
-    "demo_mission_file",
-    "flight_summary",
-    "fly_mission",
-    "polynomial_test",
-    "run_demo",
-    "run_fly",
-]

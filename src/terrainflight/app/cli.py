@@ -96,7 +96,7 @@ def plan(
     import warnings
 
     from terrainflight.config import load_mission
-    from terrainflight.planner import run_plan
+    from terrainflight.planning.mission import run_plan
 
     m = guarded(lambda: load_mission(mission))
     show = not quiet and not as_json and sys.stderr.isatty()
@@ -121,7 +121,7 @@ def plan(
             typer.echo(f"terrainflight: warning: {w.message}", err=True)
     figures: list[Path] = []
     try:
-        from terrainflight.report import plan_figures
+        from terrainflight.io.report import plan_figures
 
         figures = plan_figures(out)
     except ImportError:  # pragma: no cover - report module absent
@@ -189,7 +189,7 @@ def _flight_runner(quiet: bool, as_json: bool, run: Callable[..., T]) -> T:
 def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None:
     import json
 
-    from terrainflight.mission import FlightResult
+    from terrainflight.app.mission import FlightResult
 
     assert isinstance(result, FlightResult)
     s = result.summary
@@ -243,8 +243,8 @@ def fly(
     as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
 ) -> None:
     """Plan (unless --plan is given) and fly a mission in the closed-loop simulation."""
+    from terrainflight.app.mission import run_fly
     from terrainflight.config import load_mission
-    from terrainflight.mission import run_fly
 
     m = guarded(lambda: load_mission(mission))
     result = _flight_runner(
@@ -265,7 +265,7 @@ def demo(
     as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
 ) -> None:
     """Plan, fly and report the bundled demo mission (USGS Sagehen Creek, 4 m/s wind)."""
-    from terrainflight.mission import run_demo
+    from terrainflight.app.mission import run_demo
 
     result = _flight_runner(quiet, as_json, lambda **kw: run_demo(out, short=short, **kw))
     _print_flight(result, out, quiet, as_json)
@@ -282,7 +282,7 @@ FolderArg = Annotated[
 @app.command()
 def report(folder: FolderArg) -> None:
     """Write the figures (PNG) and the self-contained report.html of a result folder."""
-    from terrainflight.report import build_report
+    from terrainflight.io.report import build_report
 
     path = guarded(lambda: build_report(folder))
     typer.echo(f"report: {path}")
@@ -303,7 +303,7 @@ def export(
     ] = None,
 ) -> None:
     """Export a result folder for QGroundControl, MAVLink tools, Google Earth, GIS or a spreadsheet."""
-    from terrainflight.export import FORMATS, run_export
+    from terrainflight.io.export import FORMATS, run_export
 
     if fmt is None:
         fail(f"export: --format is required (one of {', '.join(FORMATS)})")
@@ -337,7 +337,7 @@ def identify(
     """Identify the attitude inner-loop models (Eq. 3 and 4) from a flight log."""
     import json
 
-    from terrainflight import sysid
+    from terrainflight.vehicles import sysid as sysid
 
     def run() -> sysid.Identification:
         opts = sysid.IdentifyOptions(fit_delay=delay, rate_hz=rate)

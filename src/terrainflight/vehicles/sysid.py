@@ -52,9 +52,9 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
+from terrainflight._util.files import atomic_write, atomic_write_text
 from terrainflight.errors import InputError, MethodFailure
-from terrainflight.files import atomic_write, atomic_write_text
-from terrainflight.vehicle import PRESETS, VehicleParams, resolve_vehicle
+from terrainflight.vehicles.params import PRESETS, VehicleParams, resolve_vehicle
 
 AXES: tuple[str, str, str] = ("roll", "pitch", "yaw")
 """Attitude axes in the order of every (n, 3) array here."""

@@ -1,6 +1,6 @@
 """External-force EKF (paper Sec. 4.1).
 
-The filter runs :func:`terrainflight.vehicle.ekf_model` -- the translational
+The filter runs :func:`terrainflight.vehicles.dynamics.ekf_model` -- the translational
 dynamics of the MPC (Eq. 2b with lumped drag) with the second-order attitude
 inner loop of Eq. 4 -- and carries the external force ``F_ext`` [N] as a
 random-walk state. It measures what the autopilot estimates: position,
@@ -38,23 +38,19 @@ Typical use::
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import logging
 import math
-import os
-import re
-import shutil
-import tempfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
+from terrainflight._util.jit import jit_failure_reason, jit_options
 from terrainflight.config import EkfConfig
 from terrainflight.layout import Layout
-from terrainflight.vehicle import EKF_INPUT, EKF_STATE, VehicleParams, ekf_model, rk4_step
+from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, ekf_model, rk4_step
+from terrainflight.vehicles.params import VehicleParams
 
 log = logging.getLogger(__name__)
 
@@ -127,42 +123,6 @@ def _limits(config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
     for ang in ("roll", "pitch"):
         lo[EKF_STATE.idx(ang)], hi[EKF_STATE.idx(ang)] = -_TILT_LIMIT, _TILT_LIMIT
     return lo, hi
-
-
-@contextlib.contextmanager
-def jit_options(flags: list[str]) -> Iterator[dict[str, object]]:
-    """Options of a CasADi ``Function`` JIT-compiled by the system C compiler with ``flags``.
-
-    Build (and call once) the function inside the ``with`` block: CasADi writes its
-    scratch files (``jit_tmp*.c``, ``tmp_casadi_compiler_shell*``) into a private
-    temporary folder instead of the current directory, and the folder is removed when
-    the block ends -- the compiled library is loaded by then, so nothing is left
-    behind, even by a process that is killed later. Used by the EKF and the NMPC.
-    """
-    folder = tempfile.mkdtemp(prefix="terrainflight-jit-")
-    try:
-        yield {
-            "jit": True,
-            "compiler": "shell",
-            "jit_cleanup": False,  # the folder goes as a whole (CasADi would warn on exit)
-            "jit_options": {
-                "flags": list(flags),
-                "verbose": False,
-                "directory": folder + os.sep,
-                "cleanup": False,
-            },
-        }
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
-
-
-def jit_failure_reason(exc: Exception) -> str:
-    """One line saying why a CasADi JIT build failed: the innermost line of CasADi's trace,
-    without its source-location prefix (e.g. ``Compilation failed. Tried "gcc ..."``)."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    if not lines:
-        return type(exc).__name__
-    return re.sub(r"^\S*\.(?:cpp|hpp|h):\d+:\s*", "", lines[-1])
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Mission orchestration (plan, fly, report) and the command line."""

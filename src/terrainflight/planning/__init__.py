@@ -1,0 +1,37 @@
+"""Planning: the time-elastic-band optimizer (paper Eq. 8-18), its result :class:`Plan`, the dense clearance check."""
+
+from terrainflight.planning.clearance import (
+    DENSE_TOLERANCE_M,
+    DenseClearanceWarning,
+    dense_clearance,
+    dense_path,
+)
+from terrainflight.planning.mission import (
+    mission_terrain,
+    mission_waypoints,
+    plan_mission,
+    require_ok,
+    run_plan,
+    write_failed_iterate,
+)
+from terrainflight.planning.nlp import SoftMaxHeightWarning, TrajectoryPlanner
+from terrainflight.planning.plan import TRAJECTORY_COLUMNS, HermiteCurve, Plan, PlanStatus
+
+__all__ = [
+    "DENSE_TOLERANCE_M",
+    "TRAJECTORY_COLUMNS",
+    "DenseClearanceWarning",
+    "HermiteCurve",
+    "Plan",
+    "PlanStatus",
+    "SoftMaxHeightWarning",
+    "TrajectoryPlanner",
+    "dense_clearance",
+    "dense_path",
+    "mission_terrain",
+    "mission_waypoints",
+    "plan_mission",
+    "require_ok",
+    "run_plan",
+    "write_failed_iterate",
+]

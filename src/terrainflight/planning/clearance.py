@@ -1,0 +1,85 @@
+"""Dense re-check of a plan against the raw DEM, footprint included."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from terrainflight.planning.plan import HermiteCurve
+from terrainflight.terrain.model import Terrain
+
+
+class DenseClearanceWarning(UserWarning):
+    """Between the nodes the path comes closer to the terrain than h- (too few nodes)."""
+
+
+DENSE_TOLERANCE_M = 0.1
+"""How far below h- the dense re-check may go before :class:`DenseClearanceWarning` [m]."""
+
+
+def dense_path(
+    t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, step_m: float = 0.1
+) -> np.ndarray:
+    """Points on the :class:`HermiteCurve` of the nodes no more than about ``step_m`` [m] apart, shape (m, 3)."""
+    length = np.linalg.norm(np.diff(p_nodes, axis=0), axis=1)
+    parts = [np.array([t_nodes[0]])]
+    for i, d in enumerate(length):
+        m = max(2, math.ceil(1.5 * d / step_m))
+        parts.append(np.linspace(t_nodes[i], t_nodes[i + 1], m + 1)[1:])
+    p, _ = HermiteCurve(t_nodes, p_nodes, v_nodes)(np.concatenate(parts))
+    return p
+
+
+def dense_clearance(
+    terrain: Terrain, positions: np.ndarray, spacing_m: float | None = None
+) -> tuple[float, np.ndarray]:
+    """Minimum height above the raw DEM along a path, footprint included.
+
+    The path between the given points is the straight segment (pass
+    :func:`dense_path` points to check the curve the reference follows); it is
+    resampled every ``spacing_m`` and
+    each sample is compared with :meth:`Terrain.max_height_within` over the
+    footprint radius: the highest of the spline surface and the bilinear raw
+    DEM anywhere within the vehicle's radius.
+
+    Parameters
+    ----------
+    terrain : Terrain
+    positions : array_like, shape (n, 3)
+        Points of the path [m], e.g. :func:`dense_path`'s.
+    spacing_m : float, optional
+        Resampling distance [m]; default a quarter of the grid spacing, at most 0.25 m.
+
+    Returns
+    -------
+    min_agl : float
+        Smallest height above the terrain within the footprint [m].
+    where : numpy.ndarray, shape (3,)
+        Position of that minimum [m].
+
+    Raises
+    ------
+    ValueError
+        No positions, a shape other than (n, 3), non-finite positions or
+        ``spacing_m <= 0``.
+    """
+    positions = np.asarray(positions, float)
+    if positions.ndim != 2 or positions.shape[0] < 1 or positions.shape[1] != 3:
+        raise ValueError(f"dense_clearance: positions must have shape (n >= 1, 3), got {positions.shape}")
+    if not np.all(np.isfinite(positions)):
+        raise ValueError("dense_clearance: positions must be finite")
+    grid = terrain.raw_grid if terrain.raw_grid is not None else terrain.grid
+    res = min(grid.resolution)
+    step = spacing_m if spacing_m is not None else min(0.25, res / 4)
+    if not step > 0:
+        raise ValueError(f"dense_clearance: spacing_m must be > 0, got {spacing_m}")
+    seg = np.diff(positions, axis=0)
+    m = np.maximum(1, np.ceil(np.linalg.norm(seg, axis=1) / step)).astype(int)
+    # sample j of segment i at the fraction (j + 1) / m_i, all segments at once
+    i = np.repeat(np.arange(seg.shape[0]), m)
+    frac = (np.arange(i.size) - np.repeat(np.cumsum(m) - m, m) + 1) / m[i]
+    p = np.vstack([positions[:1], positions[i] + frac[:, None] * seg[i]])
+    agl = p[:, 2] - terrain.max_height_within(p[:, 0], p[:, 1], raw=True)
+    k = int(np.argmin(agl))
+    return float(agl[k]), p[k]

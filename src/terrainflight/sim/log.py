@@ -1,0 +1,363 @@
+"""The flight log: one row per control step, its statistics and its files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from terrainflight._util.files import atomic_write_text
+
+
+class ExitStatus(StrEnum):
+    """Why a simulated flight ended."""
+
+    COMPLETE = "complete"
+    """every phase ran to its end."""
+    CRASHED = "crashed"
+    """the vehicle hit the terrain."""
+    ABORTED = "aborted"
+    """stopped by the caller or a phase could not start (e.g. no setpoint at hand-over)."""
+    TIMEOUT = "timeout"
+    """a phase or the whole flight exceeded its time limit."""
+    UNSTABLE = "unstable"
+    """the state became non-finite or the vehicle turned over."""
+
+
+@dataclass(frozen=True)
+class LogInfo:
+    """Diagnostics an observer (e.g. an EKF running in every phase) adds to a log row."""
+
+    reference: np.ndarray | None = None
+    force_estimate: np.ndarray | None = None
+    extra: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class PhaseRecord:
+    """One phase of a flight: name, kind, start, end [s], status and reason."""
+
+    name: str
+    kind: str
+    start: float
+    end: float = math.nan
+    status: str = "running"
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "start": self.start,
+            "end": self.end,
+            "status": self.status,
+            "reason": self.reason,
+        }
+
+
+# --------------------------------------------------------------------------- #
+# Log
+# --------------------------------------------------------------------------- #
+LOG_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("t", "s", "time"),
+    ("x", "m", "true position east"),
+    ("y", "m", "true position north"),
+    ("z", "m", "true height (terrain datum)"),
+    ("vx", "m/s", "true velocity east"),
+    ("vy", "m/s", "true velocity north"),
+    ("vz", "m/s", "true velocity up"),
+    ("roll", "rad", "true roll"),
+    ("pitch", "rad", "true pitch"),
+    ("yaw", "rad", "true yaw"),
+    ("p_rate", "rad/s", "true body roll rate"),
+    ("q_rate", "rad/s", "true body pitch rate"),
+    ("r_rate", "rad/s", "true body yaw rate"),
+    ("x_est", "m", "estimated position east"),
+    ("y_est", "m", "estimated position north"),
+    ("z_est", "m", "estimated height"),
+    ("vx_est", "m/s", "estimated velocity east"),
+    ("vy_est", "m/s", "estimated velocity north"),
+    ("vz_est", "m/s", "estimated velocity up"),
+    ("roll_est", "rad", "estimated roll"),
+    ("pitch_est", "rad", "estimated pitch"),
+    ("yaw_est", "rad", "estimated yaw"),
+    ("x_ref", "m", "reference east (from the controller)"),
+    ("y_ref", "m", "reference north"),
+    ("z_ref", "m", "reference height"),
+    ("thrust_cmd", "m/s^2", "collective thrust setpoint per unit mass"),
+    ("roll_cmd", "rad", "roll setpoint"),
+    ("pitch_cmd", "rad", "pitch setpoint"),
+    ("yaw_cmd", "rad", "yaw setpoint"),
+    ("fx_est", "N", "estimated external force east (from the controller)"),
+    ("fy_est", "N", "estimated external force north"),
+    ("fz_est", "N", "estimated external force up"),
+    ("fx_true", "N", "true external force east (wind through drag + extra force)"),
+    ("fy_true", "N", "true external force north"),
+    ("fz_true", "N", "true external force up"),
+    ("wind_x", "m/s", "air velocity east"),
+    ("wind_y", "m/s", "air velocity north"),
+    ("wind_z", "m/s", "air velocity up"),
+    ("terrain_z", "m", "terrain height under the vehicle"),
+    ("clearance_z", "m", "footprint clearance height under the vehicle"),
+    ("agl", "m", "height above the footprint clearance surface"),
+    ("airborne", "-", "1 in the air, 0 on the ground"),
+    ("solve_time_ms", "ms", "controller time for this setpoint"),
+    ("controller_ok", "-", "1 setpoint ok, 0 controller fallback, empty no setpoint"),
+    ("rotor_min", "rad/s", "slowest rotor"),
+    ("rotor_max", "rad/s", "fastest rotor"),
+)
+"""Numeric columns of ``flight.csv``: name, unit, meaning (``phase`` and ``mode`` are text)."""
+
+_COL = {name: i for i, (name, _, _) in enumerate(LOG_COLUMNS)}
+_TEXT_COLUMNS = ("phase", "mode")
+
+
+def _finite(a: np.ndarray) -> np.ndarray:
+    return a[np.isfinite(a)]
+
+
+def _stat(values: np.ndarray, fn: Callable[[np.ndarray], float]) -> float | None:
+    v = _finite(np.asarray(values, float))
+    return float(fn(v)) if v.size else None
+
+
+class FlightLog:
+    """Everything recorded about one simulated flight.
+
+    Attributes
+    ----------
+    data : dict of str to numpy.ndarray
+        Numeric columns (:data:`LOG_COLUMNS` plus controller extras), one entry per control step.
+    phase, mode : list of str
+        Phase name and autopilot mode per row.
+    phases : list of PhaseRecord
+    events : list of dict
+        Mode changes, offboard losses, the crash (``t``, ``kind``, ``detail``).
+    exit_status : ExitStatus
+    reason : str
+        One-line diagnosis of why the flight ended.
+    meta : dict
+        Rates, wall time, real-time factor, wind, vehicle.
+    """
+
+    def __init__(
+        self,
+        data: dict[str, np.ndarray],
+        phase: list[str],
+        mode: list[str],
+        phases: list[PhaseRecord],
+        events: list[dict[str, Any]],
+        exit_status: ExitStatus,
+        reason: str,
+        meta: dict[str, Any],
+    ) -> None:
+        self.data = data
+        self.phase = phase
+        self.mode = mode
+        self.phases = phases
+        self.events = events
+        self.exit_status = exit_status
+        self.reason = reason
+        self.meta = meta
+
+    def __len__(self) -> int:
+        return len(self.phase)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[name]
+
+    @property
+    def columns(self) -> list[str]:
+        """All column names in CSV order."""
+        return ["t", *_TEXT_COLUMNS, *[c for c in self.data if c != "t"]]
+
+    def rows_in(self, phases: Sequence[str] | None) -> np.ndarray:
+        """Boolean mask of the rows whose phase is in ``phases`` (all rows for None)."""
+        if phases is None:
+            return np.ones(len(self), dtype=bool)
+        wanted = set(phases)
+        return np.array([p in wanted for p in self.phase], dtype=bool)
+
+    def tracking_error(self) -> np.ndarray:
+        """Distance from the true position to the reference [m] per row (NaN without reference)."""
+        d = np.column_stack([self.data[a] - self.data[f"{a}_ref"] for a in ("x", "y", "z")])
+        return np.linalg.norm(d, axis=1)
+
+    def summary(
+        self,
+        desired_agl_m: float | None = None,
+        tracking_phases: Sequence[str] | None = None,
+        agl_phases: Sequence[str] | None = None,
+    ) -> dict[str, Any]:
+        """The content of ``flight.json``.
+
+        Parameters
+        ----------
+        desired_agl_m : float, optional
+            Desired height above terrain for ``agl.rms_error_m`` [m].
+        tracking_phases : sequence of str, optional
+            Phases whose rows enter the tracking statistics (default: all rows with a reference).
+        agl_phases : sequence of str, optional
+            Phases whose rows enter the height statistics (default: all airborne rows).
+        """
+        d = self.data
+        err = self.tracking_error()
+        track_rows = self.rows_in(tracking_phases) & np.isfinite(err)
+        agl_rows = self.rows_in(agl_phases) & (d["airborne"] > 0.5)
+        agl = d["agl"][agl_rows]
+        agl_rms = None
+        if desired_agl_m is not None and np.isfinite(agl).any():
+            agl_rms = float(np.sqrt(np.mean((_finite(agl) - desired_agl_m) ** 2)))
+        solve = _finite(d["solve_time_ms"])
+        f_err = np.linalg.norm(
+            np.column_stack([d[f"f{a}_est"] - d[f"f{a}_true"] for a in ("x", "y", "z")]), axis=1
+        )
+        f_err = _finite(f_err)
+        ok = _finite(d["controller_ok"])
+        flying = d["airborne"] > 0.5
+        vmax = self.meta.get("rotor_speed_max")
+        saturated = float(np.mean(d["rotor_max"][flying] >= 0.99 * vmax)) if vmax and flying.any() else None
+        last = {k: float(d[k][-1]) if len(self) else None for k in ("x", "y", "z")}
+        return {
+            "exit_status": self.exit_status.value,
+            "reason": self.reason,
+            "phases": [p.as_dict() for p in self.phases],
+            "tracking": {
+                "rms_m": float(np.sqrt(np.mean(err[track_rows] ** 2))) if track_rows.any() else None,
+                "max_m": float(np.max(err[track_rows])) if track_rows.any() else None,
+                "samples": int(track_rows.sum()),
+            },
+            "agl": {
+                "min_m": _stat(agl, np.min),
+                "max_m": _stat(agl, np.max),
+                "rms_error_m": agl_rms,
+                "desired_m": desired_agl_m,
+            },
+            "mpc": {
+                "solve_time_ms": {
+                    "p50": float(np.percentile(solve, 50)) if solve.size else None,
+                    "p99": float(np.percentile(solve, 99)) if solve.size else None,
+                    "max": float(np.max(solve)) if solve.size else None,
+                },
+                "failures": int(np.sum(ok < 0.5)),
+                "setpoints": int(ok.size),
+            },
+            "ekf": {
+                "force_rms_error_n": float(np.sqrt(np.mean(f_err**2))) if f_err.size else None,
+                "samples": int(f_err.size),
+            },
+            "sim": {k: self.meta[k] for k in self.meta if k not in ("wind", "vehicle")},
+            "rotors": {"saturated_fraction": saturated},
+            "wind": self.meta.get("wind"),
+            "vehicle": self.meta.get("vehicle"),
+            "final_position_m": last,
+            "events": self.events,
+        }
+
+    def write(
+        self, out_dir: str | Path, summary: Mapping[str, Any] | None = None, **summary_kwargs: Any
+    ) -> tuple[Path, Path]:
+        """Write ``flight.json`` and ``flight.csv`` into ``out_dir`` (created), atomically.
+
+        Parameters
+        ----------
+        out_dir : str or Path
+        summary : mapping, optional
+            Extra top-level keys merged into ``flight.json`` (e.g. the mission's own figures).
+        **summary_kwargs
+            Passed to :meth:`summary`.
+
+        Returns
+        -------
+        (Path, Path)
+            The JSON and CSV files.
+        """
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        content = self.summary(**summary_kwargs)
+        if summary:
+            content.update(summary)
+        json_path, csv_path = out / "flight.json", out / "flight.csv"
+        atomic_write_text(
+            json_path, json.dumps(_no_nan(content), indent=2, default=_json_default, allow_nan=False) + "\n"
+        )
+        cols = self.columns
+        numeric = [c for c in cols if c not in _TEXT_COLUMNS]
+        arr = np.column_stack([self.data[c] for c in numeric]) if len(self) else np.zeros((0, len(numeric)))
+        lines = [",".join(cols)]
+        for i in range(len(self)):
+            vals = {c: arr[i, j] for j, c in enumerate(numeric)}
+            cells = []
+            for c in cols:
+                if c == "phase":
+                    cells.append(self.phase[i])
+                elif c == "mode":
+                    cells.append(self.mode[i])
+                else:
+                    v = vals[c]
+                    cells.append("" if not math.isfinite(v) else f"{v:.10g}")
+            lines.append(",".join(cells))
+        atomic_write_text(csv_path, "\n".join(lines) + "\n")
+        return json_path, csv_path
+
+    @classmethod
+    def read(cls, out_dir: str | Path) -> FlightLog:
+        """Load a log written by :meth:`write` (``flight.csv`` + ``flight.json``)."""
+        out = Path(out_dir)
+        meta_json = json.loads((out / "flight.json").read_text())
+        with (out / "flight.csv").open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        header, body = rows[0], rows[1:]
+        data: dict[str, np.ndarray] = {}
+        phase = [r[header.index("phase")] for r in body]
+        mode = [r[header.index("mode")] for r in body]
+        for j, c in enumerate(header):
+            if c in _TEXT_COLUMNS:
+                continue
+            data[c] = np.array([float(r[j]) if r[j] != "" else math.nan for r in body])
+        phases = [
+            PhaseRecord(**{**p, "end": math.nan if p.get("end") is None else p["end"]})
+            for p in meta_json.get("phases", [])
+        ]
+        meta = dict(meta_json.get("sim", {}))
+        meta["wind"] = meta_json.get("wind")
+        meta["vehicle"] = meta_json.get("vehicle")
+        return cls(
+            data,
+            phase,
+            mode,
+            phases,
+            meta_json.get("events", []),
+            ExitStatus(meta_json["exit_status"]),
+            meta_json.get("reason", ""),
+            meta,
+        )
+
+
+def _no_nan(o: Any) -> Any:
+    """Replace non-finite floats by None (strict JSON) throughout a nested structure."""
+    if isinstance(o, dict):
+        return {k: _no_nan(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_no_nan(v) for v in o]
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    if isinstance(o, np.ndarray):
+        return _no_nan(o.tolist())
+    return o
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

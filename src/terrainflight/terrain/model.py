@@ -1,0 +1,250 @@
+"""The terrain a mission flies over: surfaces in the local ENU frame plus its georeference."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from terrainflight.config import SyntheticTerrain
+from terrainflight.errors import InputError
+from terrainflight.terrain.surface import Grid, Surface, _disk_stencil
+
+
+# --------------------------------------------------------------------------- #
+# the terrain object
+# --------------------------------------------------------------------------- #
+@dataclass
+class Terrain:
+    """Terrain in the local frame with its georeference.
+
+    Parameters
+    ----------
+    grid : Grid
+        The (filled, cropped, possibly resampled) planning grid [m].
+    surface : Surface
+        B-spline of ``grid``.
+    clearance : Surface
+        Surface the planner keeps its height above: the footprint-dilated
+        terrain, or ``surface`` itself for a point vehicle.
+    crs : str or None
+        Metric CRS of the local frame (e.g. ``"EPSG:32611"``); None for a
+        synthetic terrain.
+    origin : tuple of float
+        CRS coordinates ``(x, y)`` of the local origin [m]: CRS = local + origin.
+    origin_lonlat : tuple of float or None
+        WGS84 longitude, latitude of the origin [deg].
+    footprint_radius_m : float
+        Vehicle radius used for the clearance surface [m] (0 for a point vehicle).
+    source : str
+        Where the terrain came from (file name or ``synthetic:<kind>``).
+    raw_grid : Grid or None
+        The filled, cropped grid at the DEM's own resolution (equal to
+        ``grid`` unless resampled) [m].
+    waypoints_local : numpy.ndarray or None, shape (K, 2)
+        The mission's waypoints in the local frame [m] (set by :func:`load_terrain`).
+    dem_crs : str or None
+        The DEM file's own CRS (what waypoint CRS ``'dem'`` means).
+    footprint_margin_m : float
+        Horizontal margin added to the radius in the clearance surface [m].
+    clearance_grid : Grid or None
+        Nodes of the clearance surface [m].
+    synthetic : SyntheticTerrain or None
+        The specification of a synthetic terrain (its exact shape).
+    notes : list of str
+        What loading did (reprojection, filled holes, unit conversion, ...).
+    timings : dict of str to float
+        Wall-clock time of the loading steps [s] (``read_s``, ``fill_resample_s``,
+        ``fit_s``, ``clearance_s``, ``total_s``).
+    """
+
+    grid: Grid
+    surface: Surface
+    clearance: Surface
+    crs: str | None = None
+    origin: tuple[float, float] = (0.0, 0.0)
+    origin_lonlat: tuple[float, float] | None = None
+    footprint_radius_m: float = 0.0
+    source: str = ""
+    raw_grid: Grid | None = field(default=None, repr=False)
+    waypoints_local: np.ndarray | None = field(default=None, repr=False)
+    dem_crs: str | None = None
+    footprint_margin_m: float = 0.0
+    clearance_grid: Grid | None = field(default=None, repr=False)
+    synthetic: SyntheticTerrain | None = None
+    notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    _transformers: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    # -- heights ------------------------------------------------------------ #
+    def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Raw terrain height [m] at local ``(x, y)`` [m] (B-spline surface)."""
+        return self.surface.height(x, y)
+
+    def gradient(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Terrain slope ``(dh/dx, dh/dy)`` [m/m] at local ``(x, y)`` [m]."""
+        return self.surface.gradient(x, y)
+
+    def clearance_height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Clearance-surface height [m] at local ``(x, y)`` [m]."""
+        return self.clearance.height(x, y)
+
+    def raw_height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Bilinear interpolation of the DEM's own nodes [m] at local ``(x, y)`` [m]."""
+        return (self.raw_grid or self.grid).bilinear(x, y)
+
+    def max_height_within(
+        self,
+        x: np.ndarray | float,
+        y: np.ndarray | float,
+        radius_m: float | None = None,
+        raw: bool = False,
+    ) -> np.ndarray:
+        """Highest terrain within a disk around each point [m]: what a vehicle of that radius could touch.
+
+        The maximum of the terrain surface over a polar stencil filling the
+        disk (centre plus rings, spacing a quarter of the radius or of the grid
+        cell, whichever is smaller).
+
+        Parameters
+        ----------
+        x, y : array_like
+            Local coordinates [m]; broadcast.
+        radius_m : float, optional
+            Disk radius [m]; default the footprint radius (0 for a point).
+        raw : bool
+            Also take the bilinear raw DEM (:meth:`raw_height`) into account.
+        """
+        r = self.footprint_radius_m if radius_m is None else float(radius_m)
+        xb, yb = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        offsets = _disk_stencil(r, max(0.25 * min(r, *self.grid.resolution), 1e-3))
+        px = xb.reshape(-1, 1) + offsets[:, 0]
+        py = yb.reshape(-1, 1) + offsets[:, 1]
+        h = self.height(px, py)
+        if raw:
+            h = np.maximum(h, self.raw_height(px, py))
+        return h.max(axis=1).reshape(xb.shape)
+
+    def casadi_height(self) -> ca.Function:
+        """CasADi ``terrain(x, y) -> h`` of the raw surface (built once)."""
+        return self.surface.casadi_function("terrain")
+
+    def casadi_clearance(self) -> ca.Function:
+        """CasADi ``clearance(x, y) -> h`` of the clearance surface (built once)."""
+        return self.clearance.casadi_function("clearance")
+
+    # -- coordinates -------------------------------------------------------- #
+    def _transformer(self, other: str) -> Any:
+        """pyproj transformer from :attr:`crs` to ``other`` (cached; used both ways for exact round trips)."""
+        if other not in self._transformers:
+            from pyproj import Transformer
+            from pyproj.exceptions import CRSError
+
+            try:
+                self._transformers[other] = Transformer.from_crs(self.crs, other, always_xy=True)
+            except CRSError:
+                raise InputError(f"waypoints.crs: unknown CRS {other!r}") from None
+        return self._transformers[other]
+
+    def to_local(self, points: np.ndarray | list, crs: str = "local") -> np.ndarray:
+        """Convert points to the local frame.
+
+        Parameters
+        ----------
+        points : array_like, shape (N, 2)
+            ``(x, y)`` in ``crs``; ``(lon, lat)`` [deg] for geographic CRSs.
+        crs : str
+            ``'local'`` (already local), ``'dem'`` (the DEM file's CRS) or any
+            CRS pyproj understands (``'EPSG:4326'``, ``'EPSG:32611'``, ...).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, 2)
+            Local ``(x, y)`` [m].
+
+        Raises
+        ------
+        InputError
+            Unknown CRS, or a CRS other than ``'local'`` on a terrain without
+            georeference.
+        """
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        key = crs.strip()
+        if key.lower() == "local":
+            return pts.copy()
+        if key.lower() == "dem":
+            if self.crs is None:  # no georeference: the DEM frame is local + origin
+                return pts - np.asarray(self.origin)
+            key = self.dem_crs or self.crs
+        if self.crs is None:
+            raise InputError(f"waypoints.crs: {crs} needs a georeferenced DEM; {self.source} has none")
+        return _inverse_transform(self._transformer(key), pts) - np.asarray(self.origin)
+
+    def to_crs(self, xy: np.ndarray | list) -> np.ndarray:
+        """Local ``(x, y)`` [m], shape (N, 2), to coordinates of :attr:`crs` [m]."""
+        return np.atleast_2d(np.asarray(xy, dtype=float)) + np.asarray(self.origin)
+
+    def to_lonlat(self, xy: np.ndarray | list) -> np.ndarray:
+        """Local ``(x, y)`` [m], shape (N, 2), to WGS84 ``(lon, lat)`` [deg], shape (N, 2).
+
+        Raises
+        ------
+        InputError
+            For a terrain without georeference (synthetic).
+        """
+        if self.crs is None:
+            raise InputError(f"{self.source}: terrain has no georeference; no longitude/latitude")
+        c = self.to_crs(xy)
+        lon, lat = self._transformer("EPSG:4326").transform(c[:, 0], c[:, 1])
+        return np.column_stack([lon, lat])
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready description: source, CRS, origin, grid and footprint."""
+        x0, y0, x1, y1 = self.grid.bounds
+        return {
+            "source": self.source,
+            "crs": self.crs,
+            "dem_crs": self.dem_crs,
+            "origin": {
+                "x": self.origin[0],
+                "y": self.origin[1],
+                "lon": None if self.origin_lonlat is None else self.origin_lonlat[0],
+                "lat": None if self.origin_lonlat is None else self.origin_lonlat[1],
+            },
+            "grid": {
+                "shape": list(self.grid.shape),
+                "resolution_m": list(self.grid.resolution),
+                "bounds_m": [x0, y0, x1, y1],
+                "z_min_m": float(np.min(self.grid.z)),
+                "z_max_m": float(np.max(self.grid.z)),
+            },
+            "footprint": {"radius_m": self.footprint_radius_m, "margin_m": self.footprint_margin_m},
+            "notes": list(self.notes),
+        }
+
+
+# --------------------------------------------------------------------------- #
+# DEM files
+# --------------------------------------------------------------------------- #
+def _inverse_transform(tr: Any, points: np.ndarray, rounds: int = 2) -> np.ndarray:
+    """Run a pyproj transformer backwards so that running it forwards gives ``points`` back.
+
+    A 2-D datum shift (e.g. CH1903 -> WGS 84 by Helmert) drops the ellipsoid
+    height it creates, so PROJ's inverse is off by about a millimetre. A
+    fixed-point refinement ``q <- q0 - (inv(fwd(q)) - q)`` makes the local
+    frame the exact inverse of :meth:`Terrain.to_lonlat` (round trips to ~1e-9 m).
+    """
+
+    def inv(p: np.ndarray) -> np.ndarray:
+        return np.column_stack(tr.transform(p[:, 0], p[:, 1], direction="INVERSE"))
+
+    def fwd(q: np.ndarray) -> np.ndarray:
+        return np.column_stack(tr.transform(q[:, 0], q[:, 1]))
+
+    q0 = inv(points)
+    q = q0
+    for _ in range(rounds):
+        q = q0 - (inv(fwd(q)) - q)
+    return q

@@ -1,0 +1,522 @@
+"""Cubic B-spline terrain surfaces and the footprint clearance surface."""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy import ndimage
+from scipy.interpolate import RectBivariateSpline
+
+#: Vertical safety added to clearance nodes that the conservative correction raises [m].
+CLEARANCE_EPS_M = 1e-3
+#: Vertical allowance added to the clearance target for sampling between lattice points [m].
+CLEARANCE_VERTICAL_M = 0.01
+#: Deficit of the clearance spline below its target that counts as none (within the vertical allowance) [m].
+CLEARANCE_TOL_M = 1e-3
+#: Factor on the deficit by which nodes beside a dip are raised (> 1 converges in fewer rounds).
+CLEARANCE_OVERSHOOT = 1.25
+#: Rounds of local correction before the clearance surface is shifted globally.
+CLEARANCE_ROUNDS = 3
+
+
+# --------------------------------------------------------------------------- #
+# grids and surfaces
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class Grid:
+    """A regular elevation grid in the local frame.
+
+    Parameters
+    ----------
+    x : numpy.ndarray, shape (nx,)
+        Node coordinates east [m], strictly increasing.
+    y : numpy.ndarray, shape (ny,)
+        Node coordinates north [m], strictly increasing.
+    z : numpy.ndarray, shape (ny, nx)
+        Elevation at ``(x[i], y[j])`` in ``z[j, i]`` [m]; NaN marks nodata.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.z.shape != (self.y.size, self.x.size):
+            raise ValueError(f"grid shape {self.z.shape} does not match ({self.y.size}, {self.x.size})")
+        if np.any(np.diff(self.x) <= 0) or np.any(np.diff(self.y) <= 0):
+            raise ValueError("grid coordinates must be strictly increasing")
+
+    @property
+    def resolution(self) -> tuple[float, float]:
+        """Mean node spacing east, north [m]."""
+        return (float(np.mean(np.diff(self.x))), float(np.mean(np.diff(self.y))))
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` of the nodes [m]."""
+        return (float(self.x[0]), float(self.y[0]), float(self.x[-1]), float(self.y[-1]))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(ny, nx)`` number of nodes north, east."""
+        return (self.y.size, self.x.size)
+
+    def contains(self, x: float, y: float, margin: float = 0.0) -> bool:
+        """Whether ``(x, y)`` lies inside the grid shrunk by ``margin`` [m]."""
+        x0, y0, x1, y1 = self.bounds
+        return (x0 + margin <= x <= x1 - margin) and (y0 + margin <= y <= y1 - margin)
+
+    def bilinear(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Piecewise bilinear interpolation of the nodes [m] at ``(x, y)`` [m].
+
+        This is the "raw DEM" between nodes; points outside are clamped to
+        the edge. Inputs broadcast.
+        """
+        xb, yb = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        ci = np.interp(xb.ravel(), self.x, np.arange(self.x.size))
+        rj = np.interp(yb.ravel(), self.y, np.arange(self.y.size))
+        out = ndimage.map_coordinates(self.z, [rj, ci], order=1, mode="nearest", prefilter=False)
+        return out.reshape(xb.shape)
+
+
+def _cubic_basis(knots: list[float], u: float) -> tuple[int, tuple[float, float, float, float]]:
+    """Knot span ``i`` and the four non-zero cubic B-spline basis values at ``u``.
+
+    De Boor's recursion (Piegl and Tiller, algorithm A2.2); the span is the
+    last ``i`` with ``knots[i] <= u < knots[i+1]``, limited to the valid range.
+    """
+    n = len(knots) - 5  # index of the last basis function
+    i = bisect.bisect_right(knots, u) - 1
+    i = 3 if i < 3 else (n if i > n else i)
+    left = [0.0] * 4
+    right = [0.0] * 4
+    b = [1.0, 0.0, 0.0, 0.0]
+    for d in range(1, 4):
+        left[d] = u - knots[i + 1 - d]
+        right[d] = knots[i + d] - u
+        saved = 0.0
+        for r in range(d):
+            den = right[r + 1] + left[d - r]
+            tmp = b[r] / den if den != 0.0 else 0.0
+            b[r] = saved + right[r + 1] * tmp
+            saved = left[d - r] * tmp
+        b[d] = saved
+    return i, (b[0], b[1], b[2], b[3])
+
+
+def _span_polynomials(knots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Power-basis coefficients of the four cubic B-splines that are non-zero on each span.
+
+    Returns
+    -------
+    lo, width : numpy.ndarray, shape (S,)
+        Left knot and width of each span ``i = 3 .. n`` (the valid spans of the spline).
+    poly : numpy.ndarray, shape (S, 4, 4)
+        ``poly[s, a, k]``: basis function ``i - 3 + a`` on span ``s`` is
+        ``sum_k poly[s, a, k] * sigma**k`` with ``sigma = (u - lo[s]) / width[s]``
+        (found from four exact de Boor evaluations per span; the local scaling keeps
+        the fit well conditioned). Zero-width spans get zero polynomials.
+    """
+    tk = knots.tolist()
+    n = len(tk) - 5
+    spans = np.arange(3, n + 1)
+    lo = knots[spans]
+    width = knots[spans + 1] - lo
+    sig = np.array([0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0])
+    vander_inv = np.linalg.inv(np.vander(sig, 4, increasing=True))
+    poly = np.zeros((spans.size, 4, 4))
+    for s_i, (i, a, w) in enumerate(zip(spans, lo, width, strict=True)):
+        if w <= 0.0:
+            continue
+        vals = np.empty((4, 4))  # (sample, basis)
+        for r, sg in enumerate(sig):
+            u = min(a + sg * w, float(np.nextafter(a + w, a)))  # stay inside span i at its right end
+            j, b = _cubic_basis(tk, u)
+            assert j == i
+            vals[r] = b
+        poly[s_i] = (vander_inv @ vals).T
+    return lo, np.where(width > 0.0, width, 1.0), poly
+
+
+class Surface:
+    """Tensor-product cubic B-spline surface ``h(x, y)`` fitted to a :class:`Grid`.
+
+    Parameters
+    ----------
+    grid : Grid
+        Elevation grid without NaN.
+    smoothing : float, optional
+        scipy's smoothing factor ``s``; 0 interpolates the nodes exactly.
+    """
+
+    degree = 3
+
+    def __init__(self, grid: Grid, smoothing: float = 0.0) -> None:
+        if not np.all(np.isfinite(grid.z)):
+            raise ValueError("cannot fit a surface to a grid with nodata; fill it first")
+        if grid.x.size < 4 or grid.y.size < 4:
+            raise ValueError("a cubic surface needs at least 4 x 4 grid nodes")
+        self.grid = grid
+        self._spline = RectBivariateSpline(grid.x, grid.y, grid.z.T, kx=3, ky=3, s=smoothing)
+        self.knots_x, self.knots_y = (np.asarray(k) for k in self._spline.get_knots())
+        # scipy's full knot vectors (with repeated boundary knots) and coefficients
+        tx, ty, c = self._spline.tck
+        self._tx, self._ty = np.asarray(tx), np.asarray(ty)
+        ncx, ncy = self._tx.size - 4, self._ty.size - 4
+        self._coeffs = np.asarray(c).reshape(ncx, ncy)
+        self._casadi: dict[str, ca.Function] = {}
+        self._scalar: tuple | None = None
+        self._poly: tuple | None = None
+        self._four = np.arange(4)
+
+    # -- numeric ------------------------------------------------------------ #
+    def _clip(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x0, y0, x1, y1 = self.grid.bounds
+        return np.clip(x, x0, x1), np.clip(y, y0, y1)
+
+    def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Surface height [m] at points ``(x, y)`` [m]; inputs broadcast.
+
+        Points outside the grid are clamped to its edge.
+        """
+        xb, yb = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        xc, yc = self._clip(xb.ravel(), yb.ravel())
+        return self._spline.ev(xc, yc).reshape(xb.shape)
+
+    def height_at(self, x: float, y: float) -> float:
+        """Surface height [m] at one point ``(x, y)`` [m], clamped to the grid.
+
+        The same value as :meth:`height`, evaluated in plain Python (de Boor's
+        basis recursion on the fitted knots and coefficients): about four times
+        faster for a single point, which is what a simulation loop asks for.
+        """
+        if self._scalar is None:
+            self._scalar = (
+                self._tx.tolist(),
+                self._ty.tolist(),
+                self._coeffs.tolist(),
+                self.grid.bounds,
+            )
+        tx, ty, c, (x0, y0, x1, y1) = self._scalar
+        x = x0 if x < x0 else (x1 if x > x1 else x)
+        y = y0 if y < y0 else (y1 if y > y1 else y)
+        i, bx = _cubic_basis(tx, x)
+        j, by = _cubic_basis(ty, y)
+        h = 0.0
+        for a in range(4):
+            row = c[i - 3 + a]
+            h += bx[a] * (by[0] * row[j - 3] + by[1] * row[j - 2] + by[2] * row[j - 1] + by[3] * row[j])
+        return h
+
+    def derivatives(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Height and its first and second derivatives at many points at once.
+
+        Vectorized de Boor on the fitted knots and coefficients through per-span
+        power-basis polynomials: one gather of the 4 x 4 coefficient patch per
+        point, the same spline as :meth:`height` (to rounding). Points outside
+        the grid are clamped to its edge and get zero derivatives across it, as
+        clamping the inputs does in CasADi.
+
+        Parameters
+        ----------
+        x, y : numpy.ndarray, shape (n,)
+            Points [m].
+
+        Returns
+        -------
+        numpy.ndarray, shape (n, 6)
+            Columns ``h`` [m], ``dh/dx``, ``dh/dy`` [m/m], ``d2h/dx2``,
+            ``d2h/dxdy``, ``d2h/dy2`` [1/m].
+        """
+        if self._poly is None:
+            self._poly = (_span_polynomials(self._tx), _span_polynomials(self._ty))
+        sx, sy = self._poly
+        x = np.asarray(x, float).ravel()
+        y = np.asarray(y, float).ravel()
+        xc, yc = self._clip(x, y)
+        bx, ix = self._basis(*sx, xc)  # 3 x (n, 4): value, d/dx, d2/dx2 of the 4 basis functions
+        by, iy = self._basis(*sy, yc)
+        ncy = self._coeffs.shape[1]
+        flat = (ix[:, None, None] + self._four[None, :, None]) * ncy + (
+            iy[:, None, None] + self._four[None, None, :]
+        )
+        patch = self._coeffs.ravel().take(flat)  # (n, 4, 4)
+        cy = [np.einsum("nab,nb->na", patch, b) for b in by]  # patch contracted with the y basis
+        out = np.empty((x.size, 6))
+        for col, (dx, dy) in enumerate(((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))):
+            out[:, col] = np.einsum("na,na->n", bx[dx], cy[dy])
+        x0, y0, x1, y1 = self.grid.bounds
+        outside_x = (x < x0) | (x > x1)
+        outside_y = (y < y0) | (y > y1)
+        out[np.ix_(outside_x, [1, 3, 4])] = 0.0
+        out[np.ix_(outside_y, [2, 4, 5])] = 0.0
+        return out
+
+    @staticmethod
+    def _basis(
+        lo: np.ndarray, width: np.ndarray, poly: np.ndarray, u: np.ndarray
+    ) -> tuple[list[np.ndarray], np.ndarray]:
+        """Basis values and derivatives (three arrays (n, 4)) at ``u``, and the first coefficient index."""
+        s = np.clip(np.searchsorted(lo, u, side="right") - 1, 0, lo.size - 1)
+        w = width[s][:, None]
+        sg = ((u - lo[s]) / width[s])[:, None]
+        p = poly[s]  # (n, 4 basis, 4 powers)
+        p1, p2, p3 = p[..., 1], p[..., 2], p[..., 3]
+        value = p[..., 0] + sg * (p1 + sg * (p2 + sg * p3))
+        d1 = (p1 + sg * (2.0 * p2 + 3.0 * sg * p3)) / w
+        d2 = (2.0 * p2 + 6.0 * sg * p3) / (w * w)
+        return [value, d1, d2], s
+
+    def gradient(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Partial derivatives ``(dh/dx, dh/dy)`` [m/m] at ``(x, y)`` [m]."""
+        xb, yb = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        xc, yc = self._clip(xb.ravel(), yb.ravel())
+        gx = self._spline.ev(xc, yc, dx=1).reshape(xb.shape)
+        gy = self._spline.ev(xc, yc, dy=1).reshape(xb.shape)
+        return gx, gy
+
+    def height_grid(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Heights on the tensor grid ``x`` (nx,) by ``y`` (ny,) [m], shape (ny, nx).
+
+        Much faster than :meth:`height` on meshgrids; ``x`` and ``y`` must be
+        increasing and are clamped to the grid.
+        """
+        xc, yc = self._clip(np.asarray(x, float), np.asarray(y, float))
+        return self._spline(xc, yc, grid=True).T
+
+    def gradient_grid(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dh/dx, dh/dy)`` [m/m] on the tensor grid ``x`` by ``y``, each shape (ny, nx)."""
+        xc, yc = self._clip(np.asarray(x, float), np.asarray(y, float))
+        return self._spline(xc, yc, dx=1, grid=True).T, self._spline(xc, yc, dy=1, grid=True).T
+
+    # -- symbolic ----------------------------------------------------------- #
+    def casadi_function(self, name: str = "terrain") -> ca.Function:
+        """CasADi function ``name(x, y) -> h`` with exact derivatives.
+
+        Built once per name with ``casadi.Function.bspline`` from scipy's
+        knots and coefficients; inputs are clamped to the grid so the solver
+        never evaluates outside the fitted area.
+        """
+        if name not in self._casadi:
+            coeffs = self._coeffs.ravel(order="F")  # CasADi: first dimension fastest
+            bs = ca.Function.bspline(
+                f"{name}_bspline", [self._tx.tolist(), self._ty.tolist()], coeffs.tolist(), [3, 3], 1, {}
+            )
+            xs, ys = ca.MX.sym("x"), ca.MX.sym("y")
+            x0, y0, x1, y1 = self.grid.bounds
+            xy = ca.vertcat(ca.fmin(ca.fmax(xs, x0), x1), ca.fmin(ca.fmax(ys, y0), y1))
+            self._casadi[name] = ca.Function(name, [xs, ys], [bs(xy)], ["x", "y"], ["h"])
+        return self._casadi[name]
+
+
+# --------------------------------------------------------------------------- #
+# numerical building blocks
+# --------------------------------------------------------------------------- #
+def _disk_stencil(radius: float, spacing: float) -> np.ndarray:
+    """Offsets (M, 2) [m] of a polar stencil filling a disk: centre plus rings."""
+    pts = [(0.0, 0.0)]
+    if radius > 0:
+        rings = max(1, math.ceil(radius / spacing))
+        for k in range(1, rings + 1):
+            rk = radius * k / rings
+            n = max(6, math.ceil(2 * math.pi * rk / spacing))
+            a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+            pts.extend(zip(rk * np.cos(a), rk * np.sin(a), strict=True))
+    return np.asarray(pts)
+
+
+def disk_max_filter(z: np.ndarray, dx: float, dy: float, radius: float) -> np.ndarray:
+    """Maximum of ``z`` over a disk of ``radius`` [m] around every node.
+
+    A morphological dilation on a regular grid with spacings ``dx`` (columns)
+    and ``dy`` (rows) [m]: the disk is a stack of row segments, each a 1-D
+    running maximum (van Herk, O(n) per row offset). Edge values are
+    replicated beyond the grid.
+
+    Parameters
+    ----------
+    z : numpy.ndarray, shape (ny, nx)
+    dx, dy : float
+        Node spacing [m].
+    radius : float
+        Disk radius [m]; nodes at distance <= radius count.
+
+    Returns
+    -------
+    numpy.ndarray, shape (ny, nx)
+    """
+    ny, _ = z.shape
+    m = math.floor(radius / dy + 1e-9)
+    out = z.copy()
+    rows = np.arange(ny)
+    cache: dict[int, np.ndarray] = {}
+    for j in range(-m, m + 1):
+        half = math.floor(math.sqrt(max(radius**2 - (j * dy) ** 2, 0.0)) / dx + 1e-9)
+        if half not in cache:
+            cache[half] = (
+                z if half == 0 else ndimage.maximum_filter1d(z, 2 * half + 1, axis=1, mode="nearest")
+            )
+        h = cache[half]
+        np.maximum(out, h[np.clip(rows + j, 0, ny - 1)], out=out)
+    return out
+
+
+def _lattice(v: np.ndarray) -> np.ndarray:
+    """Nodes and the midpoints between them, shape (2 n - 1,)."""
+    out = np.empty(2 * v.size - 1)
+    out[0::2] = v
+    out[1::2] = 0.5 * (v[:-1] + v[1:])
+    return out
+
+
+def _dip_allowance(f: np.ndarray) -> np.ndarray:
+    """How far a smooth surface sampled as ``f`` (regular lattice) may dip between samples [m].
+
+    Per axis and interval, a parabola through the two samples with the local
+    convexity (largest second difference ``c`` of its end samples) dips below
+    the lower sample by ``c / 8 * (1 - 2 d / c)^2`` when ``d = |f1 - f0| < c / 2``
+    (an interior minimum), else not at all. Each sample gets the larger dip of
+    the intervals beside it, summed over the two axes. ``_dip_allowance(-f)``
+    is how far the surface may rise above its samples. Computed in float32
+    (meant for small quantities such as differences of two surfaces).
+    """
+    f = np.asarray(f, dtype=np.float32)
+    out = np.zeros(f.shape, dtype=np.float32)
+    for axis in (0, 1):
+        g = f if axis == 0 else np.ascontiguousarray(f.T)
+        n = g.shape[0]
+        if n < 3:
+            continue
+        curv = np.zeros_like(g)
+        np.subtract(g[:-2] + g[2:], 2 * g[1:-1], out=curv[1:-1])
+        np.maximum(curv, 0.0, out=curv)
+        c = np.maximum(curv[:-1], curv[1:])  # per interval
+        d = np.abs(g[1:] - g[:-1])
+        # (1 - 2 d / c)^+ ^2 * c / 8, zero where c == 0
+        q = np.divide(d, c, out=np.full_like(c, np.inf), where=c > 0)
+        np.multiply(q, -2.0, out=q)
+        q += 1.0
+        np.maximum(q, 0.0, out=q)
+        dip = q * q * c * 0.125
+        side = np.empty_like(g)
+        side[0] = dip[0]
+        side[-1] = dip[-1]
+        np.maximum(dip[:-1], dip[1:], out=side[1:-1])  # the larger of the intervals on both sides
+        out += side if axis == 0 else side.T
+    return out
+
+
+def _deficit(clear_l: np.ndarray, target_l: np.ndarray) -> np.ndarray:
+    """How far the clearance may lie below the target around each lattice sample [m] (<= 0: safe)."""
+    excess = clear_l - target_l
+    return _dip_allowance(excess) - excess
+
+
+def _fine_bump(clear: Surface, fine: Grid, g: Grid) -> np.ndarray:
+    """Deficit of ``clear`` below the point targets ``fine`` (finer grid), on the corners of their cells."""
+    d = np.maximum(fine.z + CLEARANCE_VERTICAL_M - clear.height_grid(fine.x, fine.y), 0.0)
+    ci = np.clip(np.searchsorted(g.x, fine.x) - 1, 0, g.x.size - 2)
+    cj = np.clip(np.searchsorted(g.y, fine.y) - 1, 0, g.y.size - 2)
+    jj, ii = np.meshgrid(cj, ci, indexing="ij")
+    bump = np.zeros(g.shape)
+    for oj in (0, 1):
+        for oi in (0, 1):
+            np.maximum.at(bump, (jj + oj, ii + oi), d)
+    return bump
+
+
+def clearance_surface(
+    surface: Surface,
+    radius_m: float,
+    base: Grid | None = None,
+    fine: Grid | None = None,
+) -> tuple[Surface, Grid, list[str]]:
+    """Footprint clearance surface: the highest terrain within ``radius_m``, fitted as a B-spline.
+
+    The target is the maximum of the terrain surface over a disk of
+    ``radius_m`` around every point, sampled on the lattice of nodes and cell
+    midpoints (spacing h/2): by a disk maximum filter of the lattice samples
+    (radius widened by the lattice half-diagonal) when the disk is larger than
+    the lattice, else by a polar stencil of the disk around every sample; a
+    curvature allowance covers peaks between samples.
+
+    1. Nodes: the target at the nodes (the maximum filter *before* the fit),
+       never below the terrain nodes nor ``base`` (the DEM's own nodes dilated
+       at their resolution, when the planning grid was resampled).
+    2. Fit an interpolating cubic B-spline to them.
+    3. Conservative correction: where the fitted spline's lower envelope dips
+       below the target on the lattice (spline ringing next to steps), the
+       nodes beside the dip are raised and the spline refitted; after
+       ``CLEARANCE_ROUNDS`` rounds any remaining deficit is removed by a global
+       shift (exact for an interpolating spline).
+
+    Parameters
+    ----------
+    surface : Surface
+        The terrain surface (planning grid).
+    radius_m : float
+        Vehicle radius plus margin [m].
+    base : Grid, optional
+        Lower bound of the nodes on ``surface.grid`` [m].
+    fine : Grid, optional
+        Point targets on a finer grid (the DEM's own nodes dilated at their
+        resolution, when the planning grid is coarser) that the clearance
+        surface must not pass below [m].
+
+    Returns
+    -------
+    (Surface, Grid, list of str)
+        Clearance surface, its nodes, notes.
+    """
+    g = surface.grid
+    dx, dy = g.resolution
+    xl, yl = _lattice(g.x), _lattice(g.y)
+    hx, hy = 0.5 * dx, 0.5 * dy
+    half_diag = 0.5 * math.hypot(hx, hy)
+    if radius_m >= 2 * half_diag:
+        # lattice finer than the disk: disk maximum over lattice samples, radius widened by
+        # the half-diagonal so that no point of the disk is farther than that from a sample
+        spline_l = surface.height_grid(xl, yl)
+        peaks = spline_l + _dip_allowance(-spline_l)  # the surface may peak between samples
+        target = disk_max_filter(peaks, hx, hy, radius_m + half_diag)
+    else:
+        # disk smaller than a cell (coarse DEM): maximum over a polar stencil around every sample
+        # (the rim in the steepest-ascent direction, h + r |grad h|, is exact for a plane)
+        gx, gy = surface.gradient_grid(xl, yl)
+        target = surface.height_grid(xl, yl) + radius_m * np.hypot(gx, gy)
+        for ox, oy in _disk_stencil(radius_m, 0.5 * radius_m):
+            np.maximum(target, surface.height_grid(xl + ox, yl + oy), out=target)
+    target += CLEARANCE_VERTICAL_M
+    zc = np.maximum(target[0::2, 0::2], g.z)
+    if base is not None:
+        zc = np.maximum(zc, base.z)
+    notes: list[str] = []
+    clear = Surface(Grid(g.x, g.y, zc))
+    raised = 0
+    for _ in range(CLEARANCE_ROUNDS):
+        deficit = _deficit(clear.height_grid(xl, yl), target)
+        bump = ndimage.maximum_filter(np.maximum(deficit, 0.0), size=3, mode="nearest")[0::2, 0::2]
+        if fine is not None:
+            np.maximum(bump, _fine_bump(clear, fine, g), out=bump)
+        if bump.max() <= CLEARANCE_TOL_M:
+            break
+        hit = bump > CLEARANCE_TOL_M
+        raised += int(hit.sum())
+        zc = zc + np.where(hit, CLEARANCE_OVERSHOOT * bump + CLEARANCE_EPS_M, 0.0)
+        clear = Surface(Grid(g.x, g.y, zc))
+    deficit = float(_deficit(clear.height_grid(xl, yl), target).max())
+    if fine is not None:
+        deficit = max(deficit, float(_fine_bump(clear, fine, g).max()))
+    if deficit > CLEARANCE_TOL_M:
+        zc = zc + deficit + CLEARANCE_EPS_M
+        clear = Surface(Grid(g.x, g.y, zc))
+        notes.append(
+            f"clearance surface shifted up by {deficit + CLEARANCE_EPS_M:.3f} m to stay conservative"
+        )
+    if raised:
+        notes.append(f"clearance surface: {raised} node raise(s) against spline overshoot")
+    return clear, Grid(g.x, g.y, zc), notes
