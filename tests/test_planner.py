@@ -524,7 +524,7 @@ def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
     x = ca.SX.sym("x")  # IPOPT's plugin loads MUMPS and, with it, the OpenBLAS copy it calls
     ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt.print_level": 0, "print_time": False})
     try:
-        lib = ctypes.CDLL(planner_module._CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
+        lib = ctypes.CDLL(planner_module.CASADI_OPENBLAS_PREFIX + ".so.0", mode=os.RTLD_NOLOAD)
     except OSError:
         lib = None
     before = lib.openblas_get_num_threads() if lib is not None else None

@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import ctypes
 import os
-import sys
 from functools import cache
-from pathlib import Path
 
-import casadi as ca
 import numpy as np
+import threadpoolctl
 
-# --------------------------------------------------------------------------- #
-# The planner
-# --------------------------------------------------------------------------- #
-_CASADI_OPENBLAS = "libcasadi-tp-openblas.so.0"
-"""The soname MUMPS (and casadi's other plugins) link to in the Linux casadi wheel."""
+CASADI_OPENBLAS_PREFIX = "libcasadi-tp-openblas"
+"""File-name prefix of the OpenBLAS MUMPS (and casadi's other plugins) link to in the casadi wheel."""
 
 
 MUMPS_QAMD_MAX_ROWS = 10_000
@@ -54,40 +48,37 @@ def _mumps_ordering(n_w: int, lbg: np.ndarray, ubg: np.ndarray) -> int:
     return 6 if rows <= MUMPS_QAMD_MAX_ROWS else 2
 
 
+class _CasadiOpenBLAS(threadpoolctl.OpenBLASController):
+    """threadpoolctl's OpenBLAS controller for the copy in the casadi wheel (its own soname)."""
+
+    filename_prefixes = (CASADI_OPENBLAS_PREFIX,)
+
+
+threadpoolctl.register(_CasadiOpenBLAS)
+
+
 @cache
 def _single_threaded_mumps_blas() -> bool:
     """Run the OpenBLAS in the casadi wheel, MUMPS' BLAS, on one thread.
 
     MUMPS' fronts are far too small here for a second thread to pay: from
     32 segments on OpenBLAS used both cores for the same wall time, at twice
-    the CPU time (the scaling run of ``bench_planner.py``). The setting is
-    process-wide: it holds for every casadi plugin using that library
-    (IPOPT/MUMPS, qpOASES, the LAPACK linear solvers). The copy already in
-    the process is found by its soname, so the setting reaches the library
-    MUMPS calls; left alone when ``OPENBLAS_NUM_THREADS``,
-    ``GOTO_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set, or off Linux. Called
-    when an IPOPT planner NLP is built.
+    the CPU time (``docs/planner.md``). The setting is process-wide: it holds
+    for every casadi plugin using that library (IPOPT/MUMPS, qpOASES, the
+    LAPACK linear solvers). threadpoolctl finds the copy loaded in the
+    process (IPOPT's plugin loads it with MUMPS, so call this after building
+    an IPOPT solver); numpy's and scipy's BLAS are left alone. Nothing is
+    changed when ``OPENBLAS_NUM_THREADS``, ``GOTO_NUM_THREADS`` or
+    ``OMP_NUM_THREADS`` is set.
 
     Returns
     -------
     bool
-        Whether the thread count was set.
+        Whether the thread count was set (False also when the library is not loaded).
     """
     if any(os.environ.get(v) for v in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
         return False
-    if not sys.platform.startswith("linux"):
-        return False
-    path = Path(ca.__file__).resolve().parent / _CASADI_OPENBLAS
-    try:  # the loaded copy if there is one (its symbols stay local), else the one MUMPS will be given
-        lib = ctypes.CDLL(_CASADI_OPENBLAS, mode=os.RTLD_NOLOAD)
-    except (OSError, AttributeError):
-        try:
-            lib = ctypes.CDLL(str(path)) if path.is_file() else None
-        except OSError:
-            lib = None
-    set_threads = getattr(lib, "openblas_set_num_threads", None)
-    if set_threads is None:
-        return False
-    set_threads.argtypes = [ctypes.c_int]
-    set_threads(1)
-    return True
+    libs = threadpoolctl.ThreadpoolController().select(prefix=CASADI_OPENBLAS_PREFIX)
+    for lib in libs.lib_controllers:
+        lib.set_num_threads(1)
+    return bool(libs.lib_controllers)

@@ -586,8 +586,8 @@ class TrajectoryPlanner:
             if self.progress is not None:
                 callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
                 opts["iteration_callback"] = callback
-            _single_threaded_mumps_blas()
             solver = ca.nlpsol("planner", "ipopt", nlp, opts)
+            _single_threaded_mumps_blas()  # the plugin has loaded MUMPS' OpenBLAS now
         elif shape.solver == "fatrop":
             opts = {
                 "structure_detection": "manual",
