@@ -106,7 +106,7 @@ def test_normalized_thrust_maps_through_hover_thrust() -> None:
     ap = Autopilot(P)
     est = StateEstimate(0.0, np.zeros(3), np.zeros(3), euler_to_quat(np.zeros(3)), np.zeros(3))
     ap.takeoff(0.0, est, 3.0)
-    ap.set_offboard_setpoint(0.0, OffboardSetpoint(0.1, 0.0, 0.0, thrust_normalized=ap.gains.hover_thrust))
+    ap.set_offboard_setpoint(0.0, OffboardSetpoint(0.1, 0.0, 0.0, thrust_normalized=ap.hover_thrust))
     ap.start_offboard(0.0)
     assert ap.mode is Mode.OFFBOARD
     assert ap.thrust_sp == pytest.approx(WEIGHT)

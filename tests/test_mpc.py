@@ -259,8 +259,13 @@ def test_yaw_wraps_across_pi(mpc: NMPC) -> None:
 
 
 def test_hover_thrust_mapping(mpc: NMPC) -> None:
-    cfg = mpc.config
-    assert mpc.normalized_thrust(V.GRAVITY) == pytest.approx(cfg.hover_thrust)
+    # the default hover thrust is the airframe's: weight over maximum thrust
+    assert mpc.config.hover_thrust is None
+    assert mpc.normalized_thrust(V.GRAVITY) == pytest.approx(
+        mpc.params.airframe.mass_kg
+        * V.GRAVITY
+        / (6 * mpc.params.airframe.thrust_constant * mpc.params.airframe.rotor_speed_max**2)
+    )
     assert mpc.normalized_thrust(0.0) == 0.0
     assert mpc.normalized_thrust(1e3) == 1.0
 

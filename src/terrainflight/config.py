@@ -266,7 +266,13 @@ class ControllerConfig(_Section):
     qp_solver: Literal["hpipm", "qpoases"] = Field("hpipm", description="QP solver of the RTI")
     weights: MpcWeights = Field(MpcWeights(), description="cost weights")
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
-    hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
+    hover_thrust: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="normalized 0..1 thrust that hovers [-]; default: derived from the airframe "
+        "(weight / maximum thrust); set it to a measured value (PX4 MPC_THR_HOVER) for a real vehicle",
+    )
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
     jit: bool = Field(
         True, description="compile NMPC linearization and EKF step with the C compiler (falls back if none)"

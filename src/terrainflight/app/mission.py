@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from importlib.resources import as_file, files
@@ -29,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from terrainflight.config import Mission, load_mission
-from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
-from terrainflight.control.nmpc import NMPC, HoverReference, Reference, StepStatus
+from terrainflight.control.ekf import DisturbanceEKF
+from terrainflight.control.nmpc import NMPC, HoverReference, Reference
+from terrainflight.control.tracker import Measurement, Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.planning.mission import mission_waypoints, plan_mission, require_ok
 from terrainflight.planning.plan import Plan
@@ -48,8 +48,7 @@ from terrainflight.sim.simulator import (
 from terrainflight.sim.wind import Wind
 from terrainflight.terrain.dem import load_terrain
 from terrainflight.terrain.model import Terrain
-from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, MPC_STATE, PLANNER_STATE
-from terrainflight.vehicles.params import GRAVITY
+from terrainflight.vehicles.dynamics import PLANNER_STATE
 
 Progress = Callable[[str, float, float], None]
 """``progress(phase, t_sim, t_total_estimate)``: called every 0.2 s of simulated time [s]."""
@@ -58,91 +57,78 @@ Progress = Callable[[str, float, float], None]
 # --------------------------------------------------------------------------- #
 # EKF + NMPC as the simulator's offboard controller
 # --------------------------------------------------------------------------- #
+def measurement_of(est: StateEstimate) -> Measurement:
+    """The tracker's measurement of an autopilot estimate (position, velocity, attitude)."""
+    return Measurement(est.p, est.v, est.eta)
+
+
 class DisturbanceObserver:
-    """Runs the EKF once per control step, in every phase.
+    """Runs the tracker's EKF once per control step, in every phase.
 
     The simulator calls the offboard controller first and the observer second
     at each control step; whichever comes first advances the filter to that
     time (predict with the command applied since the previous step, update
-    with the autopilot's estimate), the other finds it done.
+    with the autopilot's estimate), the other finds it done. The observer then
+    records the command the autopilot applies, so the next prediction uses it.
     """
 
-    def __init__(self, ekf: DisturbanceEKF) -> None:
-        self.ekf = ekf
-        self._t: float | None = None
-        self._u = EKF_INPUT.pack(thrust=GRAVITY)
+    def __init__(self, tracker: Tracker) -> None:
+        self.tracker = tracker
 
-    @staticmethod
-    def measurement(est: StateEstimate) -> np.ndarray:
-        """The EKF measurement (p, v, eta) of an autopilot estimate, shape (9,)."""
-        return EKF_MEASUREMENT.pack(p=est.p, v=est.v, eta=est.eta)
+    @property
+    def ekf(self) -> DisturbanceEKF:
+        """The tracker's EKF."""
+        return self.tracker.ekf
 
     def advance(self, t: float, est: StateEstimate) -> None:
         """Bring the filter to time ``t`` [s] with the estimate ``est``."""
-        if self._t is not None and t <= self._t + 1e-12:
-            return
-        if self._t is None:
-            x0 = EKF_STATE.pack(p=est.p, v=est.v, eta=est.eta)
-            self.ekf.reset(x=x0)
-        else:
-            self.ekf.step(self._u, t - self._t, self.measurement(est))
-        self._t = t
+        self.tracker.observe(t, measurement_of(est))
 
     def __call__(self, t: float, est: StateEstimate, cmd: AttitudeCommand) -> LogInfo:
         if cmd.mode in (Mode.IDLE, Mode.LANDED):
             # standing on the ground: the support force is no disturbance to learn;
             # start afresh at the next step in the air
-            self._t = None
+            self.tracker.reset_estimator()
             return LogInfo(force_estimate=np.zeros(3))
         self.advance(t, est)
-        self._u = EKF_INPUT.pack(thrust=cmd.thrust_mps2, eta_cmd=cmd.eta)
-        return LogInfo(force_estimate=self.ekf.f_ext.copy())
+        self.tracker.applied(cmd.thrust_mps2, cmd.eta)
+        return LogInfo(force_estimate=self.tracker.force_estimate)
 
 
 class MpcOffboard:
-    """The NMPC, fed by the EKF, as an offboard controller of the simulator.
+    """The :class:`~terrainflight.control.tracker.Tracker` as an offboard controller of the simulator.
 
     Parameters
     ----------
-    nmpc : NMPC
-        Built once for the mission; its reference is set by :meth:`track`.
-    observer : DisturbanceObserver
-        The EKF; its force estimate is fed forward when ``use_ekf``.
-    use_ekf : bool
-        Feed the estimated external force into the NMPC model.
+    tracker : Tracker
+        Built once for the mission (EKF + NMPC); its reference is set by :meth:`track`.
     """
 
-    def __init__(self, nmpc: NMPC, observer: DisturbanceObserver, use_ekf: bool = True) -> None:
-        self.nmpc = nmpc
-        self.observer = observer
-        self.use_ekf = use_ekf
-        self.t0 = 0.0
+    def __init__(self, tracker: Tracker) -> None:
+        self.tracker = tracker
+
+    @property
+    def nmpc(self) -> NMPC:
+        """The tracker's NMPC."""
+        return self.tracker.nmpc
 
     def track(self, reference: Reference, t0: float) -> MpcOffboard:
         """Track ``reference`` with its time 0 at simulation time ``t0`` [s]."""
-        self.t0 = t0
-        self.nmpc.set_reference(reference)
+        self.tracker.track(reference, t0)
         return self
 
     def __call__(self, t: float, est: StateEstimate) -> OffboardSetpoint:
-        c0 = time.perf_counter()
-        self.observer.advance(t, est)
-        f_est = self.observer.ekf.f_ext.copy()
-        # the NMPC gets the autopilot's estimate as measured (the EKF only adds the force)
-        x_meas = MPC_STATE.pack(p=est.p, v=est.v, eta=est.eta)
-        cmd = self.nmpc.step(t - self.t0, x_meas, f_est if self.use_ekf else None)
-        x_ref = self.nmpc.reference_now
-        assert x_ref is not None
+        sp = self.tracker.update(t, measurement_of(est))
         return OffboardSetpoint(
-            roll=cmd.roll_cmd,
-            pitch=cmd.pitch_cmd,
-            yaw=cmd.yaw_cmd,
-            thrust_mps2=cmd.thrust_mps2,
-            reference=x_ref[PLANNER_STATE.sl("p")].copy(),
-            force_estimate=f_est,
-            solve_time_s=time.perf_counter() - c0,
-            ok=cmd.status is StepStatus.OK,
-            extra={"mpc_qp_iterations": float(cmd.qp_iterations), "thrust_normalized": cmd.thrust_normalized},
+            roll=sp.roll,
+            pitch=sp.pitch,
+            yaw=sp.yaw,
+            thrust_mps2=sp.thrust_mps2,
+            reference=sp.reference_position,
+            force_estimate=sp.force_estimate,
+            solve_time_s=sp.solve_time_s,
+            ok=sp.ok,
+            extra={"mpc_qp_iterations": float(sp.qp_iterations), "thrust_normalized": sp.thrust_normalized},
         )
 
 
@@ -219,7 +205,8 @@ def fly_mission(
     wind = Wind.from_config(
         mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
     )
-    observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf, jit=ctrl.jit))
+    tracker = Tracker(params, ctrl, use_ekf=use_ekf)
+    observer = DisturbanceObserver(tracker)
 
     sim = Simulator(
         params,
@@ -234,7 +221,7 @@ def fly_mission(
         progress_interval_s=0.2,
     )
 
-    mpc_ctrl = MpcOffboard(NMPC(params, ctrl), observer, use_ekf) if use_mpc else None
+    mpc_ctrl = MpcOffboard(tracker) if use_mpc else None
     if mpc_ctrl is not None:
         hover_ctrl: Any = mpc_ctrl.track(
             HoverReference((float(start[0]), float(start[1]), float(start[2])), yaw0), 0.0

@@ -1,5 +1,21 @@
-"""Control: the NMPC (real-time iteration), the external-force EKF, reference adapters."""
+"""Control: the tracking controller (EKF + NMPC), its parts, and reference adapters.
 
+Start with :class:`Tracker`: ``Tracker(vehicle).track(reference)``, then
+``tracker.update(t, Measurement(p, v, eta))`` each control step gives a
+:class:`Setpoint`. Frame conversions to PX4's NED/FRD are in
+:mod:`terrainflight._util.frames` (re-exported here).
+"""
+
+from terrainflight._util.frames import (
+    enu_to_ned,
+    euler_enu_flu_to_ned_frd,
+    euler_ned_frd_to_enu_flu,
+    flu_to_frd,
+    frd_to_flu,
+    ned_to_enu,
+    quat_enu_flu_to_ned_frd,
+    quat_ned_frd_to_enu_flu,
+)
 from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF, UpdateResult
 from terrainflight.control.nmpc import (
     NMPC,
@@ -11,19 +27,45 @@ from terrainflight.control.nmpc import (
     StepStatus,
     mpc_state_of,
 )
-from terrainflight.control.references import PolynomialReference
+from terrainflight.control.references import (
+    CallableReference,
+    PolynomialReference,
+    SampledReference,
+    as_reference,
+    flat_attitude,
+    flat_reference,
+    load_reference_csv,
+)
+from terrainflight.control.tracker import Measurement, Setpoint, Tracker
 
 __all__ = [
     "EKF_MEASUREMENT",
     "NMPC",
     "QP_STAGE_INPUT",
+    "CallableReference",
     "Command",
     "DisturbanceEKF",
     "HoverReference",
+    "Measurement",
     "MpcStats",
     "PolynomialReference",
     "Reference",
+    "SampledReference",
+    "Setpoint",
     "StepStatus",
+    "Tracker",
     "UpdateResult",
+    "as_reference",
+    "enu_to_ned",
+    "euler_enu_flu_to_ned_frd",
+    "euler_ned_frd_to_enu_flu",
+    "flat_attitude",
+    "flat_reference",
+    "flu_to_frd",
+    "frd_to_flu",
+    "load_reference_csv",
     "mpc_state_of",
+    "ned_to_enu",
+    "quat_enu_flu_to_ned_frd",
+    "quat_ned_frd_to_enu_flu",
 ]

@@ -241,7 +241,22 @@ class MpcStats:
 
 
 _MAX_TABLE_ROWS = 200_000
-"""Longest reference the NMPC keeps sampled on its control grid (66 min at 50 Hz, 35 MB)."""
+"""Longest reference the NMPC samples on its control grid at once (66 min at 50 Hz, 35 MB)."""
+
+_BLOCK_ROWS = 1000
+"""Rows sampled at a time of a longer or endless reference (20 s at 50 Hz)."""
+
+
+@dataclass(frozen=True)
+class _ReferenceTable:
+    """A reference sampled on the control grid: rows ``row0 .. row0 + n_grid - 1``, then its end."""
+
+    ref: object
+    row0: int
+    n_grid: int
+    states: np.ndarray
+    inputs: np.ndarray
+
 
 _EKF_TO_MPC = np.array([EKF_STATE.idx(label) for label in MPC_STATE.labels])
 """Indices of the :data:`MPC_STATE` entries (p, v, eta) inside :data:`EKF_STATE`."""
@@ -290,6 +305,10 @@ class NMPC:
         self.nx = MPC_STATE.size
         self.nu = QP_STAGE_INPUT.size
         self.stats = MpcStats()
+        self.hover_thrust = (
+            self.config.hover_thrust if self.config.hover_thrust is not None else params.hover_thrust_fraction
+        )
+        """Normalized thrust 0..1 that hovers: ``controller.hover_thrust`` if set, else the airframe's."""
         self._x_ref_now: np.ndarray | None = None
         self._reference: Reference | None = reference
         t0 = time.perf_counter()
@@ -303,7 +322,7 @@ class NMPC:
         self._w: np.ndarray | None = None  # last solution (absolute variables)
         self._t_w = math.nan  # time of its first node [s]
         self._prepared: dict[str, object] | None = None
-        self._reference_table: tuple[Reference, np.ndarray | None, np.ndarray | None] | None = None
+        self._reference_table: _ReferenceTable | None = None
         self._duals_ok = False  # HPIPM's dual guess is the solution of the QP just before
         self._last_x = np.zeros(self.nx)
         self._yaw_i = MPC_STATE.idx("yaw")
@@ -745,50 +764,58 @@ class NMPC:
     def set_reference(self, reference: Reference) -> None:
         """Track ``reference`` from the next step on (the warm start is kept).
 
-        A reference of finite length with ``sample_many`` is sampled on the control grid
-        here, once, not inside the first control step.
+        A reference with ``sample_many`` is sampled on the control grid ``j / rate_hz``
+        here, once: whole if it is finite and at most :data:`_MAX_TABLE_ROWS` rows
+        long, else its first block of :data:`_BLOCK_ROWS` rows, the next blocks as
+        the control steps reach them. A control step at a grid time then only looks
+        its nodes up -- also for a reference of infinite duration.
         """
         self._reference = reference
         if getattr(reference, "sample_many", None) is not None:
-            self._reference_table = self._tabulate(reference, reference.duration)
+            self._reference_table = self._tabulate(reference, reference.duration, 0)
 
     def _sample_reference(
         self, ref: Reference, times: np.ndarray, t_end: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """Reference states (N+1, 15) and inputs (N+1, 7) at the node ``times`` [s].
 
-        A reference of finite length with ``sample_many`` (a planner ``Plan``) is
-        sampled once, on the control grid ``j / rate_hz`` and at its end; node
-        times on that grid (every step of a loop at ``rate_hz`` from t = 0) are
-        then looked up, not sampled again. Other times are sampled directly.
+        Node times on the control grid (every step of a loop at ``rate_hz`` from
+        t = 0) are looked up in the table :meth:`set_reference` made (extended block by
+        block); times at or after the end take the end row. Other times, and
+        references without ``sample_many``, are sampled directly.
         """
         many = getattr(ref, "sample_many", None)
         if many is None:
             pairs = [ref.sample(float(tk)) for tk in times]
             return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+        grid = times * self.config.rate_hz
+        rows = np.rint(grid)
+        inside = times < t_end
+        if np.any(np.abs(grid - rows)[inside] > 1e-6) or (np.any(inside) and rows[inside].min() < 0):
+            return many(times)
         table = self._reference_table
-        if table is None or table[0] is not ref:
-            table = self._reference_table = self._tabulate(ref, t_end)
-        if table[1] is not None:
-            grid = times * self.config.rate_hz
-            rows = np.rint(grid)
-            at_end = times >= t_end
-            rows[at_end] = table[1].shape[0] - 1
-            if not np.any(np.abs(grid - rows)[~at_end] > 1e-6):
-                rows = rows.astype(np.intp)
-                return table[1][rows], table[2][rows]
-        return many(times)
+        lo = int(rows[inside].min()) if np.any(inside) else 0
+        hi = int(rows[inside].max()) if np.any(inside) else 0
+        if table is None or table.ref is not ref or not (table.row0 <= lo and hi < table.row0 + table.n_grid):
+            table = self._reference_table = self._tabulate(ref, t_end, lo)
+        idx = rows.astype(np.intp) - table.row0
+        idx[~inside] = table.states.shape[0] - 1  # the end row (held after the end)
+        return table.states[idx], table.inputs[idx]
 
-    def _tabulate(
-        self, ref: Reference, t_end: float
-    ) -> tuple[Reference, np.ndarray | None, np.ndarray | None]:
-        """``(ref, states, inputs)`` on the control grid up to ``t_end``, then at ``t_end``; None if unbounded."""
-        n_rows = math.floor(t_end * self.config.rate_hz) + 1 if math.isfinite(t_end) else 0
-        if not 0 < n_rows <= _MAX_TABLE_ROWS:
-            return ref, None, None
-        times = np.r_[np.arange(n_rows) / self.config.rate_hz, t_end]
+    def _tabulate(self, ref: Reference, t_end: float, row0: int) -> _ReferenceTable:
+        """The reference on the control grid from row ``row0`` on, plus its end row if finite."""
+        rate = self.config.rate_hz
+        finite = math.isfinite(t_end)
+        n_total = math.floor(t_end * rate) + 1 if finite else math.inf
+        if row0 == 0 and n_total <= _MAX_TABLE_ROWS:
+            n = int(n_total)  # the whole reference
+        else:
+            n = int(min(_BLOCK_ROWS + 2 * self.N * self.dt * rate, n_total - row0))
+        times = (row0 + np.arange(max(n, 0))) / rate
+        if finite:
+            times = np.r_[times, t_end]
         xs, us = ref.sample_many(times)  # type: ignore[attr-defined]
-        return ref, np.asarray(xs, dtype=float), np.asarray(us, dtype=float)
+        return _ReferenceTable(ref, row0, max(n, 0), np.asarray(xs, dtype=float), np.asarray(us, dtype=float))
 
     def reset(self) -> None:
         """Forget the warm start and the counters."""
@@ -1070,8 +1097,8 @@ class NMPC:
         )
 
     def normalized_thrust(self, thrust_mps2: float) -> float:
-        """Map thrust [m/s^2] to 0..1 with the hover-thrust estimate (linear through hover)."""
-        return min(max(self.config.hover_thrust * thrust_mps2 / GRAVITY, 0.0), 1.0)
+        """Map thrust [m/s^2] to 0..1, linear through zero and hover (:attr:`hover_thrust`)."""
+        return min(max(self.hover_thrust * thrust_mps2 / GRAVITY, 0.0), 1.0)
 
     def _hover_guess(self, x: np.ndarray) -> np.ndarray:
         """Hover at the position of ``x`` as a full trajectory guess."""

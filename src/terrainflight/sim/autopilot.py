@@ -96,7 +96,7 @@ class OffboardSetpoint:
 
     Give the collective thrust either as ``thrust_mps2`` (thrust / mass, as the
     MPC model uses it) or as PX4's normalized ``thrust_normalized`` (0..1,
-    mapped with :attr:`AutopilotGains.hover_thrust`). The attitude is Z-Y-X
+    mapped with :attr:`Autopilot.hover_thrust`). The attitude is Z-Y-X
     Euler angles.
 
     The remaining fields are optional diagnostics that the flight log records.
@@ -184,8 +184,9 @@ class AutopilotGains:
     """smallest collective thrust in the air [m/s^2]."""
     thrust_max_frac: float = 0.9
     """largest collective thrust of the position loop as a fraction of the maximum [-]."""
-    hover_thrust: float = 0.5
-    """normalized thrust (0..1) that hovers, for ``thrust_normalized`` setpoints [-]."""
+    hover_thrust: float | None = None
+    """normalized thrust (0..1) that hovers, for ``thrust_normalized`` setpoints [-]; default the
+    airframe's (:attr:`~terrainflight.vehicles.params.VehicleParams.hover_thrust_fraction`)."""
     takeoff_speed: float = 1.0
     """climb speed of the take-off [m/s]."""
     takeoff_tolerance_m: float = 0.05
@@ -496,6 +497,8 @@ class Autopilot:
         self.inertia = np.asarray(af.inertia_kgm2, float)
         self.mixer = Mixer(params, idle_speed=g.idle_speed_frac * af.rotor_speed_max)
         self.thrust_max_mps2 = params.max_thrust_mps2
+        self.hover_thrust = g.hover_thrust if g.hover_thrust is not None else params.hover_thrust_fraction
+        """Normalized thrust 0..1 that hovers (the mapping of ``thrust_normalized`` setpoints) [-]."""
         self._att_p = g.att_p
         self._yaw_weight = g.yaw_weight
         self._rate_p = tuple(g.rate_p)
@@ -638,7 +641,7 @@ class Autopilot:
         if sp.thrust_mps2 is not None:
             acc = sp.thrust_mps2
         else:
-            acc = float(sp.thrust_normalized) / self.gains.hover_thrust * GRAVITY  # type: ignore[arg-type]
+            acc = float(sp.thrust_normalized) / self.hover_thrust * GRAVITY  # type: ignore[arg-type]
         acc = min(max(acc, 0.0), self.thrust_max_mps2)
         self.thrust_sp = self.mass * acc
         self.att_sp_euler = np.array([sp.roll, sp.pitch, sp.yaw])

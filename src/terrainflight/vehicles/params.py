@@ -133,6 +133,15 @@ class VehicleParams(BaseModel):
         return math.sqrt(af.mass_kg * GRAVITY / (6 * af.thrust_constant))
 
     @property
+    def hover_thrust_fraction(self) -> float:
+        """Share of the maximum thrust that carries the weight, 0..1 [-].
+
+        With the normalized thrust linear in thrust (0 at rest, 1 with all rotors at
+        maximum speed) this is the normalized thrust that hovers (PX4 ``MPC_THR_HOVER``).
+        """
+        return GRAVITY / self.max_thrust_mps2
+
+    @property
     def max_thrust_mps2(self) -> float:
         """Normalized thrust with all rotors at maximum speed [m/s^2]."""
         af = self.airframe
