@@ -1,4 +1,4 @@
-"""A PX4-like autopilot for the simulated hexarotor.
+"""A PX4-like autopilot for the simulated multirotor (any airframe of :mod:`~terrainflight.vehicles.airframes`).
 
 The cascade follows PX4's multicopter controllers:
 
@@ -293,9 +293,9 @@ class MixerResult:
 
     Parameters
     ----------
-    rotor_speeds : numpy.ndarray, shape (6,)
+    rotor_speeds : numpy.ndarray, shape (n,)
         Rotor speed commands [rad/s].
-    thrusts : numpy.ndarray, shape (6,)
+    thrusts : numpy.ndarray, shape (n,)
         Rotor thrusts [N].
     rp_scale : float
         Fraction of the roll/pitch torque delivered (1 unless they alone saturate).
@@ -313,7 +313,12 @@ class MixerResult:
 
 
 class Mixer:
-    """Allocation of a body wrench onto six rotors with attitude-first desaturation.
+    """Allocation of a body wrench onto the airframe's rotors with attitude-first desaturation.
+
+    The allocation is the pseudo-inverse of :func:`~terrainflight.vehicles.airframes.allocation_matrix`
+    for any rotor count and layout: the collective thrust goes to each rotor by its share
+    ``P[:, 0]`` (equal shares for a symmetric layout), roll/pitch torques by ``P[:, 1:3]``,
+    yaw by ``P[:, 3]``.
 
     Parameters
     ----------
@@ -327,9 +332,13 @@ class Mixer:
         self.k_n = af.thrust_constant
         self.A = allocation_matrix(af)
         self.P = np.linalg.pinv(self.A)
-        if not np.allclose(self.P[:, 0], self.P[0, 0]):
-            raise ValueError("the mixer assumes equal thrust shares (a symmetric rotor layout)")
-        self._p_thrust0 = float(self.P[0, 0])
+        self.n_rotors = self.A.shape[1]
+        shares = self.P[:, 0]
+        if np.any(shares <= 0):
+            raise ValueError("the mixer needs every rotor to carry a positive share of the collective thrust")
+        self._equal_shares = bool(np.allclose(shares, shares[0]))
+        self._p_thrust0 = float(shares[0])
+        self._shares = shares.copy()
         self._p_rp_rows = [(float(a), float(b)) for a, b in self.P[:, 1:3]]
         self._p_yaw_list = [float(v) for v in self.P[:, 3]]
         self.f_max = af.thrust_constant * af.rotor_speed_max**2
@@ -344,16 +353,20 @@ class Mixer:
         f_min, f_max = self.f_min, self.f_max
         mx, my, mz = float(torque[0]), float(torque[1]), float(torque[2])
         rp = [a * mx + b * my for a, b in self._p_rp_rows]
-        lo, hi = min(rp), max(rp)
-        rp_scale = 1.0
-        span = f_max - f_min
-        if hi - lo > span:
-            rp_scale = span / (hi - lo)
-            rp = [r * rp_scale for r in rp]
-            lo, hi = lo * rp_scale, hi * rp_scale
-        c_des = thrust * self._p_thrust0  # equal shares for the symmetric hexarotor
-        c = min(max(c_des, f_min - lo), f_max - hi)
-        f = [c + r for r in rp]
+        if self._equal_shares:
+            lo, hi = min(rp), max(rp)
+            rp_scale = 1.0
+            span = f_max - f_min
+            if hi - lo > span:
+                rp_scale = span / (hi - lo)
+                rp = [r * rp_scale for r in rp]
+                lo, hi = lo * rp_scale, hi * rp_scale
+            c_des = thrust * self._p_thrust0  # equal shares: one collective level
+            c = min(max(c_des, f_min - lo), f_max - hi)
+            f = [c + r for r in rp]
+            shifted = abs(c - c_des) > 1e-9
+        else:
+            f, rp_scale, shifted = self._unequal(thrust, np.array(rp))
         yaw_scale = 1.0
         ys = [py * mz for py in self._p_yaw_list]
         for fi, yi in zip(f, ys, strict=True):
@@ -365,7 +378,31 @@ class Mixer:
         f = [min(max(fi + yaw_scale * yi, f_min), f_max) for fi, yi in zip(f, ys, strict=True)]
         k = self.k_n
         speeds = np.array([math.sqrt(fi / k) for fi in f])
-        return MixerResult(speeds, np.array(f), rp_scale, yaw_scale, abs(c - c_des) > 1e-9)
+        return MixerResult(speeds, np.array(f), rp_scale, yaw_scale, shifted)
+
+    def _unequal(self, thrust: float, rp: np.ndarray) -> tuple[list[float], float, bool]:
+        """Roll/pitch first, then the collective, for rotors with unequal thrust shares ``s``.
+
+        Rotor ``i`` gets ``T s_i + rp_i``; the collective ``T`` is moved into the
+        interval where every rotor stays in range, and ``rp`` is shrunk by the largest
+        factor in [0, 1] for which that interval is not empty.
+        """
+        s, f_min, f_max = self._shares, self.f_min, self.f_max
+        # feasible T: max_i (f_min - k rp_i) / s_i <= min_j (f_max - k rp_j) / s_j; each pair (i, j)
+        # bounds k by  k (rp_j / s_j - rp_i / s_i) <= f_max / s_j - f_min / s_i
+        a = rp / s
+        gap = a[None, :] - a[:, None]  # [i, j]: rp_j/s_j - rp_i/s_i
+        room = f_max / s[None, :] - f_min / s[:, None]
+        scale = 1.0
+        pos = gap > 1e-15
+        if np.any(pos):
+            scale = float(min(1.0, np.min(room[pos] / gap[pos])))
+        scale = max(scale, 0.0)
+        rp = rp * scale
+        t_lo = float(np.max((f_min - rp) / s))
+        t_hi = float(np.min((f_max - rp) / s))
+        t = min(max(thrust, t_lo), t_hi)
+        return [float(v) for v in t * s + rp], scale, abs(t - thrust) > 1e-9
 
 
 # --------------------------------------------------------------------------- #
@@ -735,7 +772,7 @@ class Autopilot:
 
     # -- inner loops ------------------------------------------------------------ #
     def rotor_commands(self, q: np.ndarray, w_b: np.ndarray, dt: float) -> np.ndarray:
-        """Attitude loop, rate loop and mixer: rotor speed commands [rad/s], shape (6,).
+        """Attitude loop, rate loop and mixer: rotor speed commands [rad/s], shape (n rotors,).
 
         Parameters
         ----------
@@ -748,7 +785,7 @@ class Autopilot:
         """
         if not self.armed:
             self.last_mix = None
-            return np.zeros(6)
+            return np.zeros(self.params.airframe.rotor_count)
         rate_sp = self._attitude_loop(tuple(np.asarray(q, float).tolist()))
         self.last_rate_sp = rate_sp
         torque = self._rate_loop(rate_sp, w_b, dt)

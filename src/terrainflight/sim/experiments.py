@@ -18,7 +18,7 @@ from terrainflight.sim.autopilot import (
     StateEstimate,
 )
 from terrainflight.sim.simulator import Offboard, Simulator
-from terrainflight.vehicles.dynamics import HEXA_STATE, hover_state
+from terrainflight.vehicles.dynamics import HEXA_STATE, hover_state, multirotor_state
 from terrainflight.vehicles.params import VehicleParams
 
 if TYPE_CHECKING:
@@ -116,7 +116,7 @@ def attitude_response(
             "estimate_rate_hz": rate_hz,
         }
     )
-    x0 = hover_state(S, np.array([0.0, 0.0, 100.0]), 0.0, params)
+    x0 = hover_state(multirotor_state(params.airframe.rotor_count), np.array([0.0, 0.0, 100.0]), 0.0, params)
     sim = Simulator(params, None, None, cfg, control_rate_hz=rate_hz, start_state=x0, gains=gains)
     g = 9.81
 

@@ -1,6 +1,6 @@
-"""Closed-loop simulation: 6-DOF hexarotor plant, PX4-like autopilot, wind, state estimate.
+"""Closed-loop simulation: 6-DOF multirotor plant, PX4-like autopilot, wind, state estimate.
 
-The plant is :func:`vehicle.hexarotor_model` integrated with one RK4 step per
+The plant is :func:`vehicle.multirotor_model` integrated with one RK4 step per
 plant period (400 Hz by default, :class:`~terrainflight.config.SimulationConfig`),
 evaluated through CasADi's zero-copy function buffer (a few microseconds per
 step). Every plant step the autopilot's inner loops (attitude, rate, mixer)
@@ -62,14 +62,23 @@ from terrainflight.sim.autopilot import (
 from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo, PhaseRecord
 from terrainflight.sim.wind import Wind
 from terrainflight.terrain.model import Terrain
-from terrainflight.vehicles.dynamics import HEXA_STATE, hexarotor_model, hover_state, rk4_step
+from terrainflight.vehicles.dynamics import (
+    HEXA_STATE,
+    hover_state,
+    multirotor_model,
+    multirotor_state,
+    rk4_step,
+)
 from terrainflight.vehicles.params import VehicleParams
 
 if TYPE_CHECKING:
     pass
 
 S = HEXA_STATE
-_P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
+_P, _V, _Q, _W = (S.sl(n) for n in ("p", "v", "q", "w_b"))
+"""Slices of the rigid-body part of the plant state, the same for any rotor count."""
+_R = slice(S.sl("rotor").start, None)
+"""The rotor speeds: everything after the rigid body (their number is the airframe's)."""
 
 
 NEAR_GROUND_M = 1.0
@@ -196,7 +205,7 @@ class _Buffered:
 
 
 class Plant:
-    """The 6-DOF hexarotor integrated with RK4 at a fixed step.
+    """The 6-DOF multirotor (the airframe's rotor count) integrated with RK4 at a fixed step.
 
     Parameters
     ----------
@@ -208,13 +217,15 @@ class Plant:
     def __init__(self, params: VehicleParams, dt_s: float) -> None:
         self.params = params
         self.dt_s = dt_s
-        ode = hexarotor_model(params)
+        self.layout = multirotor_state(params.airframe.rotor_count)
+        """The state layout (:func:`~terrainflight.vehicles.dynamics.multirotor_state`)."""
+        ode = multirotor_model(params)
         self._step = _Buffered(rk4_step(ode, dt_s))
         self._ode = _Buffered(ode)
         self.x = self._step.args[0]
-        """The state (HEXA_STATE), updated in place; shape (19,)."""
+        """The state (:attr:`layout`), updated in place; shape (13 + n,)."""
         self.u = self._step.args[1]
-        """Rotor speed commands [rad/s]; shape (6,)."""
+        """Rotor speed commands [rad/s]; shape (n,)."""
         self.p = self._step.args[2]
         """Parameters (HEXA_PARAM): wind [m/s], extra force [N]; shape (6,)."""
 
@@ -260,7 +271,7 @@ class Simulator:
     start_yaw : float
         Initial heading [rad].
     start_state : numpy.ndarray, optional
-        Airborne initial state (HEXA_STATE); the autopilot starts in ``hold`` there.
+        Airborne initial state (``multirotor_state`` of the airframe); the autopilot starts in ``hold`` there.
     gains : AutopilotGains, optional
     observer : Observer, optional
         Called at every control step of every phase (e.g. an EKF that must run
@@ -321,7 +332,7 @@ class Simulator:
             self.on_ground = False
         else:
             gz = self._clearance(*start_xy) if terrain is not None else 0.0
-            x0 = hover_state(S, np.array([start_xy[0], start_xy[1], gz]), start_yaw, params)
+            x0 = hover_state(self.plant.layout, np.array([start_xy[0], start_xy[1], gz]), start_yaw, params)
             x0[_R] = 0.0
             self.plant.x[:] = x0
             self.on_ground = True
@@ -406,7 +417,7 @@ class Simulator:
 
     @property
     def state(self) -> np.ndarray:
-        """Copy of the true plant state (HEXA_STATE) -- for tests and phase conditions, not for controllers."""
+        """Copy of the true plant state (``multirotor_state`` of the airframe) -- for tests and phase conditions, not for controllers."""
         return self.plant.x.copy()
 
     @property

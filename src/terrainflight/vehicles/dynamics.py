@@ -1,6 +1,6 @@
 """Vehicle parameters and dynamics, written once as CasADi functions.
 
-Four models of one hexarotor live here, and every other module consumes them:
+Four models of one multirotor live here, and every other module consumes them:
 
 * :func:`planner_model` -- Eq. 4-7 of the paper: translational dynamics with a
   normalized thrust, second-order attitude inner loop and the velocity
@@ -11,9 +11,10 @@ Four models of one hexarotor live here, and every other module consumes them:
 * :func:`ekf_model` -- the estimator's model (Sec. 4.1): translational
   dynamics with the second-order attitude loop of Eq. 4 and the external force
   as a random-walk state (15 states, 4 inputs).
-* :func:`hexarotor_model` -- the full 6-DOF rigid body of Eq. 1-2 with six
-  rotors, first-order motor lag, rotor drag against the relative air velocity,
-  and an external force (19 states, 6 inputs).
+* :func:`multirotor_model` -- the full 6-DOF rigid body of Eq. 1-2 with the
+  airframe's ``n`` rotors (:mod:`~terrainflight.vehicles.airframes`), first-order
+  motor lag, rotor drag against the relative air velocity, and an external force
+  (13 + n states, n inputs; :func:`multirotor_state`, :func:`multirotor_input`).
 
 Frames: the inertial frame is ENU (x east, y north, z up); the body frame is
 FLU (x forward, y left, z up). Euler angles are Z-Y-X (yaw, pitch, roll), so
@@ -41,6 +42,7 @@ reproducing the paper. Limits are Table 1 (planner) and Table 2 (MPC) in both.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import casadi as ca
@@ -48,7 +50,7 @@ import numpy as np
 
 from terrainflight._util.rotations import euler_to_quat, quat_to_rotation
 from terrainflight.layout import Group, Layout
-from terrainflight.vehicles.airframes import allocation_matrix
+from terrainflight.vehicles.airframes import allocation_matrix, wrench_to_rotor_speeds
 from terrainflight.vehicles.params import GRAVITY, SecondOrderAttitude, VehicleParams
 
 # --------------------------------------------------------------------------- #
@@ -114,20 +116,40 @@ EKF_INPUT = Layout(
         Group("eta_cmd", ("roll_cmd", "pitch_cmd", "yaw_cmd"), "rad", "attitude commands"),
     ),
 )
-HEXA_STATE = Layout(
-    "hexarotor_state",
-    (
-        Group("p", _XYZ, "m", "position, ENU"),
-        Group("v", ("vx", "vy", "vz"), "m/s", "velocity, ENU"),
-        Group("q", ("qw", "qx", "qy", "qz"), "-", "unit quaternion, body FLU to ENU"),
-        Group("w_b", ("p_rate", "q_rate", "r_rate"), "rad/s", "body angular rates"),
-        Group("rotor", tuple(f"rotor{i}" for i in range(6)), "rad/s", "rotor speeds"),
-    ),
-)
-HEXA_INPUT = Layout(
-    "hexarotor_input",
-    (Group("rotor_cmd", tuple(f"rotor{i}_cmd" for i in range(6)), "rad/s", "rotor speed commands"),),
-)
+
+
+@functools.cache
+def multirotor_state(n_rotors: int) -> Layout:
+    """State layout of the 6-DOF model with ``n_rotors`` rotors: p, v, q, w_b, rotor speeds."""
+    return Layout(
+        "hexarotor_state" if n_rotors == 6 else f"multirotor{n_rotors}_state",
+        (
+            Group("p", _XYZ, "m", "position, ENU"),
+            Group("v", ("vx", "vy", "vz"), "m/s", "velocity, ENU"),
+            Group("q", ("qw", "qx", "qy", "qz"), "-", "unit quaternion, body FLU to ENU"),
+            Group("w_b", ("p_rate", "q_rate", "r_rate"), "rad/s", "body angular rates"),
+            Group("rotor", tuple(f"rotor{i}" for i in range(n_rotors)), "rad/s", "rotor speeds"),
+        ),
+    )
+
+
+@functools.cache
+def multirotor_input(n_rotors: int) -> Layout:
+    """Input layout of the 6-DOF model with ``n_rotors`` rotors: rotor speed commands."""
+    return Layout(
+        "hexarotor_input" if n_rotors == 6 else f"multirotor{n_rotors}_input",
+        (
+            Group(
+                "rotor_cmd", tuple(f"rotor{i}_cmd" for i in range(n_rotors)), "rad/s", "rotor speed commands"
+            ),
+        ),
+    )
+
+
+HEXA_STATE = multirotor_state(6)
+"""State of the 6-DOF model of a hexarotor (19); the first 13 entries are the same for any rotor count."""
+HEXA_INPUT = multirotor_input(6)
+"""Input of the 6-DOF model of a hexarotor (6)."""
 HEXA_PARAM = Layout(
     "hexarotor_param",
     (
@@ -259,8 +281,8 @@ def ekf_model(params: VehicleParams) -> ca.Function:
     return ca.Function("ekf_ode", [x, u], [xdot], ["x", "u"], ["xdot"])
 
 
-def hexarotor_model(params: VehicleParams) -> ca.Function:
-    """Full 6-DOF hexarotor (Eq. 1-2) with motor lag and rotor drag.
+def multirotor_model(params: VehicleParams) -> ca.Function:
+    """Full 6-DOF multirotor (Eq. 1-2) with motor lag and rotor drag, any rotor count.
 
     Rotor thrust is ``k_n w_i^2`` along body z; torques come from the arms and
     the spin directions (:func:`allocation_matrix`); drag is
@@ -272,14 +294,15 @@ def hexarotor_model(params: VehicleParams) -> ca.Function:
     Returns
     -------
     casadi.Function
-        ``hexarotor_ode(x[19], u[6], p[6]) -> xdot[19]`` with layouts
-        :data:`HEXA_STATE`, :data:`HEXA_INPUT`, :data:`HEXA_PARAM`.
+        ``hexarotor_ode(x[13+n], u[n], p[6]) -> xdot[13+n]`` with layouts
+        :func:`multirotor_state`, :func:`multirotor_input` (``n`` rotors) and
+        :data:`HEXA_PARAM`.
     """
     af = params.airframe
-    x = ca.SX.sym("x", HEXA_STATE.size)
-    u = ca.SX.sym("u", HEXA_INPUT.size)
-    p = ca.SX.sym("p", HEXA_PARAM.size)
-    S, P = HEXA_STATE, HEXA_PARAM
+    S, P = multirotor_state(af.rotor_count), HEXA_PARAM
+    x = ca.SX.sym("x", S.size)
+    u = ca.SX.sym("u", af.rotor_count)
+    p = ca.SX.sym("p", P.size)
     q = x[S.sl("q")]
     w_b = x[S.sl("w_b")]
     rotor = x[S.sl("rotor")]
@@ -309,6 +332,10 @@ def hexarotor_model(params: VehicleParams) -> ca.Function:
     return ca.Function("hexarotor_ode", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
 
 
+hexarotor_model = multirotor_model
+"""The 6-DOF model under its first name (it serves any rotor count)."""
+
+
 def rk4_step(f: ca.Function, dt: float, n_sub: int = 1) -> ca.Function:
     """Explicit RK4 integrator of ``f(x, u[, p])`` over ``dt`` [s] in ``n_sub`` steps.
 
@@ -335,12 +362,17 @@ def hover_state(
 ) -> np.ndarray:
     """A hover state in ``layout`` at ``position`` [m] with heading ``yaw`` [rad].
 
-    For :data:`HEXA_STATE` the quaternion and rotor speeds are filled in
-    (``params`` required); for the other layouts yaw sets ``eta``.
+    For a 6-DOF layout (:func:`multirotor_state`) the quaternion and the rotor speeds
+    that carry the weight are filled in (``params`` required, its rotor count must
+    match); for the other layouts yaw sets ``eta``.
     """
     pos = np.zeros(3) if position is None else np.asarray(position, dtype=float)
-    if layout is HEXA_STATE:
+    if "q" in (g.name for g in layout.groups):
         if params is None:
-            raise ValueError("params are required for the hexarotor hover state")
-        return layout.pack(p=pos, q=euler_to_quat(np.array([0.0, 0.0, yaw])), rotor=params.hover_rotor_speed)
+            raise ValueError("params are required for the 6-DOF hover state")
+        af = params.airframe
+        if layout is not multirotor_state(af.rotor_count):
+            raise ValueError(f"layout {layout.name} does not fit an airframe with {af.rotor_count} rotors")
+        speeds = wrench_to_rotor_speeds(af, np.array([af.mass_kg * GRAVITY, 0.0, 0.0, 0.0]))
+        return layout.pack(p=pos, q=euler_to_quat(np.array([0.0, 0.0, yaw])), rotor=speeds)
     return layout.pack(p=pos, eta=[0.0, 0.0, yaw])

@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from terrainflight.errors import InputError
@@ -89,12 +90,38 @@ class MpcLimits(BaseModel):
         return self
 
 
+class Rotor(BaseModel):
+    """One rotor of a multirotor: where it sits and which way it spins."""
+
+    model_config = _FROZEN
+    x_m: float = Field(description="position along body x (forward) from the centre of mass [m]")
+    y_m: float = Field(description="position along body y (left) from the centre of mass [m]")
+    spin: Literal[1, -1] = Field(description="+1 counter-clockwise, -1 clockwise, seen from above")
+
+
+AirframeLayout = Literal["quad_x", "quad_plus", "hexa_x", "hexa_plus", "octa_x", "octa_plus"]
+
+
 class Airframe(BaseModel):
-    """Physical parameters of an X-hexarotor (Eq. 1-2)."""
+    """Physical parameters of a multirotor with any number of rotors (Eq. 1-2).
+
+    The rotors are given either by a named ``layout`` and ``arm_length_m``
+    (:data:`~terrainflight.vehicles.airframes.LAYOUTS`) or one by one in ``rotors``
+    (then ``layout`` and ``arm_length_m`` are left out). Maximum thrust, hover thrust
+    and hover rotor speed follow from these figures (see :class:`VehicleParams`).
+    """
 
     model_config = _FROZEN
     mass_kg: float = Field(gt=0, description="total mass [kg]")
-    arm_length_m: float = Field(gt=0, description="rotor distance from the centre of mass [m]")
+    layout: AirframeLayout | None = Field(
+        "hexa_x", description="named rotor layout; null when 'rotors' lists them one by one"
+    )
+    arm_length_m: float | None = Field(
+        None, gt=0, description="rotor distance from the centre of mass of a named layout [m]"
+    )
+    rotors: tuple[Rotor, ...] | None = Field(
+        None, description="rotor positions and spins instead of a named layout (at least 4)"
+    )
     thrust_constant: float = Field(gt=0, description="rotor thrust constant k_n [N s^2/rad^2]")
     moment_constant_m: float = Field(gt=0, description="yaw moment per newton of thrust [m]")
     inertia_kgm2: Vec3 = Field(description="principal moments of inertia Jxx, Jyy, Jzz [kg m^2]")
@@ -103,14 +130,53 @@ class Airframe(BaseModel):
     rotor_speed_max: float = Field(gt=0, description="maximum rotor speed [rad/s]")
     radius_m: float = Field(gt=0, description="horizontal radius of the vehicle incl. props [m]")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _rotors_replace_layout(cls, data: Any) -> Any:
+        # rotors given one by one: the default layout does not apply
+        if isinstance(data, Mapping) and data.get("rotors") is not None and "layout" not in data:
+            data = {**data, "layout": None}
+        return data
+
     @model_validator(mode="after")
-    def _can_hover(self) -> Airframe:
-        t_max = 6 * self.thrust_constant * self.rotor_speed_max**2
+    def _geometry_and_hover(self) -> Airframe:
+        from terrainflight.vehicles.airframes import allocation_matrix
+
+        if self.rotors is not None:
+            if self.layout is not None or self.arm_length_m is not None:
+                raise ValueError("give either 'rotors' or 'layout' with 'arm_length_m', not both")
+            if len(self.rotors) < 4:
+                raise ValueError(f"'rotors' lists {len(self.rotors)} rotors; a multirotor needs at least 4")
+        elif self.layout is None or self.arm_length_m is None:
+            raise ValueError("give 'layout' and 'arm_length_m', or 'rotors'")
+        if np.linalg.matrix_rank(allocation_matrix(self)) < 4:
+            raise ValueError("the rotors cannot produce thrust, roll, pitch and yaw independently")
+        t_max = self.rotor_count * self.thrust_constant * self.rotor_speed_max**2
         if t_max <= self.mass_kg * GRAVITY:
             raise ValueError(
                 f"maximum thrust {t_max:.1f} N does not exceed weight {self.mass_kg * GRAVITY:.1f} N"
             )
         return self
+
+    @property
+    def rotor_count(self) -> int:
+        """Number of rotors."""
+        if self.rotors is not None:
+            return len(self.rotors)
+        from terrainflight.vehicles.airframes import LAYOUTS
+
+        assert self.layout is not None
+        return LAYOUTS[self.layout][0]
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Collective thrust with every rotor at maximum speed [N]."""
+        return self.rotor_count * self.thrust_constant * self.rotor_speed_max**2
+
+
+THRUST_USABLE_FRACTION = 0.85
+"""Share of the maximum thrust the NMPC and the planner may ask for; the rest stays for
+the attitude loop's torques [-]. Their ``thrust_max_mps2`` limits are capped by it."""
 
 
 class VehicleParams(BaseModel):
@@ -126,11 +192,27 @@ class VehicleParams(BaseModel):
     planner_limits: PlannerLimits = PlannerLimits()
     mpc_limits: MpcLimits = MpcLimits()
 
+    @model_validator(mode="after")
+    def _thrust_limits_within_the_airframe(self) -> VehicleParams:
+        # the controller's thrust caps are tuning choices [m/s^2]; the airframe sets the
+        # ceiling: a cap beyond what the rotors give (with room for torques) is lowered to it
+        usable = THRUST_USABLE_FRACTION * self.max_thrust_mps2
+        if usable <= GRAVITY * 1.05:
+            raise ValueError(
+                f"the airframe gives at most {self.max_thrust_mps2:.2f} m/s^2 of thrust; "
+                f"{THRUST_USABLE_FRACTION:.0%} of it ({usable:.2f} m/s^2) leaves no margin above hover"
+            )
+        for name in ("planner_limits", "mpc_limits"):
+            lim = getattr(self, name)
+            if lim.thrust_max_mps2 > usable:
+                object.__setattr__(self, name, lim.model_copy(update={"thrust_max_mps2": usable}))
+        return self
+
     @property
     def hover_rotor_speed(self) -> float:
-        """Rotor speed at which six rotors carry the weight [rad/s]."""
+        """Rotor speed at which the rotors, sharing equally, carry the weight [rad/s]."""
         af = self.airframe
-        return math.sqrt(af.mass_kg * GRAVITY / (6 * af.thrust_constant))
+        return math.sqrt(af.mass_kg * GRAVITY / (af.rotor_count * af.thrust_constant))
 
     @property
     def hover_thrust_fraction(self) -> float:
@@ -145,13 +227,14 @@ class VehicleParams(BaseModel):
     def max_thrust_mps2(self) -> float:
         """Normalized thrust with all rotors at maximum speed [m/s^2]."""
         af = self.airframe
-        return 6 * af.thrust_constant * af.rotor_speed_max**2 / af.mass_kg
+        return af.max_thrust_n / af.mass_kg
 
 
 FRIENDS_HEXACOPTER = VehicleParams(
     name="friends-hexacopter",
     airframe=Airframe(
         mass_kg=2.02,
+        layout="hexa_x",
         arm_length_m=0.25,
         thrust_constant=8.54858e-6,
         moment_constant_m=0.06,
@@ -191,7 +274,38 @@ FRIENDS_PAPER = FRIENDS_HEXACOPTER.model_copy(
     }
 )
 
-PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER)}
+X500_QUAD = VehicleParams(
+    name="x500-quad",
+    # PX4's Holybro X500 simulation model (PX4-gazebo-models, models/x500_base/model.sdf and
+    # models/x500/model.sdf): base_link mass 2.0 kg and inertia (0.0216667, 0.0216667, 0.04)
+    # kg m^2; rotors at (+-0.174, +-0.174) m, rotor_0 front right and rotor_1 back left
+    # counter-clockwise, rotor_2 front left and rotor_3 back right clockwise; motorConstant
+    # 8.54858e-06, momentConstant 0.016, maxRotVelocity 1000 rad/s, timeConstantUp 0.0125 s.
+    # Lumped drag from rotorDragCoefficient 8.06428e-05 at the hover rotor speed (757 rad/s):
+    # 8.06428e-05 / (8.54858e-06 * 757) = 0.0125 s/m. Radius: arm 0.246 m + 13-inch prop.
+    airframe=Airframe(
+        mass_kg=2.0,
+        rotors=(
+            Rotor(x_m=0.174, y_m=-0.174, spin=1),
+            Rotor(x_m=-0.174, y_m=0.174, spin=1),
+            Rotor(x_m=0.174, y_m=0.174, spin=-1),
+            Rotor(x_m=-0.174, y_m=-0.174, spin=-1),
+        ),
+        thrust_constant=8.54858e-6,
+        moment_constant_m=0.016,
+        inertia_kgm2=(0.0216667, 0.0216667, 0.04),
+        drag_coefficient=0.0125,
+        motor_time_constant_s=0.0125,
+        rotor_speed_max=1000.0,
+        radius_m=0.42,
+    ),
+    # identified from the simulated autopilot + plant of this airframe like the hexacopter's
+    # (tests/test_identified_preset.py repeats it); yaw gain 1 for the same reason
+    planner_attitude=FRIENDS_HEXACOPTER.planner_attitude,
+    mpc_attitude=FRIENDS_HEXACOPTER.mpc_attitude,
+)
+
+PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER, X500_QUAD)}
 
 
 def _deep_update(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
