@@ -138,6 +138,57 @@ class WaypointsConfig(_Section):
         raise ValueError(f"unknown CRS {crs!r}; use 'local', 'dem' or 'EPSG:<code>'")
 
 
+class SurveyConfig(_Section):
+    """An area flown as a lawnmower pattern instead of listed waypoints (see docs/mission.md)."""
+
+    polygon: list[tuple[float, float]] | None = Field(
+        None, description="outer ring (x, y) or (lon, lat) for EPSG:4326; at least 3 points"
+    )
+    holes: list[list[tuple[float, float]]] = Field([], description="rings cut out of the polygon")
+    file: Path | None = Field(
+        None, description="GeoJSON (.geojson/.json) or KML file with one polygon; relative to the mission"
+    )
+    crs: str | None = Field(
+        None,
+        description="CRS of the polygon: 'local', 'dem' or EPSG:<code>; default local, EPSG:4326 for a file",
+    )
+    spacing_m: float = Field(gt=0, description="distance between adjacent lines [m]")
+    heading_deg: float | Literal["auto"] = Field(
+        "auto", description="compass bearing of the lines [deg], or 'auto' for the fewest lines (turns)"
+    )
+    overshoot_m: float = Field(0.0, ge=0, description="extension of every line beyond the boundary [m]")
+    start: Literal["south-west", "south-east", "north-west", "north-east"] = Field(
+        "south-west", description="corner of the polygon's bounding box the pattern starts at"
+    )
+    min_line_m: float = Field(
+        1.0, gt=0, description="shorter pieces of a line inside the polygon are dropped [m]"
+    )
+
+    @field_validator("crs")
+    @classmethod
+    def _crs(cls, crs: str | None) -> str | None:
+        return None if crs is None else WaypointsConfig._crs(crs)
+
+    @field_validator("heading_deg")
+    @classmethod
+    def _heading(cls, h: float | str) -> float | str:
+        if isinstance(h, float) and not math.isfinite(h):
+            raise ValueError("heading_deg is not finite")
+        return h
+
+    @model_validator(mode="after")
+    def _source(self, info: ValidationInfo) -> SurveyConfig:
+        from terrainflight.planning.survey import survey_polygon
+
+        if (self.polygon is None) == (self.file is None):
+            raise ValueError("give exactly one of 'polygon' or 'file'")
+        if self.file is not None and self.holes:
+            raise ValueError("'holes' go with an inline 'polygon'; a file carries its own")
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        survey_polygon(self, Path(base))  # SurveyError (a ValueError) names what is wrong
+        return self
+
+
 class AltitudeConfig(_Section):
     """Height window above terrain (Eq. 11-12)."""
 
@@ -350,7 +401,10 @@ class Mission(_Section):
 
     name: str = Field("mission", description="mission name, used in reports")
     terrain: TerrainConfig
-    waypoints: WaypointsConfig
+    waypoints: WaypointsConfig | None = Field(
+        None, description="waypoints to fly; generated from 'survey' when that is given instead"
+    )
+    survey: SurveyConfig | None = Field(None, description="an area to fly as a lawnmower pattern")
     altitude: AltitudeConfig = AltitudeConfig()
     planner: PlannerConfig = PlannerConfig()
     vehicle: str | dict[str, Any] = Field(
@@ -376,6 +430,43 @@ class Mission(_Section):
             return v
         resolve_vehicle(v)  # raises ValueError naming the field
         return v
+
+    @model_validator(mode="after")
+    def _survey_waypoints(self, info: ValidationInfo) -> Mission:
+        if self.survey is None:
+            if self.waypoints is None:
+                raise ValueError("waypoints: Field required (or give a 'survey' area)")
+            return self
+        from terrainflight.planning.survey import generate_survey
+
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        dem = self.terrain.dem
+        dem_path = None if dem is None else (dem if Path(dem).is_absolute() else Path(base) / dem)
+        try:
+            pattern = generate_survey(self.survey, Path(base), dem_path)
+        except ValueError as exc:
+            raise ValueError(f"survey.{exc}") from None
+        generated = WaypointsConfig(crs=pattern.crs, points=[tuple(map(float, p)) for p in pattern.waypoints])
+        if self.waypoints is not None:
+            # a saved mission (plan.json) carries both; anything else is ambiguous
+            same = self.waypoints.crs == generated.crs and len(self.waypoints.points) == len(generated.points)
+            if not same or not all(
+                math.isclose(a, c, rel_tol=0, abs_tol=1e-6) and math.isclose(b, d, rel_tol=0, abs_tol=1e-6)
+                for (a, b), (c, d) in zip(self.waypoints.points, generated.points, strict=True)
+            ):
+                raise ValueError("give 'waypoints' or a 'survey' area, not both")
+        # the model is frozen; the generated waypoints are part of validating it
+        object.__setattr__(self, "waypoints", generated)
+        return self
+
+    def survey_pattern(self) -> Any:
+        """The :class:`~terrainflight.planning.survey.SurveyPattern` of a survey mission (None otherwise)."""
+        if self.survey is None:
+            return None
+        from terrainflight.planning.survey import generate_survey
+
+        dem = self.dem_path()
+        return generate_survey(self.survey, self.base_dir(), dem)
 
     def vehicle_params(self) -> VehicleParams:
         """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
@@ -419,6 +510,8 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     msg = err["msg"].removeprefix("Value error, ")
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
+    if where == "(top level)" and msg.startswith(("survey.", "waypoints: ")):
+        where, msg = msg.split(": ", 1)  # a survey error found with the whole mission: name its field
     more = len(exc.errors()) - 1
     tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
     return f"{source}: {where}: {msg}{tail}"

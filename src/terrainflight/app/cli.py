@@ -68,15 +68,21 @@ MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file.", show_defa
 def check(mission: MissionArg) -> None:
     """Validate a mission file and print a summary of it."""
     from terrainflight.config import load_mission
+    from terrainflight.planning.survey import survey_summary
 
     m = guarded(lambda: load_mission(mission))
     vp = m.vehicle_params()
     alt = m.altitude
     window = f"{alt.min_m}..{alt.max_m if alt.max_m is not None else 'inf'}"
     src = m.dem_path() or f"synthetic:{m.terrain.synthetic.kind}"  # type: ignore[union-attr]
+    route = guarded(lambda: survey_summary(m, vp))  # before any output: a bad survey is one line
     typer.echo(f"{mission}: valid mission {m.name!r}")
     typer.echo(f"  terrain   {src}")
-    typer.echo(f"  waypoints {len(m.waypoints.points)} ({m.waypoints.crs})")
+    wps = m.waypoints
+    assert wps is not None  # generated from the survey when not given
+    typer.echo(f"  waypoints {len(wps.points)} ({wps.crs})")
+    for line in route:
+        typer.echo(f"  {line}")
     typer.echo(f"  altitude  desired {alt.desired_m} m, window {window} m above terrain")
     typer.echo(f"  vehicle   {vp.name}, {vp.airframe.mass_kg} kg")
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -534,12 +535,17 @@ def load_terrain(mission: Mission) -> Terrain:
     pts = np.asarray(mission.waypoints.points, dtype=float)
     crs = mission.waypoints.crs
     if cfg.synthetic is not None:
+        if mission.survey is not None:
+            spec = cfg.synthetic
+            _check_survey_inside(mission, lambda v, c: _synthetic_inside(spec, v, c))
         return _load_synthetic(cfg, cfg.synthetic, pts, crs, radius, margin)
     tic = time.perf_counter()
     path = mission.dem_path()
     assert path is not None
     reader = _DemReader(path, cfg.resolution_m)
     try:
+        if mission.survey is not None:
+            _check_survey_inside(mission, lambda v, c: _dem_inside(reader, v, c), reader.name)
         reader.check_inside(reader.dem_points(pts, crs), pts, crs)
         local = reader.work_points(pts, crs) - np.asarray(reader.origin)
         pad = cfg.crop_margin_m + radius + margin
@@ -582,6 +588,34 @@ def load_terrain(mission: Mission) -> Terrain:
     terrain.notes = notes + terrain.notes
     terrain.timings = {"read_s": t_read, **terrain.timings, "total_s": time.perf_counter() - tic}
     return terrain
+
+
+def _dem_inside(reader: _DemReader, vertex: np.ndarray, crs: str) -> bool:
+    try:
+        reader.check_inside(reader.dem_points(vertex[None, :], crs), vertex[None, :], crs)
+    except InputError:
+        return False
+    return True
+
+
+def _synthetic_inside(spec: SyntheticTerrain, vertex: np.ndarray, crs: str) -> bool:
+    x0, y0, x1, y1 = synthetic_grid(spec).bounds
+    return crs in ("local", "dem") and x0 <= vertex[0] <= x1 and y0 <= vertex[1] <= y1
+
+
+def _check_survey_inside(mission: Mission, inside: Callable[[np.ndarray, str], bool], name: str = "") -> None:
+    """Refuse a survey polygon with a vertex (of its outer ring) outside the terrain, naming the vertex."""
+    from terrainflight.planning.survey import survey_polygon
+
+    assert mission.survey is not None
+    poly, crs = survey_polygon(mission.survey, mission.base_dir())
+    for k, v in enumerate(np.asarray(poly.exterior.coords)[:-1]):
+        if not inside(v, crs):
+            where = f"{name}: " if name else ""
+            raise InputError(
+                f"{where}survey.polygon: vertex {k} ({v[0]:.8g}, {v[1]:.8g} in {crs}) lies outside the "
+                f"{'DEM' if name else 'synthetic terrain'}"
+            )
 
 
 def _load_synthetic(

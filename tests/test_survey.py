@@ -1,0 +1,200 @@
+"""Survey patterns: lawnmower lines over convex, concave and holed polygons; bad polygons exit 2."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from shapely.geometry import LineString, Polygon
+from typer.testing import CliRunner
+
+from terrainflight.app.cli import app
+from terrainflight.config import load_mission
+from terrainflight.planning.survey import lawnmower, make_polygon, sweep_lines
+
+SQUARE = [(0.0, 0.0), (60.0, 0.0), (60.0, 60.0), (0.0, 60.0)]
+# an L: the concave corner splits the lines that cross both arms
+ELL = [(-60.0, -60.0), (60.0, -60.0), (60.0, -20.0), (-20.0, -20.0), (-20.0, 60.0), (-60.0, 60.0)]
+# a rectangle 120 m x 45 m turned by 30 degrees: fewest lines along its long side
+THETA = math.radians(30.0)
+RECT = [
+    (float(x * math.cos(THETA) - y * math.sin(THETA)), float(x * math.sin(THETA) + y * math.cos(THETA)))
+    for x, y in [(-60.0, -22.5), (60.0, -22.5), (60.0, 22.5), (-60.0, 22.5)]
+]
+HOLE = [(-15.0, -15.0), (15.0, -15.0), (15.0, 15.0), (-15.0, 15.0)]
+
+
+def _lines_inside(poly: Polygon, lines: np.ndarray, tol: float = 1e-6) -> None:
+    grown = poly.buffer(tol)
+    for k, (a, b) in enumerate(lines):
+        assert grown.covers(LineString([a, b])), f"line {k} leaves the polygon"
+
+
+def _spacing_exact(lines: np.ndarray, heading_deg: float, spacing: float) -> None:
+    # across-track coordinate of every line: all on a grid of `spacing`, adjacent lines one step apart
+    h = math.radians(heading_deg)
+    normal = np.array([-math.cos(h), math.sin(h)])  # perpendicular to (sin h, cos h)
+    across = np.unique(np.round(lines[:, 0] @ normal, 9))
+    assert np.allclose(lines[:, 0] @ normal, lines[:, 1] @ normal, atol=1e-9)  # lines are parallel
+    gaps = np.diff(np.sort(across))
+    assert gaps.size >= 1
+    assert np.allclose(gaps, spacing, atol=1e-6), gaps
+
+
+@pytest.mark.parametrize(
+    ("shell", "holes", "heading"),
+    [(SQUARE, [], 90.0), (SQUARE, [], 37.0), (ELL, [], 0.0), (ELL, [], 120.0), (SQUARE, [HOLE], 90.0)],
+    ids=["square-ew", "square-37", "ell-ns", "ell-120", "holed-square"],
+)
+def test_lines_inside_and_spacing_exact(shell, holes, heading):
+    if holes:
+        shell = [(x - 30.0, y - 30.0) for x, y in shell]
+    poly = make_polygon(shell, holes, "")
+    lines, h, _ = lawnmower(poly, 10.0, heading)
+    assert h == pytest.approx(heading)
+    _lines_inside(poly, lines)
+    _spacing_exact(lines, heading, 10.0)
+    # lines run along the heading
+    d = lines[:, 1] - lines[:, 0]
+    bearing = np.degrees(np.arctan2(d[:, 0], d[:, 1])) % 180.0
+    assert np.allclose(bearing, heading % 180.0, atol=1e-6)
+
+
+def test_square_edges_are_lines_and_cover_the_width():
+    poly = make_polygon(SQUARE, [], "")
+    lines, _, sweeps = lawnmower(poly, 15.0, 90.0)
+    # 60 m across at 15 m: 5 lines, the two edges included, each the full 60 m
+    assert sweeps == 5 and lines.shape[0] == 5
+    assert np.allclose(np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1), 60.0, atol=1e-6)
+    assert np.allclose(sorted(lines[:, 0, 1]), [0.0, 15.0, 30.0, 45.0, 60.0], atol=1e-6)
+
+
+def test_holed_polygon_splits_lines_around_the_hole():
+    shell = [(x - 30.0, y - 30.0) for x, y in SQUARE]
+    poly = make_polygon(shell, [HOLE], "")
+    lines, _, sweeps = lawnmower(poly, 10.0, 90.0)
+    hole = Polygon(HOLE)
+    for a, b in lines:
+        assert LineString([a, b]).intersection(hole).length < 1e-6
+    # lines at y = -10, 0, 10 cross the hole: two pieces each
+    assert lines.shape[0] == sweeps + 3
+
+
+def test_concave_polygon_pieces_and_alternating_direction():
+    poly = make_polygon(ELL, [], "")
+    lines, _, _ = lawnmower(poly, 10.0, 0.0)  # north-south lines
+    _lines_inside(poly, lines)
+    # no line crosses the notch (x > -20, y > -20)
+    notch = Polygon([(-20.0, -20.0), (60.0, -20.0), (60.0, 60.0), (-20.0, 60.0)])
+    for a, b in lines:
+        assert LineString([a, b]).intersection(notch).length < 1e-6
+    # consecutive sweeps fly in opposite directions
+    dy = np.sign(lines[:, 1, 1] - lines[:, 0, 1])
+    assert np.all(dy[1:] != dy[:-1])
+
+
+@pytest.mark.parametrize("shell", [SQUARE, ELL, RECT], ids=["square", "ell", "rotated-rect"])
+def test_auto_heading_gives_fewest_lines(shell):
+    poly = make_polygon(shell, [], "")
+    _, h_auto, _ = lawnmower(poly, 10.0, "auto")
+    n_auto = lawnmower(poly, 10.0, h_auto)[0].shape[0]
+    counts = [sum(len(p) for p in sweep_lines(poly, 10.0, h)[0]) for h in np.arange(0.0, 180.0, 0.25)]
+    assert n_auto <= min(counts)
+    if shell is RECT:
+        # along the long side (bearing 60 deg): 45 m across -> 5 lines; across it 13
+        assert h_auto == pytest.approx(60.0, abs=1e-6)
+        assert n_auto == 5
+
+
+def test_overshoot_extends_each_line_beyond_the_boundary():
+    poly = make_polygon(SQUARE, [], "")
+    base, _, _ = lawnmower(poly, 15.0, 90.0)
+    over, _, _ = lawnmower(poly, 15.0, 90.0, overshoot_m=5.0)
+    assert np.allclose(np.linalg.norm(over[:, 1] - over[:, 0], axis=1), 70.0, atol=1e-6)
+    # trimmed by the overshoot the lines are the plain ones
+    u = (over[:, 1] - over[:, 0]) / 70.0
+    assert np.allclose(over[:, 0] + 5.0 * u, base[:, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("start", "corner"),
+    [("south-west", (0, 0)), ("south-east", (60, 0)), ("north-west", (0, 60)), ("north-east", (60, 60))],
+)
+def test_start_corner(start, corner):
+    poly = make_polygon(SQUARE, [], "")
+    lines, _, _ = lawnmower(poly, 15.0, 90.0, start=start)
+    assert np.allclose(lines[0, 0], corner, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- #
+# the mission file
+# --------------------------------------------------------------------------- #
+def _mission(tmp_path: Path, survey: dict, name: str = "survey.yaml") -> Path:
+    data = {
+        "name": "survey-test",
+        "terrain": {"synthetic": {"kind": "hills", "size_m": [200.0, 200.0], "resolution_m": 2.0}},
+        "survey": survey,
+        "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
+    }
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_mission_survey_generates_waypoints_and_check_prints_summary(tmp_path):
+    path = _mission(tmp_path, {"polygon": [list(p) for p in SQUARE], "spacing_m": 15.0, "heading_deg": 90})
+    m = load_mission(path)
+    assert m.waypoints is not None and m.waypoints.crs == "local"
+    assert len(m.waypoints.points) == 10  # 5 lines
+    # a saved mission carries both and loads again
+    again = load_mission(_mission(tmp_path, {**m.model_dump(mode="json")["survey"]}, "again.yaml"))
+    assert again.waypoints == m.waypoints
+    res = CliRunner().invoke(app, ["check", str(path)])
+    assert res.exit_code == 0, res.output
+    assert "5 lines" in res.output and "route     360 m" in res.output  # 5 x 60 m + 4 x 15 m
+    assert "estimated flight time" in res.output
+
+
+def test_geojson_and_kml_files(tmp_path):
+    ring = [list(p) for p in SQUARE] + [list(SQUARE[0])]
+    (tmp_path / "area.geojson").write_text(
+        json.dumps({"type": "FeatureCollection", "features": [
+            {"type": "Feature", "properties": {}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]})
+    )  # fmt: skip
+    coords = " ".join(f"{x},{y},0" for x, y in ring)
+    (tmp_path / "area.kml").write_text(
+        '<?xml version="1.0"?><kml xmlns="http://www.opengis.net/kml/2.2"><Placemark><Polygon>'
+        f"<outerBoundaryIs><LinearRing><coordinates>{coords}</coordinates></LinearRing></outerBoundaryIs>"
+        "</Polygon></Placemark></kml>"
+    )
+    inline = load_mission(_mission(tmp_path, {"polygon": ring, "spacing_m": 15.0, "heading_deg": 90}))
+    for f in ("area.geojson", "area.kml"):
+        m = load_mission(
+            _mission(tmp_path, {"file": f, "crs": "local", "spacing_m": 15.0, "heading_deg": 90})
+        )
+        assert m.waypoints == inline.waypoints
+
+
+BAD = {
+    "self-intersecting": ({"polygon": [[0, 0], [60, 60], [60, 0], [0, 60]], "spacing_m": 10}, "Self-intersection"),
+    "two-points": ({"polygon": [[0, 0], [60, 60]], "spacing_m": 10}, "at least 3"),
+    "collinear-repeat": ({"polygon": [[0, 0], [60, 0], [0, 0]], "spacing_m": 10}, "at least 3"),
+    "outside": ({"polygon": [[0, 0], [150, 0], [150, 60], [0, 60]], "spacing_m": 10}, "outside"),
+    "no-line": ({"polygon": [[0, 0], [0.5, 0], [0.5, 60], [0, 60]], "spacing_m": 10, "heading_deg": 90}, "no line"),
+    "missing-file": ({"file": "nope.geojson", "spacing_m": 10}, "not found"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(BAD), ids=list(BAD))
+def test_bad_polygon_exit_2_one_line(tmp_path, case):
+    survey, needle = BAD[case]
+    res = CliRunner().invoke(app, ["check", str(_mission(tmp_path, survey))])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.output
+    assert "survey" in lines[0] and needle in lines[0], lines[0]
+    assert "Traceback" not in res.output
