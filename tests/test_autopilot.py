@@ -20,7 +20,7 @@ from terrainflight.sim.autopilot import (
 )
 from terrainflight.sim.experiments import attitude_response, attitude_step_response
 from terrainflight.vehicles.airframes import rotor_speeds_to_wrench, wrench_to_rotor_speeds
-from terrainflight.vehicles.params import FRIENDS_HEXACOPTER, GRAVITY
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER, FRIENDS_PAPER, GRAVITY
 
 P = FRIENDS_HEXACOPTER
 AF = P.airframe
@@ -141,7 +141,9 @@ def _fit_first_order(t: np.ndarray, u: np.ndarray, y: np.ndarray) -> tuple[float
     return float(res.x[0]), float(res.x[1])
 
 
-TABLE2_TAU = dict(zip(("roll", "pitch", "yaw"), P.mpc_attitude.tau, strict=True))
+TABLE2_TAU = dict(
+    zip(("roll", "pitch", "yaw"), FRIENDS_PAPER.mpc_attitude.tau, strict=True)
+)  # the paper's Table 2
 
 
 @pytest.mark.parametrize("axis", ["roll", "pitch", "yaw"])

@@ -75,7 +75,7 @@ def test_offboard_position_controller_hovers_within_a_centimetre() -> None:
     sim.run_phase("hover", Offboard(PositionOffboard(P, target), duration_s=20.0))
     log = sim.finish()
     assert np.max(deviation(log, target)) < 0.01
-    assert np.all(log.mode[i] == "offboard" for i in range(len(log)))
+    assert len(log) > 0 and all(m == "offboard" for m in log.mode)
     # the reference the controller reports is logged
     np.testing.assert_allclose(log["z_ref"], 50.0)
     assert log.summary()["tracking"]["max_m"] < 0.01
@@ -165,7 +165,7 @@ def test_offboard_loss_switches_to_position_hold() -> None:
     # the last setpoint came at t_loss - 0.02; PX4-like timeout 0.5 s, checked at the estimate rate
     assert t_loss - 0.02 + 0.5 <= switch[0]["t"] <= t_loss + 0.5 + 0.02
     after = log["t"] > switch[0]["t"]
-    assert all(log.mode[i] == "hold" for i in np.flatnonzero(after))
+    assert after.any() and all(log.mode[i] == "hold" for i in np.flatnonzero(after))
     assert np.max(deviation(log, target, after)) < 0.05
 
 

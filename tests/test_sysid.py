@@ -38,7 +38,7 @@ from terrainflight.vehicles.dynamics import (
     planner_model,
     rk4_step,
 )
-from terrainflight.vehicles.params import FRIENDS_HEXACOPTER
+from terrainflight.vehicles.params import FRIENDS_HEXACOPTER, FRIENDS_PAPER
 
 DEG = math.pi / 180
 
@@ -654,7 +654,9 @@ def test_terrainflight_plan_accepts_the_identified_file(simulated_csv, tmp_path)
 
 
 def test_simulator_step_responses_identify_to_the_preset(tmp_path):
-    """The simulated autopilot is tuned to the paper's Table 2; identify should find that again."""
+    """Identified from the simulator's step responses, tau agrees with the paper's Table 2 (the
+    ``friends-paper`` preset, not values identified from this same simulator) within 5 %, the
+    claim of the README; measured 3.7 / 0.7 / 0.05 % on roll / pitch / yaw."""
     from terrainflight import sim
 
     for i, axis in enumerate(sysid.AXES):
@@ -665,7 +667,7 @@ def test_simulator_step_responses_identify_to_the_preset(tmp_path):
         fit = result.axes[axis]
         assert fit.identified_first and fit.first_order is not None, fit.reason_first
         assert fit.first_order.vaf > 0.98
-        assert within(fit.first_order.params["tau"], FRIENDS_HEXACOPTER.mpc_attitude.tau[i], rel=0.10)
+        assert within(fit.first_order.params["tau"], FRIENDS_PAPER.mpc_attitude.tau[i], rel=0.05), axis
         assert within(fit.first_order.params["K"], 1.0, rel=0.05)
         others = [a for a in sysid.AXES if a != axis]
         assert all(result.axes[a].first_order is None for a in others)  # not excited: not fitted

@@ -8,7 +8,6 @@ import pytest
 from terrainflight import vehicles as V
 
 P = V.FRIENDS_HEXACOPTER
-RNG = np.random.default_rng(42)
 
 
 def _dm(x) -> np.ndarray:
@@ -68,12 +67,13 @@ def test_hover_is_not_equilibrium_with_wrong_thrust():
 def test_jacobian_matches_finite_differences(name, f, args):
     import casadi as ca
 
-    # a random, non-trivial point near hover
-    pt = [np.asarray(a, float) + 0.1 * RNG.standard_normal(np.size(a)) for a in args]
+    # a random, non-trivial point near hover (one seeded generator per test: independent of order)
+    rng = np.random.default_rng(42)
+    pt = [np.asarray(a, float) + 0.1 * rng.standard_normal(np.size(a)) for a in args]
     if name == "hexarotor":
         pt[0][V.HEXA_STATE.sl("q")] /= np.linalg.norm(pt[0][V.HEXA_STATE.sl("q")])
-        pt[0][V.HEXA_STATE.sl("rotor")] = P.hover_rotor_speed + 20 * RNG.standard_normal(6)
-        pt[1] = P.hover_rotor_speed + 20 * RNG.standard_normal(6)  # away from the saturation kinks
+        pt[0][V.HEXA_STATE.sl("rotor")] = P.hover_rotor_speed + 20 * rng.standard_normal(6)
+        pt[1] = P.hover_rotor_speed + 20 * rng.standard_normal(6)  # away from the saturation kinks
     syms = [ca.SX.sym(f"a{i}", f.size1_in(i)) for i in range(f.n_in())]
     jac = ca.Function(
         "model_jacobians", syms, [ca.jacobian(f(*syms), syms[0]), ca.jacobian(f(*syms), syms[1])]
@@ -94,8 +94,9 @@ def test_jacobian_matches_finite_differences(name, f, args):
 
 def test_allocation_roundtrip_is_exact():
     af = P.airframe
+    rng = np.random.default_rng(43)
     for _ in range(20):
-        wrench = np.array([RNG.uniform(10, 40), *RNG.uniform(-0.3, 0.3, 2), RNG.uniform(-0.1, 0.1)])
+        wrench = np.array([rng.uniform(10, 40), *rng.uniform(-0.3, 0.3, 2), rng.uniform(-0.1, 0.1)])
         speeds = V.wrench_to_rotor_speeds(af, wrench)
         assert np.all(speeds > 0)
         np.testing.assert_allclose(V.rotor_speeds_to_wrench(af, speeds), wrench, rtol=1e-12, atol=1e-12)
@@ -111,8 +112,9 @@ def test_allocation_geometry():
 
 
 def test_euler_quaternion_conventions_agree():
+    rng = np.random.default_rng(44)
     for _ in range(20):
-        eta = RNG.uniform([-1.2, -1.2, -3], [1.2, 1.2, 3])
+        eta = rng.uniform([-1.2, -1.2, -3], [1.2, 1.2, 3])
         q = V.euler_to_quat(eta)
         np.testing.assert_allclose(V.quat_to_rotation(q), V.rotation_matrix(eta), atol=1e-12)
         np.testing.assert_allclose(V.quat_to_euler(q), eta, atol=1e-12)

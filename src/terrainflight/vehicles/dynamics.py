@@ -33,7 +33,7 @@ and second-order models *identified* (``terrainflight.sysid``) from attitude
 step responses of our own simulated autopilot + 6-DOF plant (60 s of random
 steps on all axes, seed 1; VAF 0.985-0.999), as the paper identified its
 Gazebo/PX4 vehicle; the first-order time constants agree with the paper's
-Table 2 within 4 %. The paper's Table 1 second-order values (omega about
+Table 2 within 5 % (4.2 / 3.0 / 2.6 % roll / pitch / yaw). The paper's Table 1 second-order values (omega about
 6 rad/s on roll and pitch) cannot coexist with Table 2's tau = 0.14-0.17 s in
 one vehicle, so the preset ``friends-paper`` keeps Tables 1 and 2 verbatim for
 reproducing the paper. Limits are Table 1 (planner) and Table 2 (MPC) in both.
