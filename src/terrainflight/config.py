@@ -82,6 +82,28 @@ class FootprintConfig(_Section):
     margin_m: float = Field(0.5, ge=0, description="extra horizontal safety margin [m]")
 
 
+class PlanningDemConfig(_Section):
+    """A degraded copy of the terrain to plan on, while the flight meets the original.
+
+    Models a planning DEM worse than the ground truth (e.g. SRTM-like: a coarse
+    grid with a bias and a slope error over a 1 m lidar). Applied in this order:
+    resample to ``resolution_m``, shift horizontally, tilt, add the bias, add
+    white noise per node. See :mod:`terrainflight.terrain.degrade`.
+    """
+
+    resolution_m: float | None = Field(
+        None, gt=0, description="resample the planning DEM to this spacing [m]"
+    )
+    bias_m: float = Field(0.0, description="constant vertical offset of the planning DEM [m]")
+    slope_deg: float = Field(0.0, gt=-10, lt=10, description="tilt error of the planning DEM [deg]")
+    slope_direction_deg: float = Field(
+        0.0, description="direction the tilt rises toward, counter-clockwise from east [deg]"
+    )
+    noise_m: float = Field(0.0, ge=0, description="std of white noise added per planning node [m]")
+    shift_m: tuple[float, float] = Field((0.0, 0.0), description="horizontal shift east, north [m]")
+    seed: int = Field(0, description="random seed of the noise")
+
+
 class TerrainConfig(_Section):
     """Where the terrain comes from and how it is prepared."""
 
@@ -95,6 +117,21 @@ class TerrainConfig(_Section):
         10.0, ge=0, description="half-width around each waypoint segment that must have data [m]"
     )
     footprint: FootprintConfig = Field(FootprintConfig(), description="footprint clearance settings")
+    uncertainty_m: float | Literal["auto"] = Field(
+        0.0,
+        description="vertical uncertainty of the planning DEM, added to h- when planning [m]; "
+        "'auto' derives it from the planning grid's resolution and slope",
+    )
+    planning: PlanningDemConfig | None = Field(
+        None, description="plan on a degraded copy of the terrain (the flight meets the original)"
+    )
+
+    @field_validator("uncertainty_m")
+    @classmethod
+    def _uncertainty(cls, u: float | str) -> float | str:
+        if isinstance(u, float | int) and not (math.isfinite(u) and u >= 0):
+            raise ValueError(f"uncertainty_m must be a finite number >= 0 or 'auto', got {u}")
+        return u
 
     @model_validator(mode="after")
     def _one_source(self) -> TerrainConfig:
@@ -318,6 +355,27 @@ class WindConfig(_Section):
     )
 
 
+class MismatchConfig(_Section):
+    """How the simulated vehicle differs from the model the controller and autopilot use.
+
+    Every entry is a ratio true / modelled: ``mass_scale: 1.2`` flies a vehicle
+    20 % heavier than the parameters say; ``tau_scale: 1.3`` means the true
+    attitude loop is 30 % slower than the NMPC's first-order model (the model's
+    time constants are divided by it; the simulated inner loop stays as it is).
+    """
+
+    mass_scale: float = Field(1.0, gt=0, description="true mass / modelled mass [-]")
+    drag_scale: float = Field(1.0, ge=0, description="true rotor drag / modelled drag [-]")
+    max_thrust_scale: float = Field(1.0, gt=0, description="true maximum thrust / modelled [-]")
+    tau_scale: float = Field(1.0, gt=0, description="true attitude time constant / the NMPC model's [-]")
+    gain_scale: float = Field(1.0, gt=0, description="true attitude gain K / the NMPC model's [-]")
+
+    @property
+    def active(self) -> bool:
+        """Whether any entry differs from 1."""
+        return any(v != 1.0 for v in self.model_dump().values())
+
+
 class SimulationConfig(_Section):
     """Closed-loop simulation settings (Sec. 5.4)."""
 
@@ -343,6 +401,10 @@ class SimulationConfig(_Section):
     )
     max_duration_s: float = Field(600.0, gt=0, description="abort after this simulated time [s]")
     seed: int = Field(0, description="random seed")
+    mismatch: MismatchConfig = Field(MismatchConfig(), description="plant/model mismatch (true / modelled)")
+    link_loss_s: float | None = Field(
+        None, ge=0, description="offboard setpoints stop this long after the follow phase starts [s]"
+    )
 
 
 class Mission(_Section):

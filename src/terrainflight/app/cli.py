@@ -360,6 +360,59 @@ def identify(
     typer.echo(f"wrote {out}")
 
 
+# --- campaign command (owned by campaign/) ---
+@app.command()
+def campaign(
+    campaign_file: Annotated[Path, typer.Argument(help="Campaign YAML file.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Campaign folder (created).", show_default=False)],
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="Dask scheduler address (tcp://host:8786); default a LocalCluster."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", "-w", help="LocalCluster workers [default: 2].", show_default=False),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Run only the runs without a result in --out.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
+) -> None:
+    """Run a Monte-Carlo campaign of seeded flights on Dask; results.parquet, campaign.json, report.html."""
+    from terrainflight.campaign.runner import run_campaign
+
+    res = guarded(
+        lambda: run_campaign(
+            campaign_file,
+            out,
+            scheduler=scheduler,
+            workers=workers,
+            resume=resume,
+            progress=None if not quiet else False,
+        )
+    )
+    if quiet:
+        return
+    s = res.summary
+
+    def pct(r: dict) -> str:  # type: ignore[type-arg]
+        lo, hi = r["ci95"]
+        return f"{100 * (r['rate'] or 0):.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    typer.echo(
+        f"campaign {s.get('name')}: {s.get('runs')} runs ({res.ran} run now, {res.skipped} kept), "
+        f"{res.wall_time_s:.0f} s"
+    )
+    if s:
+        worst = s["metrics"]["min_clearance_m"].get("min")
+        typer.echo(
+            f"  success {pct(s['success'])}, collisions {s['collisions']['count']}, "
+            f"window violations {s['window_violations']['count']}, errors {sum(s['errors'].values())}, "
+            f"worst clearance {'-' if worst is None else f'{worst:.2f} m'}"
+        )
+    typer.echo(f"  results in {out / 'results.parquet'}; report: {out / 'report.html'}")
+
+
 def main() -> None:
     """Entry point of the console script."""
     app(prog_name="terrainflight")

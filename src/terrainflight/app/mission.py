@@ -46,10 +46,11 @@ from terrainflight.sim.simulator import (
     Takeoff,
 )
 from terrainflight.sim.wind import Wind
+from terrainflight.terrain.degrade import planning_terrain
 from terrainflight.terrain.dem import load_terrain
 from terrainflight.terrain.model import Terrain
 from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, MPC_STATE, PLANNER_STATE
-from terrainflight.vehicles.params import GRAVITY
+from terrainflight.vehicles.params import GRAVITY, VehicleParams
 
 Progress = Callable[[str, float, float], None]
 """``progress(phase, t_sim, t_total_estimate)``: called every 0.2 s of simulated time [s]."""
@@ -164,6 +165,57 @@ class FlightResult:
         return self.log.exit_status is ExitStatus.COMPLETE
 
 
+def mismatched_params(mission: Mission) -> tuple[VehicleParams, VehicleParams]:
+    """The true (plant) and the modelled (NMPC) vehicle of a mission (``simulation.mismatch``).
+
+    Returns ``(plant, model)``; both are ``mission.vehicle_params()`` without
+    mismatch. The plant carries the mass, rotor drag and maximum thrust
+    (through the rotor speed limit) scaled; the NMPC's first-order roll and
+    pitch models carry tau / tau_scale and K / gain_scale. The autopilot and the
+    EKF keep the nominal parameters.
+    """
+    nominal = mission.vehicle_params()
+    mm = mission.simulation.mismatch
+    if not mm.active:
+        return nominal, nominal
+    af = nominal.airframe
+    try:
+        plant = nominal.model_copy(
+            update={
+                "airframe": af.model_validate(
+                    {
+                        **af.model_dump(),
+                        "mass_kg": af.mass_kg * mm.mass_scale,
+                        "drag_coefficient": af.drag_coefficient * mm.drag_scale,
+                        "rotor_speed_max": af.rotor_speed_max * math.sqrt(mm.max_thrust_scale),
+                    }
+                )
+            }
+        )
+    except ValueError as exc:
+        raise InputError(f"simulation.mismatch: {exc}") from None
+    att = nominal.mpc_attitude
+    k, tau = list(att.K), list(att.tau)
+    for i in (0, 1):  # roll, pitch (the yaw gain stays 1, see vehicles.params)
+        k[i] /= mm.gain_scale
+        tau[i] /= mm.tau_scale
+    model = nominal.model_copy(
+        update={"mpc_attitude": att.model_validate({"K": tuple(k), "tau": tuple(tau)})}
+    )
+    return plant, model
+
+
+class _LinkLoss:
+    """An offboard controller whose setpoints stop arriving at simulation time ``t_loss`` [s]."""
+
+    def __init__(self, controller: Any, t_loss: float) -> None:
+        self.controller, self.t_loss = controller, t_loss
+
+    def __call__(self, t: float, est: StateEstimate) -> OffboardSetpoint | None:
+        sp = self.controller(t, est)  # the controller runs on; its output no longer gets through
+        return None if t >= self.t_loss else sp
+
+
 def _within(sim: Simulator, target: np.ndarray, pos_tol: float, speed_tol: float) -> bool:
     x = sim.state
     return float(np.linalg.norm(x[0:3] - target)) < pos_tol and float(np.linalg.norm(x[3:6])) < speed_tol
@@ -203,6 +255,7 @@ def fly_mission(
     if isinstance(plan, Plan) and not plan.ok:
         raise MethodFailure(f"cannot fly a plan with status {plan.status!r}")
     params = mission.vehicle_params()
+    plant_params, model_params = mismatched_params(mission)
     ctrl = mission.controller
     use_ekf = ctrl.use_ekf if use_ekf is None else use_ekf
     sim_cfg = mission.simulation
@@ -232,9 +285,10 @@ def fly_mission(
         observer=observer,
         progress=None if progress is None else (lambda s: progress(s.phase, s.t, total)),
         progress_interval_s=0.2,
+        plant_params=plant_params,
     )
 
-    mpc_ctrl = MpcOffboard(NMPC(params, ctrl), observer, use_ekf) if use_mpc else None
+    mpc_ctrl = MpcOffboard(NMPC(model_params, ctrl), observer, use_ekf) if use_mpc else None
     if mpc_ctrl is not None:
         hover_ctrl: Any = mpc_ctrl.track(
             HoverReference((float(start[0]), float(start[1]), float(start[2])), yaw0), 0.0
@@ -262,6 +316,8 @@ def fly_mission(
             if mpc_ctrl is not None
             else PositionOffboard(params, lambda t: _plan_reference(plan, t - t0))
         )
+        if sim_cfg.link_loss_s is not None:
+            follow_ctrl = _LinkLoss(follow_ctrl, t0 + sim_cfg.link_loss_s)
         sim.run_phase(
             "follow",
             Offboard(
@@ -344,7 +400,9 @@ def run_fly(
         if plan.waypoints.shape != wp.shape or not np.allclose(plan.waypoints, wp, atol=1.0):
             raise InputError(f"{plan_path}: the plan's waypoints do not match the mission's")
     else:
-        plan = require_ok(plan_mission(mission, terrain, progress=plan_progress), out)
+        # terrain.planning: plan on a degraded copy, fly over the original
+        plan_terrain = planning_terrain(mission, terrain)
+        plan = require_ok(plan_mission(mission, plan_terrain, progress=plan_progress), out)
     files = plan.write(out)
     log = fly_mission(mission, plan, terrain, progress=progress)
     summary = flight_summary(mission, plan, log)

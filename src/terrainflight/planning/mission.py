@@ -13,6 +13,7 @@ from terrainflight.config import Mission
 from terrainflight.errors import MethodFailure
 from terrainflight.planning.nlp import TrajectoryPlanner
 from terrainflight.planning.plan import Plan, _jsonable
+from terrainflight.terrain.degrade import planning_altitude
 from terrainflight.terrain.model import Terrain
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
 
@@ -24,10 +25,12 @@ U = PLANNER_INPUT
 # Mission-level entry points (CLI, examples and tests share these)
 # --------------------------------------------------------------------------- #
 def mission_terrain(mission: Mission) -> Terrain:
-    """The terrain of a mission (:func:`terrainflight.terrain.dem.load_terrain`)."""
+    """The terrain a mission is planned on (:func:`terrainflight.terrain.dem.load_terrain`;
+    its degraded copy with ``terrain.planning``, :mod:`terrainflight.terrain.degrade`)."""
+    from terrainflight.terrain.degrade import planning_terrain
     from terrainflight.terrain.dem import load_terrain
 
-    return load_terrain(mission)
+    return planning_terrain(mission, load_terrain(mission))
 
 
 def mission_waypoints(mission: Mission, terrain: Terrain) -> np.ndarray:
@@ -45,9 +48,9 @@ def plan_mission(
     """Plan a mission (does not raise on non-convergence; check ``plan.status``)."""
     terrain = mission_terrain(mission) if terrain is None else terrain
     wp = mission_waypoints(mission, terrain)
-    planner = TrajectoryPlanner(
-        terrain, mission.vehicle_params(), mission.altitude, mission.planner, progress
-    )
+    # h- raised by the planning DEM's vertical uncertainty (terrain.uncertainty_m)
+    altitude = planning_altitude(mission, terrain)
+    planner = TrajectoryPlanner(terrain, mission.vehicle_params(), altitude, mission.planner, progress)
     plan = planner.solve(wp)
     plan.mission = mission.model_dump(mode="json")
     return plan

@@ -272,6 +272,9 @@ class Simulator:
         (for a progress display; it must not change the simulation).
     progress_interval_s : float
         Simulated time between progress calls [s].
+    plant_params : VehicleParams, optional
+        The true vehicle, when it differs from ``params`` (what the autopilot
+        is tuned for): plant/model mismatch. Default ``params``.
     """
 
     def __init__(
@@ -290,6 +293,7 @@ class Simulator:
         extra_force: Callable[[float], np.ndarray] | None = None,
         progress: Callable[[Simulator], None] | None = None,
         progress_interval_s: float = 1.0,
+        plant_params: VehicleParams | None = None,
     ) -> None:
         cfg = config or SimulationConfig()
         self.progress = progress
@@ -302,7 +306,7 @@ class Simulator:
         self._est_div = self._divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
         self._ctrl_div = self._divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
         self.control_rate_hz = control_rate_hz
-        self.plant = Plant(params, self.dt)
+        self.plant = Plant(plant_params or params, self.dt)
         self.autopilot = Autopilot(params, gains)
         self.observer = observer
         self.extra_force = extra_force
@@ -321,7 +325,7 @@ class Simulator:
             self.on_ground = False
         else:
             gz = self._clearance(*start_xy) if terrain is not None else 0.0
-            x0 = hover_state(S, np.array([start_xy[0], start_xy[1], gz]), start_yaw, params)
+            x0 = hover_state(S, np.array([start_xy[0], start_xy[1], gz]), start_yaw, plant_params or params)
             x0[_R] = 0.0
             self.plant.x[:] = x0
             self.on_ground = True

@@ -1,0 +1,210 @@
+"""What a worker does: plan a mission once, fly one seeded run, measure it.
+
+Both tasks take and return plain JSON-able data (missions as dicts, plans as the
+text of their ``plan.json`` and ``trajectory.csv``), so they run unchanged on a
+thread, a local process or a remote Dask worker without a shared file system.
+A run flies exactly what ``terrainflight fly MISSION --plan PLAN`` flies: the
+same :func:`~terrainflight.app.mission.fly_mission` on the mission's own terrain,
+with the plan read back from its files.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import tempfile
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from terrainflight.config import Mission, mission_from_dict
+from terrainflight.errors import TerrainflightError
+
+WINDOW_TOLERANCE_M = 0.3
+"""A window violation is a height above the clearance surface below h- minus this [m]."""
+
+PLAN_FILES = ("plan.json", "trajectory.csv")
+
+_TERRAINS: OrderedDict[str, Any] = OrderedDict()
+_TERRAIN_LOCK = threading.Lock()
+_TERRAIN_CACHE_SIZE = 4
+
+
+class RunTimeout(Exception):
+    """A run passed its wall-clock limit."""
+
+
+def _terrain_key(m: Mission) -> str:
+    from terrainflight.campaign.spec import _stable_hash
+
+    t = m.model_dump(mode="json")
+    t["terrain"].pop("planning", None)
+    t["terrain"].pop("uncertainty_m", None)
+    return _stable_hash({k: t[k] for k in ("terrain", "waypoints", "vehicle")})
+
+
+def true_terrain(m: Mission) -> Any:
+    """The mission's own terrain, loaded once per worker process (a few kept, least recently used out)."""
+    from terrainflight.terrain.dem import load_terrain
+
+    key = _terrain_key(m)
+    with _TERRAIN_LOCK:
+        if key in _TERRAINS:
+            _TERRAINS.move_to_end(key)
+            return _TERRAINS[key]
+    terrain = load_terrain(m)
+    with _TERRAIN_LOCK:
+        _TERRAINS[key] = terrain
+        while len(_TERRAINS) > _TERRAIN_CACHE_SIZE:
+            _TERRAINS.popitem(last=False)
+    return terrain
+
+
+def _one_line(exc: BaseException) -> str:
+    msg = " ".join(str(exc).split())
+    text = f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
+    return text[:500]
+
+
+def plan_task(mission: dict[str, Any]) -> dict[str, Any]:
+    """Plan a mission (on its planning terrain) and return the plan's files as text.
+
+    Returns
+    -------
+    dict
+        ``status`` (the plan's, or ``error``), ``error`` (one line or None),
+        ``files`` (``plan.json`` and ``trajectory.csv`` text, or empty),
+        ``wall_time_s``.
+    """
+    from terrainflight.planning.mission import plan_mission
+    from terrainflight.terrain.degrade import planning_terrain
+
+    tic = time.perf_counter()
+    try:
+        m = mission_from_dict(mission)
+        plan = plan_mission(m, planning_terrain(m, true_terrain(m)))
+    except Exception as exc:
+        return {
+            "status": "error",
+            "error": _one_line(exc),
+            "files": {},
+            "wall_time_s": time.perf_counter() - tic,
+        }
+    error = None
+    if not plan.ok:
+        error = f"plan {plan.status}: {(plan.diagnosis or {}).get('message', '')}".strip()
+    with tempfile.TemporaryDirectory(prefix="terrainflight-plan-") as tmp:
+        plan.terrain = None  # the files the flight needs; terrain.npz is not one of them
+        plan.write(tmp)
+        files = {name: (Path(tmp) / name).read_text() for name in PLAN_FILES}
+    return {"status": plan.status, "error": error, "files": files, "wall_time_s": time.perf_counter() - tic}
+
+
+def _load_plan(files: dict[str, str]) -> Any:
+    from terrainflight.planning.plan import Plan
+
+    with tempfile.TemporaryDirectory(prefix="terrainflight-plan-") as tmp:
+        for name, text in files.items():
+            (Path(tmp) / name).write_text(text)
+        return Plan.load(tmp)
+
+
+def _finite_min(a: np.ndarray) -> float | None:
+    a = a[np.isfinite(a)]
+    return float(a.min()) if a.size else None
+
+
+def measure(m: Mission, plan: Any, log: Any) -> dict[str, Any]:
+    """The campaign's figures of one flight (see :data:`~terrainflight.campaign.store.SCHEMA`)."""
+    from terrainflight.app.mission import flight_summary
+    from terrainflight.sim.log import ExitStatus
+
+    s = flight_summary(m, plan, log)
+    air = log["airborne"] > 0.5
+    height = log["z"] - log["terrain_z"]  # above the true terrain below the centre
+    rows = log.rows_in(["handover", "follow"]) & air
+    min_h = _finite_min(height[air])
+    min_c = _finite_min(log["agl"][rows])  # above the true footprint clearance surface
+    crashed = log.exit_status is ExitStatus.CRASHED
+    collision = crashed or (min_h is not None and min_h < 0.0)
+    h_min = m.altitude.min_m
+    window = min_c is not None and min_c < h_min - WINDOW_TOLERANCE_M
+    complete = log.exit_status is ExitStatus.COMPLETE
+    tracking = s.get("tracking") or {}
+    return {
+        "exit_status": log.exit_status.value,
+        "reason": str(log.reason or ""),
+        "success": bool(complete and not collision and not window),
+        "collision": bool(collision),
+        "window_violation": bool(window),
+        "min_height_above_terrain_m": min_h,
+        "min_clearance_m": min_c,
+        "h_min_m": h_min,
+        "tracking_rms_m": tracking.get("rms_m"),
+        "tracking_max_m": tracking.get("max_m"),
+        "landing_error_m": s.get("landing_error_m"),
+        "agl_rms_error_m": (s.get("agl") or {}).get("rms_error_m"),
+        "mpc_failures": int((s.get("mpc") or {}).get("failures") or 0),
+        "sim_time_s": float((s.get("sim") or {}).get("sim_time_s") or 0.0),
+        "plan_duration_s": float(plan.duration),
+        "plan_min_m": (plan.altitude or {}).get("min_m"),
+        "real_time_factor": (s.get("sim") or {}).get("real_time_factor"),
+    }
+
+
+def run_task(run: dict[str, Any], plan: dict[str, Any], timeout_s: float) -> dict[str, Any]:
+    """Fly one run; never raises (an error or a timeout is returned in the row).
+
+    Parameters
+    ----------
+    run : dict
+        ``run_id`` and ``mission`` (dict).
+    plan : dict
+        What :func:`plan_task` returned for the run's plan key.
+    timeout_s : float
+        Wall-clock limit of the flight [s].
+
+    Returns
+    -------
+    dict
+        ``status`` (``ok``, ``error``, ``timeout``, ``plan_failed``), ``error`` and
+        the figures of :func:`measure` (None where the run did not fly).
+    """
+    from terrainflight.app.mission import fly_mission
+
+    tic = time.perf_counter()
+    row: dict[str, Any] = {"status": "ok", "error": None}
+    try:
+        if plan.get("error"):
+            row.update(status="plan_failed", error=str(plan["error"]))
+        else:
+            m = mission_from_dict(run["mission"])
+            terrain = true_terrain(m)
+            p = _load_plan(plan["files"])
+            deadline = tic + timeout_s
+
+            def watch(phase: str, t: float, total: float) -> None:
+                if time.perf_counter() > deadline:
+                    raise RunTimeout(f"run passed its {timeout_s:g} s limit at t = {t:.1f} s ({phase})")
+
+            log = fly_mission(m, p, terrain, progress=watch)
+            row.update(measure(m, p, log))
+    except RunTimeout as exc:
+        row.update(status="timeout", error=_one_line(exc))
+    except Exception as exc:
+        row.update(status="error", error=_one_line(exc))
+        if not isinstance(exc, TerrainflightError):
+            tb = traceback.extract_tb(exc.__traceback__)
+            if tb:
+                row["error"] = f"{row['error']} (at {Path(tb[-1].filename).name}:{tb[-1].lineno})"[:600]
+    row["wall_time_s"] = time.perf_counter() - tic
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    if row.get("real_time_factor") is not None and not math.isfinite(row["real_time_factor"]):
+        row["real_time_factor"] = None
+    return row

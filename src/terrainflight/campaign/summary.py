@@ -1,0 +1,382 @@
+"""A campaign's summary: ``campaign.json``, an offline ``report.html`` with figures, replay files.
+
+The summary reads only the result table (``results.parquet``): success rate with
+a Wilson 95 % interval, collisions (height above the true terrain below 0, or a
+crash), window violations (height above the clearance surface below h- - 0.3 m),
+the distributions of tracking error, minimum clearance and landing error and how
+each depends on every factor, and the worst runs, each with its seed and the one
+``terrainflight fly`` command that replays it with a report (its mission file is
+written to ``DIR/replay/``).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+import shlex
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import yaml
+
+from terrainflight._util.files import atomic_write_text
+from terrainflight.campaign.run import WINDOW_TOLERANCE_M
+from terrainflight.campaign.spec import CampaignSpec, RunSpec, factor_of
+from terrainflight.campaign.store import FACTOR_PREFIX
+
+Z95 = 1.959963984540054
+"""Two-sided 95 % quantile of the standard normal distribution."""
+
+METRICS = {
+    "min_clearance_m": "minimum height above the true clearance surface [m]",
+    "min_height_above_terrain_m": "minimum height above the true terrain [m]",
+    "tracking_rms_m": "tracking error RMS (follow phase) [m]",
+    "landing_error_m": "landing error [m]",
+}
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % by default).
+
+    Parameters
+    ----------
+    successes, n : int
+        Successes out of ``n`` trials (``n`` may be 0: then ``(0, 1)``).
+    z : float
+        Normal quantile of the confidence level.
+    """
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _rate(k: int, n: int) -> dict[str, Any]:
+    lo, hi = wilson_interval(k, n)
+    return {"count": k, "n": n, "rate": (k / n) if n else None, "ci95": [lo, hi]}
+
+
+def _stats(values: list[float | None]) -> dict[str, Any]:
+    a = np.array([v for v in values if v is not None and math.isfinite(v)], float)
+    if a.size == 0:
+        return {"n": 0}
+    q = np.percentile(a, [0, 5, 50, 95, 100])
+    return {
+        "n": int(a.size),
+        "min": q[0],
+        "p5": q[1],
+        "p50": q[2],
+        "p95": q[3],
+        "max": q[4],
+        "mean": float(a.mean()),
+    }
+
+
+def replay_command(out: Path, row: dict[str, Any]) -> str:
+    """The ``terrainflight fly`` command that replays a run with a report."""
+    rid = row["run_id"]
+    mission = out / "replay" / f"{rid}.yaml"
+    plan = out / "plans" / row["plan_key"] / "plan.json"
+    args = ["terrainflight", "fly", str(mission), "--out", str(out / "replay" / rid)]
+    if plan.is_file():
+        args += ["--plan", str(plan)]
+    return " ".join(shlex.quote(a) for a in args)
+
+
+def write_replay(out: Path, run: RunSpec) -> Path:
+    """Write the run's complete mission as ``DIR/replay/<run_id>.yaml``."""
+    head = (
+        f"# replay of campaign run {run.run_id} (seed {run.seed}; factors "
+        f"{json.dumps(run.values, sort_keys=True)})\n"
+    )
+    return atomic_write_text(
+        out / "replay" / f"{run.run_id}.yaml", head + yaml.safe_dump(run.mission, sort_keys=False)
+    )
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _figures(
+    rows: list[dict[str, Any]], factors: list[str], grid: set[str], out: Path
+) -> list[tuple[str, str]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs: list[tuple[str, str]] = []
+    folder = out / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    flown = [r for r in rows if r["status"] == "ok"]
+    colour = [
+        "tab:red" if r["collision"] else ("tab:orange" if not r["success"] else "tab:blue") for r in flown
+    ]
+
+    def keep(name: str, title: str, fig: Any) -> None:
+        fig.savefig(folder / f"{name}.png", dpi=90, bbox_inches="tight")
+        figs.append((title, _png(fig)))
+        plt.close(fig)
+
+    # outcomes
+    n = len(rows)
+    cats = {
+        "success": sum(r["status"] == "ok" and bool(r["success"]) for r in rows),
+        "collision": sum(bool(r["collision"]) for r in rows),
+        "window violation": sum(bool(r["window_violation"]) and not r["collision"] for r in rows),
+        "other failure": sum(
+            r["status"] == "ok" and not r["success"] and not r["collision"] and not r["window_violation"]
+            for r in rows
+        ),
+        "error / timeout": sum(r["status"] != "ok" for r in rows),
+    }
+    fig, ax = plt.subplots(figsize=(6.5, 2.8))
+    ax.barh(list(cats), list(cats.values()), color=["tab:blue", "tab:red", "tab:orange", "tab:gray", "k"])
+    for i, v in enumerate(cats.values()):
+        ax.text(v, i, f" {v}", va="center")
+    ax.invert_yaxis()
+    ax.set_xlabel(f"runs (of {n})")
+    keep("outcomes", "Outcome of every run", fig)
+
+    # distributions
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3))
+    for ax, (key, label) in zip(axes, METRICS.items(), strict=True):
+        vals = [r[key] for r in flown if r[key] is not None]
+        if vals:
+            ax.hist(vals, bins=min(30, max(5, len(vals) // 4)), color="tab:blue", alpha=0.8)
+        if key == "min_height_above_terrain_m":
+            ax.axvline(0.0, color="tab:red", lw=1)
+        ax.set_xlabel(label, fontsize=8)
+        ax.set_ylabel("runs")
+    fig.tight_layout()
+    keep("distributions", "Distributions over the flown runs (blue), collisions at 0 m (red line)", fig)
+
+    # against each factor
+    for f in factors:
+        col = FACTOR_PREFIX + f
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3))
+        for ax, key in zip(axes, ("min_clearance_m", "tracking_rms_m", "landing_error_m"), strict=True):
+            xs = [r[col] for r in flown]
+            ys = [r[key] for r in flown]
+            ok = [
+                (x, y, c) for x, y, c in zip(xs, ys, colour, strict=True) if x is not None and y is not None
+            ]
+            if ok and factor_of(f).numeric and all(not isinstance(x, str) for x, _, _ in ok):
+                ax.scatter([o[0] for o in ok], [o[1] for o in ok], c=[o[2] for o in ok], s=12)
+            elif ok:
+                labels = sorted({str(o[0]) for o in ok})
+                pos = {lab: i for i, lab in enumerate(labels)}
+                ax.scatter([pos[str(o[0])] for o in ok], [o[1] for o in ok], c=[o[2] for o in ok], s=12)
+                ax.set_xticks(range(len(labels)), labels)
+            ax.set_xlabel(f)
+            ax.set_ylabel(METRICS.get(key, key), fontsize=8)
+        fig.tight_layout()
+        keep(f"factor_{f}", f"Against {f} (blue success, orange other failure, red collision)", fig)
+
+    # collision rate per grid value
+    for f in sorted(grid):
+        col = FACTOR_PREFIX + f
+        groups: dict[str, list[dict[str, Any]]] = {}
+        for r in rows:
+            groups.setdefault(str(r[col]), []).append(r)
+        labels = list(groups)
+        rates = [_rate(sum(bool(r["collision"]) for r in g), len(g)) for g in groups.values()]
+        fig, ax = plt.subplots(figsize=(6, 3))
+        y = [100 * (q["rate"] or 0) for q in rates]
+        err = [
+            [100 * ((q["rate"] or 0) - q["ci95"][0]) for q in rates],
+            [100 * (q["ci95"][1] - (q["rate"] or 0)) for q in rates],
+        ]
+        ax.bar(range(len(labels)), y, yerr=err, color="tab:red", alpha=0.8, capsize=4)
+        ax.set_xticks(range(len(labels)), labels)
+        ax.set_xlabel(f)
+        ax.set_ylabel("collision rate [%] (95 % CI)")
+        keep(f"collisions_{f}", f"Collision rate per {f}", fig)
+    return figs
+
+
+def summarize(spec: CampaignSpec, table: pa.Table, out: Path) -> dict[str, Any]:
+    """The content of ``campaign.json``."""
+    rows = table.to_pylist()
+    n = len(rows)
+    factors = [f for f in sorted(spec.factors) if f != "seed"]
+    grid = set(spec.grid_factors()) - {"seed"}
+    flown = [r for r in rows if r["status"] == "ok"]
+    doc: dict[str, Any] = {
+        "name": spec.name,
+        "runs": n,
+        "flown": len(flown),
+        "errors": {s: sum(r["status"] == s for r in rows) for s in ("error", "timeout", "plan_failed")},
+        "retried": sum((r["attempts"] or 1) > 1 for r in rows),
+        "success": _rate(sum(bool(r["success"]) for r in rows), n),
+        "collisions": _rate(sum(bool(r["collision"]) for r in rows), n),
+        "window_violations": _rate(sum(bool(r["window_violation"]) for r in rows), n),
+        "window_tolerance_m": WINDOW_TOLERANCE_M,
+        "exit_status": {},
+        "metrics": {k: _stats([r[k] for r in flown]) for k in METRICS},
+        "factors": {},
+        "throughput": {},
+    }
+    for r in rows:
+        key = r["exit_status"] or r["status"]
+        doc["exit_status"][key] = doc["exit_status"].get(key, 0) + 1
+    for f in factors:
+        col = FACTOR_PREFIX + f
+        entry: dict[str, Any] = {"kind": "grid" if f in grid else "drawn"}
+        if f in grid:
+            per: dict[str, Any] = {}
+            for r in rows:
+                per.setdefault(str(r[col]), []).append(r)
+            entry["by_value"] = {
+                v: {
+                    "runs": len(g),
+                    "success": _rate(sum(bool(r["success"]) for r in g), len(g)),
+                    "collisions": _rate(sum(bool(r["collision"]) for r in g), len(g)),
+                    "window_violations": _rate(sum(bool(r["window_violation"]) for r in g), len(g)),
+                    "min_clearance_m": _stats([r["min_clearance_m"] for r in g if r["status"] == "ok"]),
+                }
+                for v, g in per.items()
+            }
+            if f == "uncertainty_m":
+                zero = [v for v, e in entry["by_value"].items() if e["collisions"]["count"] == 0]
+                nums = sorted(float(v) for v in zero if v.replace(".", "", 1).isdigit())
+                entry["smallest_value_without_collision"] = nums[0] if nums else None
+        doc["factors"][f] = entry
+    wall = [r["wall_time_s"] for r in rows if r["wall_time_s"] is not None]
+    rtf = [r["real_time_factor"] for r in flown if r["real_time_factor"] is not None]
+    doc["throughput"] = {
+        "run_wall_time_s": _stats(wall),
+        "real_time_factor": _stats(rtf),
+    }
+    # the worst runs: collisions first, then by clearance
+    ranked = sorted(
+        flown,
+        key=lambda r: (
+            not r["collision"],
+            not r["window_violation"],
+            r["min_clearance_m"] if r["min_clearance_m"] is not None else math.inf,
+        ),
+    )
+    worst = ranked[: spec.file.worst]
+    errors = [r for r in rows if r["status"] != "ok"][: spec.file.worst]
+    doc["worst"] = [_brief(r, out, factors) for r in worst]
+    doc["failed_runs"] = [_brief(r, out, factors) for r in errors]
+    return doc
+
+
+def _brief(r: dict[str, Any], out: Path, factors: list[str]) -> dict[str, Any]:
+    return {
+        "run_id": r["run_id"],
+        "seed": r["seed"],
+        "mission": r["mission"],
+        "status": r["status"],
+        "exit_status": r["exit_status"],
+        "error": r["error"],
+        "collision": r["collision"],
+        "window_violation": r["window_violation"],
+        "min_clearance_m": r["min_clearance_m"],
+        "min_height_above_terrain_m": r["min_height_above_terrain_m"],
+        "tracking_rms_m": r["tracking_rms_m"],
+        "factors": {f: r[FACTOR_PREFIX + f] for f in factors},
+        "replay": replay_command(out, r),
+    }
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return html.escape(str(v))
+
+
+def _pct(rate: dict[str, Any]) -> str:
+    if not rate["n"]:
+        return "-"
+    lo, hi = rate["ci95"]
+    return (
+        f"{100 * rate['rate']:.1f} % ({rate['count']}/{rate['n']}; 95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)"
+    )
+
+
+def _html(doc: dict[str, Any], figs: list[tuple[str, str]]) -> str:
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>campaign {html.escape(doc['name'])}</title>",
+        "<style>body{font-family:sans-serif;max-width:1300px;margin:2em auto;color:#222}"
+        "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
+        "code{font-size:12px;word-break:break-all}img{max-width:100%}</style></head><body>",
+        f"<h1>Campaign {html.escape(doc['name'])}</h1>",
+        "<table>",
+        f"<tr><th>runs</th><td>{doc['runs']} ({doc['flown']} flown; errors {doc['errors']}; retried {doc['retried']})</td></tr>",
+        f"<tr><th>success</th><td>{_pct(doc['success'])}</td></tr>",
+        f"<tr><th>collisions</th><td>{_pct(doc['collisions'])}</td></tr>",
+        f"<tr><th>window violations (&lt; h- - {doc['window_tolerance_m']} m)</th><td>{_pct(doc['window_violations'])}</td></tr>",
+        f"<tr><th>worst clearance</th><td>{_fmt(doc['metrics']['min_clearance_m'].get('min'))} m above the clearance surface; "
+        f"{_fmt(doc['metrics']['min_height_above_terrain_m'].get('min'))} m above the terrain</td></tr>",
+        f"<tr><th>exit status</th><td>{html.escape(json.dumps(doc['exit_status']))}</td></tr>",
+        "</table>",
+    ]
+    for name, f in doc["factors"].items():
+        if "by_value" not in f:
+            continue
+        parts.append(
+            f"<h3>By {html.escape(name)}</h3><table><tr><th>value</th><th>runs</th><th>success</th><th>collisions</th><th>min clearance [m]</th></tr>"
+        )
+        for v, e in f["by_value"].items():
+            parts.append(
+                f"<tr><td>{html.escape(v)}</td><td>{e['runs']}</td><td>{_pct(e['success'])}</td>"
+                f"<td>{_pct(e['collisions'])}</td><td>{_fmt(e['min_clearance_m'].get('min'))}</td></tr>"
+            )
+        parts.append("</table>")
+        if "smallest_value_without_collision" in f:
+            parts.append(
+                f"<p>Smallest {html.escape(name)} without a collision: {_fmt(f['smallest_value_without_collision'])}</p>"
+            )
+    for title, data in figs:
+        parts.append(f"<h2>{html.escape(title)}</h2><img src='data:image/png;base64,{data}'>")
+    for key, title in (("worst", "Worst runs"), ("failed_runs", "Runs that raised or timed out")):
+        if not doc[key]:
+            continue
+        parts.append(
+            f"<h2>{title}</h2><table><tr><th>run</th><th>seed</th><th>outcome</th><th>min clearance [m]</th><th>factors</th><th>replay</th></tr>"
+        )
+        for w in doc[key]:
+            outcome = w["error"] or ("collision" if w["collision"] else w["exit_status"])
+            facs = ", ".join(f"{k}={_fmt(v)}" for k, v in w["factors"].items())
+            parts.append(
+                f"<tr><td>{w['run_id']}</td><td>{w['seed']}</td><td>{html.escape(str(outcome))}</td>"
+                f"<td>{_fmt(w['min_clearance_m'])}</td><td>{facs}</td><td><code>{html.escape(w['replay'])}</code></td></tr>"
+            )
+        parts.append("</table>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_summary(
+    spec: CampaignSpec, runs: list[RunSpec], table: pa.Table, out: str | Path
+) -> dict[str, Any]:
+    """Write ``campaign.json``, ``report.html``, ``figures/*.png`` and the worst runs' replay missions."""
+    out = Path(out)
+    doc = summarize(spec, table, out)
+    by_id = {r.run_id: r for r in runs}
+    for w in doc["worst"] + doc["failed_runs"]:
+        if w["run_id"] in by_id:
+            write_replay(out, by_id[w["run_id"]])
+    rows = table.to_pylist()
+    factors = [f for f in sorted(spec.factors) if f != "seed"]
+    figs = _figures(rows, factors, set(spec.grid_factors()) - {"seed"}, out) if rows else []
+    atomic_write_text(out / "campaign.json", json.dumps(doc, indent=2, default=float) + "\n")
+    atomic_write_text(out / "report.html", _html(doc, figs))
+    return doc
