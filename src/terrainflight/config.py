@@ -433,6 +433,10 @@ class MismatchConfig(_Section):
         return any(v != 1.0 for v in self.model_dump().values())
 
 
+DEFAULT_MAX_DURATION_S = 600.0
+"""Simulated-time limit of a :class:`~terrainflight.sim.Simulator` without ``max_duration_s`` [s]."""
+
+
 class SimulationConfig(_Section):
     """Closed-loop simulation settings (Sec. 5.4)."""
 
@@ -456,12 +460,23 @@ class SimulationConfig(_Section):
     takeoff_height_m: float | None = Field(
         None, gt=0, description="take-off height above terrain; default desired_m [m]"
     )
-    max_duration_s: float = Field(600.0, gt=0, description="abort after this simulated time [s]")
+    max_duration_s: float | None = Field(
+        None,
+        gt=0,
+        description=(
+            "abort after this simulated time; default: derived from the plan (the sum of the phase "
+            "limits of terrainflight.app.mission.phase_limits), 600 s for a bare Simulator [s]"
+        ),
+    )
     seed: int = Field(0, description="random seed")
     mismatch: MismatchConfig = Field(MismatchConfig(), description="plant/model mismatch (true / modelled)")
     link_loss_s: float | None = Field(
         None, ge=0, description="offboard setpoints stop this long after the follow phase starts [s]"
     )
+
+    def duration_limit_s(self) -> float:
+        """``max_duration_s``, or :data:`DEFAULT_MAX_DURATION_S` when it is not given [s]."""
+        return DEFAULT_MAX_DURATION_S if self.max_duration_s is None else self.max_duration_s
 
 
 class Mission(_Section):

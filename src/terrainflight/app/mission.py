@@ -18,6 +18,7 @@ Phases of a flight, as in the paper:
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -27,14 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from terrainflight.config import Mission, load_mission
+from terrainflight.config import DEFAULT_MAX_DURATION_S, Mission, load_mission
 from terrainflight.control.ekf import DisturbanceEKF
 from terrainflight.control.nmpc import NMPC, HoverReference, Reference
 from terrainflight.control.tracker import Measurement, Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.planning.mission import mission_waypoints, plan_mission, require_ok
 from terrainflight.planning.plan import Plan
-from terrainflight.sim.autopilot import Mode, OffboardSetpoint, StateEstimate
+from terrainflight.sim.autopilot import AutopilotGains, Mode, OffboardSetpoint, StateEstimate
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo
 from terrainflight.sim.simulator import (
     AttitudeCommand,
@@ -51,6 +52,8 @@ from terrainflight.terrain.dem import load_terrain
 from terrainflight.terrain.model import Terrain
 from terrainflight.vehicles.dynamics import PLANNER_STATE
 from terrainflight.vehicles.params import VehicleParams
+
+_log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float, float], None]
 """``progress(phase, t_sim, t_total_estimate)``: called every 0.2 s of simulated time [s]."""
@@ -203,6 +206,64 @@ class _LinkLoss:
         return None if t >= self.t_loss else sp
 
 
+GROUND_S = 1.0
+"""Time the vehicle stands disarmed before take-off [s]."""
+HANDOVER_SETTLE_S = 10.0
+"""The hand-over ends when settled at the plan's start, or after this time in any case [s]."""
+FOLLOW_SETTLE_S = 20.0
+"""Margin of the follow phase over the plan's duration [s]: the reference is indexed by time,
+so the phase lasts the plan's duration plus the final settling, which does not grow with it."""
+CLIMB_MARGIN = (2.0, 20.0, 60.0)
+"""Limit of take-off and landing: ``factor * nominal + offset``, at least ``floor`` [-, s, s]."""
+
+
+@dataclass(frozen=True)
+class PhaseLimits:
+    """Time limits of the phases of :func:`fly_mission` and of the whole flight [s]."""
+
+    takeoff_s: float
+    handover_s: float
+    follow_s: float
+    land_s: float
+
+    @property
+    def flight_s(self) -> float:
+        """The whole flight: ground time plus every phase at its limit (the simulator's limit)."""
+        return GROUND_S + self.takeoff_s + self.handover_s + self.follow_s + self.land_s
+
+
+def phase_limits(
+    plan_duration_s: float,
+    takeoff_height_m: float,
+    land_height_m: float,
+    land_distance_m: float = 0.0,
+    gains: AutopilotGains | None = None,
+) -> PhaseLimits:
+    """Phase limits derived from the plan (stated margins, see the module constants).
+
+    * follow: the plan's duration + :data:`FOLLOW_SETTLE_S`;
+    * hand-over: 3 x :data:`HANDOVER_SETTLE_S` (it ends after that time in any case);
+    * take-off and landing: :data:`CLIMB_MARGIN` applied to the nominal time at the
+      autopilot's speeds (climb at ``takeoff_speed``; fly ``land_distance_m`` at
+      ``vel_max_xy``, descend at ``land_speed``, the last ``land_slow_height_m`` at
+      ``land_slow_speed``, touchdown detection);
+    * the flight: their sum (:attr:`PhaseLimits.flight_s`), so a phase limit, never the
+      simulator's, ends a flight that overruns.
+    """
+    g = gains or AutopilotGains()
+    factor, offset, floor = CLIMB_MARGIN
+    climb = takeoff_height_m / g.takeoff_speed
+    slow = min(max(land_height_m, 0.0), g.land_slow_height_m)
+    descend = (max(land_height_m, 0.0) - slow) / g.land_speed + slow / g.land_slow_speed
+    land = land_distance_m / g.vel_max_xy + descend + 1.0 + g.touchdown_time_s
+    return PhaseLimits(
+        takeoff_s=max(floor, factor * climb + offset),
+        handover_s=3.0 * HANDOVER_SETTLE_S,
+        follow_s=plan_duration_s + FOLLOW_SETTLE_S,
+        land_s=max(floor, factor * land + offset),
+    )
+
+
 def _within(sim: Simulator, target: np.ndarray, pos_tol: float, speed_tol: float) -> bool:
     x = sim.state
     return float(np.linalg.norm(x[0:3] - target)) < pos_tol and float(np.linalg.norm(x[3:6])) < speed_tol
@@ -256,9 +317,26 @@ def fly_mission(
         land_xy = (float(end[0]), float(end[1]))
     takeoff_h = sim_cfg.takeoff_height_m or mission.altitude.desired_m
     total = plan.duration + 40.0
-    wind = Wind.from_config(
-        mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
+    land_z = terrain.clearance.height_at(*land_xy) if terrain is not None else 0.0
+    limits = phase_limits(
+        plan.duration, takeoff_h, float(end[2] - land_z), float(np.hypot(*(end[:2] - np.asarray(land_xy))))
     )
+    if sim_cfg.max_duration_s is None:
+        # derived: a phase limit, not the simulator's, ends an overrunning flight; the wind table
+        # keeps at least the old default length (a seed's turbulence depends on the table length)
+        sim_cfg = sim_cfg.model_copy(update={"max_duration_s": limits.flight_s})
+        wind_s = max(limits.flight_s, DEFAULT_MAX_DURATION_S)
+    else:
+        wind_s = sim_cfg.max_duration_s
+        if sim_cfg.max_duration_s < limits.flight_s:
+            _log.warning(
+                "simulation.max_duration_s (%g s) is shorter than the phase limits of this plan allow "
+                "(%.0f s for a %.0f s plan): the flight may end as timeout; leave it out to derive it",
+                sim_cfg.max_duration_s,
+                limits.flight_s,
+                plan.duration,
+            )
+    wind = Wind.from_config(mission.wind, 1.0 / sim_cfg.plant_rate_hz, wind_s, mission.altitude.desired_m)
     tracker = Tracker(model_params, ctrl, use_ekf=use_ekf)  # the controller's belief of the vehicle
     observer = DisturbanceObserver(tracker)
 
@@ -284,8 +362,8 @@ def fly_mission(
     else:
         hover_ctrl = PositionOffboard(params, start)
 
-    sim.run_phase("ground", Idle(1.0))
-    sim.run_phase("takeoff", Takeoff(height_m=takeoff_h, max_duration_s=60.0))
+    sim.run_phase("ground", Idle(GROUND_S))
+    sim.run_phase("takeoff", Takeoff(height_m=takeoff_h, max_duration_s=limits.takeoff_s))
     if not sim.finished:
         sim.run_phase(
             "handover",
@@ -293,8 +371,10 @@ def fly_mission(
                 hover_ctrl,
                 # settled at the plan's start, or after 10 s in any case (a controller
                 # without force feed-forward keeps a steady offset in wind)
-                until=lambda s: (s.phase_time > 2.0 and _within(s, start, 0.05, 0.1)) or s.phase_time > 10.0,
-                max_duration_s=30.0,
+                until=lambda s: (
+                    (s.phase_time > 2.0 and _within(s, start, 0.05, 0.1)) or s.phase_time > HANDOVER_SETTLE_S
+                ),
+                max_duration_s=limits.handover_s,
             ),
         )
     if not sim.finished:
@@ -311,11 +391,11 @@ def fly_mission(
             Offboard(
                 follow_ctrl,
                 until=lambda s: s.t - t0 >= plan.duration and _within(s, end, 0.3, 0.3),
-                max_duration_s=plan.duration + 20.0,
+                max_duration_s=limits.follow_s,
             ),
         )
     if not sim.finished:
-        sim.run_phase("land", Land(xy=land_xy, max_duration_s=60.0))
+        sim.run_phase("land", Land(xy=land_xy, max_duration_s=limits.land_s))
     return sim.finish()
 
 

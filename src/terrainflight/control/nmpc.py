@@ -326,6 +326,7 @@ class NMPC:
         self._duals_ok = False  # HPIPM's dual guess is the solution of the QP just before
         self._last_x = np.zeros(self.nx)
         self._yaw_i = MPC_STATE.idx("yaw")
+        self._yaw_w_idx = self._ref_x_idx[self._yaw_i :: self.nx]  # yaw of every node inside w
         self._u0_idx = np.arange(self._uo(0), self._uo(0) + MPC_INPUT.size)
         self._node_times = np.arange(self.N + 1) * self.dt
         if reference is not None:
@@ -961,13 +962,20 @@ class NMPC:
         else:
             d[self._d_f] = np.ravel(f_ext)[:3]
         d[self._d_x] = self._last_x
-        d[self._d_anchor] = yaw_now if yaw_now is not None and math.isfinite(yaw_now) else yaw0
+        anchor = yaw_now if yaw_now is not None and math.isfinite(yaw_now) else yaw0
+        d[self._d_anchor] = anchor
         d[self._d_xs] = np.ravel(xs)
         d[self._d_us] = np.ravel(us)
         finite = math.isfinite(float(d.sum()))  # NaN and inf propagate into the sum
         if finite:
             if self._w is not None and not reinit:
                 self._w_in[:] = self._w
+                # the measured yaw is wrapped to [-pi, pi), the warm start's yaw is not: move the
+                # warm start by whole turns next to the anchor, or every stage is linearized 2 pi
+                # away from the yaw the feedback embeds (thrust direction wrong to first order)
+                turns = round((float(self._w_in[self._yaw_w_idx[0]]) - anchor) / (2 * math.pi))
+                if turns:
+                    self._w_in[self._yaw_w_idx] -= 2 * math.pi * turns
             else:
                 self._w_in.fill(0.0)
             self._prep_eval()  # writes the QP data into the buffers the solver reads
@@ -975,6 +983,7 @@ class NMPC:
             "t": t,
             "ok": finite,
             "yaw_cmd": wrap_angle(yaw0),
+            "anchor": anchor,
             "time": time.perf_counter() - tic,
         }
 
@@ -1022,7 +1031,11 @@ class NMPC:
         tic = time.perf_counter()
         prep = self._prepared
         self._prepared = None
-        x = mpc_state_of(x_est)
+        x = mpc_state_of(x_est).copy()
+        # the yaw on the branch the preparation used (within pi of its anchor)
+        anchor = float(prep["anchor"])  # type: ignore[arg-type]
+        if math.isfinite(anchor):
+            x[self._yaw_i] = anchor + wrap_angle(float(x[self._yaw_i]) - anchor)
         x_ok = math.isfinite(float(x.sum()))
         if x_ok:
             self._last_x = x.copy()

@@ -322,7 +322,8 @@ class Simulator:
         self.observer = observer
         self.extra_force = extra_force
         self._rng = np.random.default_rng(cfg.seed)
-        self._n_max = math.ceil(cfg.max_duration_s / self.dt) + 1
+        self.max_duration_s = cfg.duration_limit_s()
+        self._n_max = math.ceil(self.max_duration_s / self.dt) + 1
         self._wind_table = self.wind.table(self.dt, self._n_max + 1)
         self._delay_steps = round(cfg.estimate_delay_s / self.dt)
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + 1)
@@ -393,7 +394,7 @@ class Simulator:
             wp = getattr(terrain, "waypoints_local", None)
             start_xy = (float(wp[0][0]), float(wp[0][1])) if wp is not None and len(wp) else (0.0, 0.0)
         wind = Wind.from_config(
-            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.max_duration_s, height_m=mission.altitude.desired_m
+            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.duration_limit_s(), height_m=mission.altitude.desired_m
         )
         return cls(
             mission.vehicle_params(),
@@ -604,7 +605,7 @@ class Simulator:
                     return self._end_phase(rec, "timeout", f"not done after {limit:g} s", ExitStatus.TIMEOUT)
                 if k >= self._n_max - 1:
                     return self._end_phase(
-                        rec, "timeout", f"flight exceeded {cfg.max_duration_s:g} s", ExitStatus.TIMEOUT
+                        rec, "timeout", f"flight exceeded {self.max_duration_s:g} s", ExitStatus.TIMEOUT
                     )
             # inner loops at the plant rate
             if biased:
