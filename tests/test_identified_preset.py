@@ -61,3 +61,16 @@ def test_preset_models_reproduce_the_simulated_response(validation_response):
             pa = FRIENDS_PAPER.planner_attitude
             paper = sysid.simulate_second_order(cmd, y[0], 0.0, dt, pa.K[i], pa.omega[i], pa.xi[i])
             assert _vaf(y, paper) < _vaf(y, second) - 0.02, axis
+
+
+@pytest.mark.slow
+def test_identification_reproduces_the_x500_preset():
+    """The x500-quad's attitude models are those of its simulated autopilot + plant (fresh data)."""
+    from terrainflight.vehicles.params import X500_QUAD as Q
+
+    fit = sysid.identify(attitude_response(Q, identification_command(40.0, seed=7), 40.0).attitude_log())
+    for i, axis in enumerate(AXES):
+        first, second = fit.axes[axis].first_order.params, fit.axes[axis].second_order.params
+        assert first["tau"] == pytest.approx(Q.mpc_attitude.tau[i], rel=0.06), axis
+        assert second["omega"] == pytest.approx(Q.planner_attitude.omega[i], rel=0.06), axis
+        assert second["xi"] == pytest.approx(Q.planner_attitude.xi[i], rel=0.08), axis

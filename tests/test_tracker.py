@@ -217,3 +217,45 @@ def test_docs_example_runs_and_tracks(capsys: pytest.CaptureFixture[str]) -> Non
     assert sp.thrust_n == pytest.approx(sp.thrust_mps2 * V.FRIENDS_HEXACOPTER.airframe.mass_kg, rel=1e-12)
     np.testing.assert_allclose(sp.quaternion, euler_to_quat(sp.attitude), atol=1e-15)
     assert "max error" in capsys.readouterr().out
+
+
+def _fly_polynomial(vehicle: str):
+    from terrainflight.app.mission import polynomial_test
+
+    log, ref = polynomial_test(vehicle=vehicle)
+    assert log.exit_status.value == "complete", log.reason
+    rows = log.rows_in(["follow"])
+    assert rows.sum() >= 0.95 * ref.duration * 50.0
+    return log, rows
+
+
+def _check_flight(log, rows, params: V.VehicleParams) -> None:
+    err = log.tracking_error()[rows]
+    assert float(np.max(err)) <= 0.05
+    # the wind really acted: mean true force along the wind of more than 1 N
+    assert float(np.mean(log["fx_true"][rows])) > 1.0
+    # normalized thrust: the commanded share of the rotors' maximum thrust, i.e. what the
+    # rotors then turn at: (rotor speed / maximum)^2 within 0.03
+    tn = log["thrust_normalized"][rows]
+    np.testing.assert_allclose(
+        tn, params.hover_thrust_fraction * log["thrust_cmd"][rows] / V.GRAVITY, rtol=1e-9
+    )
+    w_max = params.airframe.rotor_speed_max
+    used = 0.5 * (log["rotor_min"][rows] ** 2 + log["rotor_max"][rows] ** 2) / w_max**2
+    assert float(np.median(np.abs(tn - used))) < 0.03
+    assert abs(float(np.median(tn)) - params.hover_thrust_fraction) < 0.03
+
+
+def test_tracker_flies_the_sharp_corners_on_the_x500_quad() -> None:
+    """Sec. 5.3's path in 4 m/s wind on the quad preset, the Tracker behind the simulated
+    autopilot and 6-DOF plant: max error <= 5 cm, normalized thrust as the rotors use it."""
+    log, rows = _fly_polynomial("x500-quad")
+    _check_flight(log, rows, V.PRESETS["x500-quad"])
+
+
+@pytest.mark.slow
+def test_tracker_flies_the_sharp_corners_on_the_hexacopter() -> None:
+    """The same on the hexacopter (tests/test_mission.py flies it too, with the looser
+    bound of the paper's comparison)."""
+    log, rows = _fly_polynomial("friends-hexacopter")
+    _check_flight(log, rows, V.FRIENDS_HEXACOPTER)

@@ -360,8 +360,12 @@ POLYNOMIAL_TEST = {
 """Mission settings of the polynomial test: flat ground, 4 m/s east wind, light turbulence."""
 
 
-def polynomial_test(use_ekf: bool = True) -> tuple[FlightLog, Any]:
+def polynomial_test(
+    use_ekf: bool = True, vehicle: str | dict[str, Any] | None = None
+) -> tuple[FlightLog, Any]:
     """Fly the paper's polynomial path with sharp corners under 4 m/s wind (Sec. 5.3).
+
+    ``vehicle`` is a mission file's ``vehicle`` entry (default ``friends-hexacopter``).
 
     Returns
     -------
@@ -371,7 +375,9 @@ def polynomial_test(use_ekf: bool = True) -> tuple[FlightLog, Any]:
     from terrainflight.config import mission_from_dict
     from terrainflight.control.references import PolynomialReference
 
-    mission = mission_from_dict(POLYNOMIAL_TEST)
+    mission = mission_from_dict(
+        POLYNOMIAL_TEST if vehicle is None else {**POLYNOMIAL_TEST, "vehicle": vehicle}
+    )
     reference = PolynomialReference.paper_test(height_m=mission.altitude.desired_m)
     log = fly_mission(mission, reference, load_terrain(mission), use_ekf=use_ekf)
     return log, reference

@@ -299,10 +299,16 @@ X500_QUAD = VehicleParams(
         rotor_speed_max=1000.0,
         radius_m=0.42,
     ),
-    # identified from the simulated autopilot + plant of this airframe like the hexacopter's
-    # (tests/test_identified_preset.py repeats it); yaw gain 1 for the same reason
-    planner_attitude=FRIENDS_HEXACOPTER.planner_attitude,
-    mpc_attitude=FRIENDS_HEXACOPTER.mpc_attitude,
+    # identified from the simulated autopilot + plant of this airframe as the hexacopter's
+    # were (60 s of random steps, seed 1; VAF 0.971-0.994; tests/test_identified_preset.py
+    # repeats it); yaw gains 1 for the same reason. Yaw is slower than the hexacopter's:
+    # the smaller moment constant leaves less yaw torque.
+    planner_attitude=SecondOrderAttitude(
+        K=(0.987, 0.996, 1.0),
+        omega=(11.85, 11.54, 4.72),
+        xi=(0.790, 0.902, 0.766),
+    ),
+    mpc_attitude=FirstOrderAttitude(K=(1.025, 1.037, 1.0), tau=(0.147, 0.169, 0.388)),
 )
 
 PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER, X500_QUAD)}
