@@ -490,7 +490,7 @@ def test_mission_vehicle_file_errors(tmp_path):
     with pytest.raises(InputError, match=r"vehicle: .*missing.yaml: vehicle file not found"):
         load_mission(mission)
     mission.write_text(yaml.safe_dump({**MISSION, "vehicle": {"file": "v.yaml", "preset": "x"}}))
-    with pytest.raises(InputError, match="vehicle: with 'file'"):
+    with pytest.raises(InputError, match=r"vehicle: .*either 'preset' or 'file'"):
         load_mission(mission)
     (tmp_path / "bad.yaml").write_text(
         yaml.safe_dump({"mpc_attitude": {"K": [1, 1, 1], "tau": [0.1, -1, 0.3]}})

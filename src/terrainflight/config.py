@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from terrainflight.errors import InputError
-from terrainflight.vehicles.params import VehicleParams, load_vehicle_file, resolve_vehicle
+from terrainflight.vehicles.params import VehicleParams, resolve_vehicle
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -361,7 +361,8 @@ class Mission(_Section):
     planner: PlannerConfig = PlannerConfig()
     vehicle: str | dict[str, Any] = Field(
         "friends-hexacopter",
-        description="preset name, parameter mapping, or {file: VEHICLE.yaml} (relative to the mission file)",
+        description="preset name, parameter mapping {preset: NAME, ...overrides}, or "
+        "{file: VEHICLE.yaml, ...overrides} (relative to the mission file)",
     )
     controller: ControllerConfig = ControllerConfig()
     wind: WindConfig = WindConfig()
@@ -372,22 +373,20 @@ class Mission(_Section):
     @classmethod
     def _vehicle(cls, v: str | dict[str, Any], info: ValidationInfo) -> str | dict[str, Any]:
         if isinstance(v, dict) and "file" in v:
-            # a vehicle file (e.g. from `terrainflight identify`); loaded now when the loader
-            # says where the mission lives, otherwise by vehicle_params()
-            if set(v) != {"file"} or not isinstance(v["file"], str):
-                raise ValueError("with 'file', give only the path of a vehicle YAML file")
+            # a vehicle file (e.g. from `terrainflight identify`), with overrides; loaded now
+            # when the loader says where the mission lives, otherwise by vehicle_params()
+            if not isinstance(v["file"], str):
+                raise ValueError("'file' must be the path of a vehicle YAML file")
             base = (info.context or {}).get("base_dir")
             if base is not None:
-                load_vehicle_file(_vehicle_path(v["file"], base))  # InputError is a ValueError
+                resolve_vehicle(v, base)  # InputError is a ValueError
             return v
         resolve_vehicle(v)  # raises ValueError naming the field
         return v
 
     def vehicle_params(self) -> VehicleParams:
         """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
-        if isinstance(self.vehicle, dict) and "file" in self.vehicle:
-            return load_vehicle_file(_vehicle_path(self.vehicle["file"], self.base_dir()))
-        return resolve_vehicle(self.vehicle)
+        return resolve_vehicle(self.vehicle, self.base_dir())
 
     def base_dir(self) -> Path:
         """Folder that relative paths in the mission are taken from."""
@@ -399,11 +398,6 @@ class Mission(_Section):
             return None
         dem = Path(self.terrain.dem).expanduser()
         return dem if dem.is_absolute() else (self.base_dir() / dem)
-
-
-def _vehicle_path(file: str, base_dir: Path) -> Path:
-    path = Path(file).expanduser()
-    return path if path.is_absolute() else Path(base_dir) / path
 
 
 def _loc(loc: tuple[int | str, ...]) -> str:

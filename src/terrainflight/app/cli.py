@@ -325,8 +325,15 @@ def identify(
     ] = None,
     delay: Annotated[bool, typer.Option("--delay/--no-delay", help="Also fit a pure input delay.")] = False,
     preset: Annotated[
-        str, typer.Option(help="Vehicle preset kept for unidentified axes.")
+        str, typer.Option(help="Vehicle preset kept for unidentified axes (see --base).")
     ] = "friends-hexacopter",
+    base: Annotated[
+        str | None,
+        typer.Option(
+            help="Vehicle the models apply to: a preset name or a vehicle YAML file (airframe, limits; "
+            "its values are kept for unidentified axes). Replaces --preset."
+        ),
+    ] = None,
     rate: Annotated[
         float | None, typer.Option(help="Resampling rate (Hz); default the attitude rate.")
     ] = None,
@@ -342,11 +349,13 @@ def identify(
     def run() -> sysid.Identification:
         opts = sysid.IdentifyOptions(fit_delay=delay, rate_hz=rate)
         return sysid.run_identify(
-            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot
+            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot, base=base
         )
 
     result = guarded(run)
-    notes = [f"terrainflight: note: {line}" for line in result.kept_from_preset()]
+    notes = [
+        f"terrainflight: note: {line}" for line in (*result.kept_from_preset(), *result.validation_notes())
+    ]
     if json_out:
         typer.echo(json.dumps(result.to_json(), indent=2))
         for line in notes:

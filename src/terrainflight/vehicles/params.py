@@ -204,8 +204,19 @@ class VehicleParams(BaseModel):
             )
         for name in ("planner_limits", "mpc_limits"):
             lim = getattr(self, name)
-            if lim.thrust_max_mps2 > usable:
-                object.__setattr__(self, name, lim.model_copy(update={"thrust_max_mps2": usable}))
+            if lim.thrust_max_mps2 <= usable:
+                continue
+            if "thrust_max_mps2" in lim.model_fields_set:
+                raise ValueError(
+                    f"{name}.thrust_max_mps2 {lim.thrust_max_mps2:g} m/s^2 exceeds what the airframe gives: "
+                    f"{THRUST_USABLE_FRACTION:.0%} of its {self.max_thrust_mps2:.2f} m/s^2 = {usable:.2f} m/s^2"
+                )
+            # the default cap, lowered to the airframe's: still "not set" (a dump leaves it out,
+            # so the vehicle re-derives it when its airframe changes)
+            lowered = type(lim).model_construct(
+                lim.model_fields_set, **{**dict(lim), "thrust_max_mps2": usable}
+            )
+            object.__setattr__(self, name, lowered)
         return self
 
     @property
@@ -324,15 +335,30 @@ def _deep_update(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
-def resolve_vehicle(spec: str | Mapping[str, Any]) -> VehicleParams:
+def vehicle_overrides(params: VehicleParams) -> dict[str, Any]:
+    """What a vehicle sets itself, as a mapping that :func:`resolve_vehicle` takes.
+
+    Values derived from others (a thrust cap lowered to the airframe's) are left out, so
+    that a vehicle built on this one derives them again from its own airframe.
+    """
+    return params.model_dump(exclude_unset=True)
+
+
+def resolve_vehicle(
+    spec: str | Mapping[str, Any], base_dir: str | Path | None = None, *, _seen: tuple[Path, ...] = ()
+) -> VehicleParams:
     """Turn a mission-file ``vehicle`` entry into parameters.
 
     Parameters
     ----------
     spec : str or mapping
-        A preset name, or a mapping ``{preset: NAME, <group>: {<field>: value}}``
-        whose entries override the preset's (``preset`` defaults to
-        ``friends-hexacopter``).
+        A preset name; or a mapping ``{preset: NAME, <group>: {<field>: value}}`` whose
+        entries override the preset's (``preset`` defaults to ``friends-hexacopter``);
+        or ``{file: VEHICLE.yaml, <group>: {...}}``, the vehicle of a file (which may
+        itself name a preset or another file) with overrides. Overrides merge field by
+        field into groups; a list (e.g. ``rotors``, ``K``) replaces the base's whole.
+    base_dir : path, optional
+        Folder a relative ``file`` is taken from (default the working directory).
 
     Returns
     -------
@@ -342,33 +368,55 @@ def resolve_vehicle(spec: str | Mapping[str, Any]) -> VehicleParams:
     ------
     ValueError
         Unknown preset or invalid override (pydantic's message names the field).
+    InputError
+        A vehicle file that is missing or invalid, naming the file.
     """
     if isinstance(spec, str):
         if spec not in PRESETS:
             raise ValueError(f"unknown vehicle preset {spec!r}; known: {', '.join(sorted(PRESETS))}")
         return PRESETS[spec]
     over = dict(spec)
-    preset = over.pop("preset", FRIENDS_HEXACOPTER.name)
-    if preset not in PRESETS:
-        raise ValueError(f"unknown vehicle preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
-    base = PRESETS[preset].model_dump()
-    merged = _deep_update(base, over)
+    if "file" in over:
+        if "preset" in over:
+            raise ValueError("give either 'preset' or 'file' as the base of a vehicle, not both")
+        file = over.pop("file")
+        if not isinstance(file, (str, Path)):
+            raise ValueError("'file' must be the path of a vehicle YAML file")
+        path = Path(file).expanduser()
+        if not path.is_absolute():
+            path = Path(base_dir if base_dir is not None else Path.cwd()) / path
+        base_params = load_vehicle_file(path, _seen=_seen)
+        base_name = base_params.name
+    else:
+        preset = over.pop("preset", FRIENDS_HEXACOPTER.name)
+        if preset not in PRESETS:
+            raise ValueError(f"unknown vehicle preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
+        base_params = PRESETS[preset]
+        base_name = preset
+    merged = _deep_update(vehicle_overrides(base_params), over)
     if "name" not in over:
-        merged["name"] = f"{preset} (modified)" if over else preset
+        merged["name"] = f"{base_name} (modified)" if over else base_name
     return VehicleParams.model_validate(merged)
 
 
-def load_vehicle_file(path: str | Path) -> VehicleParams:
+def load_vehicle_file(path: str | Path, *, _seen: tuple[Path, ...] = ()) -> VehicleParams:
     """Load a vehicle parameter YAML file (as written by ``terrainflight identify``).
+
+    The file holds a ``vehicle`` mapping as a mission file does (or that mapping under a
+    top-level ``vehicle:`` key); a relative ``file`` inside it is taken from the file's folder.
 
     Raises
     ------
     InputError
-        Missing file or invalid content, naming the file and the field.
+        Missing file, invalid content or a file that includes itself, naming the file
+        and the field.
     """
     import yaml
 
     path = Path(path)
+    key = path.resolve()
+    if key in _seen:
+        raise InputError(f"{path}: vehicle files include each other in a loop")
     try:
         data = yaml.safe_load(path.read_text())
     except FileNotFoundError:
@@ -377,8 +425,14 @@ def load_vehicle_file(path: str | Path) -> VehicleParams:
         raise InputError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(data, Mapping):
         raise InputError(f"{path}: expected a mapping of vehicle parameters")
-    data = dict(data.get("vehicle", data))
+    data = data.get("vehicle", data)
+    if isinstance(data, str):
+        data = {"preset": data}
+    if not isinstance(data, Mapping):
+        raise InputError(f"{path}: expected a mapping of vehicle parameters")
     try:
-        return resolve_vehicle(data)
+        return resolve_vehicle(dict(data), path.parent, _seen=(*_seen, key))
+    except InputError:
+        raise
     except ValueError as exc:
         raise InputError(f"{path}: {exc}") from None

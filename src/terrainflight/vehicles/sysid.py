@@ -42,6 +42,7 @@ import contextlib
 import csv
 import json
 import math
+import os
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -54,7 +55,7 @@ import scipy.signal
 
 from terrainflight._util.files import atomic_write, atomic_write_text
 from terrainflight.errors import InputError, MethodFailure
-from terrainflight.vehicles.params import PRESETS, VehicleParams, resolve_vehicle
+from terrainflight.vehicles.params import PRESETS, VehicleParams, load_vehicle_file, resolve_vehicle
 
 AXES: tuple[str, str, str] = ("roll", "pitch", "yaw")
 """Attitude axes in the order of every (n, 3) array here."""
@@ -227,6 +228,9 @@ class ModelFit:
         Whether the least-squares solver met its tolerances (not its evaluation limit).
     simulated : ndarray, shape (n,)
         The model's response over the window with the fitted parameters [rad].
+    validation_note : str
+        Why ``vaf_validation`` is NaN: the held-back part is too short, or its command
+        does not move enough to validate anything ("" when it was computed).
     """
 
     order: int
@@ -240,6 +244,8 @@ class ModelFit:
     at_bound: tuple[str, ...]
     converged: bool
     simulated: np.ndarray = field(repr=False)
+    validation_note: str = ""
+    """Why there is no validation VAF ("" when there is one)."""
 
     def summary(self, detail: bool = False) -> dict[str, Any]:
         """The JSON entry of this fit: parameters, ``delay`` and ``vaf``.
@@ -254,6 +260,8 @@ class ModelFit:
         if detail:
             out["nrmse"] = _num(self.nrmse)
             out["vaf_validation"] = _num(self.vaf_validation)
+            if self.validation_note:
+                out["validation_note"] = self.validation_note
             out["nrmse_validation"] = _num(self.nrmse_validation)
             out["explained"] = _num(self.explained)
             out["at_bound"] = list(self.at_bound)
@@ -304,8 +312,12 @@ class Identification:
     log : AttitudeLog
         The samples of the window.
     preset : str
-        Vehicle preset whose values stand in for unidentified axes.
+        The base vehicle as given: a preset name or the path of a vehicle file; its
+        values stand in for unidentified axes, and its airframe and limits are the
+        identified vehicle's.
     options : IdentifyOptions
+    base_params : VehicleParams
+        The base vehicle, resolved.
     """
 
     status: Literal["ok", "partial"]
@@ -314,6 +326,7 @@ class Identification:
     log: AttitudeLog
     preset: str
     options: IdentifyOptions
+    base_params: VehicleParams
 
     def to_json(self, detail: bool = False) -> dict[str, Any]:
         """``{"roll": {"first_order": {...}, "second_order": {...}}, ..., "window_s": [a, b]}``.
@@ -354,12 +367,22 @@ class Identification:
     def kept_from_preset(self) -> list[str]:
         """One line per (axis, model) whose preset value is kept, with the reason."""
         lines = []
+        kept = "preset value kept" if self.preset in PRESETS else "base vehicle's value kept"
         for name in AXES:
             ax = self.axes[name]
             if not ax.identified_first:
-                lines.append(f"{name} first order (mpc_attitude): {ax.reason_first}; preset value kept")
+                lines.append(f"{name} first order (mpc_attitude): {ax.reason_first}; {kept}")
             if not ax.identified_second:
-                lines.append(f"{name} second order (planner_attitude): {ax.reason_second}; preset value kept")
+                lines.append(f"{name} second order (planner_attitude): {ax.reason_second}; {kept}")
+        return lines
+
+    def validation_notes(self) -> list[str]:
+        """One line per axis whose validation VAF could not be computed, with the reason."""
+        lines = []
+        for name in AXES:
+            f1 = self.axes[name].first_order
+            if f1 is not None and f1.validation_note:
+                lines.append(f"{name}: {f1.validation_note}")
         return lines
 
     def summary_lines(self) -> list[str]:
@@ -375,18 +398,33 @@ class Identification:
             p1, p2 = f1.params, f2.params
             lines.append(
                 f"  {name:<5}  1st  K {p1['K']:.3f}  tau {p1['tau']:.3f} s  delay {p1['delay']:.3f} s"
-                f"  VAF {f1.vaf:.3f} (val {f1.vaf_validation:.3f}){'' if ax.identified_first else '  [not used]'}"
+                f"  VAF {f1.vaf:.3f} ({_val(f1)}){'' if ax.identified_first else '  [not used]'}"
             )
             lines.append(
                 f"  {'':<5}  2nd  K {p2['K']:.3f}  omega {p2['omega']:.2f} rad/s  xi {p2['xi']:.3f}"
-                f"  delay {p2['delay']:.3f} s  VAF {f2.vaf:.3f} (val {f2.vaf_validation:.3f})"
+                f"  delay {p2['delay']:.3f} s  VAF {f2.vaf:.3f} ({_val(f2)})"
                 f"{'' if ax.identified_second else '  [not used]'}"
             )
         return lines
 
-    def vehicle_spec(self) -> dict[str, Any]:
-        """The mission-file ``vehicle`` mapping: preset plus identified inner loops."""
-        base = PRESETS[self.preset]
+    def base_spec(self, relative_to: str | Path | None = None) -> dict[str, str]:
+        """``{preset: NAME}`` or ``{file: PATH}`` of the base; a file path relative to
+        the folder ``relative_to`` when given (where the vehicle file goes)."""
+        if self.preset in PRESETS:
+            return {"preset": self.preset}
+        path = Path(self.preset).expanduser().resolve()
+        if relative_to is not None:
+            return {"file": Path(os.path.relpath(path, Path(relative_to).resolve())).as_posix()}
+        return {"file": path.as_posix()}
+
+    def vehicle_spec(self, relative_to: str | Path | None = None) -> dict[str, Any]:
+        """The mission-file ``vehicle`` mapping: the base plus the identified inner loops.
+
+        The base (a preset or a vehicle file, see :meth:`base_spec`) brings the airframe
+        and the limits; the file stores only what was identified on top of it (the base's
+        values on axes that could not be identified, see :meth:`kept_from_preset`).
+        """
+        base = self.base_params
         K1, tau = list(base.mpc_attitude.K), list(base.mpc_attitude.tau)
         K2, om, xi = (
             list(base.planner_attitude.K),
@@ -402,25 +440,29 @@ class Identification:
                 K2[i], om[i], xi[i] = p["K"], p["omega"], p["xi"]
         r = lambda v: [round(float(x), 4) for x in v]  # noqa: E731
         return {
-            "preset": self.preset,
-            "name": f"{self.preset} (identified from {Path(self.log.source).name})",
+            **self.base_spec(relative_to),
+            "name": f"{base.name} (identified from {Path(self.log.source).name})",
             "mpc_attitude": {"K": r(K1), "tau": r(tau)},
             "planner_attitude": {"K": r(K2), "omega": r(om), "xi": r(xi)},
         }
 
     def vehicle_params(self) -> VehicleParams:
-        """The preset with the identified inner loops."""
+        """The base vehicle with the identified inner loops."""
         return resolve_vehicle(self.vehicle_spec())
 
-    def vehicle_yaml(self) -> str:
-        """Text of the vehicle parameter file, with a comment header on the fit."""
+    def vehicle_yaml(self, relative_to: str | Path | None = None) -> str:
+        """Text of the vehicle parameter file, with a comment header on the fit.
+
+        ``relative_to``: the folder the file goes to (a base file is referred to from there).
+        """
         import yaml
 
         a, b = self.window_s
         head = [
             "Vehicle parameters identified by `terrainflight identify`",
             f"log: {Path(self.log.source).name}, window {a:.2f}-{b:.2f} s, grid {1 / self.log.dt:.1f} Hz",
-            "use in a mission file as   vehicle: {file: THIS_FILE.yaml}",
+            f"base: {self.preset} (airframe and limits; identified values below replace its attitude models)",
+            "use in a mission file as   vehicle: {file: THIS_FILE.yaml}   (overrides may follow)",
         ]
         for name in AXES:
             ax = self.axes[name]
@@ -428,23 +470,29 @@ class Identification:
             if f1 is not None:
                 head.append(
                     f"{name}: first order K={f1.params['K']:.4f} tau={f1.params['tau']:.4f} s "
-                    f"delay={f1.params['delay']:.3f} s VAF={f1.vaf:.3f} (validation {f1.vaf_validation:.3f})"
+                    f"delay={f1.params['delay']:.3f} s VAF={f1.vaf:.3f} ({_val(f1, 'validation')})"
                 )
             if f2 is not None:
                 p = f2.params
                 head.append(
                     f"{name}: second order K={p['K']:.4f} omega={p['omega']:.3f} rad/s xi={p['xi']:.3f} "
-                    f"delay={p['delay']:.3f} s VAF={f2.vaf:.3f} (validation {f2.vaf_validation:.3f})"
+                    f"delay={p['delay']:.3f} s VAF={f2.vaf:.3f} ({_val(f2, 'validation')})"
                 )
         head += [f"NOT IDENTIFIED: {line}" for line in self.kept_from_preset()]
-        body = yaml.safe_dump(self.vehicle_spec(), sort_keys=False, default_flow_style=None)
+        head += [f"NOT VALIDATED: {line}" for line in self.validation_notes()]
+        body = yaml.safe_dump(self.vehicle_spec(relative_to), sort_keys=False, default_flow_style=None)
         return "".join(f"# {line}\n" for line in head) + body
 
     def write_vehicle_file(self, path: str | Path) -> Path:
         """Write :meth:`vehicle_yaml` atomically (temp file, then rename)."""
         path = Path(path)
-        atomic_write_text(path, self.vehicle_yaml())
+        atomic_write_text(path, self.vehicle_yaml(relative_to=path.parent))
         return path
+
+
+def _val(fit: ModelFit, word: str = "val") -> str:
+    """``val 0.987``, or ``val n/a`` with the reason folded into :meth:`Identification.validation_notes`."""
+    return f"{word} {fit.vaf_validation:.3f}" if math.isfinite(fit.vaf_validation) else f"{word} n/a"
 
 
 def _num(x: float) -> float | None:
@@ -1130,6 +1178,7 @@ def fit_model(
     max_delay_s: float = 0.3,
     validation_fraction: float = 0.3,
     tau_hint: float | None = None,
+    min_excitation_deg: float = 0.0,
 ) -> ModelFit:
     """Fit Eq. 3 (``order=1``) or Eq. 4 (``order=2``) to one axis by output-error least squares.
 
@@ -1147,6 +1196,10 @@ def fit_model(
         Share of the samples, at the end, for the cross-validation refit.
     tau_hint : float, optional
         A first-order time constant that seeds the second-order start grid [s].
+    min_excitation_deg : float
+        Command standard deviation the held-back part needs to be validated on [deg];
+        below it the validation VAF is NaN and ``validation_note`` says why (a VAF on an
+        unexcited part measures noise, not the model).
 
     Returns
     -------
@@ -1168,7 +1221,16 @@ def fit_model(
     # (so the held-back part starts from the model's own state) and score the held-back part.
     split = round(n * (1.0 - validation_fraction))
     vaf_v = nrmse_v = float("nan")
-    if split >= 20 and n - split >= 20:
+    note = ""
+    held_std = math.degrees(float(np.std(cmd[split:]))) if n - split >= 2 else 0.0
+    if not (split >= 20 and n - split >= 20):
+        note = f"held-back part of {n - split} samples too short to validate on"
+    elif held_std < min_excitation_deg:
+        note = (
+            f"held-back part (last {validation_fraction:.0%} of the window) not excited: command std "
+            f"{held_std:.2f} deg below {min_excitation_deg:.2f} deg, so no validation VAF"
+        )
+    else:
         est = _AxisProblem(order, cmd[:split], y[:split], dt, fit_delay)
         res_e = _solve(est, max_delay_s, tau_hint)
         full = _AxisProblem(order, cmd, y, dt, fit_delay)
@@ -1186,6 +1248,7 @@ def fit_model(
         at_bound=at_bound,
         converged=bool(res.status > 0),
         simulated=sim,
+        validation_note=note,
     )
 
 
@@ -1236,6 +1299,7 @@ def fit_axis(name: str, cmd: np.ndarray, y: np.ndarray, dt: float, options: Iden
         fit_delay=options.fit_delay,
         max_delay_s=options.max_delay_s,
         validation_fraction=options.validation_fraction,
+        min_excitation_deg=options.min_excitation_deg,
     )
     f1 = fit_model(1, cmd, y, dt, **kw)  # type: ignore[arg-type]
     f2 = fit_model(2, cmd, y, dt, tau_hint=f1.params["tau"], **kw)  # type: ignore[arg-type]
@@ -1248,6 +1312,8 @@ def identify(
     window: tuple[float, float] | None = None,
     options: IdentifyOptions | None = None,
     preset: str = "friends-hexacopter",
+    *,
+    base: str | Path | None = None,
 ) -> Identification:
     """Identify the first- and second-order inner-loop models of all three axes.
 
@@ -1260,6 +1326,10 @@ def identify(
     options : IdentifyOptions, optional
     preset : str
         Vehicle preset whose values are kept for unidentified axes.
+    base : str or Path, optional
+        The vehicle the identified models apply to, instead of ``preset``: a preset
+        name or a vehicle file (its airframe and limits are kept; its attitude
+        values stand in for unidentified axes).
 
     Returns
     -------
@@ -1272,8 +1342,7 @@ def identify(
         or a window in which no axis is excited.
     """
     opt = options or IdentifyOptions()
-    if preset not in PRESETS:
-        raise InputError(f"unknown vehicle preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
+    base_name, base_params = _resolve_base(preset if base is None else base)
     if window is None:
         window = select_window(log, opt)
     else:
@@ -1303,8 +1372,22 @@ def identify(
         window_s=window,
         axes=axes,
         log=part,
-        preset=preset,
+        preset=base_name,
         options=opt,
+        base_params=base_params,
+    )
+
+
+def _resolve_base(base: str | Path) -> tuple[str, VehicleParams]:
+    """``(as given, parameters)`` of a base vehicle: a preset name or a vehicle file."""
+    text = str(base)
+    if text in PRESETS:
+        return text, PRESETS[text]
+    path = Path(text).expanduser()
+    if isinstance(base, Path) or path.suffix.lower() in (".yaml", ".yml") or path.exists():
+        return text, load_vehicle_file(path)
+    raise InputError(
+        f"unknown vehicle preset {text!r}; known: {', '.join(sorted(PRESETS))} (or give a vehicle YAML file)"
     )
 
 
@@ -1364,6 +1447,7 @@ def run_identify(
     options: IdentifyOptions | None = None,
     preset: str = "friends-hexacopter",
     plot: str | Path | Literal[False] | None = None,
+    base: str | Path | None = None,
 ) -> Identification:
     """Read a log, identify, write the vehicle file, a detailed JSON report and (by default) the plot.
 
@@ -1383,6 +1467,8 @@ def run_identify(
         Base vehicle preset.
     plot : path, None or False
         PNG to write; None: ``<out stem>_fit.png`` beside ``out``; False: no plot.
+    base : str or Path, optional
+        Base vehicle (preset name or vehicle file) instead of ``preset``; see :func:`identify`.
 
     Returns
     -------
@@ -1394,7 +1480,7 @@ def run_identify(
         raise InputError(f"{out}: --out must be a file path (VEHICLE.yaml), not a folder")
     win = parse_window(window) if isinstance(window, str) else window
     log = load_log(log_path, opt.rate_hz)
-    result = identify(log, win, opt, preset)
+    result = identify(log, win, opt, preset, base=base)
     result.write_vehicle_file(out)
     atomic_write_text(
         out.with_name(f"{out.stem}_fit.json"), json.dumps(result.to_json(detail=True), indent=2) + "\n"
