@@ -566,3 +566,23 @@ def test_mumps_blas_left_alone_when_the_user_sets_threads(
     assert not planner_module._single_threaded_mumps_blas()
     if mumps_blas is not None:
         assert mumps_blas.openblas_get_num_threads() == threads
+
+
+def test_mapped_build_is_the_per_node_build() -> None:
+    """The mapped IPOPT build (one node function over all nodes) has the per-node SX build's
+    variables, constraints, bounds and order, and the same cost and constraints at a random point."""
+    import casadi as ca
+
+    nlp, w, p, _ = _small_nlp_at_a_random_point("ipopt", seed=5)
+    m = _mission(HILLS)
+    old = TrajectoryPlanner(load_terrain(m), FRIENDS_HEXACOPTER, m.altitude, m.planner)._build_sx(nlp.shape)
+    assert (old.n_w, old.n_g, old.n_p) == (nlp.n_w, nlp.n_g, nlp.n_p)
+    for name in ("ix", "iu", "idt", "isl", "lbx", "ubx", "lbg", "ubg", "g_node", "g_height", "g_initial"):
+        assert np.array_equal(getattr(old, name), getattr(nlp, name)), name
+    assert list(old.g_kind) == list(nlp.g_kind)
+    fo = ca.Function("fo", [old.problem["x"], old.problem["p"]], [old.problem["f"], old.problem["g"]])
+    fn = ca.Function("fn", [nlp.problem["x"], nlp.problem["p"]], [nlp.problem["f"], nlp.problem["g"]])
+    (f0, g0), (f1, g1) = fo(w, p), fn(w, p)
+    assert abs(float(f1) - float(f0)) <= 1e-10 * max(1.0, abs(float(f0)))
+    assert np.abs(g1.full() - g0.full()).max() <= 1e-10 * max(1.0, np.abs(g0.full()).max())
+    assert np.allclose(np.asarray(old.terms(w, p)), np.asarray(nlp.terms(w, p)), rtol=1e-10, atol=1e-10)

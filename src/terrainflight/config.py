@@ -247,6 +247,14 @@ class PlannerConfig(_Section):
     final_rate_tol_rps: float = Field(
         0.05, ge=0, description="|attitude rate| bound at the final node [rad/s]"
     )
+    windows: Literal["auto", "never", "always"] = Field(
+        "auto", description="plan a long mission in overlapping windows: 'auto' from windows_from_segments on"
+    )
+    window_segments: int = Field(4, ge=2, description="segments per planning window")
+    window_commit: int = Field(2, ge=1, description="segments of a window kept before the next one starts")
+    windows_from_segments: int = Field(
+        16, ge=2, description="'auto' windows missions with at least this many segments"
+    )
 
     @field_validator("nodes_per_segment")
     @classmethod
@@ -259,6 +267,10 @@ class PlannerConfig(_Section):
     def _range(self) -> PlannerConfig:
         if self.min_nodes > self.max_nodes:
             raise ValueError(f"min_nodes ({self.min_nodes}) exceeds max_nodes ({self.max_nodes})")
+        if self.window_commit >= self.window_segments:
+            raise ValueError(
+                f"window_commit ({self.window_commit}) must be below window_segments ({self.window_segments})"
+            )
         if self.min_step_s >= self.max_step_s:
             raise ValueError(f"min_step_s ({self.min_step_s}) is not below max_step_s ({self.max_step_s})")
         return self

@@ -100,6 +100,9 @@ _X_POS = np.searchsorted(X_VARS, _X_SRC)
 """For each state entry, its position among the state variables (``v_int`` entries read ``v``'s)."""
 NXV = X_VARS.size
 
+COST_TERMS = ("terrain", "time", "accel", "yaw", "soft_max_height")
+"""Names of the cost terms, in the order of the NLP's ``terms`` function."""
+
 _IPOPT_OK = {"Solve_Succeeded": "optimal", "Solved_To_Acceptable_Level": "acceptable"}
 
 
@@ -154,6 +157,8 @@ class _Nlp:
     @cached_property
     def reference(self) -> dict[str, Any]:
         """The same NLP with the heights from casadi's own spline (the reference for tests)."""
+        if len(self.heights) == 1:  # the mapped build: its own SX reference
+            return self.heights[0]()
         J_h, g_h, h_all, pxy, hc = self.heights
         J, g = ca.substitute([J_h, g_h], [h_all], [hc(pxy[0, :], pxy[1, :])])
         return {"x": self.problem["x"], "p": self.problem["p"], "f": J, "g": g}
@@ -232,6 +237,15 @@ class _Progress(ca.Callback):
         return [ca.DM(0)]
 
 
+STEP_CHUNK_NODES = 25
+"""IPOPT: nodes per step variable in a segment longer than :data:`STEP_CHUNK_MIN_NODES`; the
+step variables of one segment are tied by equalities (``segment_step`` rows). One step shared by
+hundreds of nodes is a dense row of the KKT system, whose MUMPS analysis dominated the solve of a
+long survey line (see docs/planner.md)."""
+STEP_CHUNK_MIN_NODES = 200
+"""IPOPT: segments up to this many nodes keep one step variable (the paper's scenarios: 80, 200)."""
+
+
 class TrajectoryPlanner:
     """Time-elastic-band terrain-following trajectory optimizer.
 
@@ -267,6 +281,8 @@ class TrajectoryPlanner:
         self._f = planner_model(vehicle)
         self._hc_sx = TerrainEvaluator(terrain.clearance)
         self._cache: dict[_Shape, _Nlp] = {}
+        self._fcache: dict[Any, Any] = {}
+        self._dense_check = True
 
     # -- problem data ------------------------------------------------------- #
     def nodes_per_segment(self, waypoints: np.ndarray) -> tuple[int, ...]:
@@ -342,7 +358,7 @@ class TrajectoryPlanner:
                 )
 
     # -- NLP construction --------------------------------------------------- #
-    def _build(self, shape: _Shape) -> _Nlp:
+    def _build_sx(self, shape: _Shape) -> _Nlp:
         t_start = time.perf_counter()
         lim = self.vehicle.planner_limits
         cfg = self.config
@@ -702,6 +718,459 @@ class TrajectoryPlanner:
             "grad_f": ca.Function("nlp_grad_f", [w, P], [f_val, grad], ["x", "p"], ["f", "grad_f_x"]),
         }
 
+    # -- NLP construction: one node function, mapped over the nodes ---------- #
+    def _node_functions(self, soft: bool) -> dict[str, Any]:
+        """The per-node SX functions (built once per planner and soft flag, a few ms).
+
+        Inputs of node ``i`` (stage ``M - i``): ``z = (X_i, U_i, dt_i[, s_i])``, ``xp = X_{i-1}``,
+        ``hd`` the six terrain rows ``h, h_x, h_y, h_xx, h_xy, h_yy`` below it, ``pn = (w_x, w_y,
+        psi)`` of its segment and ``pg = (h_des, k_tf, k_time, k_a, k_psi, rho)``. Rows of ``g``
+        (``NODE_ROWS``): dynamics (NXV), a = dv/dt (3), height window, speed, waypoint (kept at
+        waypoint nodes only). The derivative functions carry the terrain chain rule, all local.
+        """
+        key = ("node", soft)
+        if key in self._fcache:
+            return self._fcache[key]
+        nz = NXV + NU + 1 + (1 if soft else 0)
+        z = ca.SX.sym("z", nz)
+        xp = ca.SX.sym("xp", NXV)
+        hd = ca.SX.sym("hd", 6)
+        pn = ca.SX.sym("pn", 3)
+        pg = ca.SX.sym("pg", 6)
+        x, u, dt = z[:NXV], z[NXV : NXV + NU], z[NXV + NU]
+        s = z[NXV + NU + 1] if soft else 0
+        hdes, k_tf, k_time, k_a, k_psi, rho = (pg[j] for j in range(6))
+        xf = x[_X_POS.tolist()]
+        h = hd[0]
+        fi = self._f(xf, u)
+        gap = xp - (x - dt * fi[X_VARS.tolist()])
+        v = xf[S.sl("v")]
+        hgt = xf[S.idx("z")] - h
+        d = xf[S.sl("p")][:2] - pn[:2]
+        a = u[U.sl("a")]
+        g = ca.vertcat(gap, a - fi[S.sl("v")], hgt - (s if soft else 0), v[0] ** 2 + v[1] ** 2, ca.dot(d, d))
+        terms = ca.vertcat(
+            dt * k_tf * (hgt - hdes) ** 2,
+            dt * k_time,
+            dt * k_a * ca.dot(a, a),
+            dt * k_psi * (xf[S.idx("yaw")] - pn[2]) ** 2,
+            rho * s if soft else ca.SX(0),
+        )
+        J = ca.sum1(terms)
+        f_node = ca.Function(
+            "tf_node", [z, xp, hd, pn, pg], [g, terms], ["z", "xp", "hd", "pn", "pg"], ["g", "terms"]
+        )
+        out: dict[str, Any] = {"nz": nz, "f": f_node, "ng": int(g.numel())}
+        if self.config.solver == "ipopt":
+            # chain rule of h(x, y): Jh = dh/dz, T = sum_i L_h d2H
+            jx, jy = int(_X_POS[S.idx("x")]), int(_X_POS[S.idx("y")])
+            Jhz = ca.SX(1, nz)
+            Jhz[0, jx], Jhz[0, jy] = hd[1], hd[2]
+            y = ca.vertcat(xp, z)
+            Jhy = ca.horzcat(ca.SX(1, NXV), Jhz)
+            hs = ca.SX.sym("h")  # h as a variable to differentiate by, then h = hd[0]
+            g_h, J_h = ca.substitute([g, J], [h], [hs])
+            jac = ca.jacobian(g_h, y) + ca.jacobian(g_h, hs) @ Jhy
+            grad = ca.gradient(J_h, z) + Jhz.T * ca.gradient(J_h, hs)
+            lam = ca.SX.sym("lam", g.numel())
+            lam_f = ca.SX.sym("lam_f")
+            lag = lam_f * J_h + ca.dot(lam, g_h)
+            L_zz, L_z = ca.hessian(lag, z)
+            L_h = ca.gradient(lag, hs)
+            L_hh = ca.jacobian(L_h, hs)
+            L_zh = ca.jacobian(L_z, hs)
+            T = ca.SX(nz, nz)
+            T[jx, jx], T[jx, jy], T[jy, jx], T[jy, jy] = L_h * hd[3], L_h * hd[4], L_h * hd[4], L_h * hd[5]
+            cross = L_zh @ Jhz
+            H = L_zz + Jhz.T @ (L_hh @ Jhz) + cross + cross.T + T
+            jac, grad, H = ca.substitute([jac, grad, H], [hs], [h])
+            out["jac"] = ca.Function("tf_node_jac", [z, xp, hd, pn, pg], [jac.nz[:], grad.nz[:]])
+            out["hess"] = ca.Function("tf_node_hess", [z, hd, pn, pg, lam, lam_f], [H.nz[:]])
+            out["jac_sp"] = [np.asarray(t) for t in jac.sparsity().get_triplet()]  # (rows, cols in y)
+            out["grad_sp"] = np.asarray(grad.sparsity().get_triplet()[0])  # rows in z
+            out["hess_sp"] = [np.asarray(t) for t in H.sparsity().get_triplet()]  # (rows, cols in z)
+        self._fcache[key] = out
+        return out
+
+    def _build_mapped(self, shape: _Shape) -> _Nlp:
+        """The NLP from one node function mapped over all nodes (no per-node symbolic work).
+
+        Same variables, constraints, bounds and order as :meth:`_build_sx`. IPOPT: the NLP
+        and its derivatives are MX graphs of a handful of nodes -- the terrain call, the
+        mapped node functions and a constant scatter of their nonzeros into the global
+        sparsity patterns (assembled in NumPy); fatrop: the mapped function called on SX
+        symbols (expanded in C++), which fatrop differentiates itself.
+        """
+        t_start = time.perf_counter()
+        lim = self.vehicle.planner_limits
+        cfg = self.config
+        nodes = shape.nodes
+        K = len(nodes)
+        b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
+        M = int(b[-1])
+        seg_of = np.zeros(M + 1, int)
+        for k in range(K):
+            seg_of[b[k] + 1 : b[k + 1] + 1] = k
+        is_wp = np.zeros(M + 1, bool)
+        is_wp[b[1:]] = True
+        first_after = {int(b[k]) + 1 for k in range(1, K)}
+        stagewise = shape.solver == "fatrop"
+        soft = shape.soft
+        nf = self._node_functions(soft)
+        NG = nf["ng"]
+
+        # ---- variable layout (the order of _build_sx), numbers only
+        big = np.inf
+        x_lo = S.pack(
+            p=-big,
+            v=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
+            eta=[-math.radians(lim.tilt_max_deg), -math.radians(lim.tilt_max_deg), -big],
+            w=[-math.radians(lim.roll_rate_max_dps), -math.radians(lim.pitch_rate_max_dps),
+               -math.radians(lim.yaw_rate_max_dps)],
+            v_int=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
+        )  # fmt: skip
+        x_hi = -x_lo
+        x_hi[S.sl("p")] = big
+        x_hi[S.idx("yaw")] = big
+        tilt = math.radians(lim.tilt_max_deg)
+        u_lo = U.pack(thrust=lim.thrust_min_mps2, eta_cmd=[-tilt, -tilt, -big], a=-lim.accel_max_mps2)
+        u_hi = U.pack(thrust=lim.thrust_max_mps2, eta_cmd=[tilt, tilt, big], a=lim.accel_max_mps2)
+        xf_lo, xf_hi = x_lo.copy(), x_hi.copy()
+        tol_v = cfg.final_speed_tol_mps
+        for grp in ("v", "v_int"):
+            xf_lo[S.sl(grp)], xf_hi[S.sl(grp)] = -tol_v, tol_v
+        xf_lo[S.sl("w")], xf_hi[S.sl("w")] = -cfg.final_rate_tol_rps, cfg.final_rate_tol_rps
+
+        xoff = np.zeros(M + 1, int)
+        iu = -np.ones((M + 1, NU), int)
+        idt = -np.ones(M + 1, int)
+        isl = -np.ones(M + 1, int)
+        idtn: dict[int, int] = {}
+        lbx_parts: list[np.ndarray] = []
+        ubx_parts: list[np.ndarray] = []
+        nx_st: list[int] = []
+        nu_st: list[int] = []
+        dt_index: dict[tuple[int, int], int] = {}
+        # IPOPT: one step variable per segment, or per run of ``chunk`` nodes of a long segment
+        # tied by "segment_step" equalities (a step shared by hundreds of nodes is a dense KKT
+        # column; MUMPS' analysis of such columns grew 8x, see the notes)
+        chunk = [STEP_CHUNK_NODES if not stagewise and n > STEP_CHUNK_MIN_NODES else n for n in nodes]
+        off = 0
+
+        def add(n: int, lo: np.ndarray, hi: np.ndarray) -> int:  # lo, hi: arrays of n
+            nonlocal off
+            lbx_parts.append(lo)
+            ubx_parts.append(hi)
+            off += n
+            return off - n
+
+        dt_lo, dt_hi = np.array([cfg.min_step_s]), np.array([cfg.max_step_s])
+        s_lo, s_hi = np.zeros(1), np.full(1, big)
+        x0_lo, x0_hi = np.full(NXV, -big), np.full(NXV, big)
+
+        xv_lo, xv_hi = x_lo[X_VARS], x_hi[X_VARS]
+        for i in range(M, -1, -1):
+            if i == M:
+                xoff[i] = add(NXV, xf_lo[X_VARS], xf_hi[X_VARS])
+            elif i == 0:
+                xoff[i] = add(NXV, x0_lo, x0_hi)
+            else:
+                xoff[i] = add(NXV, xv_lo, xv_hi)
+            nx_i, nu_i = NXV, 0
+            if i >= 1:
+                if stagewise:
+                    idt[i] = add(1, dt_lo, dt_hi)
+                    nx_i += 1
+                else:
+                    k = int(seg_of[i])
+                    ck = (k, (int(b[k + 1]) - i) // chunk[k])
+                    if ck not in dt_index:
+                        dt_index[ck] = add(1, dt_lo, dt_hi)
+                    idt[i] = dt_index[ck]
+                iu[i] = add(NU, u_lo, u_hi) + np.arange(NU)
+                nu_i += NU
+                if soft:
+                    isl[i] = add(1, s_lo, s_hi)
+                    nu_i += 1
+                if stagewise and i in first_after:
+                    idtn[i] = add(1, dt_lo, dt_hi)
+                    nu_i += 1
+            nx_st.append(nx_i)
+            nu_st.append(nu_i)
+        n_w = off
+        xvar = xoff[:, None] + np.arange(NXV)[None, :]  # (M+1, NXV) indices of X_i's variables
+        ix = xvar[:, _X_POS]
+
+        # ---- constraint layout: node rows (NODE_ROWS, waypoint row at waypoint nodes only),
+        # fatrop's segment_step rows after the dynamics, the initial state last
+        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        vxy2 = lim.vxy_max_mps**2
+        sig2 = cfg.waypoint_tolerance_m**2
+        node_i = np.arange(M, 0, -1)  # column j of the mapped functions holds node M - j
+        if stagewise:
+            has_ss = node_i - 1 >= 1
+        else:  # a new step variable inside a segment
+            has_ss = (
+                (node_i - 1 >= 1)
+                & (idt[node_i] != idt[np.maximum(node_i - 1, 0)])
+                & (seg_of[node_i] == seg_of[np.maximum(node_i - 1, 0)])
+            )
+        n_rows = 17 + is_wp[node_i].astype(int) + has_ss.astype(int)
+        rstart = np.concatenate([[0], np.cumsum(n_rows)])[:-1]
+        n_g = int(n_rows.sum()) + NXV
+        init_row = n_g - NXV
+        q = np.arange(NG)
+        # global row of local row q at column j (-1 where dropped)
+        grow = rstart[:, None] + q[None, :] + np.where(q[None, :] >= NXV, has_ss[:, None].astype(int), 0)
+        grow[~is_wp[node_i], NG - 1] = -1
+        lo_q = np.array([0.0] * NXV + [0.0] * 3 + [h_lo, -np.inf, -np.inf])
+        hi_q = np.array([0.0] * NXV + [0.0] * 3 + [h_hi, vxy2, sig2])
+        lbg = np.zeros(n_g)
+        ubg = np.zeros(n_g)
+        kinds = np.empty(n_g, dtype=object)
+        gnode = np.zeros(n_g, int)
+        keep = grow >= 0
+        lbg[grow[keep]] = np.broadcast_to(lo_q, grow.shape)[keep]
+        ubg[grow[keep]] = np.broadcast_to(hi_q, grow.shape)[keep]
+        gnode[grow[keep]] = np.broadcast_to(node_i[:, None], grow.shape)[keep]
+        names_q = (
+            [f"dynamics[{S.labels[j]}]" for j in X_VARS]
+            + [f"a=dv/dt[{lab}]" for lab in U.labels[U.sl("a")]]
+            + ["height_window", "speed_xy", ""]
+        )
+        kinds[grow[keep]] = np.broadcast_to(np.array(names_q, dtype=object), grow.shape)[keep]
+        wp_cols = np.flatnonzero(is_wp[node_i])
+        kinds[grow[wp_cols, NG - 1]] = [f"waypoint[{int(np.searchsorted(b, node_i[j]))}]" for j in wp_cols]
+        ss_cols = np.flatnonzero(has_ss)
+        ss_rows = rstart[ss_cols] + NXV
+        kinds[ss_rows] = "segment_step"
+        gnode[ss_rows] = node_i[ss_cols]
+        kinds[init_row:] = [f"initial_state[{S.labels[j]}]" for j in X_VARS]
+        gnode[init_row:] = 0
+        height_rows = grow[:, NXV + 3]
+
+        # ---- gathers of the node inputs from w and p (column j = node M - j)
+        zidx = np.column_stack([xvar[node_i], iu[node_i], idt[node_i]] + ([isl[node_i]] if soft else []))
+        xpidx = xvar[node_i - 1]
+        pxy_idx = np.column_stack([ix[node_i, S.idx("x")], ix[node_i, S.idx("y")]])
+        k_seg = seg_of[node_i]
+        k_wp = np.where(is_wp[node_i], np.searchsorted(b, node_i) - 1, k_seg)
+        pn_idx = np.column_stack([2 * k_wp, 2 * k_wp + 1, 2 * K + k_seg])
+        n_p = 3 * K + 6
+        pg_idx = np.arange(3 * K, 3 * K + 6)
+
+        def gather(v: Any, idx: np.ndarray) -> Any:  # (M, n) indices -> (n, M)
+            return ca.reshape(v[idx.ravel().tolist()], idx.shape[1], idx.shape[0])
+
+        fmap = nf["f"].map(M)
+        sym = ca.SX if stagewise else ca.MX
+        w = sym.sym("w", n_w)
+        P = sym.sym("p", n_p)
+        Z, XP = gather(w, zidx), gather(w, xpidx)
+        PN, PG = gather(P, pn_idx), P[pg_idx.tolist()]
+        pxy = gather(w, pxy_idx)
+        hc = self._hc_sx
+
+        def assemble(hd: Any) -> tuple[Any, Any, Any]:
+            G, Tm = fmap(Z, XP, hd, PN, PG)
+            terms = ca.sum2(Tm)
+            src = [ca.vec(G), w[xvar[0].tolist()]]
+            # row r of g: entry perm[r] of vertcat(vec(G), [segment steps], X_0)
+            perm = np.empty(n_g, int)
+            perm[grow[keep]] = np.flatnonzero(keep.ravel())
+            nxt = M * NG
+            if ss_cols.size:
+                i_ss = node_i[ss_cols]
+                nxt_dt = np.array([idtn[i] if i in idtn else idt[i] for i in i_ss])
+                src.insert(1, w[idt[i_ss - 1].tolist()] - w[nxt_dt.tolist()])
+                perm[ss_rows] = nxt + np.arange(ss_cols.size)
+                nxt += ss_cols.size
+            perm[init_row:] = nxt + np.arange(NXV)
+            g = ca.vertcat(*src)[perm.tolist()]
+            return ca.sum1(terms), g, terms
+
+        def reference() -> dict[str, Any]:
+            """The same NLP in SX with the heights from casadi's spline (for the tests)."""
+            ws, Ps = ca.SX.sym("w", n_w), ca.SX.sym("p", n_p)
+            Zs, XPs = gather(ws, zidx), gather(ws, xpidx)
+            PNs, PGs = gather(Ps, pn_idx), Ps[pg_idx.tolist()]
+            pxys = gather(ws, pxy_idx)
+            hd = ca.vertcat(hc(pxys[0, :], pxys[1, :]), ca.SX(5, M))
+            G, Tm = fmap(Zs, XPs, hd, PNs, PGs)
+            src = [ca.vec(G), ws[xvar[0].tolist()]]
+            perm = np.empty(n_g, int)
+            perm[grow[keep]] = np.flatnonzero(keep.ravel())
+            nxt = M * NG
+            if ss_cols.size:
+                i_ss = node_i[ss_cols]
+                nxt_dt = np.array([idtn[i] if i in idtn else idt[i] for i in i_ss])
+                src.insert(1, ws[idt[i_ss - 1].tolist()] - ws[nxt_dt.tolist()])
+                perm[ss_rows] = nxt + np.arange(ss_cols.size)
+                nxt += ss_cols.size
+            perm[init_row:] = nxt + np.arange(NXV)
+            return {"x": ws, "p": Ps, "f": ca.sum1(ca.sum2(Tm)), "g": ca.vertcat(*src)[perm.tolist()]}
+
+        opts: dict[str, Any] = {}
+        callback = None
+        if stagewise:
+            hd = ca.vertcat(hc.differentiable(pxy[0, :], pxy[1, :]), ca.SX(5, M))
+            J, g, terms_e = assemble(hd)
+            nlp = {"x": w, "p": P, "f": J, "g": g}
+            opts = {
+                "structure_detection": "manual",
+                "N": M,
+                "nx": nx_st,
+                "nu": nu_st,
+                "ng": [int(n) for n in n_rows - NXV - has_ss] + [NXV],  # path rows (not the gaps)
+                "print_time": False,
+                "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-3},
+            }
+            solver = ca.nlpsol("planner", "fatrop", nlp, opts)
+        else:
+            hd = hc.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M): one cached NumPy evaluation
+            J, g, terms_e = assemble(hd)
+            nlp = {"x": w, "p": P, "f": J, "g": g}
+            opts = {
+                "ipopt": {
+                    "print_level": 0,
+                    "max_iter": cfg.max_iter,
+                    "tol": cfg.tol,
+                    "acceptable_tol": max(cfg.tol * 100, 1e-4),
+                    "acceptable_iter": 10,
+                    "mu_strategy": "monotone",
+                    "mu_init": 1e-3,
+                    "linear_solver": "mumps",
+                    "min_refinement_steps": 0,
+                    "mumps_scaling": 0,
+                    "mumps_permuting_scaling": 0,
+                    "mumps_pivot_order": _mumps_ordering(n_w, lbg, ubg),
+                    "sb": "yes",
+                },
+                "print_time": False,
+                "calc_lam_p": False,
+                "no_nlp_grad": True,
+            }
+            i_ss = node_i[ss_cols]
+            const = (  # constant Jacobian entries: the initial state's identity, the step ties
+                np.concatenate([init_row + np.arange(NXV), ss_rows, ss_rows]),
+                np.concatenate([xvar[0], idt[i_ss - 1], idt[i_ss]]),
+                np.concatenate([np.ones(NXV), np.ones(ss_rows.size), -np.ones(ss_rows.size)]),
+            )
+            opts.update(
+                self._mapped_derivatives(
+                    nf, M, w, P, Z, XP, hd, PN, PG, J, g, zidx, xpidx, grow, keep, const, n_w, n_g
+                )
+            )
+            if self.progress is not None:
+                callback = _Progress("planner_progress", n_w, n_g, n_p)
+                opts["iteration_callback"] = callback
+            _single_threaded_mumps_blas()
+            solver = ca.nlpsol("planner", "ipopt", nlp, opts)
+
+        terms = ca.Function("planner_cost_terms", [w, P], [terms_e], ["w", "p"], ["terms"])
+        return _Nlp(
+            shape=shape,
+            solver=solver,
+            n_w=n_w,
+            n_g=n_g,
+            ix=ix,
+            iu=iu,
+            idt=idt,
+            idtn=idtn,
+            isl=isl,
+            lbx=np.concatenate(lbx_parts),
+            ubx=np.concatenate(ubx_parts),
+            lbg=lbg,
+            ubg=ubg,
+            g_kind=kinds.astype(str),
+            g_node=gnode,
+            g_height=height_rows.astype(int),
+            g_initial=np.arange(init_row, init_row + NXV),
+            build_time_s=time.perf_counter() - t_start,
+            bounds_nodes=b,
+            terms=terms,
+            n_p=n_p,
+            callback=callback,
+            problem=nlp,
+            options=opts,
+            heights=(reference,),
+        )
+
+    @staticmethod
+    def _mapped_derivatives(
+        nf: dict[str, Any],
+        M: int,
+        w: ca.MX,
+        P: ca.MX,
+        Z: ca.MX,
+        XP: ca.MX,
+        HD: ca.MX,
+        PN: ca.MX,
+        PG: ca.MX,
+        J: ca.MX,
+        g: ca.MX,
+        zidx: np.ndarray,
+        xpidx: np.ndarray,
+        grow: np.ndarray,
+        keep: np.ndarray,
+        const: tuple[np.ndarray, np.ndarray, np.ndarray],
+        n_w: int,
+        n_g: int,
+    ) -> dict[str, ca.Function]:
+        """IPOPT's jac_g, grad_f, hess_lag: the mapped node derivatives scattered into the global patterns.
+
+        The node derivatives already hold the terrain chain rule (see :meth:`_node_functions`);
+        the scatter is a constant 0/1 matrix (it sums the per-segment step's entries of all its
+        nodes) built in NumPy, so nothing here grows faster than the number of nodes.
+        """
+        yidx = np.hstack([xpidx, zidx])  # (M, NXV + nz) global columns of the node's y = (xp, z)
+        # Jacobian: node entries (rows, cols in y), the initial rows' identity last
+        jr, jc = nf["jac_sp"]
+        rows = grow[:, jr]
+        cols = yidx[:, jc]
+        jkeep = rows >= 0
+        r_all = np.concatenate([rows[jkeep], const[0]])
+        c_all = np.concatenate([cols[jkeep], const[1]])
+        key = c_all.astype(np.int64) * n_g + r_all
+        order = np.argsort(key, kind="stable")
+        assert np.all(np.diff(key[order]) != 0)  # no two entries at one place
+        sp_j = ca.Sparsity.triplet(n_g, n_w, r_all[order].tolist(), c_all[order].tolist())
+        Jnz, Gnz = nf["jac"].map(M)(Z, XP, HD, PN, PG)
+        src = ca.vertcat(ca.vec(Jnz)[np.flatnonzero(jkeep.ravel()).tolist()], ca.DM(const[2]))
+        jac = ca.MX(sp_j, src[order.tolist()])
+
+        def scatter(n_rows: int, r: np.ndarray) -> ca.DM:  # (n_rows, r.size) 0/1, sums duplicates
+            return ca.DM(ca.Sparsity.triplet(n_rows, r.size, r.tolist(), list(range(r.size))), 1.0)
+
+        gcols = zidx[:, nf["grad_sp"]].ravel()
+        grad = ca.densify(ca.mtimes(scatter(n_w, gcols), ca.vec(Gnz)))
+        # Hessian: the node's full symmetric block, upper triangle in the global order
+        hr, hcl = nf["hess_sp"]
+        R, C = zidx[:, hr], zidx[:, hcl]
+        hkeep = (R <= C).ravel()
+        R, C = R.ravel()[hkeep], C.ravel()[hkeep]
+        hkey = C.astype(np.int64) * n_w + R
+        srt = np.argsort(hkey, kind="stable")
+        first = np.concatenate([[True], np.diff(hkey[srt]) != 0])
+        ukey = hkey[srt][first]
+        inv = np.empty(hkey.size, np.int64)
+        inv[srt] = np.cumsum(first) - 1
+        sp_h = ca.Sparsity.triplet(n_w, n_w, (ukey % n_w).tolist(), (ukey // n_w).tolist())
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", n_g)
+        lidx = np.where(grow >= 0, grow, n_g)  # a dropped row reads a zero multiplier
+        LAM = ca.reshape(ca.vertcat(lam_g, 0)[lidx.ravel().tolist()], grow.shape[1], M)
+        Hnz = nf["hess"].map(M)(Z, HD, PN, PG, LAM, lam_f)
+        hvals = ca.mtimes(scatter(ukey.size, inv), ca.vec(Hnz)[np.flatnonzero(hkeep).tolist()])
+        H = ca.MX(sp_h, hvals)
+        return {
+            "hess_lag": ca.Function(
+                "nlp_hess_l", [w, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
+            ),
+            "jac_g": ca.Function("nlp_jac_g", [w, P], [g, jac], ["x", "p"], ["g", "jac_g_x"]),
+            "grad_f": ca.Function("nlp_grad_f", [w, P], [J, grad], ["x", "p"], ["f", "grad_f_x"]),
+        }
+
     def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
         return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft)
 
@@ -709,11 +1178,15 @@ class TrajectoryPlanner:
         """The NLP for this shape, built on first use and cached."""
         shape = self._shape(nodes, soft)
         if shape not in self._cache:
-            self._cache[shape] = self._build(shape)
+            # IPOPT: the mapped build (linear in the nodes); fatrop keeps the per-node SX build
+            build = self._build_mapped if shape.solver == "ipopt" else self._build_sx
+            self._cache[shape] = build(shape)
         return self._cache[shape]
 
     # -- initial guess ------------------------------------------------------ #
-    def initial_guess(self, nlp: _Nlp, waypoints: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    def initial_guess(
+        self, nlp: _Nlp, waypoints: np.ndarray, x0: np.ndarray, psi: np.ndarray | None = None
+    ) -> np.ndarray:
         """Straight segments at the desired height, timed by the speed limits; hover inputs.
 
         Along each segment the line at ``desired_m`` above the clearance surface
@@ -728,7 +1201,7 @@ class TrajectoryPlanner:
         b = nlp.bounds_nodes
         M = int(b[-1])
         K = len(nlp.shape.nodes)
-        psi = self.headings(waypoints)
+        psi = self.headings(waypoints) if psi is None else psi
         xy = np.zeros((M + 1, 2))
         z = np.zeros(M + 1)
         dt = np.zeros(M + 1)
@@ -808,12 +1281,14 @@ class TrajectoryPlanner:
         return np.clip(w0, nlp.lbx, nlp.ubx)
 
     # -- solving ------------------------------------------------------------ #
-    def _params(self, waypoints: np.ndarray, soft_penalty: float) -> np.ndarray:
+    def _params(
+        self, waypoints: np.ndarray, soft_penalty: float, psi: np.ndarray | None = None
+    ) -> np.ndarray:
         wts = self.config.weights
         return np.concatenate(
             [
                 waypoints[1:].ravel(),  # column-major (2, K): x1, y1, x2, y2, ...
-                self.headings(waypoints),
+                self.headings(waypoints) if psi is None else psi,
                 [self.altitude.desired_m, wts.terrain, wts.time, wts.accel, wts.yaw, soft_penalty],
             ]
         )
@@ -847,14 +1322,44 @@ class TrajectoryPlanner:
         self._check_waypoints(wp)
         x0 = self.initial_state(wp) if x0 is None else np.asarray(x0, float)
         nodes = self.nodes_per_segment(wp)
+        if self.windowed(len(nodes)):
+            from terrainflight.planning.windows import solve_windowed
+
+            plan = solve_windowed(self, wp, x0, nodes)
+        else:
+            plan = self.solve_fixed(wp, x0, nodes, warm_start)
+        self._report(plan)
+        return plan
+
+    def windowed(self, segments: int) -> bool:
+        """Whether a mission of ``segments`` segments is planned in windows (``planner.windows``)."""
+        cfg = self.config
+        if cfg.windows == "never" or segments <= cfg.window_segments:
+            return False
+        return cfg.windows == "always" or segments >= cfg.windows_from_segments
+
+    def solve_fixed(
+        self,
+        wp: np.ndarray,
+        x0: np.ndarray,
+        nodes: tuple[int, ...],
+        warm_start: Plan | None = None,
+        psi: np.ndarray | None = None,
+        free_end: bool = False,
+    ) -> Plan:
+        """One NLP over all of ``wp``: hard h+ first, the soft fallback per ``soft_max_height``."""
         mode = self.config.soft_max_height
         has_max = self.altitude.max_m is not None
         soft_first = has_max and mode == "always"
         attempts: list[dict[str, Any]] = []
-        plan = self._attempt(wp, x0, nodes, soft_first, warm_start, attempts)
+        plan = self._attempt(wp, x0, nodes, soft_first, warm_start, attempts, psi, free_end)
         if not plan.ok and has_max and mode == "auto" and not soft_first:
-            plan = self._attempt(wp, x0, nodes, True, warm_start, attempts)
+            plan = self._attempt(wp, x0, nodes, True, warm_start, attempts, psi, free_end)
         plan.solver["attempts"] = attempts
+        return plan
+
+    def _report(self, plan: Plan) -> None:
+        """The dense-check and soft-h+ warnings of a finished plan (in ``plan.warnings`` too)."""
         dense = plan.agl["dense_min_m"]
         if plan.ok and dense < self.altitude.min_m - DENSE_TOLERANCE_M:
             at = plan.agl["dense_min_at"]
@@ -863,7 +1368,7 @@ class TrajectoryPlanner:
                 f"at x {at[0]:.1f} m, y {at[1]:.1f} m, z {at[2]:.1f} m; more nodes per segment would help"
             )
             plan.warnings.append(msg)
-            warnings.warn(msg, DenseClearanceWarning, stacklevel=2)
+            warnings.warn(msg, DenseClearanceWarning, stacklevel=3)
         if plan.soft_max_height and plan.soft_max_height.get("max_excess_m", 0.0) > 1e-3:
             s = plan.soft_max_height
             msg = (
@@ -872,8 +1377,7 @@ class TrajectoryPlanner:
                 f"(x {s['worst_at'][0]:.1f} m, y {s['worst_at'][1]:.1f} m, t {s['worst_t_s']:.1f} s)"
             )
             plan.warnings.append(msg)
-            warnings.warn(msg, SoftMaxHeightWarning, stacklevel=2)
-        return plan
+            warnings.warn(msg, SoftMaxHeightWarning, stacklevel=3)
 
     def _attempt(
         self,
@@ -883,7 +1387,11 @@ class TrajectoryPlanner:
         soft: bool,
         warm_start: Plan | None,
         attempts: list[dict[str, Any]],
+        psi: np.ndarray | None = None,
+        free_end: bool = False,
     ) -> Plan:
+        """One solve; ``psi`` overrides the yaw targets, ``free_end`` lifts Eq. 16's final bounds
+        (a window that the next one continues: its last node keeps the ordinary state bounds)."""
         built_now = self._shape(nodes, soft) not in self._cache
         nlp = self.nlp_for(nodes, soft)
         w0 = None
@@ -897,8 +1405,14 @@ class TrajectoryPlanner:
         elif warm_start is not None:
             w0 = self._warm_from(nlp, warm_start)
         if w0 is None:
-            w0 = self.initial_guess(nlp, wp, x0)
-        p = self._params(wp, self.config.soft_penalty)
+            w0 = self.initial_guess(nlp, wp, x0, psi)
+        p = self._params(wp, self.config.soft_penalty, psi)
+        lbx, ubx = nlp.lbx, nlp.ubx
+        if free_end:
+            M = int(nlp.bounds_nodes[-1])
+            lbx, ubx = lbx.copy(), ubx.copy()
+            lbx[nlp.ix[M]], ubx[nlp.ix[M]] = nlp.lbx[nlp.ix[M - 1]], nlp.ubx[nlp.ix[M - 1]]
+            w0 = np.clip(w0, lbx, ubx)
         lbg, ubg = nlp.lbg.copy(), nlp.ubg.copy()
         lbg[nlp.g_initial] = x0[X_VARS]
         ubg[nlp.g_initial] = x0[X_VARS]
@@ -909,7 +1423,7 @@ class TrajectoryPlanner:
         t0, c0 = time.perf_counter(), time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sol = solver(x0=w0, p=p, lbx=nlp.lbx, ubx=nlp.ubx, lbg=lbg, ubg=ubg, **duals)
+            sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **duals)
         solve_time = time.perf_counter() - t0
         solve_cpu = time.process_time() - c0
         stats = solver.stats()
@@ -931,7 +1445,7 @@ class TrajectoryPlanner:
                 "build_time_s": nlp.build_time_s if built_now else 0.0,
             }
         )
-        plan = self._make_plan(nlp, wopt, gopt, p, lbg, ubg, status, ret, stats, solve_time, wp)
+        plan = self._make_plan(nlp, wopt, gopt, p, lbg, ubg, status, ret, stats, solve_time, wp, lbx, ubx)
         plan.solver["solve_cpu_s"] = solve_cpu
         plan.solver["warm_start"] = (
             "primal-dual" if duals else ("primal" if warm_start is not None else "none")
@@ -960,6 +1474,8 @@ class TrajectoryPlanner:
         stats: dict[str, Any],
         solve_time: float,
         wp: np.ndarray,
+        lbx: np.ndarray | None = None,
+        ubx: np.ndarray | None = None,
     ) -> Plan:
         M = int(nlp.bounds_nodes[-1])
         X = w[nlp.ix]
@@ -968,17 +1484,92 @@ class TrajectoryPlanner:
         Uu[0] = Uu[1]
         dt = w[nlp.idt[1:]]
         t = np.concatenate([[0.0], np.cumsum(dt)])
-        b = nlp.bounds_nodes
+        terms = np.asarray(nlp.terms(w, p)).ravel()
+        cost = {n: float(v) for n, v in zip(COST_TERMS, terms, strict=True)}
+        cost["total"] = float(np.sum(terms))
+        solver = {
+            "name": nlp.shape.solver,
+            "iterations": int(stats.get("iter_count", -1)),
+            "solve_time_s": solve_time,
+            "build_time_s": nlp.build_time_s,
+            "return_status": ret,
+            "soft_max_height": nlp.shape.soft,
+            "variables": nlp.n_w,
+            "constraints": nlp.n_g,
+        }
+        plan = self.plan_from_trajectory(t, X, Uu, wp, nlp.shape.nodes, cost, nlp.shape.soft, status, solver)
+        if status == "failed":
+            plan.diagnosis = self._diagnose(nlp, w, g, lbg, ubg, ret, X, t, lbx, ubx)
+        return plan
+
+    def cost_terms(
+        self,
+        t: np.ndarray,
+        X: np.ndarray,
+        Uu: np.ndarray,
+        nodes: tuple[int, ...] | list[int],
+        psi: np.ndarray,
+        soft: bool,
+    ) -> dict[str, float]:
+        """The cost terms (Eq. 11, 14, 15 and the h+ penalty) of a trajectory, in NumPy.
+
+        The same right-end rectangle rule as the NLP: node ``i`` of segment ``k`` weighs
+        its step ``t_i - t_(i-1)``; the soft-h+ slack is taken as the excess over h+ (its
+        value at a solution of the exact penalty). Used for stitched windowed plans, whose
+        cost no single NLP holds; checked against the NLP's own terms in the tests.
+        """
+        wts = self.config.weights
+        b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
+        seg = np.repeat(np.arange(len(nodes)), np.asarray(nodes, int))
+        dt = np.diff(t)
+        x1, u1 = X[1:], Uu[1:]
+        hgt = x1[:, S.idx("z")] - self.terrain.clearance_height(x1[:, 0], x1[:, 1])
+        a = u1[:, U.sl("a")]
+        terms = {
+            "terrain": float(np.sum(dt * wts.terrain * (hgt - self.altitude.desired_m) ** 2)),
+            "time": float(np.sum(dt * wts.time)),
+            "accel": float(np.sum(dt * wts.accel * np.sum(a * a, axis=1))),
+            "yaw": float(np.sum(dt * wts.yaw * (x1[:, S.idx("yaw")] - np.asarray(psi)[seg]) ** 2)),
+            "soft_max_height": 0.0,
+        }
+        if soft and self.altitude.max_m is not None:
+            terms["soft_max_height"] = float(
+                self.config.soft_penalty * np.sum(np.maximum(hgt - self.altitude.max_m, 0.0))
+            )
+        assert b[-1] == dt.size
+        terms["total"] = float(sum(terms.values()))
+        return terms
+
+    def plan_from_trajectory(
+        self,
+        t: np.ndarray,
+        X: np.ndarray,
+        Uu: np.ndarray,
+        wp: np.ndarray,
+        nodes: tuple[int, ...] | list[int],
+        cost: dict[str, float],
+        soft: bool,
+        status: PlanStatus,
+        solver: dict[str, Any],
+    ) -> Plan:
+        """A :class:`Plan` from node times, states and inputs: waypoint errors, heights above the
+        terrain and the clearance surface, the dense raw-DEM check, the soft-h+ report.
+
+        Shared by the full problem and the windowed one (:mod:`terrainflight.planning.windows`),
+        so both report the same quantities the same way.
+        """
+        b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
         seg_dur = np.array([t[b[k + 1]] - t[b[k]] for k in range(len(b) - 1)])
         wp_err = np.linalg.norm(X[b[1:], :2] - wp[1:], axis=1)
         terrain_z = self.terrain.height(X[:, 0], X[:, 1])
         clear_z = self.terrain.clearance_height(X[:, 0], X[:, 1])
         agl_c = X[:, S.idx("z")] - clear_z
-        terms = np.asarray(nlp.terms(w, p)).ravel()
-        names = ("terrain", "time", "accel", "yaw", "soft_max_height")
-        cost = {n: float(v) for n, v in zip(names, terms, strict=True)}
-        cost["total"] = float(np.sum(terms))
-        dense_min, dense_at = dense_clearance(self.terrain, dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")]))
+        if self._dense_check:
+            dense_min, dense_at = dense_clearance(
+                self.terrain, dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")])
+            )
+        else:  # a window of a windowed plan: the stitched plan is checked once
+            dense_min, dense_at = float("nan"), (float("nan"),) * 3
         agl = {
             "surface": "clearance" if self.terrain.footprint_radius_m > 0 else "terrain",
             "min_m": float(np.min(agl_c[1:])),
@@ -990,7 +1581,7 @@ class TrajectoryPlanner:
             "footprint_radius_m": float(self.terrain.footprint_radius_m),
         }
         soft_info = None
-        if nlp.shape.soft:
+        if soft:
             h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
             excess = np.maximum(agl_c[1:] - h_hi, 0.0)
             worst = int(np.argmax(excess)) + 1
@@ -1009,20 +1600,11 @@ class TrajectoryPlanner:
             x=X,
             u=Uu,
             waypoints=wp.copy(),
-            nodes_per_segment=list(nlp.shape.nodes),
+            nodes_per_segment=[int(n) for n in nodes],
             segment_durations_s=seg_dur,
             waypoint_errors_m=wp_err,
             cost=cost,
-            solver={
-                "name": nlp.shape.solver,
-                "iterations": int(stats.get("iter_count", -1)),
-                "solve_time_s": solve_time,
-                "build_time_s": nlp.build_time_s,
-                "return_status": ret,
-                "soft_max_height": nlp.shape.soft,
-                "variables": nlp.n_w,
-                "constraints": nlp.n_g,
-            },
+            solver=solver,
             agl=agl,
             altitude={
                 "desired_m": self.altitude.desired_m,
@@ -1042,8 +1624,6 @@ class TrajectoryPlanner:
             },
             terrain=self.terrain,
         )
-        if status == "failed":
-            plan.diagnosis = self._diagnose(nlp, w, g, lbg, ubg, ret, X, t)
         return plan
 
     def _diagnose(
@@ -1056,10 +1636,14 @@ class TrajectoryPlanner:
         ret: str,
         X: np.ndarray,
         t: np.ndarray,
+        lbx: np.ndarray | None = None,
+        ubx: np.ndarray | None = None,
     ) -> dict[str, Any]:
         """Most violated constraint of the last iterate (constraints and bounds)."""
+        lbx = nlp.lbx if lbx is None else lbx
+        ubx = nlp.ubx if ubx is None else ubx
         viol_g = np.maximum(np.maximum(lbg - g, g - ubg), 0.0)
-        viol_x = np.maximum(np.maximum(nlp.lbx - w, w - nlp.ubx), 0.0)
+        viol_x = np.maximum(np.maximum(lbx - w, w - ubx), 0.0)
         entries: list[tuple[float, str, int]] = []
         if viol_g.size:
             r = int(np.argmax(viol_g))
