@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/terrainflight demo --out $(DEMO_OUT)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q -m slow

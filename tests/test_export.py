@@ -13,7 +13,7 @@ from pymavlink import mavwp
 from pyproj import Transformer
 from typer.testing import CliRunner
 
-from resultdata import Folder, make_result_folder
+from resultdata import SHORT_RUN, Folder, make_result_folder
 from terrainflight.app.cli import app
 from terrainflight.errors import InputError
 from terrainflight.io.export import (
@@ -28,16 +28,19 @@ from terrainflight.io.results import Georef, load_results, read_csv_columns
 NAV = (MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LAND)
 KML = "{http://www.opengis.net/kml/2.2}"
 
+# every folder here is a copy of one real short demo run (plan + fly), made once per session
+pytestmark = SHORT_RUN
+
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory: pytest.TempPathFactory) -> Folder:
-    """A plan + flight result folder on the bundled Sagehen crop."""
+    """A real plan + flight result folder: the short demo on the bundled Sagehen crop."""
     return make_result_folder(tmp_path_factory.mktemp("results"), with_flight=True)
 
 
 @pytest.fixture(scope="module")
 def plan_only(tmp_path_factory: pytest.TempPathFactory) -> Folder:
-    """A folder with a plan and no flight yet."""
+    """The same real run's plan files, no flight yet."""
     return make_result_folder(tmp_path_factory.mktemp("plan_only"), with_flight=False)
 
 
@@ -166,14 +169,14 @@ def test_qgc_waypoints_follow_the_plan_and_keep_clearance(folder: Folder, tmp_pa
     # the mission's waypoints are items (within the planner's waypoint tolerance)
     for w in folder.waypoints_local:
         assert np.min(np.hypot(*(xy - w).T)) < 0.5
-    # the straight legs stay at least h- = 2.5 m above the clearance surface
+    # the straight legs stay at least h- = 2.5 m above the package's clearance surface
     for a, b in itertools.pairwise(poly):
         s = np.linspace(0, 1, 200)[:, None]
         leg = a + s * (b - a)
-        agl = leg[:, 2] - folder.clearance(np.column_stack([leg[:, 1], leg[:, 0]]))
+        agl = leg[:, 2] - folder.clearance(leg[:, 0], leg[:, 1])
         assert agl.min() >= 2.5 - 1e-3
     # altitudes are AMSL: ground elevation + about 3 m (the DEM spans 2117..2247 m)
-    ground = folder.terrain(np.column_stack([xy[:, 1], xy[:, 0]]))
+    ground = folder.ground(xy[:, 0], xy[:, 1])
     assert np.all((alt - ground > 2.0) & (alt - ground < 4.5))
 
 
@@ -227,7 +230,7 @@ def test_kml_parses_and_lands_on_the_dem(folder: Folder, tmp_path: Path) -> None
     for line in lines.values():
         assert line.findtext(f"{KML}altitudeMode") == "absolute"
         c = np.array([[float(v) for v in p.split(",")] for p in line.findtext(f"{KML}coordinates").split()])
-        assert c.shape[1] == 3 and len(c) > 10
+        assert c.shape[1] == 3 and len(c) >= 2  # thinned: the short run is nearly straight
         assert _inside(folder, c[:, 0], c[:, 1])
         assert np.all((c[:, 2] > 2117.0) & (c[:, 2] < 2260.0))
     points = [pm for pm in root.iter(f"{KML}Placemark") if pm.find(f"{KML}Point") is not None]
@@ -242,7 +245,7 @@ def test_geojson_parses_and_lands_on_the_dem(folder: Folder, plan_only: Folder, 
     assert gj["type"] == "FeatureCollection"
     kinds = [(f["geometry"]["type"], f["properties"]["name"]) for f in gj["features"]]
     assert ("LineString", "planned path") in kinds and ("LineString", "flown path") in kinds
-    assert sum(k == "Point" for k, _ in kinds) == 3
+    assert sum(k == "Point" for k, _ in kinds) == len(folder.waypoints_local)
     for feat in gj["features"]:
         c = np.atleast_2d(np.array(feat["geometry"]["coordinates"], dtype=float))
         assert _inside(folder, c[:, 0], c[:, 1])
@@ -273,7 +276,13 @@ def test_csv_resampled_at_rate(folder: Folder, tmp_path: Path) -> None:
     assert np.allclose(np.diff(fl["t"]), 0.1, atol=1e-9) and "fx_est" in fl
     src_fl = read_csv_columns(folder.path / "flight.csv")
     k = np.searchsorted(src_fl["t"], fl["t"] + 1e-9, side="right") - 1
-    assert list(fl["phase"]) == list(src_fl["phase"][k]) and set(fl["phase"]) == {"takeoff", "track", "land"}
+    assert list(fl["phase"]) == list(src_fl["phase"][k]) and set(fl["phase"]) == {
+        "ground",
+        "takeoff",
+        "handover",
+        "follow",
+        "land",
+    }
 
 
 # --------------------------------------------------------------------------- #

@@ -10,15 +10,19 @@ from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from resultdata import Folder, make_result_folder
+from resultdata import SHORT_RUN, Folder, make_result_folder
 from terrainflight.app.cli import app
 from terrainflight.config import load_mission
 from terrainflight.data import demo_mission_path
 from terrainflight.errors import InputError
 from terrainflight.io.report import build_report, flight_figures, plan_figures
+
+# every folder here is a copy of one real short demo run (plan + fly), made once per session
+pytestmark = SHORT_RUN
 
 PLAN_PNGS = {"plan_3d.png", "plan_topdown.png", "plan_agl.png", "plan_limits.png"}
 FLIGHT_PNGS = {
@@ -133,7 +137,7 @@ def test_report_summary_equals_json(folder: Folder, report: Path) -> None:
             assert math.isclose(float(shown), value, rel_tol=5e-4, abs_tol=1e-12), (name, key, shown)
     flight = json.loads((folder.path / "flight.json").read_text())
     assert parsed.tables["flight-summary"]["exit_status"][1] == flight["exit_status"]
-    assert "track" in parsed.tables["flight-summary"]["phases"][1]
+    assert "follow" in parsed.tables["flight-summary"]["phases"][1]
 
 
 def test_report_is_self_contained_with_interactive_view(report: Path) -> None:
@@ -223,3 +227,119 @@ def test_plan_height_above_clearance_matches_plan_json(folder: Folder) -> None:
     assert abs(agl.min() - res.plan["agl"]["min_m"]) < 1e-6
     assert abs(agl.max() - res.plan["agl"]["max_m"]) < 1e-6
     assert abs(res.terrain.height(tr["x"], tr["y"]) - tr["terrain_z"]).max() < 1e-6
+
+
+# --------------------------------------------------------------------------- #
+# the first screen: verdict, headline figures, 3-D view and height plot
+# --------------------------------------------------------------------------- #
+def _leaf(data: dict[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        data = data[part]
+    return data
+
+
+def test_headline_figures_come_first_and_equal_flight_json(folder: Folder, report: Path) -> None:
+    text = report.read_text(encoding="utf-8")
+    flight = json.loads((folder.path / "flight.json").read_text())
+    cells = _parse(report).tables["headline"]
+    assert list(cells) == [
+        "tracking.rms_m",
+        "tracking.max_m",
+        "agl.min_above_terrain_m",
+        "agl.min_m",
+        "landing_error_m",
+        "sim.sim_time_s",
+        "mpc.solve_time_ms.p99",
+    ]
+    for key, (raw, _) in cells.items():
+        assert float(raw) == _leaf(flight, key), key
+    # order in the file: verdict, headline, 3-D view and the height plot, then the folded tables
+    pos = [
+        text.index(s)
+        for s in ('id="verdict"', 'id="headline"', 'id="view3d"', "Height above terrain in flight")
+    ]
+    assert pos == sorted(pos)
+    assert pos[-1] < text.index('<details id="summary-tables"') < text.index('id="flight-summary"')
+    assert "completed inside the height window" in text
+
+
+# --------------------------------------------------------------------------- #
+# the report in a real browser (headless Chromium, driven by playwright)
+# --------------------------------------------------------------------------- #
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+def _chromium() -> Path:
+    """Debian's chromium; .ci/run installs it, so in CI its absence is a failure, not a skip."""
+    import os
+
+    if not CHROMIUM.is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"{CHROMIUM} missing: .ci/run should have installed Debian's chromium")
+        pytest.skip(f"{CHROMIUM} not installed (apt-get install chromium)")
+    return CHROMIUM
+
+
+def test_report_in_headless_chromium(folder: Folder, report: Path) -> None:
+    """Opened in Chromium: it renders, the 3-D view draws, no console error, the figures of the
+    first screen are flight.json's and lie above the fold of a 1280x800 window."""
+    import base64
+    import io
+
+    import matplotlib.image as mpimg
+    from playwright.sync_api import sync_playwright
+
+    exe = _chromium()
+    flight = json.loads((folder.path / "flight.json").read_text())
+    problems: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(exe),
+            # software WebGL: there is no GPU in CI
+            args=["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.on("console", lambda m: problems.append(f"console {m.text}") if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(f"page error {e}"))
+            page.on("requestfailed", lambda r: problems.append(f"request failed {r.url}"))
+            page.goto(report.as_uri(), wait_until="load", timeout=240_000)
+            page.wait_for_selector("#view3d .gl-container canvas", timeout=120_000)
+            assert page.title() == f"terrainflight report: {folder.mission.name}"
+            cells = page.eval_on_selector_all(
+                "#headline td",
+                "tds => tds.map(td => [td.dataset.key, td.dataset.value, td.dataset.factor, td.innerText,"
+                " td.getBoundingClientRect().bottom])",
+            )
+            canvas = page.eval_on_selector_all(
+                "#view3d canvas", "cs => cs.map(c => [c.width, c.height, c.getBoundingClientRect().top])"
+            )
+            agl_top = page.eval_on_selector(
+                'img[alt^="Height above terrain in flight"]', "i => i.getBoundingClientRect().top"
+            )
+            verdict = page.inner_text("#verdict")
+            folded = page.eval_on_selector("#summary-tables", "d => d.open")
+            png = page.evaluate(
+                "async () => await Plotly.toImage(document.getElementById('view3d'),"
+                " {format: 'png', width: 480, height: 360})"
+            )
+        finally:
+            browser.close()
+    assert not problems, problems
+    assert "complete" in verdict and "optimal" in verdict
+    assert len(cells) == 7
+    for key, raw, factor, shown, bottom in cells:
+        value = _leaf(flight, key)
+        assert float(raw) == value, key
+        assert float(shown) == pytest.approx(value * float(factor), rel=5e-3), key  # 3 significant digits
+        assert bottom < 800, key  # on the first screen
+    assert canvas and all(w > 300 and h > 200 and top < 800 for w, h, top in canvas), canvas
+    assert agl_top < 800
+    assert folded is False  # the full tables are below, folded
+    # the 3-D scene rendered by WebGL into an image that is not blank: many colours, and the
+    # planned path's red among them
+    img = mpimg.imread(io.BytesIO(base64.b64decode(png.split(",", 1)[1])), format="png")
+    rgb = np.round(img[..., :3] * 255).astype(int).reshape(-1, 3)
+    assert len(np.unique(rgb, axis=0)) > 200
+    red = (rgb[:, 0] > 170) & (rgb[:, 1] < 90) & (rgb[:, 2] < 90)
+    assert red.sum() > 50

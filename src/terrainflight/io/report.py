@@ -969,7 +969,7 @@ def _plotly_view(res: Results) -> str:
     exag = _exaggeration(dmax, dz)
     fig = go.Figure(traces)
     fig.update_layout(
-        height=700,
+        height=460,
         margin={"l": 0, "r": 0, "t": 30, "b": 0},
         title={
             "text": f"terrain, plan and flight (vertical exaggeration \u00d7{exag:.1f})"
@@ -985,7 +985,13 @@ def _plotly_view(res: Results) -> str:
         },
         legend={"x": 0.0, "y": 1.0},
     )
-    return fig.to_html(full_html=False, include_plotlyjs=True, div_id="view3d")
+    return fig.to_html(
+        full_html=False,
+        include_plotlyjs=True,
+        div_id="view3d",
+        default_width="100%",
+        config={"responsive": True, "displaylogo": False},
+    )
 
 
 CSS = """
@@ -997,12 +1003,94 @@ figure{margin:1em 0} img{max-width:100%;border:1px solid #eee} figcaption{color:
 .status{display:inline-block;padding:.1em .6em;border-radius:.8em;color:#fff;font-weight:600}
 .ok{background:#2ca02c} .bad{background:#d62728} .meh{background:#ff7f0e}
 pre{background:#f7f7f7;padding:.8em;overflow:auto;font-size:.85em}
+body{max-width:1400px;margin:.8em auto} h1{margin:.1em 0}
+.verdict{font-size:1.15em;margin:.3em 0 .5em 0} .verdict .status{font-size:.95em}
+table.headline{width:100%;table-layout:fixed;margin:.3em 0 .6em 0} table.headline th{font-weight:500;font-size:.85em;color:#444;background:#fafafa}
+table.headline td{font-size:1.45em;font-weight:600;text-align:center;font-variant-numeric:tabular-nums}
+.first{display:grid;grid-template-columns:minmax(0,1.05fr) minmax(0,1fr);gap:.8em;align-items:start}
+.first figure{margin:0} .first img{width:100%}
+details{margin:.6em 0;border:1px solid #ddd;border-radius:.3em;padding:.3em .8em} summary{cursor:pointer;font-weight:600;font-size:1.05em}
 """
 
 
 def _badge(text: str, good: Iterable[str], bad: Iterable[str]) -> str:
     cls = "ok" if text in good else "bad" if text in bad else "meh"
     return f'<span class="status {cls}">{html.escape(text)}</span>'
+
+
+HEADLINE = (
+    # (key in flight.json, label, unit shown, factor from the JSON's unit to the unit shown)
+    ("tracking.rms_m", "tracking error RMS", "cm", 100.0),
+    ("tracking.max_m", "tracking error max", "cm", 100.0),
+    ("agl.min_above_terrain_m", "lowest height above the ground", "m", 1.0),
+    ("agl.min_m", "lowest height above the clearance surface", "m", 1.0),
+    ("landing_error_m", "landing error", "cm", 100.0),
+    ("sim.sim_time_s", "flight time", "s", 1.0),
+    ("mpc.solve_time_ms.p99", "MPC solve time p99", "ms", 1.0),
+)
+"""The figures of the first screen, in this order; each cell carries the exact JSON value."""
+
+PLAN_HEADLINE = (
+    ("agl.min_above_terrain_m", "lowest planned height above the ground", "m", 1.0),
+    ("agl.min_m", "lowest planned height above the clearance surface", "m", 1.0),
+    ("agl.dense_min_m", "lowest height, dense check", "m", 1.0),
+    ("total_time_s", "planned flight time", "s", 1.0),
+    ("solver.solve_time_s", "solve time", "s", 1.0),
+)
+"""The first screen's figures for a folder with a plan and no flight (from ``plan.json``)."""
+
+
+def _leaf(data: Mapping[str, Any], key: str) -> Any:
+    node: Any = data
+    for part in key.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _headline(res: Results) -> str:
+    """One row of the figures that matter, labelled with their units (exact value in data-value)."""
+    data, spec, source = (
+        (res.flight, HEADLINE, "flight.json")
+        if res.flight is not None
+        else (res.plan, PLAN_HEADLINE, "plan.json")
+    )
+    head, cells = [], []
+    for key, label, unit, factor in spec:
+        v = _leaf(data, key)
+        shown = f"{v * factor:.3g}" if isinstance(v, int | float) and not isinstance(v, bool) else "\u2013"
+        head.append(f"<th>{html.escape(label)} [{unit}]</th>")
+        cells.append(
+            f'<td class="v" data-key="{html.escape(key)}" data-value="{html.escape(_raw(v))}" '
+            f'data-factor="{factor:g}" title="{html.escape(source)}: {html.escape(key)}">{shown}</td>'
+        )
+    return (
+        f'<table id="headline" class="headline"><thead><tr>{"".join(head)}</tr></thead>'
+        f"<tbody><tr>{''.join(cells)}</tr></tbody></table>"
+    )
+
+
+def _verdict(res: Results, plan_status: str) -> str:
+    """One sentence: did the plan succeed, did the flight complete and stay in the height window."""
+    plan_badge = _badge(plan_status, ("optimal", "acceptable"), ("failed",))
+    if res.flight is None:
+        ok = plan_status in ("optimal", "acceptable")
+        text = "planned; not flown yet (run <code>terrainflight fly</code>)" if ok else "the plan failed"
+        return f'<p class="verdict" id="verdict">plan {plan_badge} &nbsp; {text}</p>'
+    fl = res.flight
+    status = str(fl.get("exit_status", "?"))
+    badge = _badge(status, ("complete",), ("crashed", "aborted"))
+    h_min = _leaf(fl, "altitude.min_m")
+    low = _leaf(fl, "agl.min_m")
+    if status != "complete":
+        text = html.escape(str(fl.get("reason") or "the flight did not complete"))
+    elif isinstance(h_min, int | float) and isinstance(low, int | float) and low < h_min:
+        text = f"completed, but went below the window: {low:.2f} m under h\u207b = {h_min:.2f} m"
+    else:
+        window = f" (window h\u207b = {h_min:.2f} m)" if isinstance(h_min, int | float) else ""
+        text = "completed inside the height window" + window
+    return f'<p class="verdict" id="verdict">plan {plan_badge} &nbsp; flight {badge} &nbsp; {text}</p>'
 
 
 def build_report(out_dir: str | Path) -> Path:
@@ -1026,41 +1114,48 @@ def build_report(out_dir: str | Path) -> Path:
     """
     res = load_results(out_dir)
     figures = _plan_figures(res) + _flight_figures(res)
+    by_name = {p.name: p for p in figures}
     plan_status = str(res.plan.get("status", "?"))
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>terrainflight report: {html.escape(res.name)}</title>",
         f"<style>{CSS}</style></head><body>",
         f"<h1>terrainflight report: {html.escape(res.name)}</h1>",
-        f"<p>plan {_badge(plan_status, ('optimal', 'acceptable'), ('failed',))}",
     ]
-    if res.flight is not None:
-        exit_status = str(res.flight.get("exit_status", "?"))
-        parts.append(f" &nbsp; flight {_badge(exit_status, ('complete',), ('crashed', 'aborted'))}")
-    else:
-        parts.append(" &nbsp; no flight yet (run <code>terrainflight fly</code>)")
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    # ---- first screen: the answer -----------------------------------------
+    parts.append(_verdict(res, plan_status))
+    parts.append(_headline(res))
+    agl_png = by_name.get("flight_agl.png") or by_name.get("plan_agl.png")
+    parts.append('<div class="first"><div>')
+    parts.append(_plotly_view(res))
     parts.append(
-        f"<br><small>folder <code>{html.escape(str(res.folder))}</code>, written {stamp}</small></p>"
+        "<small>Drag to rotate, scroll to zoom; works offline (plotly.js is inside this file).</small>"
     )
+    parts.append("</div><div>")
+    if agl_png is not None:
+        parts.append(_img(agl_png, CAPTIONS.get(agl_png.name, agl_png.name)))
+    parts.append("</div></div>")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    parts.append(f"<p><small>folder <code>{html.escape(str(res.folder))}</code>, written {stamp}</small></p>")
 
-    parts.append("<h2>Summary</h2>")
+    # ---- below, folded: everything else -------------------------------------
+    parts.append('<details id="summary-tables"><summary>All figures of the JSON files</summary>')
     if res.flight is not None:
         parts.append("<h3>Flight (<code>flight.json</code>)</h3>")
         parts.append(_table(flatten_summary(res.flight), "flight-summary"))
     parts.append("<h3>Plan (<code>plan.json</code>)</h3>")
     parts.append(_table(flatten_summary(res.plan), "plan-summary"))
+    parts.append("</details>")
 
-    parts.append("<h2>Figures</h2>")
+    parts.append('<details id="figures"><summary>Figures</summary>')
     for p in figures:
-        parts.append(_img(p, CAPTIONS.get(p.name, p.name)))
+        if p is not agl_png:
+            parts.append(_img(p, CAPTIONS.get(p.name, p.name)))
+    parts.append("</details>")
 
-    parts.append("<h2>Interactive 3-D view</h2>")
-    parts.append("<p>Drag to rotate, scroll to zoom; works offline (plotly.js is inside this file).</p>")
-    parts.append(_plotly_view(res))
-
-    parts.append("<h2>Mission settings</h2>")
+    parts.append('<details id="mission"><summary>Mission settings</summary>')
     mission = {k: v for k, v in res.mission.items() if k != "source"}
     if mission:
         parts.append(
@@ -1068,6 +1163,7 @@ def build_report(out_dir: str | Path) -> Path:
         )
     else:
         parts.append("<p>plan.json carries no mission.</p>")
+    parts.append("</details>")
     parts.append("</body></html>")
     text = "\n".join(parts)
     path = res.folder / REPORT_HTML

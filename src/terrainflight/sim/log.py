@@ -240,6 +240,7 @@ class FlightLog:
                 "max_m": _stat(agl, np.max),
                 "rms_error_m": agl_rms,
                 "desired_m": desired_agl_m,
+                "min_above_terrain_m": _stat((d["z"] - d["terrain_z"])[agl_rows], np.min),  # raw DEM
             },
             "mpc": {
                 "solve_time_ms": {
