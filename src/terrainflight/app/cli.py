@@ -360,6 +360,128 @@ def identify(
     typer.echo(f"wrote {out}")
 
 
+# --- offboard and sitl commands (owned by link/) ---
+@app.command()
+def offboard(
+    source: Annotated[
+        Path, typer.Argument(help="Result folder (plan.json, trajectory.csv, terrain.npz) or its plan.json.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).", show_default=False)],
+    connect: Annotated[
+        str,
+        typer.Option(
+            "--connect",
+            help="MAVLink connection as pymavlink takes it; on a companion e.g. udpin:0.0.0.0:14540 "
+            "or /dev/ttyAMA0,921600.",
+        ),
+    ] = "udpin:127.0.0.1:14540",
+    hover_thrust: Annotated[
+        float | None,
+        typer.Option(
+            "--hover-thrust",
+            help="Normalized hover thrust [default: read MPC_THR_HOVER].",
+            show_default=False,
+        ),
+    ] = None,
+    end: Annotated[str, typer.Option("--end", help="After the plan: land or hold.")] = "land",
+    clock: Annotated[
+        str, typer.Option("--clock", help="Control clock: wall, or vehicle (for `sitl --lockstep`).")
+    ] = "wall",
+    max_start_distance: Annotated[
+        float, typer.Option("--max-start-distance", help="Largest distance vehicle to plan start [m].")
+    ] = 5.0,
+    max_tracking_error: Annotated[
+        float, typer.Option("--max-tracking-error", help="Abort to hold above this tracking error [m].")
+    ] = 3.0,
+    telemetry_timeout: Annotated[
+        float, typer.Option("--telemetry-timeout", help="Abort to hold when telemetry is older [s].")
+    ] = 0.5,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", help="Wait this long for the vehicle's heartbeat [s].")
+    ] = 30.0,
+) -> None:
+    """Fly a plan on a PX4 vehicle over MAVLink (companion computer, OFFBOARD attitude setpoints)."""
+    from terrainflight.link.offboard import BridgeConfig, run_offboard
+
+    if end not in ("land", "hold"):
+        fail(f"--end: {end!r} is not one of land, hold")
+    if clock not in ("wall", "vehicle"):
+        fail(f"--clock: {clock!r} is not one of wall, vehicle")
+    cfg = BridgeConfig(
+        url=connect,
+        hover_thrust=hover_thrust,
+        end=end,  # type: ignore[arg-type]
+        clock=clock,  # type: ignore[arg-type]
+        max_start_distance_m=max_start_distance,
+        max_tracking_error_m=max_tracking_error,
+        telemetry_timeout_s=telemetry_timeout,
+        connect_timeout_s=connect_timeout,
+    )
+    log, files = guarded(lambda: run_offboard(source, out, cfg))
+    typer.echo(
+        f"offboard flight {log.exit_status.value}: {log.reason}; wrote {', '.join(str(f) for f in files)}"
+    )
+    if log.exit_status.value != "complete":
+        raise typer.Exit(1)
+
+
+@app.command()
+def sitl(
+    mission: MissionArg,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder for the truth log (created).")
+    ] = Path("sitl-output"),
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen",
+            help="MAVLink link (repeat for more, like PX4's instances) [default: udpout:127.0.0.1:14540].",
+            show_default=False,
+        ),
+    ] = None,
+    speed: Annotated[
+        float, typer.Option("--speed", help="Simulated seconds per wall second; 0 = as fast as possible.")
+    ] = 1.0,
+    lockstep: Annotated[
+        bool, typer.Option("--lockstep", help="While setpoints stream, wait for each step's answer.")
+    ] = False,
+    timeout: Annotated[float, typer.Option("--timeout", help="End after this simulated time [s].")] = 600.0,
+    start: Annotated[
+        str | None,
+        typer.Option(
+            "--start",
+            help="Where the vehicle stands, X,Y in local metres [default: first waypoint].",
+            show_default=False,
+        ),
+    ] = None,
+) -> None:
+    """Run the simulator as a MAVLink vehicle with PX4's conventions (for `offboard`, MAVSDK, QGC)."""
+    from terrainflight.config import load_mission
+    from terrainflight.link.sitl import SitlConfig, run_sitl
+
+    start_xy = None
+    if start is not None:
+        try:
+            sx, sy = (float(v) for v in start.split(","))
+        except ValueError:
+            fail(f"--start: {start!r} is not X,Y in metres")
+        start_xy = (sx, sy)
+    if speed < 0:
+        fail("--speed: must be >= 0")
+    m = guarded(lambda: load_mission(mission))
+    cfg = SitlConfig(
+        urls=list(listen) if listen else ["udpout:127.0.0.1:14540"],
+        speed=speed,
+        lockstep=lockstep,
+        timeout_s=timeout,
+        start_xy=start_xy,
+    )
+    log, files = guarded(lambda: run_sitl(m, out, cfg))
+    typer.echo(f"sitl {log.exit_status.value}: {log.reason}; wrote {', '.join(str(f) for f in files)}")
+    if log.exit_status.value not in ("complete", "timeout"):
+        raise typer.Exit(1)
+
+
 def main() -> None:
     """Entry point of the console script."""
     app(prog_name="terrainflight")
