@@ -218,10 +218,13 @@ class SitlVehicle:
         self._sp_t = -math.inf
         self._stream_start = math.inf
         self._n_setpoints = 0
+        self._lock_stalled = False
         self._flew = False
         self._landed_at: float | None = None
         self._events_seen = 0
         self.offboard_rejections = 0
+        self.offboard_losses: list[dict[str, float]] = []
+        """Setpoint losses: when the autopilot held (``t``) and when the last setpoint had come [s]."""
         self.events: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ views
@@ -459,6 +462,7 @@ class SitlVehicle:
             self._stream_start = t
         self._sp_t = t
         self._sp_stamp_ms = int(msg.time_boot_ms)
+        self._lock_stalled = False
         self._n_setpoints += 1
         self._sp = OffboardSetpoint(
             roll=float(roll), pitch=float(pitch), yaw=float(yaw), thrust_normalized=float(msg.thrust)
@@ -570,7 +574,10 @@ class SitlVehicle:
             _, mode, reason = ap.events[self._events_seen]
             self._events_seen += 1
             if reason == "offboard setpoint timeout":
-                self._event("offboard setpoints lost: hold")
+                self.offboard_losses.append({"t": self.t, "last_setpoint_t": self._sp_t})
+                self._event(
+                    f"offboard setpoints lost: hold ({self.t - self._sp_t:.2f} s after the last setpoint)"
+                )
                 if int(self.params["COM_OBL_RC_ACT"].value) == 4:
                     ap.land(self.t, self.sim.estimate)
                     mode = Mode.LAND.value
@@ -587,15 +594,15 @@ class SitlVehicle:
 
     def _lockstep_wait(self, deadline_wall: float) -> None:
         """Block until the setpoint answering this step's telemetry has arrived (bounded)."""
-        if not self.config.lockstep or self.t - self._sp_t > SETPOINT_GAP_S:
+        if not self.config.lockstep or self._lock_stalled or self.t - self._sp_t > SETPOINT_GAP_S:
             return
         want = self.time_boot_ms
         while self._sp_stamp_ms < want and time.monotonic() < deadline_wall:
             if not self._poll():
                 time.sleep(0.0002)
         if self._sp_stamp_ms < want:
-            # no answer: the stream counts as stopped from now on (no more waiting)
-            self._sp_t = -math.inf
+            # no answer: stop waiting until the next setpoint arrives
+            self._lock_stalled = True
 
     def run(self) -> FlightLog:
         """Fly until landed and disarmed after a flight, a crash, or the timeout; return the truth log."""
@@ -653,6 +660,7 @@ class SitlVehicle:
             "lockstep": self.config.lockstep,
             "setpoints_received": self._n_setpoints,
             "offboard_rejections": self.offboard_rejections,
+            "offboard_losses": self.offboard_losses,
             "home_local_m": self.home.tolist(),
             "home_lonlat": list(self.home_lonlat),
         }
