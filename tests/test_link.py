@@ -6,6 +6,7 @@ to port 0 first), so the tests run in parallel; every wait is bounded.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -279,6 +280,7 @@ def test_offboard_with_a_plan_far_from_the_vehicle_exits_2_before_arming(
 # --------------------------------------------------------------------------- #
 # bridge and SITL together
 # --------------------------------------------------------------------------- #
+@contextlib.contextmanager
 def _fly_until_offboard(
     mission_path: Path, plan_dir: Path, tmp_path: Path, extra_sitl: list[str] | None = None
 ) -> Iterator[tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], Client]]:
@@ -323,11 +325,12 @@ def _fly_until_offboard(
         client.close()
 
 
+@pytest.mark.slow
 def test_killing_the_bridge_mid_flight_makes_the_sitl_hold(
     flat_files: tuple[Path, Path], tmp_path: Path
 ) -> None:
     mission_path, plan_dir = flat_files
-    for sitl, bridge, client in _fly_until_offboard(mission_path, plan_dir, tmp_path):
+    with _fly_until_offboard(mission_path, plan_dir, tmp_path) as (sitl, bridge, client):
         client.pump(1.5)
         bridge.kill()
         killed = time.monotonic()
@@ -344,9 +347,10 @@ def test_killing_the_bridge_mid_flight_makes_the_sitl_hold(
     assert truth["agl"]["min_m"] > 2.0
 
 
+@pytest.mark.slow
 def test_bridge_aborts_to_hold_when_telemetry_stops(flat_files: tuple[Path, Path], tmp_path: Path) -> None:
     mission_path, plan_dir = flat_files
-    for sitl, bridge, client in _fly_until_offboard(mission_path, plan_dir, tmp_path):
+    with _fly_until_offboard(mission_path, plan_dir, tmp_path) as (sitl, bridge, client):
         client.pump(1.0)
         sitl.send_signal(signal.SIGSTOP)  # the vehicle falls silent (its clock stops too)
         try:
