@@ -28,6 +28,8 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink
 
 from pymavlink import mavutil
 
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before MAVLINK20 was set
+    mavutil.set_dialect(mavutil.current_dialect)  # reload its dialect as MAVLink 2, as mavlink20() now says
 mavlink = mavutil.mavlink
 """The pymavlink ``common`` dialect module (message classes and enums)."""
 
