@@ -232,8 +232,8 @@ def _fly_polynomial(vehicle: str):
 def _check_flight(log, rows, params: V.VehicleParams) -> None:
     err = log.tracking_error()[rows]
     assert float(np.max(err)) <= 0.05
-    # the wind really acted: mean true force along the wind of more than 1 N
-    assert float(np.mean(log["fx_true"][rows])) > 1.0
+    # the wind really acted: a mean true force along the wind of more than 0.3 m/s^2 times the mass
+    assert float(np.mean(log["fx_true"][rows])) > 0.3 * params.airframe.mass_kg
     # normalized thrust: the commanded share of the rotors' maximum thrust, i.e. what the
     # rotors then turn at: (rotor speed / maximum)^2 within 0.03
     tn = log["thrust_normalized"][rows]
@@ -259,3 +259,64 @@ def test_tracker_flies_the_sharp_corners_on_the_hexacopter() -> None:
     bound of the paper's comparison)."""
     log, rows = _fly_polynomial("friends-hexacopter")
     _check_flight(log, rows, V.FRIENDS_HEXACOPTER)
+
+
+SMALL_QUAD = {
+    "preset": "x500-quad",
+    "name": "small-quad",
+    "airframe": {
+        "mass_kg": 0.5,
+        "rotors": None,
+        "layout": "quad_x",
+        "arm_length_m": 0.1,
+        "thrust_constant": 2.0e-6,
+        "rotor_speed_max": 1500.0,
+        "inertia_kgm2": [0.0008, 0.0008, 0.0014],
+        "moment_constant_m": 0.016,
+        "drag_coefficient": 0.02,
+        "motor_time_constant_s": 0.01,
+        "radius_m": 0.2,
+    },
+}
+BIG_OCTO = {
+    "preset": "friends-hexacopter",
+    "name": "big-octo",
+    "airframe": {
+        "mass_kg": 5.0,
+        "layout": "octa_x",
+        "arm_length_m": 0.4,
+        "thrust_constant": 8.54858e-6,
+        "rotor_speed_max": 1200.0,
+        "inertia_kgm2": [0.15, 0.15, 0.27],
+        "moment_constant_m": 0.05,
+        "drag_coefficient": 0.03,
+        "motor_time_constant_s": 0.02,
+        "radius_m": 0.7,
+    },
+}
+
+
+def test_ekf_force_settings_scale_with_the_mass() -> None:
+    """The force noise, initial std and clamp are accelerations: a 0.5 kg and a 5 kg vehicle
+    get the same filter per unit mass; newton values given explicitly are used as they are."""
+    from terrainflight.config import EkfConfig
+
+    cfg = EkfConfig()
+    small, big = V.resolve_vehicle(SMALL_QUAD), V.resolve_vehicle(BIG_OCTO)
+    n_small, n_big = cfg.force_figures_n(0.5), cfg.force_figures_n(5.0)
+    np.testing.assert_allclose(np.array(n_big) / np.array(n_small), 10.0, rtol=1e-12)
+    for params, figures in ((small, n_small), (big, n_big)):
+        ekf = Tracker(params, ControllerConfig(jit=False)).ekf
+        f_sl = V.EKF_STATE.sl("f_ext")
+        np.testing.assert_allclose(np.diag(ekf._q_diag)[f_sl], figures[0] ** 2, rtol=1e-12)
+        np.testing.assert_allclose(ekf.f_ext_std, figures[1], rtol=1e-12)
+    assert EkfConfig(force_noise=3.0).force_figures_n(5.0)[0] == 3.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("vehicle", [SMALL_QUAD, BIG_OCTO], ids=["0.5kg-quad", "5kg-octo"])
+def test_default_settings_fly_a_small_quad_and_a_big_octo(vehicle) -> None:
+    """The same controller and estimator settings from a 0.5 kg quad (hover at 27 % thrust)
+    to a 5 kg octocopter (50 %): the sharp corners in wind within 5 cm."""
+    log, rows = _fly_polynomial(vehicle)
+    _check_flight(log, rows, V.resolve_vehicle(vehicle))

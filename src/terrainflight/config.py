@@ -233,28 +233,58 @@ class MpcWeights(_Section):
 
 
 class EkfConfig(_Section):
-    """External-force EKF settings (Sec. 4.1): noise densities, gating, limits."""
+    """External-force EKF settings (Sec. 4.1): noise densities, gating, limits.
+
+    The force figures are per unit mass (accelerations), so one setting serves vehicles of
+    any mass; the filter multiplies them by the vehicle's mass (:meth:`force_figures_n`).
+    The ``*_n`` / ``force_noise`` fields give them in newtons for one vehicle instead.
+    """
 
     accel_noise: float = Field(0.5, gt=0, description="velocity process noise density [m/s^2/sqrt(Hz)]")
     position_noise: float = Field(0.02, gt=0, description="position process noise density [m/sqrt(s)]")
     attitude_noise: float = Field(0.05, gt=0, description="attitude process noise density [rad/sqrt(s)]")
     rate_noise: float = Field(2.0, gt=0, description="angular-rate process noise density [rad/s^1.5]")
-    force_noise: float = Field(
-        3.0, gt=0, description="external-force random-walk density [N/sqrt(s)]; follows turbulence"
+    force_noise_mps2: float = Field(
+        1.5,
+        gt=0,
+        description="external-force random walk per unit mass [m/s^2/sqrt(s)] (times the mass: N/sqrt(s)); "
+        "follows turbulence",
     )
     meas_position_std: float = Field(0.01, gt=0, description="position measurement std [m]")
     meas_velocity_std: float = Field(0.02, gt=0, description="velocity measurement std [m/s]")
     meas_attitude_std: float = Field(0.01, gt=0, description="attitude measurement std [rad]")
-    init_force_std: float = Field(3.0, gt=0, description="initial external-force std [N]")
+    init_force_std_mps2: float = Field(
+        1.5, gt=0, description="initial external-force std per unit mass [m/s^2]"
+    )
     gate_chi2: float = Field(
         30.0, gt=0, description="innovation gate on the squared Mahalanobis distance (9 dof) [-]"
     )
     max_rejections: int = Field(
         25, ge=1, description="consecutive gated measurements before the filter re-initializes"
     )
-    force_max_n: float = Field(30.0, gt=0, description="clamp of each external-force component [N]")
+    force_max_mps2: float = Field(
+        15.0, gt=0, description="clamp of each external-force component per unit mass [m/s^2]"
+    )
+    force_noise: float | None = Field(
+        None,
+        gt=0,
+        description="the force random walk in N/sqrt(s) for one vehicle; replaces force_noise_mps2",
+    )
+    init_force_std: float | None = Field(
+        None, gt=0, description="the initial force std in N for one vehicle; replaces init_force_std_mps2"
+    )
+    force_max_n: float | None = Field(
+        None, gt=0, description="the force clamp in N for one vehicle; replaces force_max_mps2"
+    )
     speed_max_mps: float = Field(30.0, gt=0, description="clamp of each velocity component [m/s]")
     rate_max_rps: float = Field(10.0, gt=0, description="clamp of each Euler-angle rate [rad/s]")
+
+    def force_figures_n(self, mass_kg: float) -> tuple[float, float, float]:
+        """``(random-walk density [N/sqrt(s)], initial std [N], clamp [N])`` for a vehicle of ``mass_kg``."""
+        noise = self.force_noise if self.force_noise is not None else self.force_noise_mps2 * mass_kg
+        init = self.init_force_std if self.init_force_std is not None else self.init_force_std_mps2 * mass_kg
+        clamp = self.force_max_n if self.force_max_n is not None else self.force_max_mps2 * mass_kg
+        return noise, init, clamp
 
 
 class ControllerConfig(_Section):

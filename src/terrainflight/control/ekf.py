@@ -100,25 +100,27 @@ _H_IDX = np.r_[
 """Indices of the :data:`EKF_MEASUREMENT` entries inside :data:`EKF_STATE`."""
 
 
-def _noise(config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
+def _noise(config: EkfConfig, mass_kg: float) -> tuple[np.ndarray, np.ndarray]:
     """Process noise density (15,) [per s] and measurement variance (9,) of ``config``."""
     c, ones = config, np.ones(3)
+    force_noise = c.force_figures_n(mass_kg)[0]
     q = np.r_[
         c.position_noise**2 * ones,
         c.accel_noise**2 * ones,
         c.attitude_noise**2 * ones,
         c.rate_noise**2 * ones,
-        c.force_noise**2 * ones,
+        force_noise**2 * ones,
     ]
     r = np.r_[c.meas_position_std**2 * ones, c.meas_velocity_std**2 * ones, c.meas_attitude_std**2 * ones]
     return q, r
 
 
-def _limits(config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
+def _limits(config: EkfConfig, mass_kg: float) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper clamp of the state (15,) (infinite where there is none)."""
     n = EKF_STATE.size
     lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
-    for grp, lim in (("v", config.speed_max_mps), ("w", config.rate_max_rps), ("f_ext", config.force_max_n)):
+    force_max = config.force_figures_n(mass_kg)[2]
+    for grp, lim in (("v", config.speed_max_mps), ("w", config.rate_max_rps), ("f_ext", force_max)):
         lo[EKF_STATE.sl(grp)], hi[EKF_STATE.sl(grp)] = -lim, lim
     for ang in ("roll", "pitch"):
         lo[EKF_STATE.idx(ang)], hi[EKF_STATE.idx(ang)] = -_TILT_LIMIT, _TILT_LIMIT
@@ -137,9 +139,9 @@ class _FilterFunctions:
     """``step`` is compiled C code."""
 
 
-def _settings(config: EkfConfig) -> np.ndarray:
+def _settings(config: EkfConfig, mass_kg: float) -> np.ndarray:
     """The second input of the fused step: noise densities, measurement variances, clamp."""
-    return np.concatenate([*_noise(config), *_limits(config)])
+    return np.concatenate([*_noise(config, mass_kg), *_limits(config, mass_kg)])
 
 
 @functools.lru_cache(maxsize=8)
@@ -255,13 +257,14 @@ class DisturbanceEKF:
         self.jit_active = fns.jit
         c = self.config
         ones = np.ones(3)
-        self._q_density, self._r_diag = _noise(c)
+        mass = params.airframe.mass_kg
+        self._q_density, self._r_diag = _noise(c, mass)
         self._p0_diag = np.r_[
             c.meas_position_std**2 * ones,
             c.meas_velocity_std**2 * ones,
             c.meas_attitude_std**2 * ones,
             1.0 * ones,
-            c.init_force_std**2 * ones,
+            c.force_figures_n(mass)[1] ** 2 * ones,
         ]
         self._h_idx = _H_IDX
         self._q_diag = np.diag(self._q_density)
@@ -269,7 +272,7 @@ class DisturbanceEKF:
         self._eye = np.eye(n)
         self._angle_mask = np.zeros(m, dtype=bool)
         self._angle_mask[EKF_MEASUREMENT.sl("eta")] = True
-        self._lo, self._hi = _limits(c)
+        self._lo, self._hi = _limits(c, mass)
         self._yaw_i = EKF_STATE.idx("yaw")
         # the CasADi functions are called through fixed numpy buffers (no conversions)
         self._xud = np.zeros(n + EKF_INPUT.size + 1)
@@ -280,7 +283,7 @@ class DisturbanceEKF:
         self._step_in = np.zeros(n + n * n + EKF_INPUT.size + 1 + m)
         self._step_out = np.zeros(2 * (n + n * n) + 1)
         self._step_buf, self._step_eval = fns.step.buffer()
-        self._step_settings = _settings(c)
+        self._step_settings = _settings(c, mass)
         self._step_buf.set_arg(0, memoryview(self._step_in))
         self._step_buf.set_arg(1, memoryview(self._step_settings))
         self._step_buf.set_res(0, memoryview(self._step_out))
