@@ -21,6 +21,10 @@ Usage::
 Writes ``bench-results/mpc.json``. do-mpc is the optional ``bench`` extra
 (``pip install -e '.[bench]'``); without it that part is skipped.
 Timings on a shared 2-core machine are noisy.
+
+The public ``Tracker`` (EKF + NMPC behind ``update``) flies the same loop; its
+``update`` time is the figure of issue 13's target (>= 120x faster than do-mpc,
+p99 <= 1.5 p50).
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from terrainflight import vehicles as V
 from terrainflight.config import ControllerConfig, mission_from_dict
 from terrainflight.control.ekf import DisturbanceEKF
 from terrainflight.control.nmpc import NMPC
+from terrainflight.control.tracker import Measurement, Tracker
 from terrainflight.planning.mission import plan_mission
 
 P = V.FRIENDS_HEXACOPTER
@@ -121,6 +126,46 @@ def closed_loop(
         "tracking_max_m": float(e.max()),
         "force_rms_error_n": float(np.sqrt(np.mean(np.square(f_err[len(f_err) // 10 :])))),
     }
+
+
+def tracker_loop(
+    config: ControllerConfig, plan, duration: float, seed: int = 0
+) -> tuple[dict[str, float], Tracker]:
+    """The same loop flown by the public ``Tracker``: ``Tracker.update(t, Measurement)`` is timed.
+
+    Same plant, force, noise and reference as :func:`closed_loop`; the tracker runs its own
+    EKF (predict with its last setpoint, update with the measurement) and its NMPC.
+    """
+    tracker = Tracker(P, config).track(plan)
+    plant = V.rk4_step(V.mpc_model(P), DT, 2)
+    rng = np.random.default_rng(seed)
+    xr0, _ = plan.sample(0.0)
+    x = np.r_[xr0[V.PLANNER_STATE.sl("p")], xr0[V.PLANNER_STATE.sl("v")], xr0[V.PLANNER_STATE.sl("eta")]]
+    times, cpu, errors = [], [], []
+    for i in range(round(duration / DT)):
+        t = i * DT
+        z = x + rng.normal(0.0, NOISE)
+        m = Measurement(z[0:3], z[3:6], z[6:9])
+        tic, tic_cpu = time.perf_counter(), time.process_time()
+        sp = tracker.update(t, m)
+        times.append(time.perf_counter() - tic)
+        cpu.append(time.process_time() - tic_cpu)
+        x = np.asarray(
+            plant(x, [sp.thrust_mps2, sp.roll, sp.pitch], np.r_[F_TRUE, sp.yaw]), dtype=float
+        ).ravel()
+        xr, _ = plan.sample(t + DT)
+        errors.append(float(np.linalg.norm(x[:3] - xr[V.PLANNER_STATE.sl("p")])))
+    ms, cpu_ms, e = 1e3 * np.asarray(times), 1e3 * np.asarray(cpu), np.asarray(errors)
+    return {
+        "steps": len(times),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "cpu_p50_ms": float(np.percentile(cpu_ms, 50)),
+        "cpu_p99_ms": float(np.percentile(cpu_ms, 99)),
+        "tracking_rms_m": float(np.sqrt(np.mean(e**2))),
+        "force_rms_error_n": float(np.linalg.norm(tracker.force_estimate - F_TRUE)),
+    }, tracker
 
 
 def rti_controller(config: ControllerConfig, plan) -> tuple[Callable, NMPC, list[int]]:
@@ -287,6 +332,15 @@ def main() -> None:
             f"{'':14s} p50 of the {args.repeat} runs: "
             + ", ".join(f"{v:.3f}" for v in res["all_runs_p50_ms"])
         )
+    runs_t = [tracker_loop(ControllerConfig(), plan, args.duration) for _ in range(args.repeat)]
+    res_t, _ = min(runs_t, key=lambda r: r[0]["p50_ms"])
+    res_t = dict(res_t, all_runs_p50_ms=[r[0]["p50_ms"] for r in runs_t])
+    results["tracker"] = res_t
+    print(
+        f"{'Tracker':14s} update per step: p50 {res_t['p50_ms']:.3f} ms  p99 {res_t['p99_ms']:.3f} ms  "
+        f"max {res_t['max_ms']:.3f} ms (CPU p50 {res_t['cpu_p50_ms']:.3f} p99 {res_t['cpu_p99_ms']:.3f} ms) "
+        f"| tracking RMS {100 * res_t['tracking_rms_m']:.2f} cm | p99/p50 {res_t['p99_ms'] / res_t['p50_ms']:.2f}"
+    )
     rti = results.get("rti_hpipm")
     targets = {"p50_ms": 1.0, "p99_ms": 2.5}
     if isinstance(rti, dict):
@@ -324,6 +378,22 @@ def main() -> None:
                 results["speedup_p50"] = ratio
                 results["speedup_cpu_p50"] = res["cpu_p50_ms"] / rti["cpu_p50_ms"]
                 results["targets"]["speedup_p50"] = {"target": 30.0, "met": ratio >= 30.0}  # type: ignore[index]
+                tr = results["tracker"]
+                assert isinstance(tr, dict)
+                results["tracker_speedup_p50"] = res["p50_ms"] / tr["p50_ms"]
+                results["targets"]["tracker_speedup_p50"] = {  # type: ignore[index]
+                    "target": 120.0,
+                    "met": results["tracker_speedup_p50"] >= 120.0,
+                }
+                results["targets"]["tracker_p99_over_p50"] = {  # type: ignore[index]
+                    "target": 1.5,
+                    "met": tr["p99_ms"] <= 1.5 * tr["p50_ms"],
+                }
+                print(
+                    f"speed-up of Tracker.update over do-mpc/IPOPT (median step): "
+                    f"{results['tracker_speedup_p50']:.1f}x (target >= 120x); Tracker p99/p50 "
+                    f"{tr['p99_ms'] / tr['p50_ms']:.2f} (target <= 1.5)"
+                )
                 print(
                     f"speed-up of the RTI over do-mpc/IPOPT (median step): {ratio:.1f}x wall, "
                     f"{results['speedup_cpu_p50']:.1f}x CPU (target >= 30x); "

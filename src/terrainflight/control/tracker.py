@@ -44,8 +44,15 @@ from terrainflight.config import ControllerConfig
 from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
 from terrainflight.control.nmpc import NMPC, HoverReference, Reference, StepStatus
 from terrainflight.control.references import as_reference
-from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, MPC_STATE, PLANNER_STATE
+from terrainflight.vehicles.dynamics import EKF_INPUT, MPC_STATE, PLANNER_STATE
 from terrainflight.vehicles.params import GRAVITY, VehicleParams, resolve_vehicle
+
+# the control step packs its vectors by concatenation (Layout.pack costs tens of microseconds);
+# these guards keep that in step with the layouts
+if EKF_MEASUREMENT.labels != MPC_STATE.labels or [g.name for g in MPC_STATE.groups] != ["p", "v", "eta"]:
+    raise ImportError("terrainflight.control.tracker assumes MPC_STATE = EKF_MEASUREMENT = (p, v, eta)")
+if EKF_INPUT.labels != ("thrust", "roll_cmd", "pitch_cmd", "yaw_cmd"):  # pragma: no cover - layout guard
+    raise ImportError(f"terrainflight.control.tracker assumes EKF_INPUT = {EKF_INPUT.labels}")
 
 
 def _vec(a: Any, n: int, name: str) -> np.ndarray:
@@ -102,8 +109,8 @@ class Measurement:
         return euler_to_quat(self.attitude)
 
     def vector(self) -> np.ndarray:
-        """The EKF measurement vector (p, v, eta), shape (9,)."""
-        return EKF_MEASUREMENT.pack(p=self.position, v=self.velocity, eta=self.attitude)
+        """The EKF measurement and MPC state vector (p, v, eta), shape (9,)."""
+        return np.concatenate((self.position, self.velocity, self.attitude))
 
 
 @dataclass(frozen=True)
@@ -260,20 +267,23 @@ class Tracker:
         commands the vehicle (the autopilot's own position loop, or a setpoint the
         vehicle clipped). ``thrust_mps2`` [m/s^2], ``attitude`` roll, pitch, yaw [rad].
         """
-        self._u = EKF_INPUT.pack(thrust=float(thrust_mps2), eta_cmd=_vec(attitude, 3, "attitude"))
+        eta = _vec(attitude, 3, "attitude")
+        self._u = np.array((float(thrust_mps2), eta[0], eta[1], eta[2]))
 
     def observe(self, t: float, measurement: Measurement) -> None:
         """Bring the EKF to time ``t`` [s] with ``measurement`` (once per time; later calls at
         the same time do nothing). The first call after :meth:`reset_estimator` starts the
         filter at the measurement with zero force."""
+        self._observe(t, measurement.vector())
+
+    def _observe(self, t: float, z: np.ndarray) -> None:
+        """:meth:`observe` with the measurement vector (p, v, eta) ``z`` already packed."""
         if self._t_ekf is not None and t <= self._t_ekf + 1e-12:
             return
         if self._t_ekf is None:
-            self.ekf.reset(
-                x=EKF_STATE.pack(p=measurement.position, v=measurement.velocity, eta=measurement.attitude)
-            )
+            self.ekf.reset(measurement=z)  # p, v, eta from z; rates and force zero
         else:
-            self.ekf.step(self._u, t - self._t_ekf, measurement.vector())
+            self.ekf.step(self._u, t - self._t_ekf, z)
         self._t_ekf = t
 
     def reset_estimator(self) -> None:
@@ -294,12 +304,12 @@ class Tracker:
         evaluated at ``t - t0``.
         """
         c0 = time.perf_counter()
-        self.observe(t, measurement)
+        z = measurement.vector()  # the EKF's measurement and the NMPC's initial state alike
+        self._observe(t, z)
         f_est = self.ekf.f_ext
-        x_meas = MPC_STATE.pack(p=measurement.position, v=measurement.velocity, eta=measurement.attitude)
-        cmd = self.nmpc.step(t - self.t0, x_meas, f_est if self.use_ekf else None)
-        eta = np.array([cmd.roll_cmd, cmd.pitch_cmd, cmd.yaw_cmd])
-        self._u = EKF_INPUT.pack(thrust=cmd.thrust_mps2, eta_cmd=eta)
+        cmd = self.nmpc.step(t - self.t0, z, f_est if self.use_ekf else None)
+        eta = np.array((cmd.roll_cmd, cmd.pitch_cmd, cmd.yaw_cmd))
+        self._u = np.array((cmd.thrust_mps2, cmd.roll_cmd, cmd.pitch_cmd, cmd.yaw_cmd))
         x_ref = self.nmpc.reference_now
         ref_p = x_ref[PLANNER_STATE.sl("p")].copy() if x_ref is not None else np.full(3, np.nan)
         return Setpoint(
