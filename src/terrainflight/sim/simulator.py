@@ -283,6 +283,9 @@ class Simulator:
         (for a progress display; it must not change the simulation).
     progress_interval_s : float
         Simulated time between progress calls [s].
+    plant_params : VehicleParams, optional
+        The true vehicle, when it differs from ``params`` (what the autopilot
+        is tuned for): plant/model mismatch. Default ``params``.
     """
 
     def __init__(
@@ -301,6 +304,7 @@ class Simulator:
         extra_force: Callable[[float], np.ndarray] | None = None,
         progress: Callable[[Simulator], None] | None = None,
         progress_interval_s: float = 1.0,
+        plant_params: VehicleParams | None = None,
     ) -> None:
         cfg = config or SimulationConfig()
         self.progress = progress
@@ -313,12 +317,13 @@ class Simulator:
         self._est_div = self._divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
         self._ctrl_div = self._divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
         self.control_rate_hz = control_rate_hz
-        self.plant = Plant(params, self.dt)
+        self.plant = Plant(plant_params or params, self.dt)
         self.autopilot = Autopilot(params, gains)
         self.observer = observer
         self.extra_force = extra_force
         self._rng = np.random.default_rng(cfg.seed)
-        self._n_max = math.ceil(cfg.max_duration_s / self.dt) + 1
+        self.max_duration_s = cfg.duration_limit_s()
+        self._n_max = math.ceil(self.max_duration_s / self.dt) + 1
         self._wind_table = self.wind.table(self.dt, self._n_max + 1)
         self._delay_steps = round(cfg.estimate_delay_s / self.dt)
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + 1)
@@ -332,7 +337,9 @@ class Simulator:
             self.on_ground = False
         else:
             gz = self._clearance(*start_xy) if terrain is not None else 0.0
-            x0 = hover_state(self.plant.layout, np.array([start_xy[0], start_xy[1], gz]), start_yaw, params)
+            x0 = hover_state(
+                self.plant.layout, np.array([start_xy[0], start_xy[1], gz]), start_yaw, plant_params or params
+            )
             x0[_R] = 0.0
             self.plant.x[:] = x0
             self.on_ground = True
@@ -387,7 +394,7 @@ class Simulator:
             wp = getattr(terrain, "waypoints_local", None)
             start_xy = (float(wp[0][0]), float(wp[0][1])) if wp is not None and len(wp) else (0.0, 0.0)
         wind = Wind.from_config(
-            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.max_duration_s, height_m=mission.altitude.desired_m
+            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.duration_limit_s(), height_m=mission.altitude.desired_m
         )
         return cls(
             mission.vehicle_params(),
@@ -598,7 +605,7 @@ class Simulator:
                     return self._end_phase(rec, "timeout", f"not done after {limit:g} s", ExitStatus.TIMEOUT)
                 if k >= self._n_max - 1:
                     return self._end_phase(
-                        rec, "timeout", f"flight exceeded {cfg.max_duration_s:g} s", ExitStatus.TIMEOUT
+                        rec, "timeout", f"flight exceeded {self.max_duration_s:g} s", ExitStatus.TIMEOUT
                     )
             # inner loops at the plant rate
             if biased:
