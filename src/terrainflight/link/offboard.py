@@ -53,8 +53,8 @@ import numpy as np
 
 from terrainflight.app.mission import DisturbanceObserver, MpcOffboard
 from terrainflight.config import Mission, mission_from_dict
-from terrainflight.control.ekf import DisturbanceEKF
-from terrainflight.control.nmpc import NMPC, HoverReference, Reference
+from terrainflight.control.nmpc import HoverReference, Reference
+from terrainflight.control.tracker import Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.io.results import TerrainGrid, load_results
 from terrainflight.link.frames import attitude_setpoint_quat, thrust_to_normalized
@@ -121,8 +121,9 @@ class TrackerAdapter:
     def __init__(self, mission: Mission) -> None:
         params = mission.vehicle_params()
         ctrl = mission.controller
-        self.observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf, jit=ctrl.jit))
-        self.mpc = MpcOffboard(NMPC(params, ctrl), self.observer, ctrl.use_ekf)
+        tracker = Tracker(params, ctrl)
+        self.observer = DisturbanceObserver(tracker)
+        self.mpc = MpcOffboard(tracker)
 
     def track(self, reference: Reference, t0: float) -> None:
         """Follow ``reference`` from vehicle time ``t0`` [s]."""
