@@ -198,3 +198,120 @@ def test_bad_polygon_exit_2_one_line(tmp_path, case):
     assert len(lines) == 1, res.output
     assert "survey" in lines[0] and needle in lines[0], lines[0]
     assert "Traceback" not in res.output
+
+
+# --------------------------------------------------------------------------- #
+# windowed planning and endurance
+# --------------------------------------------------------------------------- #
+def _zigzag_mission(windows: str, **planner: object):
+    from terrainflight.config import mission_from_dict
+
+    pts = [[-40.0 + 10.0 * k, (-15.0, 15.0)[k % 2]] for k in range(9)]  # 8 segments of ~32 m
+    return mission_from_dict(
+        {
+            "name": "zigzag",
+            "terrain": {
+                "synthetic": {"kind": "hills", "size_m": [140, 100], "resolution_m": 2.0, "height_m": 5.0,
+                              "hill_sigma_m": 15.0, "seed": 4},
+                "footprint": {"enabled": False},
+            },
+            "waypoints": {"crs": "local", "points": pts},
+            "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
+            "planner": {"nodes_per_segment": 40, "windows": windows, "window_segments": 3, "window_commit": 2,
+                        **planner},
+        }
+    )  # fmt: skip
+
+
+def test_windowed_plan_matches_full_plan_and_keeps_every_guarantee():
+    from terrainflight.planning.mission import plan_mission
+    from terrainflight.vehicles.dynamics import PLANNER_STATE, planner_model
+    from terrainflight.vehicles.params import FRIENDS_HEXACOPTER
+
+    full = plan_mission(_zigzag_mission("never"))
+    win = plan_mission(_zigzag_mission("always"))
+    assert full.ok and win.ok
+    assert len(win.solver["windows"]) == 4  # segments 0-3, 2-5, 4-7, 6-8
+    # cost within 1 % of the full problem's (the NumPy cost of a full plan is its NLP cost)
+    assert abs(win.cost["total"] - full.cost["total"]) <= 0.01 * full.cost["total"]
+    nodes = tuple(full.nodes_per_segment)
+    pl_cost = win.cost
+    assert win.x.shape == full.x.shape and tuple(win.nodes_per_segment) == nodes
+    assert pl_cost["time"] == pytest.approx(win.t[-1], rel=1e-9)
+    # the dynamics (Eq. 9) hold at every node, joins included: the state is continuous there
+    f = planner_model(FRIENDS_HEXACOPTER)
+    dt = np.diff(win.t)
+    xdot = np.asarray(f(win.x[1:].T, win.u[1:].T)).T
+    assert np.abs(win.x[1:] - win.x[:-1] - dt[:, None] * xdot).max() < 1e-6
+    # window at every node, waypoint tolerance, final state at rest, the dense raw-DEM check ran
+    S = PLANNER_STATE
+    agl = win.x[1:, S.idx("z")] - win.clearance_z[1:]
+    assert agl.min() >= 2.5 - 1e-5 and agl.max() <= 3.5 + 1e-5
+    assert np.all(win.waypoint_errors_m <= 0.5 + 1e-5)
+    assert np.abs(win.x[-1, S.sl("v")]).max() <= 0.05 + 1e-5
+    assert math.isfinite(win.agl["dense_min_m"])
+
+
+def test_cost_terms_in_numpy_equal_the_nlp_terms():
+    from terrainflight.planning.mission import mission_terrain, mission_waypoints
+    from terrainflight.planning.nlp import TrajectoryPlanner
+
+    m = _zigzag_mission("never")
+    terrain = mission_terrain(m)
+    wp = mission_waypoints(m, terrain)
+    pl = TrajectoryPlanner(terrain, m.vehicle_params(), m.altitude, m.planner)
+    plan = pl.solve(wp)
+    terms = pl.cost_terms(plan.t, plan.x, plan.u, plan.nodes_per_segment, pl.headings(wp), False)
+    for k in ("terrain", "time", "accel", "yaw", "total"):
+        assert terms[k] == pytest.approx(plan.cost[k], rel=1e-9, abs=1e-12), k
+
+
+def test_endurance_warning_in_check_and_plan(tmp_path):
+    import warnings as _w
+
+    from terrainflight.planning.mission import EnduranceWarning, plan_mission
+
+    survey = {"polygon": [list(p) for p in SQUARE], "spacing_m": 30.0, "heading_deg": 90}
+    path = _mission(tmp_path, survey)
+    data = yaml.safe_load(path.read_text())
+    data["vehicle"] = {"preset": "friends-hexacopter", "endurance_s": 60.0}
+    path.write_text(yaml.safe_dump(data))
+    res = CliRunner().invoke(app, ["check", str(path)])
+    assert res.exit_code == 0, res.output
+    # 3 lines of 60 m and 2 of 30 m at 1 m/s, 1 m/s^2: 5 x (d + 1) = 245 s; take-off and landing 6 s
+    assert "estimated flight time 245 s + take-off and landing 6 s = 251 s" in res.output
+    assert "by 191 s" in res.output
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        plan = plan_mission(load_mission(path))
+    assert plan.ok
+    msgs = [str(w.message) for w in caught if w.category is EnduranceWarning]
+    over = plan.t[-1] + 6.0 - 60.0
+    assert len(msgs) == 1 and f"by {over:.0f} s" in msgs[0] and msgs[0] in plan.warnings
+
+
+@pytest.mark.slow
+def test_windowed_20_waypoint_survey_within_one_percent_of_full(dem_dir, tmp_path):
+    """Issue 14's 20-waypoint Sagehen survey (10 lines 15 m apart, 3.1 km): windows vs one NLP."""
+    from terrainflight.planning.mission import plan_mission
+
+    base = yaml.safe_load(
+        (Path(__file__).resolve().parents[1] / "examples" / "survey_sagehen.yaml").read_text()
+    )
+    base["terrain"]["dem"] = str(dem_dir / "sagehen_creek_ca_10m.tif")
+    base["survey"]["polygon"] = [[217500.0, 4369500.0], [217800.0, 4369500.0], [217800.0, 4369635.0],
+                                 [217500.0, 4369635.0]]  # fmt: skip
+    plans = {}
+    for mode in ("never", "always"):
+        data = {**base, "planner": {"nodes_per_segment": "auto", "windows": mode}}
+        path = tmp_path / f"{mode}.yaml"
+        path.write_text(yaml.safe_dump(data))
+        m = load_mission(path)
+        assert len(m.waypoints.points) == 20
+        plans[mode] = plan_mission(m)
+    full, win = plans["never"], plans["always"]
+    assert full.ok and win.ok and len(win.solver["windows"]) >= 3
+    assert abs(win.cost["total"] - full.cost["total"]) <= 0.01 * full.cost["total"]
+    assert np.all(win.waypoint_errors_m <= 0.5 + 1e-5)
+    assert win.agl["min_m"] >= 2.5 - 1e-5 and win.agl["max_m"] <= 3.5 + 1e-5
+    assert win.agl["dense_min_m"] == pytest.approx(full.agl["dense_min_m"], abs=0.05)

@@ -250,8 +250,8 @@ class PlannerConfig(_Section):
     windows: Literal["auto", "never", "always"] = Field(
         "auto", description="plan a long mission in overlapping windows: 'auto' from windows_from_segments on"
     )
-    window_segments: int = Field(4, ge=2, description="segments per planning window")
-    window_commit: int = Field(2, ge=1, description="segments of a window kept before the next one starts")
+    window_segments: int = Field(6, ge=2, description="segments per planning window")
+    window_commit: int = Field(5, ge=1, description="segments of a window kept before the next one starts")
     windows_from_segments: int = Field(
         16, ge=2, description="'auto' windows missions with at least this many segments"
     )

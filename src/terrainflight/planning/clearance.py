@@ -18,6 +18,10 @@ DENSE_TOLERANCE_M = 0.1
 """How far below h- the dense re-check may go before :class:`DenseClearanceWarning` [m]."""
 
 
+DENSE_BLOCK = 20_000
+"""Points of the dense check evaluated at a time (bounds its memory on a long mission)."""
+
+
 def dense_path(
     t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, step_m: float = 0.1
 ) -> np.ndarray:
@@ -80,6 +84,13 @@ def dense_clearance(
     i = np.repeat(np.arange(seg.shape[0]), m)
     frac = (np.arange(i.size) - np.repeat(np.cumsum(m) - m, m) + 1) / m[i]
     p = np.vstack([positions[:1], positions[i] + frac[:, None] * seg[i]])
-    agl = p[:, 2] - terrain.max_height_within(p[:, 0], p[:, 1], raw=True)
+    # in blocks: the footprint stencil multiplies the points, and a survey has kilometres of them
+    agl = np.concatenate(
+        [
+            p[j : j + DENSE_BLOCK, 2]
+            - terrain.max_height_within(p[j : j + DENSE_BLOCK, 0], p[j : j + DENSE_BLOCK, 1], raw=True)
+            for j in range(0, p.shape[0], DENSE_BLOCK)
+        ]
+    )
     k = int(np.argmin(agl))
     return float(agl[k]), p[k]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,6 +17,7 @@ from terrainflight.planning.nlp import TrajectoryPlanner
 from terrainflight.planning.plan import Plan, _jsonable
 from terrainflight.terrain.model import Terrain
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
+from terrainflight.vehicles.params import VehicleParams
 
 S = PLANNER_STATE
 U = PLANNER_INPUT
@@ -37,6 +40,40 @@ def mission_waypoints(mission: Mission, terrain: Terrain) -> np.ndarray:
     return terrain.to_local(mission.waypoints.points, mission.waypoints.crs)
 
 
+class EnduranceWarning(UserWarning):
+    """The mission's flight time plus take-off and landing exceeds the vehicle's endurance."""
+
+
+def takeoff_landing_s(mission: Mission, vehicle: VehicleParams) -> float:
+    """Estimated take-off plus landing time [s]: climbing to and descending from the take-off
+    height (``simulation.takeoff_height_m``, default ``altitude.desired_m``) at the planner's
+    vertical speed limit."""
+    h = mission.simulation.takeoff_height_m or mission.altitude.desired_m
+    return 2.0 * h / vehicle.planner_limits.vz_max_mps
+
+
+def endurance_warning(mission: Mission, vehicle: VehicleParams, flight_s: float, what: str) -> str | None:
+    """The warning text when ``flight_s`` plus take-off and landing exceeds ``vehicle.endurance_s``.
+
+    Parameters
+    ----------
+    flight_s : float
+        Flight time of the route [s] (a plan's duration, or the estimate of ``check``).
+    what : str
+        What ``flight_s`` is, for the message ('plan', 'estimated').
+    """
+    extra = takeoff_landing_s(mission, vehicle)
+    total = flight_s + extra
+    if total <= vehicle.endurance_s:
+        return None
+    over = total - vehicle.endurance_s
+    return (
+        f"{what} flight time {flight_s:.0f} s + take-off and landing {extra:.0f} s = {total:.0f} s exceeds the "
+        f"vehicle's endurance_s {vehicle.endurance_s:.0f} s by {over:.0f} s ({100 * over / vehicle.endurance_s:.0f} %); "
+        f"{math.ceil(total / vehicle.endurance_s)} batteries"
+    )
+
+
 def plan_mission(
     mission: Mission,
     terrain: Terrain | None = None,
@@ -50,6 +87,10 @@ def plan_mission(
     )
     plan = planner.solve(wp)
     plan.mission = mission.model_dump(mode="json")
+    msg = endurance_warning(mission, planner.vehicle, float(plan.t[-1]), "plan") if plan.ok else None
+    if msg is not None:
+        plan.warnings.append(msg)
+        warnings.warn(msg, EnduranceWarning, stacklevel=2)
     return plan
 
 

@@ -507,9 +507,14 @@ def survey_summary(mission: Mission, vehicle: VehicleParams) -> list[str]:
         if mission.waypoints.crs not in ("local",):
             return lines  # lengths need the terrain's frame; plan reports them
         seg = np.linalg.norm(np.diff(np.asarray(mission.waypoints.points, float), axis=0), axis=1)
+    from terrainflight.planning.mission import endurance_warning
+
     est = estimated_flight_time_s(seg, vehicle.planner_limits)
     lines.append(
         f"route     {float(np.sum(seg)):.0f} m, estimated flight time {est:.0f} s ({est / 60:.1f} min) at "
-        f"{vehicle.planner_limits.vxy_max_mps:g} m/s"
+        f"{vehicle.planner_limits.vxy_max_mps:g} m/s; endurance {vehicle.endurance_s:.0f} s"
     )
+    msg = endurance_warning(mission, vehicle, est, "estimated")
+    if msg is not None:
+        lines.append(f"warning   {msg}")
     return lines

@@ -97,9 +97,14 @@ def solve_windowed(
     failed: Plan | None = None
     kept_nodes: list[int] = []
     t_start = time.perf_counter()
-    for k, end, keep in window_starts(len(nodes), cfg.window_segments, cfg.window_commit):
+    plan_windows = window_starts(len(nodes), cfg.window_segments, cfg.window_commit)
+    for n, (k, end, keep) in enumerate(plan_windows):
         last = end == len(nodes)
         sub_nodes = tuple(nodes[k:end])
+        # keep only the NLPs the next windows can reuse: memory stays that of one window
+        wanted = {tuple(nodes[a:e]) for a, e, _ in plan_windows[n : n + 2]}
+        for shape in [sh for sh in planner._cache if sh.nodes not in wanted]:
+            del planner._cache[shape]
         planner._dense_check = False  # the stitched plan is checked once, below
         try:
             part = planner.solve_fixed(wp[k : end + 1], x, sub_nodes, psi=psi_all[k:end], free_end=not last)

@@ -125,6 +125,14 @@ class VehicleParams(BaseModel):
     mpc_attitude: FirstOrderAttitude = Field(description="first-order inner loop for the MPC (Table 2)")
     planner_limits: PlannerLimits = PlannerLimits()
     mpc_limits: MpcLimits = MpcLimits()
+    endurance_s: float = Field(
+        900.0,
+        gt=0,
+        description=(
+            "flight time on one battery [s]; default: an estimate for the 2.02 kg hexacopter on a 4S "
+            "5000 mAh (74 Wh) LiPo, 80 % usable, at a hover power of about 120 W/kg: 59 Wh / 240 W = 15 min"
+        ),
+    )
 
     @property
     def hover_rotor_speed(self) -> float:
