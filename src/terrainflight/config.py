@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from terrainflight.errors import InputError
-from terrainflight.vehicles.params import VehicleParams, load_vehicle_file, resolve_vehicle
+from terrainflight.vehicles.params import VehicleParams, resolve_vehicle
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -82,6 +82,28 @@ class FootprintConfig(_Section):
     margin_m: float = Field(0.5, ge=0, description="extra horizontal safety margin [m]")
 
 
+class PlanningDemConfig(_Section):
+    """A degraded copy of the terrain to plan on, while the flight meets the original.
+
+    Models a planning DEM worse than the ground truth (e.g. SRTM-like: a coarse
+    grid with a bias and a slope error over a 1 m lidar). Applied in this order:
+    resample to ``resolution_m``, shift horizontally, tilt, add the bias, add
+    white noise per node. See :mod:`terrainflight.terrain.degrade`.
+    """
+
+    resolution_m: float | None = Field(
+        None, gt=0, description="resample the planning DEM to this spacing [m]"
+    )
+    bias_m: float = Field(0.0, description="constant vertical offset of the planning DEM [m]")
+    slope_deg: float = Field(0.0, gt=-10, lt=10, description="tilt error of the planning DEM [deg]")
+    slope_direction_deg: float = Field(
+        0.0, description="direction the tilt rises toward, counter-clockwise from east [deg]"
+    )
+    noise_m: float = Field(0.0, ge=0, description="std of white noise added per planning node [m]")
+    shift_m: tuple[float, float] = Field((0.0, 0.0), description="horizontal shift east, north [m]")
+    seed: int = Field(0, description="random seed of the noise")
+
+
 class TerrainConfig(_Section):
     """Where the terrain comes from and how it is prepared."""
 
@@ -95,6 +117,21 @@ class TerrainConfig(_Section):
         10.0, ge=0, description="half-width around each waypoint segment that must have data [m]"
     )
     footprint: FootprintConfig = Field(FootprintConfig(), description="footprint clearance settings")
+    uncertainty_m: float | Literal["auto"] = Field(
+        0.0,
+        description="vertical uncertainty of the planning DEM, added to h- when planning [m]; "
+        "'auto' derives it from the planning grid's resolution and slope",
+    )
+    planning: PlanningDemConfig | None = Field(
+        None, description="plan on a degraded copy of the terrain (the flight meets the original)"
+    )
+
+    @field_validator("uncertainty_m")
+    @classmethod
+    def _uncertainty(cls, u: float | str) -> float | str:
+        if isinstance(u, float | int) and not (math.isfinite(u) and u >= 0):
+            raise ValueError(f"uncertainty_m must be a finite number >= 0 or 'auto', got {u}")
+        return u
 
     @model_validator(mode="after")
     def _one_source(self) -> TerrainConfig:
@@ -329,7 +366,13 @@ class ControllerConfig(_Section):
     qp_solver: Literal["hpipm", "qpoases"] = Field("hpipm", description="QP solver of the RTI")
     weights: MpcWeights = Field(MpcWeights(), description="cost weights")
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
-    hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
+    hover_thrust: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="normalized 0..1 thrust that hovers [-]; default: derived from the airframe "
+        "(weight / maximum thrust); set it to a measured value (PX4 MPC_THR_HOVER) for a real vehicle",
+    )
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
     jit: bool = Field(
         True, description="compile NMPC linearization and EKF step with the C compiler (falls back if none)"
@@ -381,6 +424,31 @@ class WindConfig(_Section):
     )
 
 
+class MismatchConfig(_Section):
+    """How the simulated vehicle differs from the model the controller and autopilot use.
+
+    Every entry is a ratio true / modelled: ``mass_scale: 1.2`` flies a vehicle
+    20 % heavier than the parameters say; ``tau_scale: 1.3`` means the true
+    attitude loop is 30 % slower than the NMPC's first-order model (the model's
+    time constants are divided by it; the simulated inner loop stays as it is).
+    """
+
+    mass_scale: float = Field(1.0, gt=0, description="true mass / modelled mass [-]")
+    drag_scale: float = Field(1.0, ge=0, description="true rotor drag / modelled drag [-]")
+    max_thrust_scale: float = Field(1.0, gt=0, description="true maximum thrust / modelled [-]")
+    tau_scale: float = Field(1.0, gt=0, description="true attitude time constant / the NMPC model's [-]")
+    gain_scale: float = Field(1.0, gt=0, description="true attitude gain K / the NMPC model's [-]")
+
+    @property
+    def active(self) -> bool:
+        """Whether any entry differs from 1."""
+        return any(v != 1.0 for v in self.model_dump().values())
+
+
+DEFAULT_MAX_DURATION_S = 600.0
+"""Simulated-time limit of a :class:`~terrainflight.sim.Simulator` without ``max_duration_s`` [s]."""
+
+
 class SimulationConfig(_Section):
     """Closed-loop simulation settings (Sec. 5.4)."""
 
@@ -404,8 +472,23 @@ class SimulationConfig(_Section):
     takeoff_height_m: float | None = Field(
         None, gt=0, description="take-off height above terrain; default desired_m [m]"
     )
-    max_duration_s: float = Field(600.0, gt=0, description="abort after this simulated time [s]")
+    max_duration_s: float | None = Field(
+        None,
+        gt=0,
+        description=(
+            "abort after this simulated time; default: derived from the plan (the sum of the phase "
+            "limits of terrainflight.app.mission.phase_limits), 600 s for a bare Simulator [s]"
+        ),
+    )
     seed: int = Field(0, description="random seed")
+    mismatch: MismatchConfig = Field(MismatchConfig(), description="plant/model mismatch (true / modelled)")
+    link_loss_s: float | None = Field(
+        None, ge=0, description="offboard setpoints stop this long after the follow phase starts [s]"
+    )
+
+    def duration_limit_s(self) -> float:
+        """``max_duration_s``, or :data:`DEFAULT_MAX_DURATION_S` when it is not given [s]."""
+        return DEFAULT_MAX_DURATION_S if self.max_duration_s is None else self.max_duration_s
 
 
 class Mission(_Section):
@@ -421,7 +504,8 @@ class Mission(_Section):
     planner: PlannerConfig = PlannerConfig()
     vehicle: str | dict[str, Any] = Field(
         "friends-hexacopter",
-        description="preset name, parameter mapping, or {file: VEHICLE.yaml} (relative to the mission file)",
+        description="preset name, parameter mapping {preset: NAME, ...overrides}, or "
+        "{file: VEHICLE.yaml, ...overrides} (relative to the mission file)",
     )
     controller: ControllerConfig = ControllerConfig()
     wind: WindConfig = WindConfig()
@@ -432,13 +516,13 @@ class Mission(_Section):
     @classmethod
     def _vehicle(cls, v: str | dict[str, Any], info: ValidationInfo) -> str | dict[str, Any]:
         if isinstance(v, dict) and "file" in v:
-            # a vehicle file (e.g. from `terrainflight identify`); loaded now when the loader
-            # says where the mission lives, otherwise by vehicle_params()
-            if set(v) != {"file"} or not isinstance(v["file"], str):
-                raise ValueError("with 'file', give only the path of a vehicle YAML file")
+            # a vehicle file (e.g. from `terrainflight identify`), with overrides; loaded now
+            # when the loader says where the mission lives, otherwise by vehicle_params()
+            if not isinstance(v["file"], str):
+                raise ValueError("'file' must be the path of a vehicle YAML file")
             base = (info.context or {}).get("base_dir")
             if base is not None:
-                load_vehicle_file(_vehicle_path(v["file"], base))  # InputError is a ValueError
+                resolve_vehicle(v, base)  # InputError is a ValueError
             return v
         resolve_vehicle(v)  # raises ValueError naming the field
         return v
@@ -482,9 +566,7 @@ class Mission(_Section):
 
     def vehicle_params(self) -> VehicleParams:
         """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
-        if isinstance(self.vehicle, dict) and "file" in self.vehicle:
-            return load_vehicle_file(_vehicle_path(self.vehicle["file"], self.base_dir()))
-        return resolve_vehicle(self.vehicle)
+        return resolve_vehicle(self.vehicle, self.base_dir())
 
     def base_dir(self) -> Path:
         """Folder that relative paths in the mission are taken from."""
@@ -496,11 +578,6 @@ class Mission(_Section):
             return None
         dem = Path(self.terrain.dem).expanduser()
         return dem if dem.is_absolute() else (self.base_dir() / dem)
-
-
-def _vehicle_path(file: str, base_dir: Path) -> Path:
-    path = Path(file).expanduser()
-    return path if path.is_absolute() else Path(base_dir) / path
 
 
 def _loc(loc: tuple[int | str, ...]) -> str:

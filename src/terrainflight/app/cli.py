@@ -331,8 +331,15 @@ def identify(
     ] = None,
     delay: Annotated[bool, typer.Option("--delay/--no-delay", help="Also fit a pure input delay.")] = False,
     preset: Annotated[
-        str, typer.Option(help="Vehicle preset kept for unidentified axes.")
+        str, typer.Option(help="Vehicle preset kept for unidentified axes (see --base).")
     ] = "friends-hexacopter",
+    base: Annotated[
+        str | None,
+        typer.Option(
+            help="Vehicle the models apply to: a preset name or a vehicle YAML file (airframe, limits; "
+            "its values are kept for unidentified axes). Replaces --preset."
+        ),
+    ] = None,
     rate: Annotated[
         float | None, typer.Option(help="Resampling rate (Hz); default the attitude rate.")
     ] = None,
@@ -348,11 +355,13 @@ def identify(
     def run() -> sysid.Identification:
         opts = sysid.IdentifyOptions(fit_delay=delay, rate_hz=rate)
         return sysid.run_identify(
-            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot
+            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot, base=base
         )
 
     result = guarded(run)
-    notes = [f"terrainflight: note: {line}" for line in result.kept_from_preset()]
+    notes = [
+        f"terrainflight: note: {line}" for line in (*result.kept_from_preset(), *result.validation_notes())
+    ]
     if json_out:
         typer.echo(json.dumps(result.to_json(), indent=2))
         for line in notes:
@@ -364,6 +373,181 @@ def identify(
     for line in notes:
         typer.echo(line)
     typer.echo(f"wrote {out}")
+
+
+# --- campaign command (owned by campaign/) ---
+@app.command()
+def campaign(
+    campaign_file: Annotated[Path, typer.Argument(help="Campaign YAML file.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Campaign folder (created).", show_default=False)],
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="Dask scheduler address (tcp://host:8786); default a LocalCluster."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", "-w", help="LocalCluster workers [default: 2].", show_default=False),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Run only the runs without a result in --out.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
+) -> None:
+    """Run a Monte-Carlo campaign of seeded flights on Dask; results.parquet, campaign.json, report.html."""
+    from terrainflight.campaign.runner import run_campaign
+
+    res = guarded(
+        lambda: run_campaign(
+            campaign_file,
+            out,
+            scheduler=scheduler,
+            workers=workers,
+            resume=resume,
+            progress=None if not quiet else False,
+        )
+    )
+    if quiet:
+        return
+    s = res.summary
+
+    def pct(r: dict) -> str:  # type: ignore[type-arg]
+        lo, hi = r["ci95"]
+        return f"{100 * (r['rate'] or 0):.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    typer.echo(
+        f"campaign {s.get('name')}: {s.get('runs')} runs ({res.ran} run now, {res.skipped} kept), "
+        f"{res.wall_time_s:.0f} s"
+    )
+    if s:
+        worst = s["metrics"]["min_clearance_m"].get("min")
+        typer.echo(
+            f"  success {pct(s['success'])}, collisions {s['collisions']['count']}, "
+            f"window violations {s['window_violations']['count']}, errors {sum(s['errors'].values())}, "
+            f"worst clearance {'-' if worst is None else f'{worst:.2f} m'}"
+        )
+    typer.echo(f"  results in {out / 'results.parquet'}; report: {out / 'report.html'}")
+
+
+# --- offboard and sitl commands (owned by link/) ---
+@app.command()
+def offboard(
+    source: Annotated[
+        Path, typer.Argument(help="Result folder (plan.json, trajectory.csv, terrain.npz) or its plan.json.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).", show_default=False)],
+    connect: Annotated[
+        str,
+        typer.Option(
+            "--connect",
+            help="MAVLink connection as pymavlink takes it; on a companion e.g. udpin:0.0.0.0:14540 "
+            "or /dev/ttyAMA0,921600.",
+        ),
+    ] = "udpin:127.0.0.1:14540",
+    hover_thrust: Annotated[
+        float | None,
+        typer.Option(
+            "--hover-thrust",
+            help="Normalized hover thrust [default: read MPC_THR_HOVER].",
+            show_default=False,
+        ),
+    ] = None,
+    end: Annotated[str, typer.Option("--end", help="After the plan: land or hold.")] = "land",
+    clock: Annotated[
+        str, typer.Option("--clock", help="Control clock: wall, or vehicle (for `sitl --lockstep`).")
+    ] = "wall",
+    max_start_distance: Annotated[
+        float, typer.Option("--max-start-distance", help="Largest distance vehicle to plan start [m].")
+    ] = 5.0,
+    max_tracking_error: Annotated[
+        float, typer.Option("--max-tracking-error", help="Abort to hold above this tracking error [m].")
+    ] = 3.0,
+    telemetry_timeout: Annotated[
+        float, typer.Option("--telemetry-timeout", help="Abort to hold when telemetry is older [s].")
+    ] = 0.5,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", help="Wait this long for the vehicle's heartbeat [s].")
+    ] = 30.0,
+) -> None:
+    """Fly a plan on a PX4 vehicle over MAVLink (companion computer, OFFBOARD attitude setpoints)."""
+    from terrainflight.link.offboard import BridgeConfig, run_offboard
+
+    if end not in ("land", "hold"):
+        fail(f"--end: {end!r} is not one of land, hold")
+    if clock not in ("wall", "vehicle"):
+        fail(f"--clock: {clock!r} is not one of wall, vehicle")
+    cfg = BridgeConfig(
+        url=connect,
+        hover_thrust=hover_thrust,
+        end=end,  # type: ignore[arg-type]
+        clock=clock,  # type: ignore[arg-type]
+        max_start_distance_m=max_start_distance,
+        max_tracking_error_m=max_tracking_error,
+        telemetry_timeout_s=telemetry_timeout,
+        connect_timeout_s=connect_timeout,
+    )
+    log, files = guarded(lambda: run_offboard(source, out, cfg))
+    typer.echo(
+        f"offboard flight {log.exit_status.value}: {log.reason}; wrote {', '.join(str(f) for f in files)}"
+    )
+    if log.exit_status.value != "complete":
+        raise typer.Exit(1)
+
+
+@app.command()
+def sitl(
+    mission: MissionArg,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder for the truth log (created).")
+    ] = Path("sitl-output"),
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen",
+            help="MAVLink link (repeat for more, like PX4's instances) [default: udpout:127.0.0.1:14540].",
+            show_default=False,
+        ),
+    ] = None,
+    speed: Annotated[
+        float, typer.Option("--speed", help="Simulated seconds per wall second; 0 = as fast as possible.")
+    ] = 1.0,
+    lockstep: Annotated[
+        bool, typer.Option("--lockstep", help="While setpoints stream, wait for each step's answer.")
+    ] = False,
+    timeout: Annotated[float, typer.Option("--timeout", help="End after this simulated time [s].")] = 600.0,
+    start: Annotated[
+        str | None,
+        typer.Option(
+            "--start",
+            help="Where the vehicle stands, X,Y in local metres [default: first waypoint].",
+            show_default=False,
+        ),
+    ] = None,
+) -> None:
+    """Run the simulator as a MAVLink vehicle with PX4's conventions (for `offboard`, MAVSDK, QGC)."""
+    from terrainflight.config import load_mission
+    from terrainflight.link.sitl import SitlConfig, run_sitl
+
+    start_xy = None
+    if start is not None:
+        try:
+            sx, sy = (float(v) for v in start.split(","))
+        except ValueError:
+            fail(f"--start: {start!r} is not X,Y in metres")
+        start_xy = (sx, sy)
+    if speed < 0:
+        fail("--speed: must be >= 0")
+    m = guarded(lambda: load_mission(mission))
+    cfg = SitlConfig(
+        urls=list(listen) if listen else ["udpout:127.0.0.1:14540"],
+        speed=speed,
+        lockstep=lockstep,
+        timeout_s=timeout,
+        start_xy=start_xy,
+    )
+    log, files = guarded(lambda: run_sitl(m, out, cfg))
+    typer.echo(f"sitl {log.exit_status.value}: {log.reason}; wrote {', '.join(str(f) for f in files)}")
+    if log.exit_status.value not in ("complete", "timeout"):
+        raise typer.Exit(1)
 
 
 def main() -> None:
