@@ -761,6 +761,10 @@ class TrajectoryPlanner:
             "tf_node", [z, xp, hd, pn, pg], [g, terms], ["z", "xp", "hd", "pn", "pg"], ["g", "terms"]
         )
         out: dict[str, Any] = {"nz": nz, "f": f_node, "ng": int(g.numel())}
+        # one function per output as well: a map call evaluates all of its outputs, and IPOPT asks
+        # for the cost, the constraints and each derivative separately
+        out["g"] = ca.Function("tf_node_g", [z, xp, hd, pn, pg], [g])
+        out["t"] = ca.Function("tf_node_terms", [z, xp, hd, pn, pg], [terms])
         if self.config.solver == "ipopt":
             # chain rule of h(x, y): Jh = dh/dz, T = sum_i L_h d2H
             jx, jy = int(_X_POS[S.idx("x")]), int(_X_POS[S.idx("y")])
@@ -784,7 +788,8 @@ class TrajectoryPlanner:
             cross = L_zh @ Jhz
             H = L_zz + Jhz.T @ (L_hh @ Jhz) + cross + cross.T + T
             jac, grad, H = ca.substitute([jac, grad, H], [hs], [h])
-            out["jac"] = ca.Function("tf_node_jac", [z, xp, hd, pn, pg], [jac.nz[:], grad.nz[:]])
+            out["jac"] = ca.Function("tf_node_jac", [z, xp, hd, pn, pg], [jac.nz[:]])
+            out["grad"] = ca.Function("tf_node_grad", [z, xp, hd, pn, pg], [grad.nz[:]])
             out["hess"] = ca.Function("tf_node_hess", [z, hd, pn, pg, lam, lam_f], [H.nz[:]])
             out["jac_sp"] = [np.asarray(t) for t in jac.sparsity().get_triplet()]  # (rows, cols in y)
             out["grad_sp"] = np.asarray(grad.sparsity().get_triplet()[0])  # rows in z
@@ -972,7 +977,10 @@ class TrajectoryPlanner:
         hc = self._hc_sx
 
         def assemble(hd: Any) -> tuple[Any, Any, Any]:
-            G, Tm = fmap(Z, XP, hd, PN, PG)
+            if stagewise:
+                G, Tm = fmap(Z, XP, hd, PN, PG)
+            else:
+                G, Tm = nf["g"].map(M)(Z, XP, hd, PN, PG), nf["t"].map(M)(Z, XP, hd, PN, PG)
             terms = ca.sum2(Tm)
             src = [ca.vec(G), w[xvar[0].tolist()]]
             # row r of g: entry perm[r] of vertcat(vec(G), [segment steps], X_0)
@@ -1135,7 +1143,7 @@ class TrajectoryPlanner:
         order = np.argsort(key, kind="stable")
         assert np.all(np.diff(key[order]) != 0)  # no two entries at one place
         sp_j = ca.Sparsity.triplet(n_g, n_w, r_all[order].tolist(), c_all[order].tolist())
-        Jnz, Gnz = nf["jac"].map(M)(Z, XP, HD, PN, PG)
+        Jnz, Gnz = nf["jac"].map(M)(Z, XP, HD, PN, PG), nf["grad"].map(M)(Z, XP, HD, PN, PG)
         src = ca.vertcat(ca.vec(Jnz)[np.flatnonzero(jkeep.ravel()).tolist()], ca.DM(const[2]))
         jac = ca.MX(sp_j, src[order.tolist()])
 
