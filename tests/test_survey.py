@@ -315,3 +315,33 @@ def test_windowed_20_waypoint_survey_within_one_percent_of_full(dem_dir, tmp_pat
     assert np.all(win.waypoint_errors_m <= 0.5 + 1e-5)
     assert win.agl["min_m"] >= 2.5 - 1e-5 and win.agl["max_m"] <= 3.5 + 1e-5
     assert win.agl["dense_min_m"] == pytest.approx(full.agl["dense_min_m"], abs=0.05)
+
+
+def test_plan_reports_height_above_the_ground_below_and_above_clearance():
+    """On a steep synthetic slope with a footprint the clearance surface lies above the ground
+    below; plan.json reports both heights (the window holds above clearance)."""
+    from terrainflight.config import mission_from_dict
+    from terrainflight.planning.mission import plan_mission
+    from terrainflight.vehicles.dynamics import PLANNER_STATE
+
+    m = mission_from_dict(
+        {
+            "terrain": {"synthetic": {"kind": "slope", "slope_deg": 30.0, "size_m": [80, 40], "resolution_m": 1.0},
+                        "footprint": {"enabled": True, "radius_m": 0.6, "margin_m": 0.3}},
+            "waypoints": {"crs": "local", "points": [[-20.0, 0.0], [20.0, 0.0]]},
+            "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
+            "planner": {"nodes_per_segment": 60},
+        }
+    )  # fmt: skip
+    plan = plan_mission(m)
+    assert plan.ok
+    S = PLANNER_STATE
+    z = plan.x[1:, S.idx("z")]
+    above_ground = z - plan.terrain_z[1:]
+    above_clear = z - plan.clearance_z[1:]
+    assert plan.agl["ground_min_m"] == pytest.approx(above_ground.min(), abs=1e-9)
+    assert plan.agl["ground_max_m"] == pytest.approx(above_ground.max(), abs=1e-9)
+    assert plan.agl["min_m"] == pytest.approx(above_clear.min(), abs=1e-9)
+    # a 30 deg slope lifts the footprint's clearance 0.9 m x tan 30 deg ~ 0.5 m above the ground below
+    assert np.median(above_ground - above_clear) > 0.3
+    assert above_clear.min() >= 2.5 - 1e-5

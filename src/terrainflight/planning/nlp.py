@@ -1572,6 +1572,7 @@ class TrajectoryPlanner:
         terrain_z = self.terrain.height(X[:, 0], X[:, 1])
         clear_z = self.terrain.clearance_height(X[:, 0], X[:, 1])
         agl_c = X[:, S.idx("z")] - clear_z
+        agl_g = X[:, S.idx("z")] - terrain_z
         if self._dense_check:
             dense_min, dense_at = dense_clearance(
                 self.terrain, dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")])
@@ -1583,6 +1584,11 @@ class TrajectoryPlanner:
             "min_m": float(np.min(agl_c[1:])),
             "max_m": float(np.max(agl_c[1:])),
             "rms_error_m": float(np.sqrt(np.mean((agl_c[1:] - self.altitude.desired_m) ** 2))),
+            # above the ground below (the B-spline of the DEM under the vehicle); the keys above
+            # are above the clearance surface, what the window bounds
+            "ground_min_m": float(np.min(agl_g[1:])),
+            "ground_max_m": float(np.max(agl_g[1:])),
+            "ground_rms_error_m": float(np.sqrt(np.mean((agl_g[1:] - self.altitude.desired_m) ** 2))),
             "min_above_terrain_m": float(np.min(X[1:, S.idx("z")] - terrain_z[1:])),
             "dense_min_m": dense_min,
             "dense_min_at": [float(v) for v in dense_at],
