@@ -4,6 +4,11 @@ Prints the figures and writes ``bench-results/sim.json``. Real-time factor =
 simulated time / wall time (higher is faster); ``fraction_of_real_time`` is its
 inverse, the share of one real second the simulation of one second costs.
 Timings on a shared machine are noisy: each figure is the best of ``REPEAT`` runs.
+
+What is timed: for the plant step, the loop of ``Plant.step`` calls; for the
+hold and the mission, the simulator's own clocks around its closed loop (the
+phases run, as ``flight.json``'s ``sim`` section and ``bench_mission.py``
+time them), not building the simulator, the wind field or the terrain.
 """
 
 from __future__ import annotations
@@ -51,12 +56,14 @@ def bench_plant_step(n: int = 40000) -> float:
 
 
 def bench_hold(duration: float = 30.0) -> tuple[float, float]:
-    def run() -> None:
+    """Real-time factors (wall, CPU) of the simulator's loop holding position, best of ``REPEAT``."""
+    loops = []
+    for _ in range(REPEAT):
         x0 = hover_state(HEXA_STATE, np.array([0.0, 0.0, 50.0]), 0.0, P)
         sim = Simulator(P, None, None, SimulationConfig(), start_state=x0)
         sim.run_phase("hold", Hold(duration))
-
-    return duration / best(run), duration / best(run, clock=time.process_time)
+        loops.append((sim.wall_time_s, sim.cpu_time_s))
+    return duration / min(w for w, _ in loops), duration / min(c for _, c in loops)
 
 
 def bench_mission() -> dict[str, float]:
@@ -94,9 +101,12 @@ def bench_mission() -> dict[str, float]:
             exit_status=log.exit_status.value,
         )
 
-    wall = best(run)
-    results["best_wall_time_s"] = wall
-    results["best_real_time_factor"] = results["sim_time_s"] / wall
+    walls = []
+    for _ in range(REPEAT):
+        run()
+        walls.append(results["wall_time_s"])
+    results["best_wall_time_s"] = min(walls)  # the simulator's loop, as flight.json times it
+    results["best_real_time_factor"] = results["sim_time_s"] / min(walls)
     return results
 
 
@@ -113,7 +123,9 @@ def main() -> None:
         "plant_autopilot_hold_cpu_real_time_factor": hold_cpu_rtf,
         "plant_autopilot_hold_cpu_us_per_plant_step": 1e6 / (400 * hold_cpu_rtf),
         "mission_pid_offboard_turbulence_terrain": mission,
-        "notes": "best of 3 (wall clock; cpu_* use process time, less affected by other load); shared 2-core machine, figures are noisy; mission = take-off, 30 m at 1 m/s "
+        "notes": "best of 3 (wall clock; cpu_* use process time, less affected by other load); timed: the "
+        "plant step loop, and for hold and mission the simulator's closed loop (its own clocks, as "
+        "flight.json), not its set-up; shared 2-core machine, figures are noisy; mission = take-off, 30 m at 1 m/s "
         "over synthetic hills under 4 m/s wind + light Dryden turbulence with the PID offboard "
         "controller (no MPC/EKF), land",
         "python": platform.python_version(),

@@ -8,8 +8,8 @@ simulation, made once per test process and copied for each test that asks:
   first segment: about 30 m, 40 s of flight, a few seconds of wall time);
   ``plan.json``, ``trajectory.csv``, ``terrain.npz``, ``flight.json``,
   ``flight.csv``, no report (the tests build it);
-- :func:`demo_run`: the full demo (276 s of planned flight) with its report,
-  for the headline figures and the browser test.
+- :func:`demo_run`: the full demo (276 s of planned flight), for the headline
+  figures.
 
 Nothing is fabricated: no figure in these folders is written by a test. The
 tests that need a shape no run gives (a plan without a CRS, a malformed file,
@@ -88,12 +88,12 @@ def short_run() -> Path:
 
 
 def demo_run() -> tuple[Path, object]:
-    """Folder of the full demo (plan, fly, report), made once per process, and its FlightResult."""
+    """Folder of the full demo (plan, fly; no report), made once per process, and its FlightResult."""
     if "demo" not in _cache:
-        from terrainflight.app.mission import run_demo
+        from terrainflight.app.mission import demo_mission, run_fly
 
         out = _root() / "demo"
-        result = run_demo(out, short=False)
+        result = run_fly(demo_mission(), out, report=False)  # what `terrainflight demo` flies
         _cache["demo"] = out
         _cache["demo_result"] = result  # type: ignore[assignment]
     return _cache["demo"], _cache["demo_result"]

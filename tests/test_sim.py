@@ -517,3 +517,42 @@ def test_non_finite_setpoints_are_rejected_and_end_in_hold() -> None:
     assert log.summary()["mpc"]["failures"] == sim.autopilot.rejected_setpoints
     assert sum(e["kind"] == "setpoint" for e in log.events) == 1
     assert np.max(deviation(log, target)) < 0.02
+
+
+def test_take_off_in_strong_wind_and_severe_turbulence_completes_near_its_height() -> None:
+    """14 m/s mean wind, severe turbulence: the climb reaches 3 m but never settles within the
+    autopilot's 5 cm; the take-off completes once it has stayed within 0.75 m for 3 s."""
+    from terrainflight.sim.simulator import TAKEOFF_BAND, TAKEOFF_HOLD_S
+
+    ground = make_terrain(kind="flat", size_m=(200.0, 200.0), resolution_m=2.0, base_m=100.0)
+    cfg = SimulationConfig(max_duration_s=40.0, seed=1)
+    wind = Wind.from_config(
+        WindConfig(mean_mps=(14.0, 0.0, 0.0), turbulence="severe", seed=4),
+        1.0 / cfg.plant_rate_hz,
+        cfg.max_duration_s,
+        3.0,
+    )
+    sim = Simulator(P, ground, wind, cfg)
+    rec = sim.run_phase("takeoff", Takeoff(3.0, max_duration_s=30.0))
+    log = sim.finish()
+    assert rec.status == "done", rec.reason
+    assert "not settled" in rec.reason  # the new criterion ended it, not the 5 cm one
+    assert rec.end < 12.0  # 3 m at 1 m/s, then 3 s near the height (it timed out at 60 s before)
+    last = log["t"] > rec.end - TAKEOFF_HOLD_S
+    assert np.all(np.abs(log["z_est"][last] - 103.0) < TAKEOFF_BAND * 3.0)
+    assert np.all(log["agl"][last] > 2.25)
+
+
+def test_hold_in_wind_gives_the_simulator_s_tilt() -> None:
+    """The pre-flight wind check's steady tilt is the one the simulated vehicle takes in that wind."""
+    from terrainflight.sim.authority import hold_in_wind
+
+    w = 10.0
+    sim = Simulator(P, None, Wind(mean_mps=(w, 0.0, 0.0)), EXACT, start_state=airborne((0.0, 0.0, 50.0)))
+    sim.run_phase("hold", Hold(15.0))
+    log = sim.finish()
+    late = log["t"] > 12.0
+    tilt = np.degrees(np.arccos(np.cos(log["roll"][late]) * np.cos(log["pitch"][late])))
+    expected = hold_in_wind(P, w)
+    assert np.mean(tilt) == pytest.approx(expected.tilt_deg, abs=0.2)
+    assert np.mean(log["thrust_cmd"][late]) == pytest.approx(expected.thrust_mps2, rel=0.01)

@@ -144,9 +144,19 @@ class AltitudeConfig(_Section):
     desired_m: float = Field(3.0, gt=0, description="desired height above terrain h_des [m]")
     min_m: float = Field(2.5, gt=0, description="minimum height above terrain h- [m]")
     max_m: float | None = Field(3.5, description="maximum height above terrain h+ [m]; null for none")
+    max_agl_m: float = Field(
+        120.0, gt=0, description="ceiling for desired_m and max_m [m] (120 m: the common legal limit)"
+    )
 
     @model_validator(mode="after")
     def _window(self) -> AltitudeConfig:
+        for name in ("desired_m", "max_m"):
+            value = getattr(self, name)
+            if value is not None and value > self.max_agl_m:
+                raise ValueError(
+                    f"{name} ({value:g} m) is above max_agl_m ({self.max_agl_m:g} m, the common legal "
+                    "limit); set altitude.max_agl_m higher if your airspace allows it"
+                )
         if self.min_m > self.desired_m:
             raise ValueError(f"min_m ({self.min_m}) is above desired_m ({self.desired_m})")
         if self.max_m is not None:

@@ -34,6 +34,7 @@ from terrainflight.control.nmpc import NMPC, HoverReference, Reference, StepStat
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.planning.mission import mission_waypoints, plan_mission, require_ok
 from terrainflight.planning.plan import Plan
+from terrainflight.sim.authority import check_wind
 from terrainflight.sim.autopilot import Mode, OffboardSetpoint, StateEstimate
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo
 from terrainflight.sim.simulator import (
@@ -334,6 +335,7 @@ def run_fly(
         The plan failed (``failed_iterate.json`` is written) or cannot be flown.
     """
     out = Path(out_dir)
+    check_wind(mission.vehicle_params(), mission.wind.mean_mps)  # before anything is written
     terrain = load_terrain(mission)
     if plan_path is not None:
         try:

@@ -75,6 +75,12 @@ _P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
 NEAR_GROUND_M = 1.0
 """Within this height above the clearance surface contact is checked every plant step [m];
 higher up it is checked at the estimate rate (at most one estimate period late, ~2 cm at 2 m/s)."""
+TAKEOFF_BAND = 0.25
+"""A take-off that reached its height completes once the estimate stays within this share of
+the take-off height of it for ``TAKEOFF_HOLD_S`` (turbulence may keep it from settling within
+the autopilot's 5 cm); the hand-over then brings it to the plan's start."""
+TAKEOFF_HOLD_S = 3.0
+"""Seconds within ``TAKEOFF_BAND`` after the height setpoint reached the take-off height [s]."""
 
 
 class OffboardController(Protocol):
@@ -349,6 +355,7 @@ class Simulator:
         self._last_sp_rejected = False
         self._last_row_k = -1
         self._last_est_k = -1
+        self._takeoff_z, self._near_since = math.nan, None  # take-off target [m], time near it [s]
         self._info: LogInfo | None = None
         self._info_k = -1
 
@@ -465,6 +472,7 @@ class Simulator:
         if isinstance(phase, Takeoff):
             gz = self._clearance(est.p[0], est.p[1]) if self.terrain is not None else self.plant.x[2]
             ap.takeoff(self.t, est, gz + phase.height_m)
+            self._takeoff_z, self._near_since = gz + phase.height_m, None
             limit = phase.max_duration_s
         elif isinstance(phase, Offboard):
             controller, until, duration, limit = (
@@ -502,6 +510,16 @@ class Simulator:
         finally:
             self.wall_time_s += time.perf_counter() - wall0
             self.cpu_time_s += time.process_time() - cpu0
+
+    def _near_takeoff_height(self, t: float, height_m: float) -> bool:
+        """Whether the estimate has stayed near the take-off height for TAKEOFF_HOLD_S since the climb ended."""
+        z = self._takeoff_z
+        if self.autopilot.p_sp[2] < z - 1e-6 or abs(self.estimate.p[2] - z) >= TAKEOFF_BAND * height_m:
+            self._near_since = None
+            return False
+        if self._near_since is None:
+            self._near_since = t
+        return t - self._near_since >= TAKEOFF_HOLD_S - 1e-9
 
     def _end_phase(
         self, rec: PhaseRecord, status: str, reason: str, flight: ExitStatus | None = None
@@ -577,6 +595,11 @@ class Simulator:
                 elapsed = t - t0
                 if isinstance(phase, Takeoff) and ap.takeoff_done:
                     return self._end_phase(rec, "done", "reached take-off height")
+                if isinstance(phase, Takeoff) and self._near_takeoff_height(t, phase.height_m):
+                    return self._end_phase(
+                        rec, "done", f"reached take-off height (within {TAKEOFF_BAND * phase.height_m:.2g} m "
+                        f"for {TAKEOFF_HOLD_S:g} s, not settled within the autopilot's tolerance)"
+                    )  # fmt: skip
                 if isinstance(phase, Land) and ap.mode is Mode.LANDED:
                     return self._end_phase(rec, "done", "landed and disarmed")
                 if until is not None and until(self):
