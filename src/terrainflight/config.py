@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from terrainflight.errors import InputError
-from terrainflight.vehicles.params import VehicleParams, load_vehicle_file, resolve_vehicle
+from terrainflight.vehicles.params import VehicleParams, resolve_vehicle
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -82,6 +82,28 @@ class FootprintConfig(_Section):
     margin_m: float = Field(0.5, ge=0, description="extra horizontal safety margin [m]")
 
 
+class PlanningDemConfig(_Section):
+    """A degraded copy of the terrain to plan on, while the flight meets the original.
+
+    Models a planning DEM worse than the ground truth (e.g. SRTM-like: a coarse
+    grid with a bias and a slope error over a 1 m lidar). Applied in this order:
+    resample to ``resolution_m``, shift horizontally, tilt, add the bias, add
+    white noise per node. See :mod:`terrainflight.terrain.degrade`.
+    """
+
+    resolution_m: float | None = Field(
+        None, gt=0, description="resample the planning DEM to this spacing [m]"
+    )
+    bias_m: float = Field(0.0, description="constant vertical offset of the planning DEM [m]")
+    slope_deg: float = Field(0.0, gt=-10, lt=10, description="tilt error of the planning DEM [deg]")
+    slope_direction_deg: float = Field(
+        0.0, description="direction the tilt rises toward, counter-clockwise from east [deg]"
+    )
+    noise_m: float = Field(0.0, ge=0, description="std of white noise added per planning node [m]")
+    shift_m: tuple[float, float] = Field((0.0, 0.0), description="horizontal shift east, north [m]")
+    seed: int = Field(0, description="random seed of the noise")
+
+
 class TerrainConfig(_Section):
     """Where the terrain comes from and how it is prepared."""
 
@@ -95,6 +117,21 @@ class TerrainConfig(_Section):
         10.0, ge=0, description="half-width around each waypoint segment that must have data [m]"
     )
     footprint: FootprintConfig = Field(FootprintConfig(), description="footprint clearance settings")
+    uncertainty_m: float | Literal["auto"] = Field(
+        0.0,
+        description="vertical uncertainty of the planning DEM, added to h- when planning [m]; "
+        "'auto' derives it from the planning grid's resolution and slope",
+    )
+    planning: PlanningDemConfig | None = Field(
+        None, description="plan on a degraded copy of the terrain (the flight meets the original)"
+    )
+
+    @field_validator("uncertainty_m")
+    @classmethod
+    def _uncertainty(cls, u: float | str) -> float | str:
+        if isinstance(u, float | int) and not (math.isfinite(u) and u >= 0):
+            raise ValueError(f"uncertainty_m must be a finite number >= 0 or 'auto', got {u}")
+        return u
 
     @model_validator(mode="after")
     def _one_source(self) -> TerrainConfig:
@@ -136,6 +173,57 @@ class WaypointsConfig(_Section):
         if c.upper().startswith("EPSG:") and c[5:].isdigit():
             return c.upper()
         raise ValueError(f"unknown CRS {crs!r}; use 'local', 'dem' or 'EPSG:<code>'")
+
+
+class SurveyConfig(_Section):
+    """An area flown as a lawnmower pattern instead of listed waypoints (see docs/mission.md)."""
+
+    polygon: list[tuple[float, float]] | None = Field(
+        None, description="outer ring (x, y) or (lon, lat) for EPSG:4326; at least 3 points"
+    )
+    holes: list[list[tuple[float, float]]] = Field([], description="rings cut out of the polygon")
+    file: Path | None = Field(
+        None, description="GeoJSON (.geojson/.json) or KML file with one polygon; relative to the mission"
+    )
+    crs: str | None = Field(
+        None,
+        description="CRS of the polygon: 'local', 'dem' or EPSG:<code>; default local, EPSG:4326 for a file",
+    )
+    spacing_m: float = Field(gt=0, description="distance between adjacent lines [m]")
+    heading_deg: float | Literal["auto"] = Field(
+        "auto", description="compass bearing of the lines [deg], or 'auto' for the fewest lines (turns)"
+    )
+    overshoot_m: float = Field(0.0, ge=0, description="extension of every line beyond the boundary [m]")
+    start: Literal["south-west", "south-east", "north-west", "north-east"] = Field(
+        "south-west", description="corner of the polygon's bounding box the pattern starts at"
+    )
+    min_line_m: float = Field(
+        1.0, gt=0, description="shorter pieces of a line inside the polygon are dropped [m]"
+    )
+
+    @field_validator("crs")
+    @classmethod
+    def _crs(cls, crs: str | None) -> str | None:
+        return None if crs is None else WaypointsConfig._crs(crs)
+
+    @field_validator("heading_deg")
+    @classmethod
+    def _heading(cls, h: float | str) -> float | str:
+        if isinstance(h, float) and not math.isfinite(h):
+            raise ValueError("heading_deg is not finite")
+        return h
+
+    @model_validator(mode="after")
+    def _source(self, info: ValidationInfo) -> SurveyConfig:
+        from terrainflight.planning.survey import survey_polygon
+
+        if (self.polygon is None) == (self.file is None):
+            raise ValueError("give exactly one of 'polygon' or 'file'")
+        if self.file is not None and self.holes:
+            raise ValueError("'holes' go with an inline 'polygon'; a file carries its own")
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        survey_polygon(self, Path(base))  # SurveyError (a ValueError) names what is wrong
+        return self
 
 
 class AltitudeConfig(_Section):
@@ -206,6 +294,14 @@ class PlannerConfig(_Section):
     final_rate_tol_rps: float = Field(
         0.05, ge=0, description="|attitude rate| bound at the final node [rad/s]"
     )
+    windows: Literal["auto", "never", "always"] = Field(
+        "auto", description="plan a long mission in overlapping windows: 'auto' from windows_from_segments on"
+    )
+    window_segments: int = Field(4, ge=2, description="segments per planning window")
+    window_commit: int = Field(2, ge=1, description="segments of a window kept before the next one starts")
+    windows_from_segments: int = Field(
+        16, ge=2, description="'auto' windows missions with at least this many segments"
+    )
 
     @field_validator("nodes_per_segment")
     @classmethod
@@ -218,6 +314,10 @@ class PlannerConfig(_Section):
     def _range(self) -> PlannerConfig:
         if self.min_nodes > self.max_nodes:
             raise ValueError(f"min_nodes ({self.min_nodes}) exceeds max_nodes ({self.max_nodes})")
+        if self.window_commit >= self.window_segments:
+            raise ValueError(
+                f"window_commit ({self.window_commit}) must be below window_segments ({self.window_segments})"
+            )
         if self.min_step_s >= self.max_step_s:
             raise ValueError(f"min_step_s ({self.min_step_s}) is not below max_step_s ({self.max_step_s})")
         return self
@@ -276,7 +376,13 @@ class ControllerConfig(_Section):
     qp_solver: Literal["hpipm", "qpoases"] = Field("hpipm", description="QP solver of the RTI")
     weights: MpcWeights = Field(MpcWeights(), description="cost weights")
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
-    hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
+    hover_thrust: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="normalized 0..1 thrust that hovers [-]; default: derived from the airframe "
+        "(weight / maximum thrust); set it to a measured value (PX4 MPC_THR_HOVER) for a real vehicle",
+    )
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
     jit: bool = Field(
         True, description="compile NMPC linearization and EKF step with the C compiler (falls back if none)"
@@ -328,6 +434,31 @@ class WindConfig(_Section):
     )
 
 
+class MismatchConfig(_Section):
+    """How the simulated vehicle differs from the model the controller and autopilot use.
+
+    Every entry is a ratio true / modelled: ``mass_scale: 1.2`` flies a vehicle
+    20 % heavier than the parameters say; ``tau_scale: 1.3`` means the true
+    attitude loop is 30 % slower than the NMPC's first-order model (the model's
+    time constants are divided by it; the simulated inner loop stays as it is).
+    """
+
+    mass_scale: float = Field(1.0, gt=0, description="true mass / modelled mass [-]")
+    drag_scale: float = Field(1.0, ge=0, description="true rotor drag / modelled drag [-]")
+    max_thrust_scale: float = Field(1.0, gt=0, description="true maximum thrust / modelled [-]")
+    tau_scale: float = Field(1.0, gt=0, description="true attitude time constant / the NMPC model's [-]")
+    gain_scale: float = Field(1.0, gt=0, description="true attitude gain K / the NMPC model's [-]")
+
+    @property
+    def active(self) -> bool:
+        """Whether any entry differs from 1."""
+        return any(v != 1.0 for v in self.model_dump().values())
+
+
+DEFAULT_MAX_DURATION_S = 600.0
+"""Simulated-time limit of a :class:`~terrainflight.sim.Simulator` without ``max_duration_s`` [s]."""
+
+
 class SimulationConfig(_Section):
     """Closed-loop simulation settings (Sec. 5.4)."""
 
@@ -351,8 +482,23 @@ class SimulationConfig(_Section):
     takeoff_height_m: float | None = Field(
         None, gt=0, description="take-off height above terrain; default desired_m [m]"
     )
-    max_duration_s: float = Field(600.0, gt=0, description="abort after this simulated time [s]")
+    max_duration_s: float | None = Field(
+        None,
+        gt=0,
+        description=(
+            "abort after this simulated time; default: derived from the plan (the sum of the phase "
+            "limits of terrainflight.app.mission.phase_limits), 600 s for a bare Simulator [s]"
+        ),
+    )
     seed: int = Field(0, description="random seed")
+    mismatch: MismatchConfig = Field(MismatchConfig(), description="plant/model mismatch (true / modelled)")
+    link_loss_s: float | None = Field(
+        None, ge=0, description="offboard setpoints stop this long after the follow phase starts [s]"
+    )
+
+    def duration_limit_s(self) -> float:
+        """``max_duration_s``, or :data:`DEFAULT_MAX_DURATION_S` when it is not given [s]."""
+        return DEFAULT_MAX_DURATION_S if self.max_duration_s is None else self.max_duration_s
 
 
 class Mission(_Section):
@@ -360,12 +506,16 @@ class Mission(_Section):
 
     name: str = Field("mission", description="mission name, used in reports")
     terrain: TerrainConfig
-    waypoints: WaypointsConfig
+    waypoints: WaypointsConfig | None = Field(
+        None, description="waypoints to fly; generated from 'survey' when that is given instead"
+    )
+    survey: SurveyConfig | None = Field(None, description="an area to fly as a lawnmower pattern")
     altitude: AltitudeConfig = AltitudeConfig()
     planner: PlannerConfig = PlannerConfig()
     vehicle: str | dict[str, Any] = Field(
         "friends-hexacopter",
-        description="preset name, parameter mapping, or {file: VEHICLE.yaml} (relative to the mission file)",
+        description="preset name, parameter mapping {preset: NAME, ...overrides}, or "
+        "{file: VEHICLE.yaml, ...overrides} (relative to the mission file)",
     )
     controller: ControllerConfig = ControllerConfig()
     wind: WindConfig = WindConfig()
@@ -376,22 +526,57 @@ class Mission(_Section):
     @classmethod
     def _vehicle(cls, v: str | dict[str, Any], info: ValidationInfo) -> str | dict[str, Any]:
         if isinstance(v, dict) and "file" in v:
-            # a vehicle file (e.g. from `terrainflight identify`); loaded now when the loader
-            # says where the mission lives, otherwise by vehicle_params()
-            if set(v) != {"file"} or not isinstance(v["file"], str):
-                raise ValueError("with 'file', give only the path of a vehicle YAML file")
+            # a vehicle file (e.g. from `terrainflight identify`), with overrides; loaded now
+            # when the loader says where the mission lives, otherwise by vehicle_params()
+            if not isinstance(v["file"], str):
+                raise ValueError("'file' must be the path of a vehicle YAML file")
             base = (info.context or {}).get("base_dir")
             if base is not None:
-                load_vehicle_file(_vehicle_path(v["file"], base))  # InputError is a ValueError
+                resolve_vehicle(v, base)  # InputError is a ValueError
             return v
         resolve_vehicle(v)  # raises ValueError naming the field
         return v
 
+    @model_validator(mode="after")
+    def _survey_waypoints(self, info: ValidationInfo) -> Mission:
+        if self.survey is None:
+            if self.waypoints is None:
+                raise ValueError("waypoints: Field required (or give a 'survey' area)")
+            return self
+        from terrainflight.planning.survey import generate_survey
+
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        dem = self.terrain.dem
+        dem_path = None if dem is None else (dem if Path(dem).is_absolute() else Path(base) / dem)
+        try:
+            pattern = generate_survey(self.survey, Path(base), dem_path)
+        except ValueError as exc:
+            raise ValueError(f"survey.{exc}") from None
+        generated = WaypointsConfig(crs=pattern.crs, points=[tuple(map(float, p)) for p in pattern.waypoints])
+        if self.waypoints is not None:
+            # a saved mission (plan.json) carries both; anything else is ambiguous
+            same = self.waypoints.crs == generated.crs and len(self.waypoints.points) == len(generated.points)
+            if not same or not all(
+                math.isclose(a, c, rel_tol=0, abs_tol=1e-6) and math.isclose(b, d, rel_tol=0, abs_tol=1e-6)
+                for (a, b), (c, d) in zip(self.waypoints.points, generated.points, strict=True)
+            ):
+                raise ValueError("give 'waypoints' or a 'survey' area, not both")
+        # the model is frozen; the generated waypoints are part of validating it
+        object.__setattr__(self, "waypoints", generated)
+        return self
+
+    def survey_pattern(self) -> Any:
+        """The :class:`~terrainflight.planning.survey.SurveyPattern` of a survey mission (None otherwise)."""
+        if self.survey is None:
+            return None
+        from terrainflight.planning.survey import generate_survey
+
+        dem = self.dem_path()
+        return generate_survey(self.survey, self.base_dir(), dem)
+
     def vehicle_params(self) -> VehicleParams:
         """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
-        if isinstance(self.vehicle, dict) and "file" in self.vehicle:
-            return load_vehicle_file(_vehicle_path(self.vehicle["file"], self.base_dir()))
-        return resolve_vehicle(self.vehicle)
+        return resolve_vehicle(self.vehicle, self.base_dir())
 
     def base_dir(self) -> Path:
         """Folder that relative paths in the mission are taken from."""
@@ -403,11 +588,6 @@ class Mission(_Section):
             return None
         dem = Path(self.terrain.dem).expanduser()
         return dem if dem.is_absolute() else (self.base_dir() / dem)
-
-
-def _vehicle_path(file: str, base_dir: Path) -> Path:
-    path = Path(file).expanduser()
-    return path if path.is_absolute() else Path(base_dir) / path
 
 
 def _loc(loc: tuple[int | str, ...]) -> str:
@@ -429,6 +609,8 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     msg = err["msg"].removeprefix("Value error, ")
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
+    if where == "(top level)" and msg.startswith(("survey.", "waypoints: ")):
+        where, msg = msg.split(": ", 1)  # a survey error found with the whole mission: name its field
     more = len(exc.errors()) - 1
     tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
     return f"{source}: {where}: {msg}{tail}"
