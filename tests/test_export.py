@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from pymavlink import mavwp
 from pyproj import Transformer
 from typer.testing import CliRunner
 
@@ -183,13 +186,37 @@ def test_qgc_waypoints_follow_the_plan_and_keep_clearance(folder: Folder, tmp_pa
 # --------------------------------------------------------------------------- #
 # MAVLink WPL, read back by pymavlink
 # --------------------------------------------------------------------------- #
+_READ_WPL = """
+import json, sys
+from pymavlink import mavwp
+loader = mavwp.MAVWPLoader()
+n = loader.load(sys.argv[1])
+print(json.dumps([{k: getattr(w, k) for k in ("command", "frame", "x", "y", "z")}
+                  for w in (loader.wp(i) for i in range(n))]))
+"""
+
+
+def _pymavlink_read(path: Path) -> list[SimpleNamespace]:
+    """The waypoints as pymavlink's MAVWPLoader reads them, in a fresh interpreter.
+
+    A fresh process, as a user's tool would read the file: pymavlink picks its MAVLink 1 or 2
+    message classes from ``MAVLINK20`` at import, and another test in this process (the PX4 link)
+    may have set it after pymavlink's mission-item class was loaded.
+    """
+    env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _READ_WPL, str(path)], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    return [SimpleNamespace(**w) for w in json.loads(proc.stdout)]
+
+
 def test_wpl_reads_back_in_pymavlink_with_same_coordinates(folder: Folder, tmp_path: Path) -> None:
     path = run_export(folder.path, "wpl", out=tmp_path / "m.waypoints").path
     qgc = json.loads(run_export(folder.path, "qgc", out=tmp_path / "m.plan").path.read_text())["mission"]
     assert path.read_text().splitlines()[0] == "QGC WPL 110"
-    loader = mavwp.MAVWPLoader()
-    n = loader.load(str(path))
-    items = [loader.wp(i) for i in range(n)]
+    items = _pymavlink_read(path)
+    n = len(items)
     assert n == len(qgc["items"]) + 1  # line 0 is home
     home = items[0]
     assert abs(home.x - qgc["plannedHomePosition"][0]) <= 1e-7

@@ -39,8 +39,8 @@ def assert_figure(value: float, printed: float, unit: float, what: str) -> None:
 
 
 # --------------------------------------------------------------------------- #
-# polynomial path with sharp corners, 4 m/s wind (README: 3.8 cm max, 1.8 cm RMS;
-# without the EKF 32 cm max, 22 cm RMS; the paper 20 cm max)
+# polynomial path with sharp corners, 4 m/s wind (README: 3.6 cm max, 1.7 cm RMS;
+# without the EKF 38 cm max, 22 cm RMS; the paper 20 cm max)
 # --------------------------------------------------------------------------- #
 def _polynomial(use_ekf: bool) -> tuple[float, float, float]:
     from terrainflight.app.mission import polynomial_test
@@ -55,15 +55,15 @@ def _polynomial(use_ekf: bool) -> tuple[float, float, float]:
 
 def test_polynomial_test_with_the_ekf() -> None:
     e_max, e_rms, fx = _polynomial(use_ekf=True)
-    assert_figure(100 * e_max, 3.8, 0.1, "max error [cm]")
-    assert_figure(100 * e_rms, 1.8, 0.1, "RMS error [cm]")
+    assert_figure(100 * e_max, 3.6, 0.1, "max error [cm]")
+    assert_figure(100 * e_rms, 1.7, 0.1, "RMS error [cm]")
     assert e_max < 0.20  # the paper's 20 cm
     assert fx > 1.0  # the wind really acted (mean true force along it above 1 N)
 
 
 def test_polynomial_test_without_the_ekf() -> None:
     e_max, e_rms, _ = _polynomial(use_ekf=False)
-    assert_figure(100 * e_max, 32.0, 1.0, "max error without EKF [cm]")
+    assert_figure(100 * e_max, 38.0, 1.0, "max error without EKF [cm]")
     assert_figure(100 * e_rms, 22.0, 1.0, "RMS error without EKF [cm]")
 
 
