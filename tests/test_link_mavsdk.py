@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import math
-import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -149,10 +149,17 @@ def test_mavsdk_sees_offboard_while_the_bridge_flies(flat_files: tuple[Path, Pat
         mode, (armed, landed) = asyncio.run(asyncio.wait_for(scenario(), 180))
         assert sitl.wait(30) == 0
         assert bridge.wait(30) == 1  # it saw the vehicle leave OFFBOARD and aborted
-    except subprocess.TimeoutExpired:  # pragma: no cover - reported by the asserts below
-        pass
     finally:
         stop(bridge)
         stop(sitl)
     assert mode == FlightMode.OFFBOARD
     assert armed is True and landed == LandedState.IN_AIR
+    # the bridge saw the observer take over and did not fight it with a hold of its own
+    flight = json.loads((tmp_path / "bridge" / "flight.json").read_text())
+    assert flight["exit_status"] == "aborted" and "left OFFBOARD (now AUTO.LAND)" in flight["reason"]
+    assert not any("AUTO.LOITER" in e["detail"] for e in flight["events"])
+    truth = json.loads((tmp_path / "sitl" / "flight.json").read_text())
+    assert truth["exit_status"] == "complete" and [p["name"] for p in truth["phases"]][-2:] == [
+        "land",
+        "landed",
+    ]

@@ -107,7 +107,15 @@ class BridgeConfig:
 
 
 class Abort(Exception):
-    """An abort condition; the message is the logged reason."""
+    """An abort condition; the message is the logged reason.
+
+    ``hold`` False: the vehicle already left OFFBOARD (a pilot or ground station took
+    over); the bridge must not override that mode with its own hold.
+    """
+
+    def __init__(self, reason: str, hold: bool = True) -> None:
+        super().__init__(reason)
+        self.hold = hold
 
 
 class TrackerAdapter:
@@ -362,7 +370,7 @@ class OffboardBridge:
         if self._in_offboard and hb is not None and hb.wall > self._offboard_wall:
             mode = link.mode
             if mode is not None and mode.main != MainMode.OFFBOARD:
-                raise Abort(f"vehicle left OFFBOARD (now {mode.name})")
+                raise Abort(f"vehicle left OFFBOARD (now {mode.name}); leaving it in that mode", hold=False)
 
     # ------------------------------------------------------------------ logging
     def _row(
@@ -583,7 +591,7 @@ class OffboardBridge:
             self._finish_flight()
         except (Abort, KeyboardInterrupt) as exc:
             reason = str(exc) if isinstance(exc, Abort) else "interrupted (Ctrl-C)"
-            self._abort(reason)
+            self._abort(reason, hold=not isinstance(exc, Abort) or exc.hold)
 
     def _finish_flight(self) -> None:
         link = self.link
@@ -606,13 +614,13 @@ class OffboardBridge:
         self._end_phase("done", "landed and disarmed")
         self._event("mavlink", "landed and disarmed")
 
-    def _abort(self, reason: str) -> None:
+    def _abort(self, reason: str, hold: bool = True) -> None:
         self.status, self.reason = ExitStatus.ABORTED, reason
         if self.phases and math.isnan(self.phases[-1].end):
             self._end_phase("aborted", reason)
-        self._event("abort", f"abort: {reason}; switching to AUTO.LOITER")
+        self._event("abort", f"abort: {reason}" + ("; switching to AUTO.LOITER" if hold else ""))
         link = self.link
-        if link is None:
+        if link is None or not hold:
             return
         r = link.set_mode(LOITER, tries=3, wait_s=0.3)
         self._event(
