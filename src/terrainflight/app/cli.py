@@ -68,15 +68,21 @@ MissionArg = Annotated[Path, typer.Argument(help="Mission YAML file.", show_defa
 def check(mission: MissionArg) -> None:
     """Validate a mission file and print a summary of it."""
     from terrainflight.config import load_mission
+    from terrainflight.planning.survey import survey_summary
 
     m = guarded(lambda: load_mission(mission))
     vp = m.vehicle_params()
     alt = m.altitude
     window = f"{alt.min_m}..{alt.max_m if alt.max_m is not None else 'inf'}"
     src = m.dem_path() or f"synthetic:{m.terrain.synthetic.kind}"  # type: ignore[union-attr]
+    route = guarded(lambda: survey_summary(m, vp))  # before any output: a bad survey is one line
     typer.echo(f"{mission}: valid mission {m.name!r}")
     typer.echo(f"  terrain   {src}")
-    typer.echo(f"  waypoints {len(m.waypoints.points)} ({m.waypoints.crs})")
+    wps = m.waypoints
+    assert wps is not None  # generated from the survey when not given
+    typer.echo(f"  waypoints {len(wps.points)} ({wps.crs})")
+    for line in route:
+        typer.echo(f"  {line}")
     typer.echo(f"  altitude  desired {alt.desired_m} m, window {window} m above terrain")
     typer.echo(f"  vehicle   {vp.name}, {vp.airframe.mass_kg} kg")
 
@@ -325,8 +331,15 @@ def identify(
     ] = None,
     delay: Annotated[bool, typer.Option("--delay/--no-delay", help="Also fit a pure input delay.")] = False,
     preset: Annotated[
-        str, typer.Option(help="Vehicle preset kept for unidentified axes.")
+        str, typer.Option(help="Vehicle preset kept for unidentified axes (see --base).")
     ] = "friends-hexacopter",
+    base: Annotated[
+        str | None,
+        typer.Option(
+            help="Vehicle the models apply to: a preset name or a vehicle YAML file (airframe, limits; "
+            "its values are kept for unidentified axes). Replaces --preset."
+        ),
+    ] = None,
     rate: Annotated[
         float | None, typer.Option(help="Resampling rate (Hz); default the attitude rate.")
     ] = None,
@@ -342,11 +355,13 @@ def identify(
     def run() -> sysid.Identification:
         opts = sysid.IdentifyOptions(fit_delay=delay, rate_hz=rate)
         return sysid.run_identify(
-            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot
+            log, out, window=window, options=opts, preset=preset, plot=False if no_plot else plot, base=base
         )
 
     result = guarded(run)
-    notes = [f"terrainflight: note: {line}" for line in result.kept_from_preset()]
+    notes = [
+        f"terrainflight: note: {line}" for line in (*result.kept_from_preset(), *result.validation_notes())
+    ]
     if json_out:
         typer.echo(json.dumps(result.to_json(), indent=2))
         for line in notes:
@@ -358,6 +373,59 @@ def identify(
     for line in notes:
         typer.echo(line)
     typer.echo(f"wrote {out}")
+
+
+# --- campaign command (owned by campaign/) ---
+@app.command()
+def campaign(
+    campaign_file: Annotated[Path, typer.Argument(help="Campaign YAML file.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Campaign folder (created).", show_default=False)],
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="Dask scheduler address (tcp://host:8786); default a LocalCluster."),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", "-w", help="LocalCluster workers [default: 2].", show_default=False),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Run only the runs without a result in --out.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
+) -> None:
+    """Run a Monte-Carlo campaign of seeded flights on Dask; results.parquet, campaign.json, report.html."""
+    from terrainflight.campaign.runner import run_campaign
+
+    res = guarded(
+        lambda: run_campaign(
+            campaign_file,
+            out,
+            scheduler=scheduler,
+            workers=workers,
+            resume=resume,
+            progress=None if not quiet else False,
+        )
+    )
+    if quiet:
+        return
+    s = res.summary
+
+    def pct(r: dict) -> str:  # type: ignore[type-arg]
+        lo, hi = r["ci95"]
+        return f"{100 * (r['rate'] or 0):.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    typer.echo(
+        f"campaign {s.get('name')}: {s.get('runs')} runs ({res.ran} run now, {res.skipped} kept), "
+        f"{res.wall_time_s:.0f} s"
+    )
+    if s:
+        worst = s["metrics"]["min_clearance_m"].get("min")
+        typer.echo(
+            f"  success {pct(s['success'])}, collisions {s['collisions']['count']}, "
+            f"window violations {s['window_violations']['count']}, errors {sum(s['errors'].values())}, "
+            f"worst clearance {'-' if worst is None else f'{worst:.2f} m'}"
+        )
+    typer.echo(f"  results in {out / 'results.parquet'}; report: {out / 'report.html'}")
 
 
 # --- offboard and sitl commands (owned by link/) ---

@@ -18,8 +18,8 @@ Phases of a flight, as in the paper:
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from importlib.resources import as_file, files
@@ -28,13 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from terrainflight.config import Mission, load_mission
-from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
-from terrainflight.control.nmpc import NMPC, HoverReference, Reference, StepStatus
+from terrainflight.config import DEFAULT_MAX_DURATION_S, Mission, load_mission
+from terrainflight.control.ekf import DisturbanceEKF
+from terrainflight.control.nmpc import NMPC, HoverReference, Reference
+from terrainflight.control.tracker import Measurement, Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.planning.mission import mission_waypoints, plan_mission, require_ok
 from terrainflight.planning.plan import Plan
-from terrainflight.sim.autopilot import Mode, OffboardSetpoint, StateEstimate
+from terrainflight.sim.autopilot import AutopilotGains, Mode, OffboardSetpoint, StateEstimate
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo
 from terrainflight.sim.simulator import (
     AttitudeCommand,
@@ -46,10 +47,13 @@ from terrainflight.sim.simulator import (
     Takeoff,
 )
 from terrainflight.sim.wind import Wind
+from terrainflight.terrain.degrade import planning_terrain
 from terrainflight.terrain.dem import load_terrain
 from terrainflight.terrain.model import Terrain
-from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, MPC_STATE, PLANNER_STATE
-from terrainflight.vehicles.params import GRAVITY
+from terrainflight.vehicles.dynamics import PLANNER_STATE
+from terrainflight.vehicles.params import VehicleParams
+
+_log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float, float], None]
 """``progress(phase, t_sim, t_total_estimate)``: called every 0.2 s of simulated time [s]."""
@@ -58,91 +62,78 @@ Progress = Callable[[str, float, float], None]
 # --------------------------------------------------------------------------- #
 # EKF + NMPC as the simulator's offboard controller
 # --------------------------------------------------------------------------- #
+def measurement_of(est: StateEstimate) -> Measurement:
+    """The tracker's measurement of an autopilot estimate (position, velocity, attitude)."""
+    return Measurement(est.p, est.v, est.eta)
+
+
 class DisturbanceObserver:
-    """Runs the EKF once per control step, in every phase.
+    """Runs the tracker's EKF once per control step, in every phase.
 
     The simulator calls the offboard controller first and the observer second
     at each control step; whichever comes first advances the filter to that
     time (predict with the command applied since the previous step, update
-    with the autopilot's estimate), the other finds it done.
+    with the autopilot's estimate), the other finds it done. The observer then
+    records the command the autopilot applies, so the next prediction uses it.
     """
 
-    def __init__(self, ekf: DisturbanceEKF) -> None:
-        self.ekf = ekf
-        self._t: float | None = None
-        self._u = EKF_INPUT.pack(thrust=GRAVITY)
+    def __init__(self, tracker: Tracker) -> None:
+        self.tracker = tracker
 
-    @staticmethod
-    def measurement(est: StateEstimate) -> np.ndarray:
-        """The EKF measurement (p, v, eta) of an autopilot estimate, shape (9,)."""
-        return EKF_MEASUREMENT.pack(p=est.p, v=est.v, eta=est.eta)
+    @property
+    def ekf(self) -> DisturbanceEKF:
+        """The tracker's EKF."""
+        return self.tracker.ekf
 
     def advance(self, t: float, est: StateEstimate) -> None:
         """Bring the filter to time ``t`` [s] with the estimate ``est``."""
-        if self._t is not None and t <= self._t + 1e-12:
-            return
-        if self._t is None:
-            x0 = EKF_STATE.pack(p=est.p, v=est.v, eta=est.eta)
-            self.ekf.reset(x=x0)
-        else:
-            self.ekf.step(self._u, t - self._t, self.measurement(est))
-        self._t = t
+        self.tracker.observe(t, measurement_of(est))
 
     def __call__(self, t: float, est: StateEstimate, cmd: AttitudeCommand) -> LogInfo:
         if cmd.mode in (Mode.IDLE, Mode.LANDED):
             # standing on the ground: the support force is no disturbance to learn;
             # start afresh at the next step in the air
-            self._t = None
+            self.tracker.reset_estimator()
             return LogInfo(force_estimate=np.zeros(3))
         self.advance(t, est)
-        self._u = EKF_INPUT.pack(thrust=cmd.thrust_mps2, eta_cmd=cmd.eta)
-        return LogInfo(force_estimate=self.ekf.f_ext.copy())
+        self.tracker.applied(cmd.thrust_mps2, cmd.eta)
+        return LogInfo(force_estimate=self.tracker.force_estimate)
 
 
 class MpcOffboard:
-    """The NMPC, fed by the EKF, as an offboard controller of the simulator.
+    """The :class:`~terrainflight.control.tracker.Tracker` as an offboard controller of the simulator.
 
     Parameters
     ----------
-    nmpc : NMPC
-        Built once for the mission; its reference is set by :meth:`track`.
-    observer : DisturbanceObserver
-        The EKF; its force estimate is fed forward when ``use_ekf``.
-    use_ekf : bool
-        Feed the estimated external force into the NMPC model.
+    tracker : Tracker
+        Built once for the mission (EKF + NMPC); its reference is set by :meth:`track`.
     """
 
-    def __init__(self, nmpc: NMPC, observer: DisturbanceObserver, use_ekf: bool = True) -> None:
-        self.nmpc = nmpc
-        self.observer = observer
-        self.use_ekf = use_ekf
-        self.t0 = 0.0
+    def __init__(self, tracker: Tracker) -> None:
+        self.tracker = tracker
+
+    @property
+    def nmpc(self) -> NMPC:
+        """The tracker's NMPC."""
+        return self.tracker.nmpc
 
     def track(self, reference: Reference, t0: float) -> MpcOffboard:
         """Track ``reference`` with its time 0 at simulation time ``t0`` [s]."""
-        self.t0 = t0
-        self.nmpc.set_reference(reference)
+        self.tracker.track(reference, t0)
         return self
 
     def __call__(self, t: float, est: StateEstimate) -> OffboardSetpoint:
-        c0 = time.perf_counter()
-        self.observer.advance(t, est)
-        f_est = self.observer.ekf.f_ext.copy()
-        # the NMPC gets the autopilot's estimate as measured (the EKF only adds the force)
-        x_meas = MPC_STATE.pack(p=est.p, v=est.v, eta=est.eta)
-        cmd = self.nmpc.step(t - self.t0, x_meas, f_est if self.use_ekf else None)
-        x_ref = self.nmpc.reference_now
-        assert x_ref is not None
+        sp = self.tracker.update(t, measurement_of(est))
         return OffboardSetpoint(
-            roll=cmd.roll_cmd,
-            pitch=cmd.pitch_cmd,
-            yaw=cmd.yaw_cmd,
-            thrust_mps2=cmd.thrust_mps2,
-            reference=x_ref[PLANNER_STATE.sl("p")].copy(),
-            force_estimate=f_est,
-            solve_time_s=time.perf_counter() - c0,
-            ok=cmd.status is StepStatus.OK,
-            extra={"mpc_qp_iterations": float(cmd.qp_iterations), "thrust_normalized": cmd.thrust_normalized},
+            roll=sp.roll,
+            pitch=sp.pitch,
+            yaw=sp.yaw,
+            thrust_mps2=sp.thrust_mps2,
+            reference=sp.reference_position,
+            force_estimate=sp.force_estimate,
+            solve_time_s=sp.solve_time_s,
+            ok=sp.ok,
+            extra={"mpc_qp_iterations": float(sp.qp_iterations), "thrust_normalized": sp.thrust_normalized},
         )
 
 
@@ -162,6 +153,115 @@ class FlightResult:
     def ok(self) -> bool:
         """Whether the flight ended ``complete``."""
         return self.log.exit_status is ExitStatus.COMPLETE
+
+
+def mismatched_params(mission: Mission) -> tuple[VehicleParams, VehicleParams]:
+    """The true (plant) and the modelled (NMPC) vehicle of a mission (``simulation.mismatch``).
+
+    Returns ``(plant, model)``; both are ``mission.vehicle_params()`` without
+    mismatch. The plant carries the mass, rotor drag and maximum thrust
+    (through the rotor speed limit) scaled; the NMPC's first-order roll and
+    pitch models carry tau / tau_scale and K / gain_scale. The autopilot and the
+    EKF keep the nominal parameters.
+    """
+    nominal = mission.vehicle_params()
+    mm = mission.simulation.mismatch
+    if not mm.active:
+        return nominal, nominal
+    af = nominal.airframe
+    try:
+        plant = nominal.model_copy(
+            update={
+                "airframe": af.model_validate(
+                    {
+                        **af.model_dump(),
+                        "mass_kg": af.mass_kg * mm.mass_scale,
+                        "drag_coefficient": af.drag_coefficient * mm.drag_scale,
+                        "rotor_speed_max": af.rotor_speed_max * math.sqrt(mm.max_thrust_scale),
+                    }
+                )
+            }
+        )
+    except ValueError as exc:
+        raise InputError(f"simulation.mismatch: {exc}") from None
+    att = nominal.mpc_attitude
+    k, tau = list(att.K), list(att.tau)
+    for i in (0, 1):  # roll, pitch (the yaw gain stays 1, see vehicles.params)
+        k[i] /= mm.gain_scale
+        tau[i] /= mm.tau_scale
+    model = nominal.model_copy(
+        update={"mpc_attitude": att.model_validate({"K": tuple(k), "tau": tuple(tau)})}
+    )
+    return plant, model
+
+
+class _LinkLoss:
+    """An offboard controller whose setpoints stop arriving at simulation time ``t_loss`` [s]."""
+
+    def __init__(self, controller: Any, t_loss: float) -> None:
+        self.controller, self.t_loss = controller, t_loss
+
+    def __call__(self, t: float, est: StateEstimate) -> OffboardSetpoint | None:
+        sp = self.controller(t, est)  # the controller runs on; its output no longer gets through
+        return None if t >= self.t_loss else sp
+
+
+GROUND_S = 1.0
+"""Time the vehicle stands disarmed before take-off [s]."""
+HANDOVER_SETTLE_S = 10.0
+"""The hand-over ends when settled at the plan's start, or after this time in any case [s]."""
+FOLLOW_SETTLE_S = 20.0
+"""Margin of the follow phase over the plan's duration [s]: the reference is indexed by time,
+so the phase lasts the plan's duration plus the final settling, which does not grow with it."""
+CLIMB_MARGIN = (2.0, 20.0, 60.0)
+"""Limit of take-off and landing: ``factor * nominal + offset``, at least ``floor`` [-, s, s]."""
+
+
+@dataclass(frozen=True)
+class PhaseLimits:
+    """Time limits of the phases of :func:`fly_mission` and of the whole flight [s]."""
+
+    takeoff_s: float
+    handover_s: float
+    follow_s: float
+    land_s: float
+
+    @property
+    def flight_s(self) -> float:
+        """The whole flight: ground time plus every phase at its limit (the simulator's limit)."""
+        return GROUND_S + self.takeoff_s + self.handover_s + self.follow_s + self.land_s
+
+
+def phase_limits(
+    plan_duration_s: float,
+    takeoff_height_m: float,
+    land_height_m: float,
+    land_distance_m: float = 0.0,
+    gains: AutopilotGains | None = None,
+) -> PhaseLimits:
+    """Phase limits derived from the plan (stated margins, see the module constants).
+
+    * follow: the plan's duration + :data:`FOLLOW_SETTLE_S`;
+    * hand-over: 3 x :data:`HANDOVER_SETTLE_S` (it ends after that time in any case);
+    * take-off and landing: :data:`CLIMB_MARGIN` applied to the nominal time at the
+      autopilot's speeds (climb at ``takeoff_speed``; fly ``land_distance_m`` at
+      ``vel_max_xy``, descend at ``land_speed``, the last ``land_slow_height_m`` at
+      ``land_slow_speed``, touchdown detection);
+    * the flight: their sum (:attr:`PhaseLimits.flight_s`), so a phase limit, never the
+      simulator's, ends a flight that overruns.
+    """
+    g = gains or AutopilotGains()
+    factor, offset, floor = CLIMB_MARGIN
+    climb = takeoff_height_m / g.takeoff_speed
+    slow = min(max(land_height_m, 0.0), g.land_slow_height_m)
+    descend = (max(land_height_m, 0.0) - slow) / g.land_speed + slow / g.land_slow_speed
+    land = land_distance_m / g.vel_max_xy + descend + 1.0 + g.touchdown_time_s
+    return PhaseLimits(
+        takeoff_s=max(floor, factor * climb + offset),
+        handover_s=3.0 * HANDOVER_SETTLE_S,
+        follow_s=plan_duration_s + FOLLOW_SETTLE_S,
+        land_s=max(floor, factor * land + offset),
+    )
 
 
 def _within(sim: Simulator, target: np.ndarray, pos_tol: float, speed_tol: float) -> bool:
@@ -203,6 +303,7 @@ def fly_mission(
     if isinstance(plan, Plan) and not plan.ok:
         raise MethodFailure(f"cannot fly a plan with status {plan.status!r}")
     params = mission.vehicle_params()
+    plant_params, model_params = mismatched_params(mission)
     ctrl = mission.controller
     use_ekf = ctrl.use_ekf if use_ekf is None else use_ekf
     sim_cfg = mission.simulation
@@ -216,10 +317,28 @@ def fly_mission(
         land_xy = (float(end[0]), float(end[1]))
     takeoff_h = sim_cfg.takeoff_height_m or mission.altitude.desired_m
     total = plan.duration + 40.0
-    wind = Wind.from_config(
-        mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
+    land_z = terrain.clearance.height_at(*land_xy) if terrain is not None else 0.0
+    limits = phase_limits(
+        plan.duration, takeoff_h, float(end[2] - land_z), float(np.hypot(*(end[:2] - np.asarray(land_xy))))
     )
-    observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf, jit=ctrl.jit))
+    if sim_cfg.max_duration_s is None:
+        # derived: a phase limit, not the simulator's, ends an overrunning flight; the wind table
+        # keeps at least the old default length (a seed's turbulence depends on the table length)
+        sim_cfg = sim_cfg.model_copy(update={"max_duration_s": limits.flight_s})
+        wind_s = max(limits.flight_s, DEFAULT_MAX_DURATION_S)
+    else:
+        wind_s = sim_cfg.max_duration_s
+        if sim_cfg.max_duration_s < limits.flight_s:
+            _log.warning(
+                "simulation.max_duration_s (%g s) is shorter than the phase limits of this plan allow "
+                "(%.0f s for a %.0f s plan): the flight may end as timeout; leave it out to derive it",
+                sim_cfg.max_duration_s,
+                limits.flight_s,
+                plan.duration,
+            )
+    wind = Wind.from_config(mission.wind, 1.0 / sim_cfg.plant_rate_hz, wind_s, mission.altitude.desired_m)
+    tracker = Tracker(model_params, ctrl, use_ekf=use_ekf)  # the controller's belief of the vehicle
+    observer = DisturbanceObserver(tracker)
 
     sim = Simulator(
         params,
@@ -232,9 +351,10 @@ def fly_mission(
         observer=observer,
         progress=None if progress is None else (lambda s: progress(s.phase, s.t, total)),
         progress_interval_s=0.2,
+        plant_params=plant_params,
     )
 
-    mpc_ctrl = MpcOffboard(NMPC(params, ctrl), observer, use_ekf) if use_mpc else None
+    mpc_ctrl = MpcOffboard(tracker) if use_mpc else None
     if mpc_ctrl is not None:
         hover_ctrl: Any = mpc_ctrl.track(
             HoverReference((float(start[0]), float(start[1]), float(start[2])), yaw0), 0.0
@@ -242,8 +362,8 @@ def fly_mission(
     else:
         hover_ctrl = PositionOffboard(params, start)
 
-    sim.run_phase("ground", Idle(1.0))
-    sim.run_phase("takeoff", Takeoff(height_m=takeoff_h, max_duration_s=60.0))
+    sim.run_phase("ground", Idle(GROUND_S))
+    sim.run_phase("takeoff", Takeoff(height_m=takeoff_h, max_duration_s=limits.takeoff_s))
     if not sim.finished:
         sim.run_phase(
             "handover",
@@ -251,8 +371,10 @@ def fly_mission(
                 hover_ctrl,
                 # settled at the plan's start, or after 10 s in any case (a controller
                 # without force feed-forward keeps a steady offset in wind)
-                until=lambda s: (s.phase_time > 2.0 and _within(s, start, 0.05, 0.1)) or s.phase_time > 10.0,
-                max_duration_s=30.0,
+                until=lambda s: (
+                    (s.phase_time > 2.0 and _within(s, start, 0.05, 0.1)) or s.phase_time > HANDOVER_SETTLE_S
+                ),
+                max_duration_s=limits.handover_s,
             ),
         )
     if not sim.finished:
@@ -262,16 +384,18 @@ def fly_mission(
             if mpc_ctrl is not None
             else PositionOffboard(params, lambda t: _plan_reference(plan, t - t0))
         )
+        if sim_cfg.link_loss_s is not None:
+            follow_ctrl = _LinkLoss(follow_ctrl, t0 + sim_cfg.link_loss_s)
         sim.run_phase(
             "follow",
             Offboard(
                 follow_ctrl,
                 until=lambda s: s.t - t0 >= plan.duration and _within(s, end, 0.3, 0.3),
-                max_duration_s=plan.duration + 20.0,
+                max_duration_s=limits.follow_s,
             ),
         )
     if not sim.finished:
-        sim.run_phase("land", Land(xy=land_xy, max_duration_s=60.0))
+        sim.run_phase("land", Land(xy=land_xy, max_duration_s=limits.land_s))
     return sim.finish()
 
 
@@ -344,7 +468,9 @@ def run_fly(
         if plan.waypoints.shape != wp.shape or not np.allclose(plan.waypoints, wp, atol=1.0):
             raise InputError(f"{plan_path}: the plan's waypoints do not match the mission's")
     else:
-        plan = require_ok(plan_mission(mission, terrain, progress=plan_progress), out)
+        # terrain.planning: plan on a degraded copy, fly over the original
+        plan_terrain = planning_terrain(mission, terrain)
+        plan = require_ok(plan_mission(mission, plan_terrain, progress=plan_progress), out)
     files = plan.write(out)
     log = fly_mission(mission, plan, terrain, progress=progress)
     summary = flight_summary(mission, plan, log)
@@ -373,8 +499,12 @@ POLYNOMIAL_TEST = {
 """Mission settings of the polynomial test: flat ground, 4 m/s east wind, light turbulence."""
 
 
-def polynomial_test(use_ekf: bool = True) -> tuple[FlightLog, Any]:
+def polynomial_test(
+    use_ekf: bool = True, vehicle: str | dict[str, Any] | None = None
+) -> tuple[FlightLog, Any]:
     """Fly the paper's polynomial path with sharp corners under 4 m/s wind (Sec. 5.3).
+
+    ``vehicle`` is a mission file's ``vehicle`` entry (default ``friends-hexacopter``).
 
     Returns
     -------
@@ -384,7 +514,9 @@ def polynomial_test(use_ekf: bool = True) -> tuple[FlightLog, Any]:
     from terrainflight.config import mission_from_dict
     from terrainflight.control.references import PolynomialReference
 
-    mission = mission_from_dict(POLYNOMIAL_TEST)
+    mission = mission_from_dict(
+        POLYNOMIAL_TEST if vehicle is None else {**POLYNOMIAL_TEST, "vehicle": vehicle}
+    )
     reference = PolynomialReference.paper_test(height_m=mission.altitude.desired_m)
     log = fly_mission(mission, reference, load_terrain(mission), use_ekf=use_ekf)
     return log, reference

@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from terrainflight.errors import InputError
@@ -89,12 +90,38 @@ class MpcLimits(BaseModel):
         return self
 
 
+class Rotor(BaseModel):
+    """One rotor of a multirotor: where it sits and which way it spins."""
+
+    model_config = _FROZEN
+    x_m: float = Field(description="position along body x (forward) from the centre of mass [m]")
+    y_m: float = Field(description="position along body y (left) from the centre of mass [m]")
+    spin: Literal[1, -1] = Field(description="+1 counter-clockwise, -1 clockwise, seen from above")
+
+
+AirframeLayout = Literal["quad_x", "quad_plus", "hexa_x", "hexa_plus", "octa_x", "octa_plus"]
+
+
 class Airframe(BaseModel):
-    """Physical parameters of an X-hexarotor (Eq. 1-2)."""
+    """Physical parameters of a multirotor with any number of rotors (Eq. 1-2).
+
+    The rotors are given either by a named ``layout`` and ``arm_length_m``
+    (:data:`~terrainflight.vehicles.airframes.LAYOUTS`) or one by one in ``rotors``
+    (then ``layout`` and ``arm_length_m`` are left out). Maximum thrust, hover thrust
+    and hover rotor speed follow from these figures (see :class:`VehicleParams`).
+    """
 
     model_config = _FROZEN
     mass_kg: float = Field(gt=0, description="total mass [kg]")
-    arm_length_m: float = Field(gt=0, description="rotor distance from the centre of mass [m]")
+    layout: AirframeLayout | None = Field(
+        "hexa_x", description="named rotor layout; null when 'rotors' lists them one by one"
+    )
+    arm_length_m: float | None = Field(
+        None, gt=0, description="rotor distance from the centre of mass of a named layout [m]"
+    )
+    rotors: tuple[Rotor, ...] | None = Field(
+        None, description="rotor positions and spins instead of a named layout (at least 4)"
+    )
     thrust_constant: float = Field(gt=0, description="rotor thrust constant k_n [N s^2/rad^2]")
     moment_constant_m: float = Field(gt=0, description="yaw moment per newton of thrust [m]")
     inertia_kgm2: Vec3 = Field(description="principal moments of inertia Jxx, Jyy, Jzz [kg m^2]")
@@ -103,14 +130,53 @@ class Airframe(BaseModel):
     rotor_speed_max: float = Field(gt=0, description="maximum rotor speed [rad/s]")
     radius_m: float = Field(gt=0, description="horizontal radius of the vehicle incl. props [m]")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _rotors_replace_layout(cls, data: Any) -> Any:
+        # rotors given one by one: the default layout does not apply
+        if isinstance(data, Mapping) and data.get("rotors") is not None and "layout" not in data:
+            data = {**data, "layout": None}
+        return data
+
     @model_validator(mode="after")
-    def _can_hover(self) -> Airframe:
-        t_max = 6 * self.thrust_constant * self.rotor_speed_max**2
+    def _geometry_and_hover(self) -> Airframe:
+        from terrainflight.vehicles.airframes import allocation_matrix
+
+        if self.rotors is not None:
+            if self.layout is not None or self.arm_length_m is not None:
+                raise ValueError("give either 'rotors' or 'layout' with 'arm_length_m', not both")
+            if len(self.rotors) < 4:
+                raise ValueError(f"'rotors' lists {len(self.rotors)} rotors; a multirotor needs at least 4")
+        elif self.layout is None or self.arm_length_m is None:
+            raise ValueError("give 'layout' and 'arm_length_m', or 'rotors'")
+        if np.linalg.matrix_rank(allocation_matrix(self)) < 4:
+            raise ValueError("the rotors cannot produce thrust, roll, pitch and yaw independently")
+        t_max = self.rotor_count * self.thrust_constant * self.rotor_speed_max**2
         if t_max <= self.mass_kg * GRAVITY:
             raise ValueError(
                 f"maximum thrust {t_max:.1f} N does not exceed weight {self.mass_kg * GRAVITY:.1f} N"
             )
         return self
+
+    @property
+    def rotor_count(self) -> int:
+        """Number of rotors."""
+        if self.rotors is not None:
+            return len(self.rotors)
+        from terrainflight.vehicles.airframes import LAYOUTS
+
+        assert self.layout is not None
+        return LAYOUTS[self.layout][0]
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Collective thrust with every rotor at maximum speed [N]."""
+        return self.rotor_count * self.thrust_constant * self.rotor_speed_max**2
+
+
+THRUST_USABLE_FRACTION = 0.85
+"""Share of the maximum thrust the NMPC and the planner may ask for; the rest stays for
+the attitude loop's torques [-]. Their ``thrust_max_mps2`` limits are capped by it."""
 
 
 class VehicleParams(BaseModel):
@@ -126,23 +192,60 @@ class VehicleParams(BaseModel):
     planner_limits: PlannerLimits = PlannerLimits()
     mpc_limits: MpcLimits = MpcLimits()
 
+    @model_validator(mode="after")
+    def _thrust_limits_within_the_airframe(self) -> VehicleParams:
+        # the controller's thrust caps are tuning choices [m/s^2]; the airframe sets the
+        # ceiling: a cap beyond what the rotors give (with room for torques) is lowered to it
+        usable = THRUST_USABLE_FRACTION * self.max_thrust_mps2
+        if usable <= GRAVITY * 1.05:
+            raise ValueError(
+                f"the airframe gives at most {self.max_thrust_mps2:.2f} m/s^2 of thrust; "
+                f"{THRUST_USABLE_FRACTION:.0%} of it ({usable:.2f} m/s^2) leaves no margin above hover"
+            )
+        for name in ("planner_limits", "mpc_limits"):
+            lim = getattr(self, name)
+            if lim.thrust_max_mps2 <= usable:
+                continue
+            if "thrust_max_mps2" in lim.model_fields_set:
+                raise ValueError(
+                    f"{name}.thrust_max_mps2 {lim.thrust_max_mps2:g} m/s^2 exceeds what the airframe gives: "
+                    f"{THRUST_USABLE_FRACTION:.0%} of its {self.max_thrust_mps2:.2f} m/s^2 = {usable:.2f} m/s^2"
+                )
+            # the default cap, lowered to the airframe's: still "not set" (a dump leaves it out,
+            # so the vehicle re-derives it when its airframe changes)
+            lowered = type(lim).model_construct(
+                lim.model_fields_set, **{**dict(lim), "thrust_max_mps2": usable}
+            )
+            object.__setattr__(self, name, lowered)
+        return self
+
     @property
     def hover_rotor_speed(self) -> float:
-        """Rotor speed at which six rotors carry the weight [rad/s]."""
+        """Rotor speed at which the rotors, sharing equally, carry the weight [rad/s]."""
         af = self.airframe
-        return math.sqrt(af.mass_kg * GRAVITY / (6 * af.thrust_constant))
+        return math.sqrt(af.mass_kg * GRAVITY / (af.rotor_count * af.thrust_constant))
+
+    @property
+    def hover_thrust_fraction(self) -> float:
+        """Share of the maximum thrust that carries the weight, 0..1 [-].
+
+        With the normalized thrust linear in thrust (0 at rest, 1 with all rotors at
+        maximum speed) this is the normalized thrust that hovers (PX4 ``MPC_THR_HOVER``).
+        """
+        return GRAVITY / self.max_thrust_mps2
 
     @property
     def max_thrust_mps2(self) -> float:
         """Normalized thrust with all rotors at maximum speed [m/s^2]."""
         af = self.airframe
-        return 6 * af.thrust_constant * af.rotor_speed_max**2 / af.mass_kg
+        return af.max_thrust_n / af.mass_kg
 
 
 FRIENDS_HEXACOPTER = VehicleParams(
     name="friends-hexacopter",
     airframe=Airframe(
         mass_kg=2.02,
+        layout="hexa_x",
         arm_length_m=0.25,
         thrust_constant=8.54858e-6,
         moment_constant_m=0.06,
@@ -182,7 +285,44 @@ FRIENDS_PAPER = FRIENDS_HEXACOPTER.model_copy(
     }
 )
 
-PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER)}
+X500_QUAD = VehicleParams(
+    name="x500-quad",
+    # PX4's Holybro X500 simulation model (PX4-gazebo-models, models/x500_base/model.sdf and
+    # models/x500/model.sdf): base_link mass 2.0 kg and inertia (0.0216667, 0.0216667, 0.04)
+    # kg m^2; rotors at (+-0.174, +-0.174) m, rotor_0 front right and rotor_1 back left
+    # counter-clockwise, rotor_2 front left and rotor_3 back right clockwise; motorConstant
+    # 8.54858e-06, momentConstant 0.016, maxRotVelocity 1000 rad/s, timeConstantUp 0.0125 s.
+    # Lumped drag from rotorDragCoefficient 8.06428e-05 at the hover rotor speed (757 rad/s):
+    # 8.06428e-05 / (8.54858e-06 * 757) = 0.0125 s/m. Radius: arm 0.246 m + 13-inch prop.
+    airframe=Airframe(
+        mass_kg=2.0,
+        rotors=(
+            Rotor(x_m=0.174, y_m=-0.174, spin=1),
+            Rotor(x_m=-0.174, y_m=0.174, spin=1),
+            Rotor(x_m=0.174, y_m=0.174, spin=-1),
+            Rotor(x_m=-0.174, y_m=-0.174, spin=-1),
+        ),
+        thrust_constant=8.54858e-6,
+        moment_constant_m=0.016,
+        inertia_kgm2=(0.0216667, 0.0216667, 0.04),
+        drag_coefficient=0.0125,
+        motor_time_constant_s=0.0125,
+        rotor_speed_max=1000.0,
+        radius_m=0.42,
+    ),
+    # identified from the simulated autopilot + plant of this airframe as the hexacopter's
+    # were (60 s of random steps, seed 1; VAF 0.971-0.994; tests/test_identified_preset.py
+    # repeats it); yaw gains 1 for the same reason. Yaw is slower than the hexacopter's:
+    # the smaller moment constant leaves less yaw torque.
+    planner_attitude=SecondOrderAttitude(
+        K=(0.987, 0.996, 1.0),
+        omega=(11.85, 11.54, 4.72),
+        xi=(0.790, 0.902, 0.766),
+    ),
+    mpc_attitude=FirstOrderAttitude(K=(1.025, 1.037, 1.0), tau=(0.147, 0.169, 0.388)),
+)
+
+PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER, X500_QUAD)}
 
 
 def _deep_update(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
@@ -195,15 +335,30 @@ def _deep_update(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
-def resolve_vehicle(spec: str | Mapping[str, Any]) -> VehicleParams:
+def vehicle_overrides(params: VehicleParams) -> dict[str, Any]:
+    """What a vehicle sets itself, as a mapping that :func:`resolve_vehicle` takes.
+
+    Values derived from others (a thrust cap lowered to the airframe's) are left out, so
+    that a vehicle built on this one derives them again from its own airframe.
+    """
+    return params.model_dump(exclude_unset=True)
+
+
+def resolve_vehicle(
+    spec: str | Mapping[str, Any], base_dir: str | Path | None = None, *, _seen: tuple[Path, ...] = ()
+) -> VehicleParams:
     """Turn a mission-file ``vehicle`` entry into parameters.
 
     Parameters
     ----------
     spec : str or mapping
-        A preset name, or a mapping ``{preset: NAME, <group>: {<field>: value}}``
-        whose entries override the preset's (``preset`` defaults to
-        ``friends-hexacopter``).
+        A preset name; or a mapping ``{preset: NAME, <group>: {<field>: value}}`` whose
+        entries override the preset's (``preset`` defaults to ``friends-hexacopter``);
+        or ``{file: VEHICLE.yaml, <group>: {...}}``, the vehicle of a file (which may
+        itself name a preset or another file) with overrides. Overrides merge field by
+        field into groups; a list (e.g. ``rotors``, ``K``) replaces the base's whole.
+    base_dir : path, optional
+        Folder a relative ``file`` is taken from (default the working directory).
 
     Returns
     -------
@@ -213,33 +368,55 @@ def resolve_vehicle(spec: str | Mapping[str, Any]) -> VehicleParams:
     ------
     ValueError
         Unknown preset or invalid override (pydantic's message names the field).
+    InputError
+        A vehicle file that is missing or invalid, naming the file.
     """
     if isinstance(spec, str):
         if spec not in PRESETS:
             raise ValueError(f"unknown vehicle preset {spec!r}; known: {', '.join(sorted(PRESETS))}")
         return PRESETS[spec]
     over = dict(spec)
-    preset = over.pop("preset", FRIENDS_HEXACOPTER.name)
-    if preset not in PRESETS:
-        raise ValueError(f"unknown vehicle preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
-    base = PRESETS[preset].model_dump()
-    merged = _deep_update(base, over)
+    if "file" in over:
+        if "preset" in over:
+            raise ValueError("give either 'preset' or 'file' as the base of a vehicle, not both")
+        file = over.pop("file")
+        if not isinstance(file, (str, Path)):
+            raise ValueError("'file' must be the path of a vehicle YAML file")
+        path = Path(file).expanduser()
+        if not path.is_absolute():
+            path = Path(base_dir if base_dir is not None else Path.cwd()) / path
+        base_params = load_vehicle_file(path, _seen=_seen)
+        base_name = base_params.name
+    else:
+        preset = over.pop("preset", FRIENDS_HEXACOPTER.name)
+        if preset not in PRESETS:
+            raise ValueError(f"unknown vehicle preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
+        base_params = PRESETS[preset]
+        base_name = preset
+    merged = _deep_update(vehicle_overrides(base_params), over)
     if "name" not in over:
-        merged["name"] = f"{preset} (modified)" if over else preset
+        merged["name"] = f"{base_name} (modified)" if over else base_name
     return VehicleParams.model_validate(merged)
 
 
-def load_vehicle_file(path: str | Path) -> VehicleParams:
+def load_vehicle_file(path: str | Path, *, _seen: tuple[Path, ...] = ()) -> VehicleParams:
     """Load a vehicle parameter YAML file (as written by ``terrainflight identify``).
+
+    The file holds a ``vehicle`` mapping as a mission file does (or that mapping under a
+    top-level ``vehicle:`` key); a relative ``file`` inside it is taken from the file's folder.
 
     Raises
     ------
     InputError
-        Missing file or invalid content, naming the file and the field.
+        Missing file, invalid content or a file that includes itself, naming the file
+        and the field.
     """
     import yaml
 
     path = Path(path)
+    key = path.resolve()
+    if key in _seen:
+        raise InputError(f"{path}: vehicle files include each other in a loop")
     try:
         data = yaml.safe_load(path.read_text())
     except FileNotFoundError:
@@ -248,8 +425,14 @@ def load_vehicle_file(path: str | Path) -> VehicleParams:
         raise InputError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(data, Mapping):
         raise InputError(f"{path}: expected a mapping of vehicle parameters")
-    data = dict(data.get("vehicle", data))
+    data = data.get("vehicle", data)
+    if isinstance(data, str):
+        data = {"preset": data}
+    if not isinstance(data, Mapping):
+        raise InputError(f"{path}: expected a mapping of vehicle parameters")
     try:
-        return resolve_vehicle(data)
+        return resolve_vehicle(dict(data), path.parent, _seen=(*_seen, key))
+    except InputError:
+        raise
     except ValueError as exc:
         raise InputError(f"{path}: {exc}") from None
