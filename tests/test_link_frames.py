@@ -12,7 +12,7 @@ from terrainflight.link.frames import (
     attitude_setpoint_euler,
     attitude_setpoint_quat,
     enu_to_ned,
-    euler_enu_to_ned,
+    euler_enu_flu_to_ned_frd,
     flu_to_frd,
     ned_to_enu,
     normalized_to_thrust,
@@ -75,7 +75,7 @@ def test_round_trips_on_random_attitudes() -> None:
         np.testing.assert_allclose(quat_ned_frd_to_enu_flu(quat_enu_flu_to_ned_frd(q)), q, atol=1e-12)
         np.testing.assert_allclose(attitude_setpoint_euler(attitude_setpoint_quat(*eta)), eta, atol=1e-9)
         np.testing.assert_allclose(
-            quat_to_euler(attitude_setpoint_quat(*eta)), euler_enu_to_ned(eta), atol=1e-9
+            quat_to_euler(attitude_setpoint_quat(*eta)), euler_enu_flu_to_ned_frd(eta), atol=1e-9
         )
 
 

@@ -24,10 +24,11 @@ clearance surface under ``min_m - margin``, tracking error over a limit, the
 vehicle leaving OFFBOARD, Ctrl-C) switch the vehicle to AUTO.LOITER and end the
 flight as ``aborted`` with the reason logged.
 
-The tracker is the project's one EKF + NMPC wiring
-(:class:`~terrainflight.app.mission.MpcOffboard` with its
-:class:`~terrainflight.app.mission.DisturbanceObserver`), reached through
-:class:`TrackerAdapter` so that the public ``Tracker`` can replace it in one place.
+The tracker is the project's one EKF + NMPC wiring, the public
+:class:`~terrainflight.control.tracker.Tracker`, built from the plan's mission
+(vehicle, controller settings) and run on the vehicle's clock. Its EKF starts
+when OFFBOARD is accepted: before that the autopilot flies its own commands,
+which the bridge does not know.
 
 Frames: the plan's local ENU frame; the vehicle's local NED origin is placed
 in it from ``HOME_POSITION`` (horizontal position from latitude/longitude
@@ -51,20 +52,18 @@ from typing import Any, Literal
 
 import numpy as np
 
-from terrainflight.app.mission import DisturbanceObserver, MpcOffboard
 from terrainflight.config import Mission, mission_from_dict
-from terrainflight.control.ekf import DisturbanceEKF
-from terrainflight.control.nmpc import NMPC, HoverReference, Reference
+from terrainflight.control.nmpc import HoverReference, Reference
+from terrainflight.control.tracker import Measurement, Setpoint, Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.io.results import TerrainGrid, load_results
-from terrainflight.link.frames import attitude_setpoint_quat, thrust_to_normalized
+from terrainflight.link.frames import thrust_to_normalized
 from terrainflight.link.geo import LocalGeo
 from terrainflight.link.px4 import LAND, LOITER, OFFBOARD, MainMode, mavlink
 from terrainflight.link.vehicle import VehicleLink, enu_state
 from terrainflight.planning.plan import Plan
-from terrainflight.sim.autopilot import Mode, OffboardSetpoint, StateEstimate
+from terrainflight.sim.autopilot import StateEstimate
 from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, PhaseRecord
-from terrainflight.sim.simulator import AttitudeCommand
 from terrainflight.vehicles.dynamics import PLANNER_STATE
 
 M = mavlink
@@ -116,34 +115,6 @@ class Abort(Exception):
     def __init__(self, reason: str, hold: bool = True) -> None:
         super().__init__(reason)
         self.hold = hold
-
-
-class TrackerAdapter:
-    """The project's EKF + NMPC wiring behind the small interface the bridge needs.
-
-    ``track(reference, t0)`` sets what to follow (time 0 of the reference at
-    vehicle time ``t0``); ``update(t, est)`` returns the setpoint and feeds the
-    command back to the EKF as the simulator's observer call does.
-    """
-
-    def __init__(self, mission: Mission) -> None:
-        params = mission.vehicle_params()
-        ctrl = mission.controller
-        self.observer = DisturbanceObserver(DisturbanceEKF(params, ctrl.ekf, jit=ctrl.jit))
-        self.mpc = MpcOffboard(NMPC(params, ctrl), self.observer, ctrl.use_ekf)
-
-    def track(self, reference: Reference, t0: float) -> None:
-        """Follow ``reference`` from vehicle time ``t0`` [s]."""
-        self.mpc.track(reference, t0)
-
-    def update(self, t: float, est: StateEstimate) -> OffboardSetpoint:
-        """One control step at vehicle time ``t`` [s] on the estimate ``est``."""
-        sp = self.mpc(t, est)
-        assert sp.thrust_mps2 is not None
-        self.observer(
-            t, est, AttitudeCommand(sp.thrust_mps2, np.array([sp.roll, sp.pitch, sp.yaw]), Mode.OFFBOARD)
-        )
-        return sp
 
 
 class _Timing:
@@ -227,7 +198,7 @@ class OffboardBridge:
         self.origin = np.zeros(3)
         self.hover_thrust = math.nan
         self.hover_source = ""
-        self.tracker: TrackerAdapter | None = None
+        self.tracker: Tracker | None = None
         self.rows: list[dict[str, float]] = []
         self.row_phase: list[str] = []
         self.row_mode: list[str] = []
@@ -374,7 +345,7 @@ class OffboardBridge:
 
     # ------------------------------------------------------------------ logging
     def _row(
-        self, phase: str, est: StateEstimate | None, sp: OffboardSetpoint | None, extra: dict[str, float]
+        self, phase: str, est: StateEstimate | None, sp: Setpoint | None, extra: dict[str, float]
     ) -> None:
         nan = math.nan
         row: dict[str, float] = dict.fromkeys((c for c, _, _ in LOG_COLUMNS), nan)
@@ -390,14 +361,13 @@ class OffboardBridge:
         ls = self.link.landed_state if self.link is not None else None
         row["airborne"] = nan if ls is None else (1.0 if ls in FLYING_STATES else 0.0)
         if sp is not None:
-            if sp.reference is not None:
-                row.update(zip(("x_ref", "y_ref", "z_ref"), sp.reference, strict=True))
-            if sp.force_estimate is not None:
-                row.update(zip(("fx_est", "fy_est", "fz_est"), sp.force_estimate, strict=True))
-            row["thrust_cmd"] = nan if sp.thrust_mps2 is None else sp.thrust_mps2
+            row.update(zip(("x_ref", "y_ref", "z_ref"), sp.reference_position, strict=True))
+            row.update(zip(("fx_est", "fy_est", "fz_est"), sp.force_estimate, strict=True))
+            row["thrust_cmd"] = sp.thrust_mps2
             row["roll_cmd"], row["pitch_cmd"], row["yaw_cmd"] = sp.roll, sp.pitch, sp.yaw
-            row["solve_time_ms"] = nan if sp.solve_time_s is None else 1e3 * sp.solve_time_s
+            row["solve_time_ms"] = 1e3 * sp.solve_time_s
             row["controller_ok"] = 1.0 if sp.ok else 0.0
+            extra = {"mpc_qp_iterations": float(sp.qp_iterations), **extra}
         row.update(extra)
         self.rows.append(row)
         self.row_phase.append(phase)
@@ -519,12 +489,9 @@ class OffboardBridge:
             att = link.attitude()
             assert att is not None
             last_t = att[0]
-            sp = tracker.update(est.t, est)
-            assert sp.thrust_mps2 is not None
+            sp = tracker.update(est.t, Measurement.from_quaternion(est.p, est.v, est.q))
             thrust = thrust_to_normalized(sp.thrust_mps2, self.hover_thrust)
-            link.send_attitude_target(
-                round(att[0] * 1000), attitude_setpoint_quat(sp.roll, sp.pitch, sp.yaw), thrust
-            )
+            link.send_attitude_target(round(att[0] * 1000), sp.quaternion_ned_frd(), thrust)
             compute = time.monotonic() - step0
             self.timing.tick(est.t if cfg.clock == "vehicle" else step0, compute)
             self._row(phase, est, sp, {"thrust_normalized": thrust, "step_time_ms": 1e3 * compute})
@@ -541,7 +508,10 @@ class OffboardBridge:
         cfg, link = self.config, self.link
         assert link is not None
         self.say("building the tracker (EKF + NMPC)")
-        self.tracker = TrackerAdapter(self.mission)
+        from terrainflight.app.mission import mismatched_params
+
+        # the controller's belief of the vehicle, as in the in-process flight
+        self.tracker = Tracker(mismatched_params(self.mission)[1], self.mission.controller)
         try:
             if link.landed_state in FLYING_STATES:
                 self._event("mavlink", "vehicle already flying: starting from hover")
@@ -564,6 +534,7 @@ class OffboardBridge:
                 raise Abort(f"the vehicle refused OFFBOARD (result {r})")
             self._event("mavlink", "OFFBOARD accepted")
             self._in_offboard, self._offboard_wall = True, time.monotonic()
+            self.tracker.reset_estimator()  # from now on the vehicle flies the tracker's commands
             start = self.start
             settle: list[float] = []
 

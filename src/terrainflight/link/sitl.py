@@ -53,7 +53,7 @@ from terrainflight.config import Mission
 from terrainflight.link.frames import (
     attitude_setpoint_euler,
     enu_to_ned,
-    euler_enu_to_ned,
+    euler_enu_flu_to_ned_frd,
     flu_to_frd,
     quat_enu_flu_to_ned_frd,
 )
@@ -163,7 +163,9 @@ class SitlVehicle:
     ) -> None:
         self.config = config
         self.say = log or (lambda line: print(f"sitl: {line}", file=sys.stderr, flush=True))
-        params = mission.vehicle_params()
+        from terrainflight.app.mission import mismatched_params
+
+        params = mismatched_params(mission)[0]  # the plant: with simulation.mismatch applied
         wp = terrain.waypoints_local
         if config.start_xy is not None:
             start = (float(config.start_xy[0]), float(config.start_xy[1]))
@@ -377,7 +379,7 @@ class SitlVehicle:
                 )
             elif name == "GLOBAL_POSITION_INT":
                 lon, lat = self.geo.to_lonlat(float(est.p[0]), float(est.p[1]))
-                yaw_ned = euler_enu_to_ned(est.eta)[2]
+                yaw_ned = euler_enu_flu_to_ned_frd(est.eta)[2]
                 self._send(
                     "global_position_int_send",
                     ms,
