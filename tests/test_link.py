@@ -462,3 +462,31 @@ def test_demo_sized_mission_over_udp_tracks_within_twice_the_in_process_flight(t
             env=_env(),
         )
         assert res.returncode == 0, res.stderr[-2000:]
+
+
+# --------------------------------------------------------------------------- #
+# bad input: one line, exit 2, nothing written
+# --------------------------------------------------------------------------- #
+def test_bad_input_is_one_line_and_exit_2(flat_files: tuple[Path, Path], tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from terrainflight.app.cli import app
+
+    mission_path, plan_dir = flat_files
+    runner = CliRunner()
+    cases = [
+        (
+            ["offboard", str(tmp_path / "nope"), "--out", str(tmp_path / "o1")],
+            "folder or plan file not found",
+        ),
+        (["offboard", str(plan_dir), "--out", str(tmp_path / "o2"), "--end", "crash"], "--end"),
+        (["offboard", str(plan_dir), "--out", str(tmp_path / "o3"), "--connect", "bogus:xyz"], "bogus:xyz"),
+        (["sitl", str(mission_path), "--out", str(tmp_path / "o4"), "--start", "3;4"], "--start"),
+        (["sitl", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "o5")], "missing.yaml"),
+    ]
+    for args, needle in cases:
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        lines = [line for line in res.output.strip().splitlines() if line]
+        assert len(lines) == 1 and lines[0].startswith("terrainflight: error:") and needle in lines[0], lines
+        assert not any(tmp_path.glob("o*/flight.json"))

@@ -668,6 +668,8 @@ def load_flight_plan(source: str | Path) -> tuple[Plan, Mission, TerrainGrid, Lo
         Missing files, a plan that is not ``ok``, no ``terrain.npz``, no mission in ``plan.json``.
     """
     path = Path(source)
+    if not path.exists():
+        raise InputError(f"{path}: folder or plan file not found")
     folder = path if path.is_dir() else path.parent
     res = load_results(folder)
     plan = Plan.load(folder)
