@@ -44,7 +44,6 @@ async def _connect(port: int) -> tuple[Any, Any]:
     return mav, system
 
 
-@pytest.mark.slow
 def test_mavsdk_receives_telemetry_arms_and_takes_off(flat_files: tuple[Path, Path], tmp_path: Path) -> None:
     mission_path, _ = flat_files
     port = free_port()
