@@ -388,7 +388,7 @@ def campaign(
             scheduler=scheduler,
             workers=workers,
             resume=resume,
-            progress=None if not quiet else False,
+            progress=False if quiet else None,
         )
     )
     if quiet:

@@ -128,8 +128,8 @@ def measure(m: Mission, plan: Any, log: Any) -> dict[str, Any]:
     s = flight_summary(m, plan, log)
     air = log["airborne"] > 0.5
     height = log["z"] - log["terrain_z"]  # above the true terrain below the centre
-    rows = log.rows_in(["handover", "follow"]) & air
-    min_h = _finite_min(height[air])
+    rows = log.rows_in(["handover", "follow"]) & air  # terrain following, not take-off or landing
+    min_h = _finite_min(height[rows])
     min_c = _finite_min(log["agl"][rows])  # above the true footprint clearance surface
     crashed = log.exit_status is ExitStatus.CRASHED
     collision = crashed or (min_h is not None and min_h < 0.0)

@@ -66,13 +66,15 @@ def _client(scheduler: str | None, workers: int | None, processes: bool) -> tupl
     n = DEFAULT_WORKERS if workers is None else workers
     if n < 1:
         raise InputError(f"--workers: need at least 1 worker, got {n}")
+    # worker processes talk TCP on the loopback only; threads use the in-process transport
+    net = {"host": "127.0.0.1"} if processes else {}
     cluster = LocalCluster(
         n_workers=n,
         threads_per_worker=1,
         processes=processes,
-        host="127.0.0.1",
         dashboard_address=None,
         silence_logs=logging.ERROR,
+        **net,
     )
     return Client(cluster), cluster
 
@@ -120,11 +122,12 @@ def _save_plan(out: Path, key: str, res: dict[str, Any]) -> None:
 
 
 class _Display:
-    """A rich progress bar on an interactive stderr, a line per tenth otherwise."""
+    """A rich progress bar (done, failed, running, ETA), a line per tenth of the runs, or nothing."""
 
     def __init__(self, total: int, enabled: bool | None) -> None:
         self.total, self.done, self.failed, self.running = total, 0, 0, 0
         self.tty = sys.stderr.isatty() if enabled is None else enabled
+        self.lines = enabled is None and not self.tty
         self._next = max(1, total // 10)
         self.bar: Any = None
         if self.tty and total:
@@ -149,7 +152,7 @@ class _Display:
         self.done, self.failed, self.running = done, failed, running
         if self.bar is not None:
             self.bar.update(self.task, completed=done, failed=failed, running=running)
-        elif self.total and (done >= self._next or done == self.total) and self.tty is False and done:
+        elif self.lines and done and (done >= self._next or done == self.total):
             self._next = done + max(1, self.total // 10)
             print(f"campaign: {done}/{self.total} done, {failed} failed, {running} running", file=sys.stderr)
 
@@ -187,8 +190,8 @@ def run_campaign(
     processes : bool
         LocalCluster workers as processes (default) or threads of this process.
     progress : bool, optional
-        Rich progress bar (default: when stderr is a terminal); False prints a
-        line per tenth of the runs.
+        True: a rich progress bar; False: nothing; default a bar when stderr is
+        a terminal, else a line per tenth of the runs.
     summary : bool
         Write ``campaign.json``, ``report.html`` and the replay files at the end.
     on_result : callable, optional

@@ -16,10 +16,12 @@ each as a constant, a grid or a seeded distribution::
 
 :func:`load_campaign` validates it (one line naming the field on any error) and
 :meth:`CampaignSpec.runs` expands it into :class:`RunSpec` entries, each a
-complete mission (the base mission with the factors applied) and a seed. The
-expansion is deterministic: run ``i`` draws its factors from
-``numpy.random.default_rng([seed, i])``, so a run's mission does not depend on
-which runs came before it, on the order of execution or on the machine.
+complete mission (the base mission with the factors applied) and a seed:
+missions x grid cells x samples. The expansion is deterministic: sample ``k``
+of mission ``m`` draws its factors and its seed from
+``numpy.random.default_rng([seed, m, k])``, the same in every grid cell
+(common random numbers: two grid values are compared on the same winds, masses
+and DEM errors), and independent of the order of execution and of the machine.
 """
 
 from __future__ import annotations
@@ -413,10 +415,11 @@ class CampaignSpec:
         cells = list(product(*grids.values())) if grids else [()]
         out: list[RunSpec] = []
         i = 0
-        for mission_name, base in self.missions:
+        for m, (mission_name, base) in enumerate(self.missions):
             for cell in cells:
-                for _ in range(self.file.samples):
-                    rng = np.random.default_rng([self.file.seed, i])
+                for k in range(self.file.samples):
+                    # common random numbers: sample k of every grid cell draws the same values
+                    rng = np.random.default_rng([self.file.seed, m, k])
                     values: dict[str, Value] = dict(zip(grids, cell, strict=True))
                     for name in sorted(self.factors):
                         spec = self.factors[name]
@@ -494,7 +497,9 @@ def _check_factor(name: str, raw: Any, where: str) -> FactorSpec | Value:
     try:
         spec = FactorSpec.model_validate(raw)
     except ValidationError as exc:
-        raise InputError(format_validation_error(exc, where).replace(": (top level)", "")) from None
+        line = format_validation_error(exc, where)  # "<where>: <field>: <message>"
+        head, _, rest = line.partition(f"{where}: ")[2].partition(": ")
+        raise InputError(f"{where}: {rest}" if head == "(top level)" else f"{where}.{head}: {rest}") from None
     try:
         if spec.grid is not None:
             for k, v in enumerate(spec.grid):

@@ -710,7 +710,9 @@ class Autopilot:
             est.v,
             dt,
             vz_override,
-            integrate_z=self.mode is not Mode.TAKEOFF,
+            # the climb would wind the vertical integrator up; at the target height it must
+            # run, or a vehicle heavier than its parameters say never settles (mass mismatch)
+            integrate_z=self.mode is not Mode.TAKEOFF or self.p_sp[2] >= self._z_target,
         )
         self.q_sp = tuple(q)
         self.att_sp_euler = quat_to_euler(q)

@@ -1,0 +1,127 @@
+"""Campaigns on a real Dask LocalCluster: reproducible runs, errors recorded, kill and resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from terrainflight.campaign.run import plan_task, run_task
+from terrainflight.campaign.runner import run_campaign
+from terrainflight.campaign.spec import load_campaign
+from terrainflight.campaign.store import deterministic_columns
+
+REPO = Path(__file__).resolve().parents[1]
+
+# a short flight on flat ground (about 22 s simulated), interpreted (no compile), 200 Hz plant
+TINY = {
+    "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
+    "waypoints": {"crs": "local", "points": [[0, 0], [4, 0]]},
+    "controller": {"jit": False},
+    "simulation": {"plant_rate_hz": 200.0},
+}
+
+
+def _campaign(tmp_path: Path, name: str = "c.yaml", **over: object) -> Path:
+    doc = {
+        "name": "tiny",
+        "seed": 11,
+        "samples": 1,
+        "timeout_s": 300,
+        "missions": [{"name": "flat", "mission": TINY}],
+        "factors": {"wind_speed_mps": {"uniform": [0, 4]}, "wind_direction_deg": {"uniform": [0, 360]}},
+    }
+    doc.update(over)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def test_same_seed_same_flight(tmp_path: Path) -> None:
+    factors = {
+        "wind_speed_mps": {"uniform": [2, 4]},
+        "turbulence": "light",
+        "mass_scale": {"uniform": [0.9, 1.1]},
+        "seed": {"grid": [7, 8]},
+    }
+    runs = load_campaign(_campaign(tmp_path, factors=factors)).runs()
+    assert [r.seed for r in runs] == [7, 8]
+    plan = plan_task(runs[0].mission)
+    assert plan["status"] in ("optimal", "acceptable")
+    a = run_task({"run_id": runs[0].run_id, "mission": runs[0].mission}, plan, 300)
+    b = run_task({"run_id": runs[0].run_id, "mission": runs[0].mission}, plan, 300)
+    c = run_task({"run_id": runs[1].run_id, "mission": runs[1].mission}, plan, 300)
+    assert a["status"] == b["status"] == c["status"] == "ok"
+    same = [k for k in a if k not in ("wall_time_s", "real_time_factor", "worker")]
+    assert {k: a[k] for k in same} == {k: b[k] for k in same}
+    # another seed (another turbulence and sensor noise) flies differently
+    assert a["tracking_rms_m"] != c["tracking_rms_m"]
+
+
+def test_error_recorded_and_threads_equal_processes(tmp_path: Path) -> None:
+    # mass x6 exceeds the maximum thrust: that run raises in the worker, every time
+    path = _campaign(
+        tmp_path, factors={"wind_speed_mps": {"uniform": [0, 4]}, "mass_scale": {"grid": [1.0, 6.0]}}
+    )
+    threads = run_campaign(path, tmp_path / "threads", processes=False, workers=2, progress=False)
+    procs = run_campaign(path, tmp_path / "procs", processes=True, workers=2, progress=False, summary=False)
+    t = threads.table
+    rows = {r["f_mass_scale"]: r for r in t.to_pylist()}
+    assert rows[1.0]["status"] == "ok" and rows[1.0]["success"]
+    bad = rows[6.0]
+    assert bad["status"] == "error" and bad["attempts"] == 2  # retried once
+    assert "maximum thrust" in bad["error"] and "maximum thrust" in bad["first_error"]
+    cols = deterministic_columns(t)
+    assert t.select(cols).equals(procs.table.select(cols))
+    # the summary counts the error and lists it with its replay command
+    summary = threads.summary
+    assert summary["errors"]["error"] == 1 and summary["success"]["count"] == 1
+    assert summary["failed_runs"][0]["run_id"] == bad["run_id"]
+    assert (tmp_path / "threads" / "replay" / f"{bad['run_id']}.yaml").is_file()
+    assert (tmp_path / "threads" / "report.html").stat().st_size > 10_000  # with its figures
+    assert pq.read_table(tmp_path / "procs" / "results.parquet").num_rows == 2
+
+
+def test_kill_and_resume_runs_each_once(tmp_path: Path) -> None:
+    path = _campaign(tmp_path, samples=4)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "terrainflight", "campaign", str(path), "--out", str(out), "--workers", "1"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    parts = out / "results" / "parts"
+    try:
+        deadline = time.monotonic() + 400
+        while (
+            time.monotonic() < deadline and len(list(parts.glob("r*.parquet")) if parts.is_dir() else []) < 1
+        ):
+            assert proc.poll() is None, "the campaign ended before it could be killed"
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the campaign and its workers, hard
+        proc.wait()
+    before = {p.name: p.read_bytes() for p in parts.glob("r*.parquet")}
+    assert 1 <= len(before) < 4
+    assert not list(parts.glob(".*tmp"))  # no half-written part left behind ... or a harmless temp name
+    res = run_campaign(path, out, resume=True, workers=2, progress=False, summary=False)
+    assert res.skipped == len(before) and res.ran == 4 - len(before)
+    ids = [r["run_id"] for r in res.table.to_pylist()]
+    assert ids == [f"r{i:05d}" for i in range(4)]  # every run exactly once
+    for name, data in before.items():
+        assert (parts / name).read_bytes() == data  # the finished runs were not run again
+    # a folder holding a campaign is not overwritten without --resume
+    from terrainflight.errors import InputError
+
+    with pytest.raises(InputError, match="--resume"):
+        run_campaign(path, out, workers=1, progress=False)
