@@ -4,7 +4,7 @@
 name: slovenia-lidar-leg
 terrain:
   dem: ../../shared/data/dem/slovenia_tm1_564_146_lidar_1m.tif
-  crop_margin_m: 30
+  crop_margin_m: 75        # room for a 30 m planning copy (at least 4 x 4 nodes)
 waypoints:
   crs: local                 # metres east/north of the DEM centre
   points: [[-20.0, -10.0], [10.0, 5.0]]

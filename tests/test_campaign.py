@@ -63,6 +63,19 @@ def test_same_seed_same_flight(tmp_path: Path) -> None:
     assert {k: a[k] for k in same} == {k: b[k] for k in same}
     # another seed (another turbulence and sensor noise) flies differently
     assert a["tracking_rms_m"] != c["tracking_rms_m"]
+    # the replay files fly the same flight through `terrainflight fly MISSION --plan PLAN`
+    from terrainflight.app.mission import run_fly
+    from terrainflight.campaign.run import measure
+    from terrainflight.campaign.summary import write_replay
+    from terrainflight.config import load_mission
+
+    for name, text in plan["files"].items():
+        (tmp_path / "plan" / name).parent.mkdir(exist_ok=True)
+        (tmp_path / "plan" / name).write_text(text)
+    mission = load_mission(write_replay(tmp_path, runs[0]))
+    fr = run_fly(mission, tmp_path / "replay", plan_path=tmp_path / "plan" / "plan.json", report=False)
+    again = measure(mission, fr.plan, fr.log)
+    assert {k: again[k] for k in again if k in same} == {k: a[k] for k in again if k in same}
 
 
 def test_error_recorded_and_threads_equal_processes(tmp_path: Path) -> None:
@@ -125,3 +138,47 @@ def test_kill_and_resume_runs_each_once(tmp_path: Path) -> None:
 
     with pytest.raises(InputError, match="--resume"):
         run_campaign(path, out, workers=1, progress=False)
+
+
+@pytest.mark.slow
+def test_link_loss_falls_back_to_hold(tmp_path: Path) -> None:
+    from terrainflight.app.mission import fly_mission
+    from terrainflight.config import mission_from_dict
+    from terrainflight.planning.mission import plan_mission
+    from terrainflight.terrain.dem import load_terrain
+
+    m = mission_from_dict({**TINY, "simulation": {**TINY["simulation"], "link_loss_s": 1.0}})
+    terrain = load_terrain(m)
+    log = fly_mission(m, plan_mission(m, terrain), terrain)
+    modes = [e for e in log.events if e["kind"] == "mode"]
+    assert any("offboard setpoint timeout" in e["detail"] for e in modes)
+    lost = next(e["t"] for e in modes if "offboard setpoint timeout" in e["detail"])
+    follow = next(p for p in log.phases if p.name == "follow")
+    # the autopilot notices within its 0.5 s timeout (plus one control step) of the loss
+    assert 1.0 + 0.5 - 1e-6 <= lost - follow.start <= 1.0 + 0.5 + 0.03
+    assert log.exit_status.value == "timeout"  # the plan's end is never reached; no crash
+
+
+@pytest.mark.slow
+def test_dead_worker_loses_no_result_on_a_scheduler_address(tmp_path: Path) -> None:
+    from distributed import Client, LocalCluster
+
+    path = _campaign(tmp_path, samples=3)
+    with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster:
+        with Client(cluster) as client:
+            pids = [w["pid"] for w in client.scheduler_info(n_workers=-1)["workers"].values()]
+        killed: list[int] = []
+
+        def kill_one(row: dict) -> None:
+            # after the first finished run, kill a worker process hard (its nanny starts a new one)
+            if not killed:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+
+        res = run_campaign(
+            path, tmp_path / "out", scheduler=cluster.scheduler_address, progress=False, on_result=kill_one
+        )
+    assert killed
+    rows = res.table.to_pylist()
+    assert [r["run_id"] for r in rows] == ["r00000", "r00001", "r00002"]
+    assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]

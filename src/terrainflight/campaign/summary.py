@@ -206,11 +206,18 @@ def _figures(
     return figs
 
 
+def varied_factors(spec: CampaignSpec) -> list[str]:
+    """The factors that vary (grids and distributions; not constants, not the seed)."""
+    return [
+        f for f in sorted(spec.factors) if f != "seed" and not isinstance(spec.factors[f], str | float | int)
+    ]
+
+
 def summarize(spec: CampaignSpec, table: pa.Table, out: Path) -> dict[str, Any]:
     """The content of ``campaign.json``."""
     rows = table.to_pylist()
     n = len(rows)
-    factors = [f for f in sorted(spec.factors) if f != "seed"]
+    factors = varied_factors(spec)
     grid = set(spec.grid_factors()) - {"seed"}
     flown = [r for r in rows if r["status"] == "ok"]
     doc: dict[str, Any] = {
@@ -375,7 +382,7 @@ def write_summary(
         if w["run_id"] in by_id:
             write_replay(out, by_id[w["run_id"]])
     rows = table.to_pylist()
-    factors = [f for f in sorted(spec.factors) if f != "seed"]
+    factors = varied_factors(spec)
     figs = _figures(rows, factors, set(spec.grid_factors()) - {"seed"}, out) if rows else []
     atomic_write_text(out / "campaign.json", json.dumps(doc, indent=2, default=float) + "\n")
     atomic_write_text(out / "report.html", _html(doc, figs))
