@@ -791,16 +791,16 @@ class NMPC:
             return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
         grid = times * self.config.rate_hz
         rows = np.rint(grid)
-        inside = times < t_end
-        if np.any(np.abs(grid - rows)[inside] > 1e-6) or (np.any(inside) and rows[inside].min() < 0):
+        # node times increase (held at the end): those before the end are a leading run
+        n_in = int(np.searchsorted(times, t_end, side="left"))
+        if n_in and (float(np.abs(grid[:n_in] - rows[:n_in]).max()) > 1e-6 or rows[0] < 0):
             return many(times)
+        lo, hi = (int(rows[0]), int(rows[n_in - 1])) if n_in else (0, 0)
         table = self._reference_table
-        lo = int(rows[inside].min()) if np.any(inside) else 0
-        hi = int(rows[inside].max()) if np.any(inside) else 0
         if table is None or table.ref is not ref or not (table.row0 <= lo and hi < table.row0 + table.n_grid):
             table = self._reference_table = self._tabulate(ref, t_end, lo)
         idx = rows.astype(np.intp) - table.row0
-        idx[~inside] = table.states.shape[0] - 1  # the end row (held after the end)
+        idx[n_in:] = table.states.shape[0] - 1  # the end row (held after the end)
         return table.states[idx], table.inputs[idx]
 
     def _tabulate(self, ref: Reference, t_end: float, row0: int) -> _ReferenceTable:
