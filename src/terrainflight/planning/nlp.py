@@ -237,6 +237,10 @@ class _Progress(ca.Callback):
         return [ca.DM(0)]
 
 
+EXPAND_MAX_NODES = 2000
+"""IPOPT: NLPs up to this many nodes have their mapped functions expanded to SX (a window of a
+survey has about 1 200); larger ones keep the graph of mapped calls, whose expansion time and
+memory grow with the nodes."""
 STEP_CHUNK_NODES = 25
 """IPOPT: nodes per step variable in a segment longer than :data:`STEP_CHUNK_MIN_NODES`; the
 step variables of one segment are tied by equalities (``segment_step`` rows). One step shared by
@@ -1035,8 +1039,21 @@ class TrajectoryPlanner:
             }
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:
+            # everything but the terrain is one function of (w, p, terrain rows): expanded to SX
+            # (straight-line code, evaluated as fast as the per-node SX build) up to
+            # EXPAND_MAX_NODES nodes, a graph of mapped calls above (expansion grows with the nodes)
+            hd_s = ca.MX.sym("hd", 6, M)
+            J_s, g_s, terms_s = assemble(hd_s)
+            expand = M <= EXPAND_MAX_NODES
+
+            def fn(name: str, ins: list[Any], outs: list[Any]) -> ca.Function:
+                f = ca.Function(name, ins, outs)
+                return f.expand() if expand else f
+
             hd = hc.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M): one cached NumPy evaluation
-            J, g, terms_e = assemble(hd)
+            J = fn("tf_f", [w, P, hd_s], [J_s])(w, P, hd)
+            g = fn("tf_g", [w, P, hd_s], [g_s])(w, P, hd)
+            terms_e = fn("tf_terms", [w, P, hd_s], [terms_s])(w, P, hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = {
                 "ipopt": {
@@ -1064,11 +1081,17 @@ class TrajectoryPlanner:
                 np.concatenate([xvar[0], idt[i_ss - 1], idt[i_ss]]),
                 np.concatenate([np.ones(NXV), np.ones(ss_rows.size), -np.ones(ss_rows.size)]),
             )
-            opts.update(
-                self._mapped_derivatives(
-                    nf, M, w, P, Z, XP, hd, PN, PG, J, g, zidx, xpidx, grow, keep, const, n_w, n_g
-                )
+            H_s, jac_s, grad_s, lam_f, lam_g = self._mapped_derivatives(
+                nf, M, w, P, Z, XP, hd_s, PN, PG, zidx, xpidx, grow, keep, const, n_w, n_g
             )
+            H = fn("tf_hess", [w, P, hd_s, lam_f, lam_g], [H_s])(w, P, hd, lam_f, lam_g)
+            jac = fn("tf_jac", [w, P, hd_s], [jac_s])(w, P, hd)
+            grad = fn("tf_grad", [w, P, hd_s], [grad_s])(w, P, hd)
+            opts["hess_lag"] = ca.Function(
+                "nlp_hess_l", [w, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
+            )
+            opts["jac_g"] = ca.Function("nlp_jac_g", [w, P], [g, jac], ["x", "p"], ["g", "jac_g_x"])
+            opts["grad_f"] = ca.Function("nlp_grad_f", [w, P], [J, grad], ["x", "p"], ["f", "grad_f_x"])
             if self.progress is not None:
                 callback = _Progress("planner_progress", n_w, n_g, n_p)
                 opts["iteration_callback"] = callback
@@ -1115,8 +1138,6 @@ class TrajectoryPlanner:
         HD: ca.MX,
         PN: ca.MX,
         PG: ca.MX,
-        J: ca.MX,
-        g: ca.MX,
         zidx: np.ndarray,
         xpidx: np.ndarray,
         grow: np.ndarray,
@@ -1124,8 +1145,10 @@ class TrajectoryPlanner:
         const: tuple[np.ndarray, np.ndarray, np.ndarray],
         n_w: int,
         n_g: int,
-    ) -> dict[str, ca.Function]:
-        """IPOPT's jac_g, grad_f, hess_lag: the mapped node derivatives scattered into the global patterns.
+    ) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        """IPOPT's Hessian of the Lagrangian, constraint Jacobian and cost gradient (expressions in
+        ``w``, ``P``, the terrain rows ``HD`` and the returned multiplier symbols ``lam_f``, ``lam_g``):
+        the mapped node derivatives scattered into the global patterns.
 
         The node derivatives already hold the terrain chain rule (see :meth:`_node_functions`);
         the scatter is a constant 0/1 matrix (it sums the per-segment step's entries of all its
@@ -1171,13 +1194,7 @@ class TrajectoryPlanner:
         Hnz = nf["hess"].map(M)(Z, HD, PN, PG, LAM, lam_f)
         hvals = ca.mtimes(scatter(ukey.size, inv), ca.vec(Hnz)[np.flatnonzero(hkeep).tolist()])
         H = ca.MX(sp_h, hvals)
-        return {
-            "hess_lag": ca.Function(
-                "nlp_hess_l", [w, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
-            ),
-            "jac_g": ca.Function("nlp_jac_g", [w, P], [g, jac], ["x", "p"], ["g", "jac_g_x"]),
-            "grad_f": ca.Function("nlp_grad_f", [w, P], [J, grad], ["x", "p"], ["f", "grad_f_x"]),
-        }
+        return H, jac, grad, lam_f, lam_g
 
     def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
         return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft)
