@@ -35,6 +35,7 @@ from terrainflight.control.tracker import Measurement, Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.planning.mission import mission_waypoints, plan_mission, require_ok
 from terrainflight.planning.plan import Plan
+from terrainflight.sim.authority import check_wind
 from terrainflight.sim.autopilot import AutopilotGains, Mode, OffboardSetpoint, StateEstimate
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo
 from terrainflight.sim.simulator import (
@@ -458,6 +459,7 @@ def run_fly(
         The plan failed (``failed_iterate.json`` is written) or cannot be flown.
     """
     out = Path(out_dir)
+    check_wind(mission.vehicle_params(), mission.wind.mean_mps)  # before anything is written
     terrain = load_terrain(mission)
     if plan_path is not None:
         try:
