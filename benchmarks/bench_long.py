@@ -149,7 +149,7 @@ def main() -> None:
                     raise SystemExit(f"bench_long: {n} waypoints ({mode}) failed:\n{tail}")
                 row = json.loads(out.stdout.strip().splitlines()[-1])
                 row.update(
-                    {"mode": "windowed" if mode == "auto" else "full", "loadavg": [la0, os.getloadavg()[0]]}
+                    {"mode": "auto" if mode == "auto" else "full", "loadavg": [la0, os.getloadavg()[0]]}
                 )
                 rows.append(row)
                 print(

@@ -52,6 +52,16 @@ the derivatives of the NLP assembled by hand around that one evaluation;
 fatrop, which differentiates the NLP itself, goes through the same cached
 evaluation by the call node's own forward and reverse derivatives.
 
+IPOPT's NLP is built from one SX function of one node (:meth:`TrajectoryPlanner._node_functions`:
+its constraint rows, cost terms and, with the terrain chain rule, its Jacobian, gradient and
+Lagrangian Hessian) mapped over all nodes; the variable and constraint layout and the global
+sparsity patterns are index arrays assembled in NumPy, so the build does no symbolic work per
+node and grows linearly with the mission (:meth:`TrajectoryPlanner._build_mapped`). Up to
+:data:`EXPAND_MAX_NODES` nodes the mapped functions are expanded to SX. fatrop keeps the
+per-node SX build (:meth:`TrajectoryPlanner._build_sx`), which is also the reference the tests
+compare the mapped build with. Long missions are planned in windows
+(:mod:`terrainflight.planning.windows`).
+
 The NLP is built once per problem shape (nodes per segment, solver, soft or
 hard h+) and re-solved with parameters (waypoints, yaw targets, desired
 height, weights) and numeric bounds (window, initial state), optionally
