@@ -10,26 +10,25 @@
   (what to do on loss), ``MIS_TAKEOFF_ALT`` (take-off height [m]).
 
 Opening connections (:func:`connect`) also lives here: MAVLink 2 from the
-first packet, and a ``udpout`` socket bound to the loopback so that nothing
-listens on other interfaces.
+first packet with the ``common`` dialect on each link (pymavlink's process-wide
+dialect left alone), and a ``udpout`` socket bound to the loopback so that
+nothing listens on other interfaces.
 """
 
 from __future__ import annotations
 
-import os
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
 
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
 from terrainflight.errors import InputError
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2 from the first packet
-
-from pymavlink import mavutil
-
-mavlink = mavutil.mavlink
-"""The pymavlink ``common`` dialect module (message classes and enums)."""
+# ``mavlink``: the MAVLink 2 ``common`` dialect module (message classes and enums), used by
+# every link this package opens, whatever pymavlink's process-wide dialect is.
 
 AUTOPILOT_COMPONENT = 1
 ONBOARD_COMPONENT = 191
@@ -126,10 +125,17 @@ def connect(url: str, component: int, system: int = VEHICLE_SYSTEM) -> Any:
     """
     try:
         conn = mavutil.mavlink_connection(
-            url, source_system=system, source_component=component, dialect="common", autoreconnect=True
+            url, source_system=system, source_component=component, autoreconnect=True
         )
     except (OSError, ValueError) as exc:
         raise InputError(f"connection {url!r}: {exc}") from None
+    # MAVLink 2 with the common dialect on this link only: pymavlink's own ways (the MAVLINK20
+    # variable, set_dialect, its switch on the first v2 packet) change the dialect of the
+    # whole process, which other pymavlink users in it (mission file readers) do not expect
+    conn.mav = mavlink.MAVLink(conn, srcSystem=system, srcComponent=component)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = mavlink.WIRE_PROTOCOL_VERSION
+    conn.first_byte = False
     if url.startswith("udpout:") and url.split(":")[1] in ("127.0.0.1", "localhost"):
         conn.port.bind(("127.0.0.1", 0))
     return conn
