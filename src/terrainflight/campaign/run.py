@@ -148,7 +148,7 @@ def measure(m: Mission, plan: Any, log: Any) -> dict[str, Any]:
         "h_min_m": h_min,
         "tracking_rms_m": tracking.get("rms_m"),
         "tracking_max_m": tracking.get("max_m"),
-        "landing_error_m": s.get("landing_error_m"),
+        "landing_error_m": s.get("landing_error_m") if complete else None,  # where it landed, not crashed
         "agl_rms_error_m": (s.get("agl") or {}).get("rms_error_m"),
         "mpc_failures": int((s.get("mpc") or {}).get("failures") or 0),
         "sim_time_s": float((s.get("sim") or {}).get("sim_time_s") or 0.0),
