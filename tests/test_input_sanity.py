@@ -88,3 +88,26 @@ def test_hold_in_wind_balances_the_rotor_drag() -> None:
         assert h.thrust_mps2 * math.cos(th) * (1 + c_d * w * math.sin(th)) == pytest.approx(
             GRAVITY, rel=1e-12
         )
+
+
+@pytest.mark.slow
+def test_strong_wind_severe_turbulence_mission_completes_with_a_warning(tmp_path: Path) -> None:
+    """The issue's case: 14 m/s mean wind, severe turbulence. It timed out in take-off after 60 s;
+    now it is warned about, takes off in about 8 s and completes (measured: tracking RMS 6.5 cm,
+    max 24 cm, landed 14 cm from the waypoint)."""
+    from terrainflight.app.mission import run_fly
+
+    mission = mission_from_dict(
+        {
+            "terrain": {"synthetic": {"kind": "flat", "size_m": [80, 80], "resolution_m": 2.0}},
+            "waypoints": {"crs": "local", "points": [[-10, 0], [10, 0]]},
+            "wind": {"mean_mps": [14.0, 0.0, 0.0], "turbulence": "severe", "seed": 3},
+        }
+    )
+    with pytest.warns(WindWarning, match="little margin"):
+        result = run_fly(mission, tmp_path, report=False)
+    s = result.summary
+    assert s["exit_status"] == "complete", s["reason"]
+    takeoff = next(p for p in s["phases"] if p["name"] == "takeoff")
+    assert takeoff["status"] == "done" and takeoff["end"] - takeoff["start"] < 12.0
+    assert s["agl"]["min_m"] >= 2.5 and s["landing_error_m"] < 0.5
