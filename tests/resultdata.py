@@ -22,6 +22,7 @@ one run carry the same ``xdist_group`` mark (``SHORT_RUN``, ``DEMO_RUN``) and
 
 from __future__ import annotations
 
+import atexit
 import json
 import shutil
 import tempfile
@@ -72,6 +73,7 @@ class Folder:
 def _root() -> Path:
     if "root" not in _cache:
         _cache["root"] = Path(tempfile.mkdtemp(prefix="terrainflight-tests-"))
+        atexit.register(shutil.rmtree, _cache["root"], ignore_errors=True)  # gone with the process
     return _cache["root"]
 
 
