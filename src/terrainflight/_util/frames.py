@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from terrainflight._util.angles import wrap_angle
 from terrainflight._util.rotations import euler_to_quat, quat_to_euler
 
 _H = math.sqrt(0.5)
@@ -76,7 +77,7 @@ quat_ned_frd_to_enu_flu = quat_enu_flu_to_ned_frd
 def euler_enu_flu_to_ned_frd(eta: np.ndarray) -> np.ndarray:
     """Z-Y-X Euler angles ENU/FLU to NED/FRD: roll kept, pitch negated, yaw -> pi/2 - yaw (wrapped)."""
     r, p, y = (float(a) for a in eta)
-    return np.array([r, -p, (math.pi / 2 - y + math.pi) % (2 * math.pi) - math.pi])
+    return np.array([r, -p, wrap_angle(math.pi / 2 - y)])
 
 
 euler_ned_frd_to_enu_flu = euler_enu_flu_to_ned_frd

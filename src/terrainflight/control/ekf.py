@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from terrainflight._util.angles import wrap_angles
 from terrainflight._util.jit import jit_failure_reason, jit_options
 from terrainflight.config import EkfConfig
 from terrainflight.layout import Layout
@@ -83,12 +84,8 @@ class UpdateResult:
     reinitialized: bool = False
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _wrap_sx(a: ca.SX) -> ca.SX:
-    """:func:`_wrap` in CasADi: ``a`` mapped to [-pi, pi)."""
+    """:func:`~terrainflight._util.angles.wrap_angles` in CasADi: ``a`` mapped to [-pi, pi)."""
     return a - 2 * math.pi * ca.floor((a + math.pi) / (2 * math.pi))
 
 
@@ -347,7 +344,7 @@ class DisturbanceEKF:
 
     def _clamp(self, x: np.ndarray) -> np.ndarray:
         x = np.clip(x, self._lo, self._hi)
-        x[self._yaw_i] = _wrap(x[self._yaw_i])
+        x[self._yaw_i] = wrap_angles(x[self._yaw_i])
         return x
 
     def _accept(self, x: np.ndarray, P: np.ndarray) -> bool:
@@ -422,7 +419,7 @@ class DisturbanceEKF:
                 return UpdateResult(False, 0, math.nan)
             idx, ang, R = self._h_idx[ok], self._angle_mask[ok], np.diag(self._r_diag[ok])
             y = z[ok] - self._x[idx]
-        y[ang] = _wrap(y[ang])
+        y[ang] = wrap_angles(y[ang])
         P = self._P
         PHt = P[:, idx]
         S = PHt[idx, :] + R

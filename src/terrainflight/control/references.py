@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from terrainflight._util.angles import wrap_angle
 from terrainflight.errors import InputError
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
 from terrainflight.vehicles.params import GRAVITY
@@ -302,7 +303,7 @@ class CallableReference:
             lo, hi = max(ti - h, 0.0), min(ti + h, self._duration)
             o_lo, o_hi = self._eval(lo), self._eval(hi)
             jerk[i] = (o_hi[2] - o_lo[2]) / (hi - lo)
-            rate[i] = ((float(o_hi[3]) - float(o_lo[3]) + math.pi) % (2 * math.pi) - math.pi) / (hi - lo)
+            rate[i] = wrap_angle(float(o_hi[3]) - float(o_lo[3])) / (hi - lo)
         return flat_reference(p, v, a, yaw, jerk, rate)
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:

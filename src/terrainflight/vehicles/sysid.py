@@ -53,6 +53,7 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
+from terrainflight._util.angles import wrap_angles
 from terrainflight._util.files import atomic_write, atomic_write_text
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.vehicles.params import PRESETS, VehicleParams, load_vehicle_file, resolve_vehicle
@@ -519,10 +520,6 @@ def _ned_to_enu_euler(eta: np.ndarray) -> np.ndarray:
     return np.column_stack([eta[:, 0], -eta[:, 1], 0.5 * np.pi - eta[:, 2]])
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _grid(t_lo: float, t_hi: float, dt: float) -> np.ndarray:
     n = math.floor((t_hi - t_lo) / dt + 1e-9) + 1
     return t_lo + dt * np.arange(n)
@@ -550,7 +547,7 @@ def _on_grid(
     dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
     cmd_g = _hold(t_cmd, cmd, t + 0.5 * dt)
     # The command's yaw takes the turn count of the measured yaw (they differ by < pi).
-    cmd_g[:, 2] = att_g[:, 2] + _wrap(cmd_g[:, 2] - att_g[:, 2])
+    cmd_g[:, 2] = att_g[:, 2] + wrap_angles(cmd_g[:, 2] - att_g[:, 2])
     return cmd_g, att_g
 
 
@@ -733,7 +730,7 @@ def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
         t = t_raw
         cmd, att = data[:, 1:4].copy(), data[:, 4:7].copy()
         att[:, 2] = np.unwrap(att[:, 2])
-        cmd[:, 2] = att[:, 2] + _wrap(cmd[:, 2] - att[:, 2])
+        cmd[:, 2] = att[:, 2] + wrap_angles(cmd[:, 2] - att[:, 2])
     else:
         t = _grid(t_raw[0], t_raw[-1], dt)
         cmd, att = _on_grid(t, t_raw, data[:, 1:4], t_raw, data[:, 4:7])
