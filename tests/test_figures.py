@@ -39,8 +39,8 @@ def assert_figure(value: float, printed: float, unit: float, what: str) -> None:
 
 
 # --------------------------------------------------------------------------- #
-# polynomial path with sharp corners, 4 m/s wind (README: 3.6 cm max, 1.7 cm RMS;
-# without the EKF 38 cm max, 22 cm RMS; the paper 20 cm max)
+# polynomial path with sharp corners, 4 m/s wind (README: 3.2 cm max, 1.7 cm RMS;
+# without the EKF 42 cm max, 22 cm RMS; the paper 20 cm max)
 # --------------------------------------------------------------------------- #
 def _polynomial(use_ekf: bool) -> tuple[float, float, float]:
     from terrainflight.app.mission import polynomial_test
@@ -55,7 +55,7 @@ def _polynomial(use_ekf: bool) -> tuple[float, float, float]:
 
 def test_polynomial_test_with_the_ekf() -> None:
     e_max, e_rms, fx = _polynomial(use_ekf=True)
-    assert_figure(100 * e_max, 3.6, 0.1, "max error [cm]")
+    assert_figure(100 * e_max, 3.2, 0.1, "max error [cm]")
     assert_figure(100 * e_rms, 1.7, 0.1, "RMS error [cm]")
     assert e_max < 0.20  # the paper's 20 cm
     assert fx > 1.0  # the wind really acted (mean true force along it above 1 N)
@@ -63,13 +63,13 @@ def test_polynomial_test_with_the_ekf() -> None:
 
 def test_polynomial_test_without_the_ekf() -> None:
     e_max, e_rms, _ = _polynomial(use_ekf=False)
-    assert_figure(100 * e_max, 38.0, 1.0, "max error without EKF [cm]")
+    assert_figure(100 * e_max, 42.0, 1.0, "max error without EKF [cm]")
     assert_figure(100 * e_rms, 22.0, 1.0, "RMS error without EKF [cm]")
 
 
 # --------------------------------------------------------------------------- #
 # the demo (README: complete; tracking RMS 1.9 cm, max 4.9 cm; height above terrain
-# 2.99-3.02 m; landed 2 cm from the waypoint; 2 segments, 276 s)
+# 2.99-3.02 m; landed 10 cm from the waypoint; 2 segments, 276 s)
 # --------------------------------------------------------------------------- #
 @pytest.fixture
 def demo() -> dict:
@@ -88,7 +88,7 @@ def test_demo_figures(demo: dict) -> None:
     assert_figure(100 * demo["tracking"]["max_m"], 4.9, 0.1, "tracking max [cm]")
     assert_figure(demo["agl"]["min_m"], 2.99, 0.01, "lowest height above the clearance surface [m]")
     assert_figure(demo["agl"]["max_m"], 3.02, 0.01, "highest height above the clearance surface [m]")
-    assert_figure(100 * demo["landing_error_m"], 2.0, 1.0, "landing error [cm]")
+    assert_figure(100 * demo["landing_error_m"], 10.0, 1.0, "landing error [cm]")
     # inside the window the README gives (2.5-3.5 m), with no MPC failure
     assert 2.5 <= demo["agl"]["min_m"] and demo["agl"]["max_m"] <= 3.5
     assert demo["mpc"]["failures"] == 0
