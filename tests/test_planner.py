@@ -586,3 +586,25 @@ def test_mapped_build_is_the_per_node_build() -> None:
     assert abs(float(f1) - float(f0)) <= 1e-10 * max(1.0, abs(float(f0)))
     assert np.abs(g1.full() - g0.full()).max() <= 1e-10 * max(1.0, np.abs(g0.full()).max())
     assert np.allclose(np.asarray(old.terms(w, p)), np.asarray(nlp.terms(w, p)), rtol=1e-10, atol=1e-10)
+
+
+def test_warm_start_with_a_progress_callback() -> None:
+    """A planner that reports progress re-plans warm (its callback could not be deep-copied)."""
+    m = mission_from_dict(
+        {
+            "terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
+            "waypoints": {"crs": "local", "points": [[0, 0], [8, 8], [16, 0]]},
+            "planner": {"nodes_per_segment": 20},
+        }
+    )
+    terrain = load_terrain(m)
+    calls: list[tuple] = []
+    planner = TrajectoryPlanner(
+        terrain, m.vehicle_params(), m.altitude, m.planner, progress=lambda *a: calls.append(a)
+    )
+    cold = planner.solve(terrain.waypoints_local)
+    n_cold = len(calls)
+    warm = planner.solve(terrain.waypoints_local, warm_start=cold)
+    assert cold.ok and warm.ok
+    assert n_cold > 0
+    assert warm.cost["total"] == pytest.approx(cold.cost["total"], rel=1e-6)

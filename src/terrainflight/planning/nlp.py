@@ -187,8 +187,8 @@ class _Nlp:
             self.warm_solver = self.solver
         if self.warm_solver is None:
             t0 = time.perf_counter()
-            opts = copy.deepcopy(self.options)
-            opts.pop("iteration_callback", None)
+            # the progress callback (a casadi Callback) cannot be deep-copied: copy the rest
+            opts = copy.deepcopy({k: v for k, v in self.options.items() if k != "iteration_callback"})
             opts["ipopt"].update(
                 {
                     "warm_start_init_point": "yes",
