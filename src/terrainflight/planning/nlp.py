@@ -372,6 +372,39 @@ class TrajectoryPlanner:
                 )
 
     # -- NLP construction --------------------------------------------------- #
+    def _box_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Box bounds of Eq. 18 and the final state of Eq. 16, as ``PLANNER_STATE``/``PLANNER_INPUT`` rows.
+
+        Returns
+        -------
+        x_lo, x_hi, u_lo, u_hi, xf_lo, xf_hi : numpy.ndarray
+            State and input bounds at every node, and the state bounds at the last node
+            (at rest within ``final_speed_tol_mps`` and ``final_rate_tol_rps``); SI units.
+        """
+        lim = self.vehicle.planner_limits
+        cfg = self.config
+        big = np.inf
+        x_lo = S.pack(
+            p=-big,
+            v=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
+            eta=[-math.radians(lim.tilt_max_deg), -math.radians(lim.tilt_max_deg), -big],
+            w=[-math.radians(lim.roll_rate_max_dps), -math.radians(lim.pitch_rate_max_dps),
+               -math.radians(lim.yaw_rate_max_dps)],
+            v_int=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
+        )  # fmt: skip
+        x_hi = -x_lo
+        x_hi[S.sl("p")] = big
+        x_hi[S.idx("yaw")] = big
+        tilt = math.radians(lim.tilt_max_deg)
+        u_lo = U.pack(thrust=lim.thrust_min_mps2, eta_cmd=[-tilt, -tilt, -big], a=-lim.accel_max_mps2)
+        u_hi = U.pack(thrust=lim.thrust_max_mps2, eta_cmd=[tilt, tilt, big], a=lim.accel_max_mps2)
+        xf_lo, xf_hi = x_lo.copy(), x_hi.copy()
+        tol_v = cfg.final_speed_tol_mps
+        for grp in ("v", "v_int"):
+            xf_lo[S.sl(grp)], xf_hi[S.sl(grp)] = -tol_v, tol_v
+        xf_lo[S.sl("w")], xf_hi[S.sl("w")] = -cfg.final_rate_tol_rps, cfg.final_rate_tol_rps
+        return x_lo, x_hi, u_lo, u_hi, xf_lo, xf_hi
+
     def _build_sx(self, shape: _Shape) -> _Nlp:
         t_start = time.perf_counter()
         lim = self.vehicle.planner_limits
@@ -424,25 +457,7 @@ class TrajectoryPlanner:
         off = 0
 
         big = np.inf
-        x_lo = S.pack(
-            p=-big,
-            v=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
-            eta=[-math.radians(lim.tilt_max_deg), -math.radians(lim.tilt_max_deg), -big],
-            w=[-math.radians(lim.roll_rate_max_dps), -math.radians(lim.pitch_rate_max_dps),
-               -math.radians(lim.yaw_rate_max_dps)],
-            v_int=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
-        )  # fmt: skip
-        x_hi = -x_lo
-        x_hi[S.sl("p")] = big
-        x_hi[S.idx("yaw")] = big
-        tilt = math.radians(lim.tilt_max_deg)
-        u_lo = U.pack(thrust=lim.thrust_min_mps2, eta_cmd=[-tilt, -tilt, -big], a=-lim.accel_max_mps2)
-        u_hi = U.pack(thrust=lim.thrust_max_mps2, eta_cmd=[tilt, tilt, big], a=lim.accel_max_mps2)
-        xf_lo, xf_hi = x_lo.copy(), x_hi.copy()
-        tol_v = cfg.final_speed_tol_mps
-        for grp in ("v", "v_int"):
-            xf_lo[S.sl(grp)], xf_hi[S.sl(grp)] = -tol_v, tol_v
-        xf_lo[S.sl("w")], xf_hi[S.sl("w")] = -cfg.final_rate_tol_rps, cfg.final_rate_tol_rps
+        x_lo, x_hi, u_lo, u_hi, xf_lo, xf_hi = self._box_bounds()
 
         def add(var: ca.SX, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
             nonlocal off
@@ -840,25 +855,7 @@ class TrajectoryPlanner:
 
         # ---- variable layout (the order of _build_sx), numbers only
         big = np.inf
-        x_lo = S.pack(
-            p=-big,
-            v=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
-            eta=[-math.radians(lim.tilt_max_deg), -math.radians(lim.tilt_max_deg), -big],
-            w=[-math.radians(lim.roll_rate_max_dps), -math.radians(lim.pitch_rate_max_dps),
-               -math.radians(lim.yaw_rate_max_dps)],
-            v_int=[-lim.vxy_max_mps, -lim.vxy_max_mps, -lim.vz_max_mps],
-        )  # fmt: skip
-        x_hi = -x_lo
-        x_hi[S.sl("p")] = big
-        x_hi[S.idx("yaw")] = big
-        tilt = math.radians(lim.tilt_max_deg)
-        u_lo = U.pack(thrust=lim.thrust_min_mps2, eta_cmd=[-tilt, -tilt, -big], a=-lim.accel_max_mps2)
-        u_hi = U.pack(thrust=lim.thrust_max_mps2, eta_cmd=[tilt, tilt, big], a=lim.accel_max_mps2)
-        xf_lo, xf_hi = x_lo.copy(), x_hi.copy()
-        tol_v = cfg.final_speed_tol_mps
-        for grp in ("v", "v_int"):
-            xf_lo[S.sl(grp)], xf_hi[S.sl(grp)] = -tol_v, tol_v
-        xf_lo[S.sl("w")], xf_hi[S.sl("w")] = -cfg.final_rate_tol_rps, cfg.final_rate_tol_rps
+        x_lo, x_hi, u_lo, u_hi, xf_lo, xf_hi = self._box_bounds()
 
         xoff = np.zeros(M + 1, int)
         iu = -np.ones((M + 1, NU), int)
