@@ -13,7 +13,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -24,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from terrainflight._util.files import read_yaml
 from terrainflight.errors import InputError
 from terrainflight.vehicles.params import VehicleParams, resolve_vehicle
 
@@ -685,18 +685,5 @@ def load_mission(path: str | Path) -> Mission:
         message names the file and the field.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: mission file not found") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read mission file ({exc.__class__.__name__})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise InputError(f"{path}: not valid YAML{where}") from None
-    if data is None:
-        raise InputError(f"{path}: mission file is empty")
+    data = read_yaml(path, "mission file")
     return mission_from_dict(data, source=path.resolve())

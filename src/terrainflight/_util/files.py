@@ -54,3 +54,39 @@ def atomic_write(path: str | Path, write: Callable[[Any], None], binary: bool = 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Write the string ``text`` to ``path`` atomically (see :func:`atomic_write`)."""
     return atomic_write(path, lambda fh: fh.write(text))
+
+
+def read_yaml(path: str | Path, what: str) -> Any:
+    """Parse the YAML file ``path``; a missing, unreadable, invalid or empty file is one line.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+    what : str
+        What the file is, for the messages (``"mission file"``, ``"campaign file"``).
+
+    Raises
+    ------
+    terrainflight.errors.InputError
+        Naming the file, and for invalid YAML the line.
+    """
+    import yaml
+
+    from terrainflight.errors import InputError
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read {what} ({exc.__class__.__name__})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputError(f"{path}: not valid YAML{where}") from None
+    if data is None:
+        raise InputError(f"{path}: {what} is empty")
+    return data

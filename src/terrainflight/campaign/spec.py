@@ -37,9 +37,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from terrainflight._util.files import read_yaml
 from terrainflight.config import format_validation_error, load_mission, mission_from_dict
 from terrainflight.errors import InputError
 
@@ -556,19 +556,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
         distribution, a missing mission; one line naming the file and field.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: campaign file not found") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read campaign file ({exc.__class__.__name__})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise InputError(f"{path}: not valid YAML" + (f" at line {mark.line + 1}" if mark else "")) from None
-    if data is None:
-        raise InputError(f"{path}: campaign file is empty")
+    data = read_yaml(path, "campaign file")
     spec = campaign_from_dict(data, path.resolve(), name=str(path))
     spec.check_runs(spec.runs())
     return spec
