@@ -16,27 +16,13 @@ import math
 import numpy as np
 
 from terrainflight._util.angles import wrap_angle
-from terrainflight._util.rotations import euler_to_quat, quat_to_euler
+from terrainflight._util.rotations import euler_to_quat, quat_multiply, quat_to_euler
 
 _H = math.sqrt(0.5)
 _Q_NED_ENU = np.array([0.0, _H, _H, 0.0])
 """Rotation taking ENU coordinates to NED ones: pi about (1, 1, 0)/sqrt(2)."""
 _Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])
 """Rotation taking FRD coordinates to FLU ones: pi about body x."""
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a * b`` of quaternions ``(w, x, y, z)``, shape (4,)."""
-    aw, ax, ay, az = (float(c) for c in a)
-    bw, bx, by, bz = (float(c) for c in b)
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
 
 
 def enu_to_ned(v: np.ndarray) -> np.ndarray:

@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import casadi as ca
 import numpy as np
 
-from terrainflight._util.rotations import euler_to_quat, quat_to_euler
+from terrainflight._util.rotations import euler_to_quat, quat_multiply, quat_to_euler
 from terrainflight.config import Mission, SimulationConfig
 from terrainflight.sim.autopilot import (
     Autopilot,
@@ -632,7 +632,7 @@ class Simulator:
                     )
             # inner loops at the plant rate
             if biased:
-                q_meas = _quat_mul(x[_Q], q_bias)
+                q_meas = quat_multiply(x[_Q], q_bias)
             else:
                 q_meas = x[_Q]
             w_meas = x[_W] + gyro_sigma * self._rng.standard_normal(3) if gyro_sigma > 0 else x[_W]
@@ -807,19 +807,6 @@ class Simulator:
             self.reason,
             meta,
         )
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
 
 
 # --------------------------------------------------------------------------- #
