@@ -371,7 +371,7 @@ def campaign(
     ] = None,
     workers: Annotated[
         int | None,
-        typer.Option("--workers", "-w", help="LocalCluster workers [default: 2].", show_default=False),
+        typer.Option("--workers", "-w", help="LocalCluster workers (default 2).", show_default=False),
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Run only the runs without a result in --out.")
