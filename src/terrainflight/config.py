@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from terrainflight.errors import InputError
-from terrainflight.vehicles.params import VehicleParams, load_vehicle_file, resolve_vehicle
+from terrainflight.vehicles.params import VehicleParams, resolve_vehicle
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -175,15 +175,76 @@ class WaypointsConfig(_Section):
         raise ValueError(f"unknown CRS {crs!r}; use 'local', 'dem' or 'EPSG:<code>'")
 
 
+class SurveyConfig(_Section):
+    """An area flown as a lawnmower pattern instead of listed waypoints (see docs/mission.md)."""
+
+    polygon: list[tuple[float, float]] | None = Field(
+        None, description="outer ring (x, y) or (lon, lat) for EPSG:4326; at least 3 points"
+    )
+    holes: list[list[tuple[float, float]]] = Field([], description="rings cut out of the polygon")
+    file: Path | None = Field(
+        None, description="GeoJSON (.geojson/.json) or KML file with one polygon; relative to the mission"
+    )
+    crs: str | None = Field(
+        None,
+        description="CRS of the polygon: 'local', 'dem' or EPSG:<code>; default local, EPSG:4326 for a file",
+    )
+    spacing_m: float = Field(gt=0, description="distance between adjacent lines [m]")
+    heading_deg: float | Literal["auto"] = Field(
+        "auto", description="compass bearing of the lines [deg], or 'auto' for the fewest lines (turns)"
+    )
+    overshoot_m: float = Field(0.0, ge=0, description="extension of every line beyond the boundary [m]")
+    start: Literal["south-west", "south-east", "north-west", "north-east"] = Field(
+        "south-west", description="corner of the polygon's bounding box the pattern starts at"
+    )
+    min_line_m: float = Field(
+        1.0, gt=0, description="shorter pieces of a line inside the polygon are dropped [m]"
+    )
+
+    @field_validator("crs")
+    @classmethod
+    def _crs(cls, crs: str | None) -> str | None:
+        return None if crs is None else WaypointsConfig._crs(crs)
+
+    @field_validator("heading_deg")
+    @classmethod
+    def _heading(cls, h: float | str) -> float | str:
+        if isinstance(h, float) and not math.isfinite(h):
+            raise ValueError("heading_deg is not finite")
+        return h
+
+    @model_validator(mode="after")
+    def _source(self, info: ValidationInfo) -> SurveyConfig:
+        from terrainflight.planning.survey import survey_polygon
+
+        if (self.polygon is None) == (self.file is None):
+            raise ValueError("give exactly one of 'polygon' or 'file'")
+        if self.file is not None and self.holes:
+            raise ValueError("'holes' go with an inline 'polygon'; a file carries its own")
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        survey_polygon(self, Path(base))  # SurveyError (a ValueError) names what is wrong
+        return self
+
+
 class AltitudeConfig(_Section):
     """Height window above terrain (Eq. 11-12)."""
 
     desired_m: float = Field(3.0, gt=0, description="desired height above terrain h_des [m]")
     min_m: float = Field(2.5, gt=0, description="minimum height above terrain h- [m]")
     max_m: float | None = Field(3.5, description="maximum height above terrain h+ [m]; null for none")
+    max_agl_m: float = Field(
+        120.0, gt=0, description="ceiling for desired_m and max_m [m] (120 m: the common legal limit)"
+    )
 
     @model_validator(mode="after")
     def _window(self) -> AltitudeConfig:
+        for name in ("desired_m", "max_m"):
+            value = getattr(self, name)
+            if value is not None and value > self.max_agl_m:
+                raise ValueError(
+                    f"{name} ({value:g} m) is above max_agl_m ({self.max_agl_m:g} m, the common legal "
+                    "limit); set altitude.max_agl_m higher if your airspace allows it"
+                )
         if self.min_m > self.desired_m:
             raise ValueError(f"min_m ({self.min_m}) is above desired_m ({self.desired_m})")
         if self.max_m is not None:
@@ -233,6 +294,14 @@ class PlannerConfig(_Section):
     final_rate_tol_rps: float = Field(
         0.05, ge=0, description="|attitude rate| bound at the final node [rad/s]"
     )
+    windows: Literal["auto", "never", "always"] = Field(
+        "auto", description="plan a long mission in overlapping windows: 'auto' from windows_from_segments on"
+    )
+    window_segments: int = Field(6, ge=2, description="segments per planning window")
+    window_commit: int = Field(5, ge=1, description="segments of a window kept before the next one starts")
+    windows_from_segments: int = Field(
+        16, ge=2, description="'auto' windows missions with at least this many segments"
+    )
 
     @field_validator("nodes_per_segment")
     @classmethod
@@ -245,6 +314,10 @@ class PlannerConfig(_Section):
     def _range(self) -> PlannerConfig:
         if self.min_nodes > self.max_nodes:
             raise ValueError(f"min_nodes ({self.min_nodes}) exceeds max_nodes ({self.max_nodes})")
+        if self.window_commit >= self.window_segments:
+            raise ValueError(
+                f"window_commit ({self.window_commit}) must be below window_segments ({self.window_segments})"
+            )
         if self.min_step_s >= self.max_step_s:
             raise ValueError(f"min_step_s ({self.min_step_s}) is not below max_step_s ({self.max_step_s})")
         return self
@@ -270,28 +343,58 @@ class MpcWeights(_Section):
 
 
 class EkfConfig(_Section):
-    """External-force EKF settings (Sec. 4.1): noise densities, gating, limits."""
+    """External-force EKF settings (Sec. 4.1): noise densities, gating, limits.
+
+    The force figures are per unit mass (accelerations), so one setting serves vehicles of
+    any mass; the filter multiplies them by the vehicle's mass (:meth:`force_figures_n`).
+    The ``*_n`` / ``force_noise`` fields give them in newtons for one vehicle instead.
+    """
 
     accel_noise: float = Field(0.5, gt=0, description="velocity process noise density [m/s^2/sqrt(Hz)]")
     position_noise: float = Field(0.02, gt=0, description="position process noise density [m/sqrt(s)]")
     attitude_noise: float = Field(0.05, gt=0, description="attitude process noise density [rad/sqrt(s)]")
     rate_noise: float = Field(2.0, gt=0, description="angular-rate process noise density [rad/s^1.5]")
-    force_noise: float = Field(
-        3.0, gt=0, description="external-force random-walk density [N/sqrt(s)]; follows turbulence"
+    force_noise_mps2: float = Field(
+        1.5,
+        gt=0,
+        description="external-force random walk per unit mass [m/s^2/sqrt(s)] (times the mass: N/sqrt(s)); "
+        "follows turbulence",
     )
     meas_position_std: float = Field(0.01, gt=0, description="position measurement std [m]")
     meas_velocity_std: float = Field(0.02, gt=0, description="velocity measurement std [m/s]")
     meas_attitude_std: float = Field(0.01, gt=0, description="attitude measurement std [rad]")
-    init_force_std: float = Field(3.0, gt=0, description="initial external-force std [N]")
+    init_force_std_mps2: float = Field(
+        1.5, gt=0, description="initial external-force std per unit mass [m/s^2]"
+    )
     gate_chi2: float = Field(
         30.0, gt=0, description="innovation gate on the squared Mahalanobis distance (9 dof) [-]"
     )
     max_rejections: int = Field(
         25, ge=1, description="consecutive gated measurements before the filter re-initializes"
     )
-    force_max_n: float = Field(30.0, gt=0, description="clamp of each external-force component [N]")
+    force_max_mps2: float = Field(
+        15.0, gt=0, description="clamp of each external-force component per unit mass [m/s^2]"
+    )
+    force_noise: float | None = Field(
+        None,
+        gt=0,
+        description="the force random walk in N/sqrt(s) for one vehicle; replaces force_noise_mps2",
+    )
+    init_force_std: float | None = Field(
+        None, gt=0, description="the initial force std in N for one vehicle; replaces init_force_std_mps2"
+    )
+    force_max_n: float | None = Field(
+        None, gt=0, description="the force clamp in N for one vehicle; replaces force_max_mps2"
+    )
     speed_max_mps: float = Field(30.0, gt=0, description="clamp of each velocity component [m/s]")
     rate_max_rps: float = Field(10.0, gt=0, description="clamp of each Euler-angle rate [rad/s]")
+
+    def force_figures_n(self, mass_kg: float) -> tuple[float, float, float]:
+        """``(random-walk density [N/sqrt(s)], initial std [N], clamp [N])`` for a vehicle of ``mass_kg``."""
+        noise = self.force_noise if self.force_noise is not None else self.force_noise_mps2 * mass_kg
+        init = self.init_force_std if self.init_force_std is not None else self.init_force_std_mps2 * mass_kg
+        clamp = self.force_max_n if self.force_max_n is not None else self.force_max_mps2 * mass_kg
+        return noise, init, clamp
 
 
 class ControllerConfig(_Section):
@@ -303,7 +406,13 @@ class ControllerConfig(_Section):
     qp_solver: Literal["hpipm", "qpoases"] = Field("hpipm", description="QP solver of the RTI")
     weights: MpcWeights = Field(MpcWeights(), description="cost weights")
     use_ekf: bool = Field(True, description="feed the EKF's external-force estimate forward")
-    hover_thrust: float = Field(0.5, gt=0, lt=1, description="normalized 0..1 thrust that hovers [-]")
+    hover_thrust: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="normalized 0..1 thrust that hovers [-]; default: derived from the airframe "
+        "(weight / maximum thrust); set it to a measured value (PX4 MPC_THR_HOVER) for a real vehicle",
+    )
     qp_max_iter: int = Field(50, ge=1, description="QP solver iteration limit per control step")
     jit: bool = Field(
         True, description="compile NMPC linearization and EKF step with the C compiler (falls back if none)"
@@ -376,6 +485,10 @@ class MismatchConfig(_Section):
         return any(v != 1.0 for v in self.model_dump().values())
 
 
+DEFAULT_MAX_DURATION_S = 600.0
+"""Simulated-time limit of a :class:`~terrainflight.sim.Simulator` without ``max_duration_s`` [s]."""
+
+
 class SimulationConfig(_Section):
     """Closed-loop simulation settings (Sec. 5.4)."""
 
@@ -399,12 +512,23 @@ class SimulationConfig(_Section):
     takeoff_height_m: float | None = Field(
         None, gt=0, description="take-off height above terrain; default desired_m [m]"
     )
-    max_duration_s: float = Field(600.0, gt=0, description="abort after this simulated time [s]")
+    max_duration_s: float | None = Field(
+        None,
+        gt=0,
+        description=(
+            "abort after this simulated time; default: derived from the plan (the sum of the phase "
+            "limits of terrainflight.app.mission.phase_limits), 600 s for a bare Simulator [s]"
+        ),
+    )
     seed: int = Field(0, description="random seed")
     mismatch: MismatchConfig = Field(MismatchConfig(), description="plant/model mismatch (true / modelled)")
     link_loss_s: float | None = Field(
         None, ge=0, description="offboard setpoints stop this long after the follow phase starts [s]"
     )
+
+    def duration_limit_s(self) -> float:
+        """``max_duration_s``, or :data:`DEFAULT_MAX_DURATION_S` when it is not given [s]."""
+        return DEFAULT_MAX_DURATION_S if self.max_duration_s is None else self.max_duration_s
 
 
 class Mission(_Section):
@@ -412,12 +536,16 @@ class Mission(_Section):
 
     name: str = Field("mission", description="mission name, used in reports")
     terrain: TerrainConfig
-    waypoints: WaypointsConfig
+    waypoints: WaypointsConfig | None = Field(
+        None, description="waypoints to fly; generated from 'survey' when that is given instead"
+    )
+    survey: SurveyConfig | None = Field(None, description="an area to fly as a lawnmower pattern")
     altitude: AltitudeConfig = AltitudeConfig()
     planner: PlannerConfig = PlannerConfig()
     vehicle: str | dict[str, Any] = Field(
         "friends-hexacopter",
-        description="preset name, parameter mapping, or {file: VEHICLE.yaml} (relative to the mission file)",
+        description="preset name, parameter mapping {preset: NAME, ...overrides}, or "
+        "{file: VEHICLE.yaml, ...overrides} (relative to the mission file)",
     )
     controller: ControllerConfig = ControllerConfig()
     wind: WindConfig = WindConfig()
@@ -428,22 +556,57 @@ class Mission(_Section):
     @classmethod
     def _vehicle(cls, v: str | dict[str, Any], info: ValidationInfo) -> str | dict[str, Any]:
         if isinstance(v, dict) and "file" in v:
-            # a vehicle file (e.g. from `terrainflight identify`); loaded now when the loader
-            # says where the mission lives, otherwise by vehicle_params()
-            if set(v) != {"file"} or not isinstance(v["file"], str):
-                raise ValueError("with 'file', give only the path of a vehicle YAML file")
+            # a vehicle file (e.g. from `terrainflight identify`), with overrides; loaded now
+            # when the loader says where the mission lives, otherwise by vehicle_params()
+            if not isinstance(v["file"], str):
+                raise ValueError("'file' must be the path of a vehicle YAML file")
             base = (info.context or {}).get("base_dir")
             if base is not None:
-                load_vehicle_file(_vehicle_path(v["file"], base))  # InputError is a ValueError
+                resolve_vehicle(v, base)  # InputError is a ValueError
             return v
         resolve_vehicle(v)  # raises ValueError naming the field
         return v
 
+    @model_validator(mode="after")
+    def _survey_waypoints(self, info: ValidationInfo) -> Mission:
+        if self.survey is None:
+            if self.waypoints is None:
+                raise ValueError("waypoints: Field required (or give a 'survey' area)")
+            return self
+        from terrainflight.planning.survey import generate_survey
+
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        dem = self.terrain.dem
+        dem_path = None if dem is None else (dem if Path(dem).is_absolute() else Path(base) / dem)
+        try:
+            pattern = generate_survey(self.survey, Path(base), dem_path)
+        except ValueError as exc:
+            raise ValueError(f"survey.{exc}") from None
+        generated = WaypointsConfig(crs=pattern.crs, points=[tuple(map(float, p)) for p in pattern.waypoints])
+        if self.waypoints is not None:
+            # a saved mission (plan.json) carries both; anything else is ambiguous
+            same = self.waypoints.crs == generated.crs and len(self.waypoints.points) == len(generated.points)
+            if not same or not all(
+                math.isclose(a, c, rel_tol=0, abs_tol=1e-6) and math.isclose(b, d, rel_tol=0, abs_tol=1e-6)
+                for (a, b), (c, d) in zip(self.waypoints.points, generated.points, strict=True)
+            ):
+                raise ValueError("give 'waypoints' or a 'survey' area, not both")
+        # the model is frozen; the generated waypoints are part of validating it
+        object.__setattr__(self, "waypoints", generated)
+        return self
+
+    def survey_pattern(self) -> Any:
+        """The :class:`~terrainflight.planning.survey.SurveyPattern` of a survey mission (None otherwise)."""
+        if self.survey is None:
+            return None
+        from terrainflight.planning.survey import generate_survey
+
+        dem = self.dem_path()
+        return generate_survey(self.survey, self.base_dir(), dem)
+
     def vehicle_params(self) -> VehicleParams:
         """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
-        if isinstance(self.vehicle, dict) and "file" in self.vehicle:
-            return load_vehicle_file(_vehicle_path(self.vehicle["file"], self.base_dir()))
-        return resolve_vehicle(self.vehicle)
+        return resolve_vehicle(self.vehicle, self.base_dir())
 
     def base_dir(self) -> Path:
         """Folder that relative paths in the mission are taken from."""
@@ -455,11 +618,6 @@ class Mission(_Section):
             return None
         dem = Path(self.terrain.dem).expanduser()
         return dem if dem.is_absolute() else (self.base_dir() / dem)
-
-
-def _vehicle_path(file: str, base_dir: Path) -> Path:
-    path = Path(file).expanduser()
-    return path if path.is_absolute() else Path(base_dir) / path
 
 
 def _loc(loc: tuple[int | str, ...]) -> str:
@@ -481,6 +639,8 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     msg = err["msg"].removeprefix("Value error, ")
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
+    if where == "(top level)" and msg.startswith(("survey.", "waypoints: ")):
+        where, msg = msg.split(": ", 1)  # a survey error found with the whole mission: name its field
     more = len(exc.errors()) - 1
     tail = f" (and {more} more error{'s' if more > 1 else ''})" if more else ""
     return f"{source}: {where}: {msg}{tail}"

@@ -1,6 +1,6 @@
-"""Closed-loop simulation: 6-DOF hexarotor plant, PX4-like autopilot, wind, state estimate.
+"""Closed-loop simulation: 6-DOF multirotor plant, PX4-like autopilot, wind, state estimate.
 
-The plant is :func:`vehicle.hexarotor_model` integrated with one RK4 step per
+The plant is :func:`vehicle.multirotor_model` integrated with one RK4 step per
 plant period (400 Hz by default, :class:`~terrainflight.config.SimulationConfig`),
 evaluated through CasADi's zero-copy function buffer (a few microseconds per
 step). Every plant step the autopilot's inner loops (attitude, rate, mixer)
@@ -62,19 +62,34 @@ from terrainflight.sim.autopilot import (
 from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo, PhaseRecord
 from terrainflight.sim.wind import Wind
 from terrainflight.terrain.model import Terrain
-from terrainflight.vehicles.dynamics import HEXA_STATE, hexarotor_model, hover_state, rk4_step
+from terrainflight.vehicles.dynamics import (
+    HEXA_STATE,
+    hover_state,
+    multirotor_model,
+    multirotor_state,
+    rk4_step,
+)
 from terrainflight.vehicles.params import VehicleParams
 
 if TYPE_CHECKING:
     pass
 
 S = HEXA_STATE
-_P, _V, _Q, _W, _R = (S.sl(n) for n in ("p", "v", "q", "w_b", "rotor"))
+_P, _V, _Q, _W = (S.sl(n) for n in ("p", "v", "q", "w_b"))
+"""Slices of the rigid-body part of the plant state, the same for any rotor count."""
+_R = slice(S.sl("rotor").start, None)
+"""The rotor speeds: everything after the rigid body (their number is the airframe's)."""
 
 
 NEAR_GROUND_M = 1.0
 """Within this height above the clearance surface contact is checked every plant step [m];
 higher up it is checked at the estimate rate (at most one estimate period late, ~2 cm at 2 m/s)."""
+TAKEOFF_BAND = 0.25
+"""A take-off that reached its height completes once the estimate stays within this share of
+the take-off height of it for ``TAKEOFF_HOLD_S`` (turbulence may keep it from settling within
+the autopilot's 5 cm); the hand-over then brings it to the plan's start."""
+TAKEOFF_HOLD_S = 3.0
+"""Seconds within ``TAKEOFF_BAND`` after the height setpoint reached the take-off height [s]."""
 
 
 class OffboardController(Protocol):
@@ -196,7 +211,7 @@ class _Buffered:
 
 
 class Plant:
-    """The 6-DOF hexarotor integrated with RK4 at a fixed step.
+    """The 6-DOF multirotor (the airframe's rotor count) integrated with RK4 at a fixed step.
 
     Parameters
     ----------
@@ -208,13 +223,15 @@ class Plant:
     def __init__(self, params: VehicleParams, dt_s: float) -> None:
         self.params = params
         self.dt_s = dt_s
-        ode = hexarotor_model(params)
+        self.layout = multirotor_state(params.airframe.rotor_count)
+        """The state layout (:func:`~terrainflight.vehicles.dynamics.multirotor_state`)."""
+        ode = multirotor_model(params)
         self._step = _Buffered(rk4_step(ode, dt_s))
         self._ode = _Buffered(ode)
         self.x = self._step.args[0]
-        """The state (HEXA_STATE), updated in place; shape (19,)."""
+        """The state (:attr:`layout`), updated in place; shape (13 + n,)."""
         self.u = self._step.args[1]
-        """Rotor speed commands [rad/s]; shape (6,)."""
+        """Rotor speed commands [rad/s]; shape (n,)."""
         self.p = self._step.args[2]
         """Parameters (HEXA_PARAM): wind [m/s], extra force [N]; shape (6,)."""
 
@@ -260,7 +277,7 @@ class Simulator:
     start_yaw : float
         Initial heading [rad].
     start_state : numpy.ndarray, optional
-        Airborne initial state (HEXA_STATE); the autopilot starts in ``hold`` there.
+        Airborne initial state (``multirotor_state`` of the airframe); the autopilot starts in ``hold`` there.
     gains : AutopilotGains, optional
     observer : Observer, optional
         Called at every control step of every phase (e.g. an EKF that must run
@@ -311,7 +328,8 @@ class Simulator:
         self.observer = observer
         self.extra_force = extra_force
         self._rng = np.random.default_rng(cfg.seed)
-        self._n_max = math.ceil(cfg.max_duration_s / self.dt) + 1
+        self.max_duration_s = cfg.duration_limit_s()
+        self._n_max = math.ceil(self.max_duration_s / self.dt) + 1
         self._wind_table = self.wind.table(self.dt, self._n_max + 1)
         self._delay_steps = round(cfg.estimate_delay_s / self.dt)
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + 1)
@@ -325,7 +343,9 @@ class Simulator:
             self.on_ground = False
         else:
             gz = self._clearance(*start_xy) if terrain is not None else 0.0
-            x0 = hover_state(S, np.array([start_xy[0], start_xy[1], gz]), start_yaw, plant_params or params)
+            x0 = hover_state(
+                self.plant.layout, np.array([start_xy[0], start_xy[1], gz]), start_yaw, plant_params or params
+            )
             x0[_R] = 0.0
             self.plant.x[:] = x0
             self.on_ground = True
@@ -353,6 +373,7 @@ class Simulator:
         self._last_sp_rejected = False
         self._last_row_k = -1
         self._last_est_k = -1
+        self._takeoff_z, self._near_since = math.nan, None  # take-off target [m], time near it [s]
         self._info: LogInfo | None = None
         self._info_k = -1
 
@@ -380,7 +401,7 @@ class Simulator:
             wp = getattr(terrain, "waypoints_local", None)
             start_xy = (float(wp[0][0]), float(wp[0][1])) if wp is not None and len(wp) else (0.0, 0.0)
         wind = Wind.from_config(
-            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.max_duration_s, height_m=mission.altitude.desired_m
+            mission.wind, 1.0 / cfg.plant_rate_hz, cfg.duration_limit_s(), height_m=mission.altitude.desired_m
         )
         return cls(
             mission.vehicle_params(),
@@ -410,7 +431,7 @@ class Simulator:
 
     @property
     def state(self) -> np.ndarray:
-        """Copy of the true plant state (HEXA_STATE) -- for tests and phase conditions, not for controllers."""
+        """Copy of the true plant state (``multirotor_state`` of the airframe) -- for tests and phase conditions, not for controllers."""
         return self.plant.x.copy()
 
     @property
@@ -469,6 +490,7 @@ class Simulator:
         if isinstance(phase, Takeoff):
             gz = self._clearance(est.p[0], est.p[1]) if self.terrain is not None else self.plant.x[2]
             ap.takeoff(self.t, est, gz + phase.height_m)
+            self._takeoff_z, self._near_since = gz + phase.height_m, None
             limit = phase.max_duration_s
         elif isinstance(phase, Offboard):
             controller, until, duration, limit = (
@@ -506,6 +528,16 @@ class Simulator:
         finally:
             self.wall_time_s += time.perf_counter() - wall0
             self.cpu_time_s += time.process_time() - cpu0
+
+    def _near_takeoff_height(self, t: float, height_m: float) -> bool:
+        """Whether the estimate has stayed near the take-off height for TAKEOFF_HOLD_S since the climb ended."""
+        z = self._takeoff_z
+        if self.autopilot.p_sp[2] < z - 1e-6 or abs(self.estimate.p[2] - z) >= TAKEOFF_BAND * height_m:
+            self._near_since = None
+            return False
+        if self._near_since is None:
+            self._near_since = t
+        return t - self._near_since >= TAKEOFF_HOLD_S - 1e-9
 
     def _end_phase(
         self, rec: PhaseRecord, status: str, reason: str, flight: ExitStatus | None = None
@@ -581,6 +613,11 @@ class Simulator:
                 elapsed = t - t0
                 if isinstance(phase, Takeoff) and ap.takeoff_done:
                     return self._end_phase(rec, "done", "reached take-off height")
+                if isinstance(phase, Takeoff) and self._near_takeoff_height(t, phase.height_m):
+                    return self._end_phase(
+                        rec, "done", f"reached take-off height (within {TAKEOFF_BAND * phase.height_m:.2g} m "
+                        f"for {TAKEOFF_HOLD_S:g} s, not settled within the autopilot's tolerance)"
+                    )  # fmt: skip
                 if isinstance(phase, Land) and ap.mode is Mode.LANDED:
                     return self._end_phase(rec, "done", "landed and disarmed")
                 if until is not None and until(self):
@@ -591,7 +628,7 @@ class Simulator:
                     return self._end_phase(rec, "timeout", f"not done after {limit:g} s", ExitStatus.TIMEOUT)
                 if k >= self._n_max - 1:
                     return self._end_phase(
-                        rec, "timeout", f"flight exceeded {cfg.max_duration_s:g} s", ExitStatus.TIMEOUT
+                        rec, "timeout", f"flight exceeded {self.max_duration_s:g} s", ExitStatus.TIMEOUT
                     )
             # inner loops at the plant rate
             if biased:
