@@ -154,8 +154,8 @@ def test_link_loss_falls_back_to_hold(tmp_path: Path) -> None:
     assert any("offboard setpoint timeout" in e["detail"] for e in modes)
     lost = next(e["t"] for e in modes if "offboard setpoint timeout" in e["detail"])
     follow = next(p for p in log.phases if p.name == "follow")
-    # the autopilot notices within its 0.5 s timeout (plus one control step) of the loss
-    assert 1.0 + 0.5 - 1e-6 <= lost - follow.start <= 1.0 + 0.5 + 0.03
+    # the autopilot notices 0.5 s (its timeout) after the last setpoint, one control step before the loss
+    assert 1.0 - 0.02 + 0.5 - 1e-6 <= lost - follow.start <= 1.0 + 0.5 + 0.03
     assert log.exit_status.value == "timeout"  # the plan's end is never reached; no crash
 
 
@@ -166,7 +166,7 @@ def test_dead_worker_loses_no_result_on_a_scheduler_address(tmp_path: Path) -> N
     path = _campaign(tmp_path, samples=3)
     with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster:
         with Client(cluster) as client:
-            pids = [w["pid"] for w in client.scheduler_info(n_workers=-1)["workers"].values()]
+            pids = list(client.run(os.getpid).values())
         killed: list[int] = []
 
         def kill_one(row: dict) -> None:
