@@ -288,6 +288,14 @@ def test_endurance_warning_in_check_and_plan(tmp_path):
     msgs = [str(w.message) for w in caught if w.category is EnduranceWarning]
     over = plan.t[-1] + 6.0 - 60.0
     assert len(msgs) == 1 and f"by {over:.0f} s" in msgs[0] and msgs[0] in plan.warnings
+    # the report shows it on the first screen, not only in the folded plan table
+    from terrainflight.io.report import build_report
+
+    plan.write(tmp_path / "out")
+    text = build_report(tmp_path / "out").read_text()
+    block = text.split('<div id="warnings"', 1)[1].split("</div>", 1)[0]
+    assert f"by {over:.0f} s" in block and "endurance_s 60 s" in block
+    assert text.index('id="warnings"') < text.index('id="summary-tables"')
 
 
 @pytest.mark.slow

@@ -1009,6 +1009,8 @@ table.headline{width:100%;table-layout:fixed;margin:.3em 0 .6em 0} table.headlin
 table.headline td{font-size:1.45em;font-weight:600;text-align:center;font-variant-numeric:tabular-nums}
 .first{display:grid;grid-template-columns:minmax(0,1.05fr) minmax(0,1fr);gap:.8em;align-items:start}
 .first figure{margin:0} .first img{width:100%}
+.warnings{background:#fff4e5;border:1px solid #ff7f0e;border-radius:.3em;padding:.3em .8em;margin:.3em 0 .6em 0}
+.warnings ul{margin:.2em 0}
 details{margin:.6em 0;border:1px solid #ddd;border-radius:.3em;padding:.3em .8em} summary{cursor:pointer;font-weight:600;font-size:1.05em}
 """
 
@@ -1093,6 +1095,21 @@ def _verdict(res: Results, plan_status: str) -> str:
     return f'<p class="verdict" id="verdict">plan {plan_badge} &nbsp; flight {badge} &nbsp; {text}</p>'
 
 
+def _warnings(res: Results) -> str:
+    """The plan's and the flight's warnings (endurance, soft h+, dense check, wind), listed on the first screen.
+
+    They are what a user must act on (another battery, more nodes, a calmer day); in the
+    folded tables alone they would go unread.
+    """
+    items = [("plan", str(w)) for w in res.plan.get("warnings") or []]
+    if res.flight is not None:
+        items += [("flight", str(w)) for w in res.flight.get("warnings") or []]
+    if not items:
+        return ""
+    lis = "".join(f"<li><b>{src}:</b> {html.escape(text)}</li>" for src, text in items)
+    return f'<div id="warnings" class="warnings"><b>Warnings</b><ul>{lis}</ul></div>'
+
+
 def build_report(out_dir: str | Path) -> Path:
     """Write all figures and the self-contained ``report.html`` into a result folder.
 
@@ -1126,6 +1143,7 @@ def build_report(out_dir: str | Path) -> Path:
     ]
     # ---- first screen: the answer -----------------------------------------
     parts.append(_verdict(res, plan_status))
+    parts.append(_warnings(res))
     parts.append(_headline(res))
     agl_png = by_name.get("flight_agl.png") or by_name.get("plan_agl.png")
     parts.append('<div class="first"><div>')
