@@ -65,6 +65,32 @@ def test_wind_the_vehicle_cannot_hold_is_refused_before_planning(tmp_path: Path)
     assert not out.exists()
 
 
+def test_check_refuses_the_same_wind_and_the_console_script_warns_in_one_line(tmp_path: Path) -> None:
+    """``check`` refuses what ``fly`` would refuse; a warning is one ``terrainflight: warning:`` line.
+
+    The warning runs through the installed console script (``python -m terrainflight``, the
+    same ``main``), where Python would otherwise print the file, line and category.
+    """
+    import subprocess
+    import sys
+
+    _one_line_exit_2(["check", str(_write(tmp_path, wind={"mean_mps": [20.0, 15.0, 0.0]}))], "32.4 deg")
+    path = _write(tmp_path, wind={"mean_mps": [14.0, 0.0, 0.0]})
+    r = subprocess.run(
+        [sys.executable, "-m", "terrainflight", "check", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert (
+        lines[0].startswith("terrainflight: warning: wind.mean_mps: 14.0 m/s") and "little margin" in lines[0]
+    )
+    assert "WindWarning" not in r.stderr and ".py" not in r.stderr
+
+
 def test_strong_wind_warns_with_the_figures() -> None:
     with pytest.warns(
         WindWarning, match=r"14\.0 m/s of mean wind needs 21\.4 deg .* 22\.6 deg flying into it"

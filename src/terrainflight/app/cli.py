@@ -9,9 +9,10 @@ owns the capability, so examples, tests and the CLI share one code path.
 from __future__ import annotations
 
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import Annotated, TextIO, TypeVar
 
 import typer
 
@@ -76,6 +77,9 @@ def check(mission: MissionArg) -> None:
     window = f"{alt.min_m}..{alt.max_m if alt.max_m is not None else 'inf'}"
     src = m.dem_path() or f"synthetic:{m.terrain.synthetic.kind}"  # type: ignore[union-attr]
     route = guarded(lambda: survey_summary(m, vp))  # before any output: a bad survey is one line
+    from terrainflight.sim.authority import check_wind
+
+    guarded(lambda: check_wind(vp, m.wind.mean_mps))  # the wind fly would refuse, refused here too
     typer.echo(f"{mission}: valid mission {m.name!r}")
     typer.echo(f"  terrain   {src}")
     wps = m.waypoints
@@ -99,7 +103,6 @@ def plan(
 ) -> None:
     """Optimize a terrain-following trajectory: plan.json, trajectory.csv, terrain.npz and plots."""
     import json
-    import warnings
 
     from terrainflight.config import load_mission
     from terrainflight.planning.mission import run_plan
@@ -550,8 +553,31 @@ def sitl(
         raise typer.Exit(1)
 
 
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: TextIO | None = None,
+    line: str | None = None,
+) -> None:
+    """terrainflight's own warnings as one ``terrainflight: warning:`` line; others as Python prints them."""
+    if category.__module__.startswith("terrainflight"):
+        typer.echo(f"terrainflight: warning: {message}", err=True)
+    else:
+        _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)
+
+
+_PYTHON_SHOWWARNING = warnings.showwarning
+
+
 def main() -> None:
-    """Entry point of the console script."""
+    """Entry point of the console script.
+
+    A warning of terrainflight's (wind, endurance, soft h+, dense check) is printed as one
+    line, the way errors are, instead of Python's file, line and category.
+    """
+    warnings.showwarning = _show_warning
     app(prog_name="terrainflight")
 
 
