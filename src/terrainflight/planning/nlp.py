@@ -159,8 +159,10 @@ class _Nlp:
         """The same NLP with the heights from casadi's own spline (the reference for tests)."""
         if len(self.heights) == 1:  # the mapped build: its own SX reference
             return self.heights[0]()
-        J_h, g_h, h_all, pxy, hc = self.heights
-        J, g = ca.substitute([J_h, g_h], [h_all], [hc(pxy[0, :], pxy[1, :])])
+        J_h, g_h, h_all, hg_all, pxy, hc, hg = self.heights
+        J, g = ca.substitute(
+            [J_h, g_h], [h_all, hg_all], [hc(pxy[0, :], pxy[1, :]), hg(pxy[0, :], pxy[1, :])]
+        )
         return {"x": self.problem["x"], "p": self.problem["p"], "f": J, "g": g}
 
     def warm(self) -> ca.Function:
@@ -280,6 +282,10 @@ class TrajectoryPlanner:
         self.progress = progress
         self._f = planner_model(vehicle)
         self._hc_sx = TerrainEvaluator(terrain.clearance)
+        # the ground below the vehicle (h+ and the terrain cost); the same evaluator without a footprint
+        self._hg_sx = (
+            self._hc_sx if terrain.surface is terrain.clearance else TerrainEvaluator(terrain.surface)
+        )
         self._cache: dict[_Shape, _Nlp] = {}
         self._fcache: dict[Any, Any] = {}
         self._dense_check = True
@@ -342,10 +348,18 @@ class TrajectoryPlanner:
         return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
 
     def initial_state(self, waypoints: np.ndarray) -> np.ndarray:
-        """Hover at the first waypoint, ``desired_m`` above clearance, facing segment 1."""
+        """Hover at the first waypoint, facing segment 1, at :meth:`guess_height`."""
         x0, y0 = waypoints[0]
-        z0 = float(self.terrain.clearance_height(x0, y0)) + self.altitude.desired_m
+        z0 = float(self.guess_height(np.array([x0]), np.array([y0]))[0])
         return S.pack(p=[x0, y0, z0], eta=[0.0, 0.0, self.headings(waypoints)[0]])
+
+    def guess_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``desired_m`` above the ground below, raised to ``min_m`` above the clearance surface where
+        the footprint needs it (the start and the initial guess) [m]."""
+        alt = self.altitude
+        return np.maximum(
+            self.terrain.height(x, y) + alt.desired_m, self.terrain.clearance_height(x, y) + alt.min_m
+        )
 
     def _check_waypoints(self, waypoints: np.ndarray) -> None:
         grid = self.terrain.clearance.grid
@@ -474,7 +488,7 @@ class TrajectoryPlanner:
             nu_st.append(nu_i)
 
         # constraints and cost, stage by stage
-        hc = self._hc_sx
+        hc, hg = self._hc_sx, self._hg_sx
         g_parts: list[ca.SX] = []
         lbg: list[float] = []
         ubg: list[float] = []
@@ -505,7 +519,8 @@ class TrajectoryPlanner:
         # the terrain below nodes 1..M: symbols first (pure SX), replaced by one
         # mapped call node at the end
         pxy = ca.horzcat(*[ca.vertcat(X[i][S.idx("x")], X[i][S.idx("y")]) for i in range(1, M + 1)])
-        h_all = ca.SX.sym("h_terrain", 1, M)
+        h_all = ca.SX.sym("h_clearance", 1, M)
+        hg_all = ca.SX.sym("h_ground", 1, M)
         for i in range(M, -1, -1):
             ng_i = 0
             if i >= 1:
@@ -529,10 +544,11 @@ class TrajectoryPlanner:
                 )
                 ng_i += 3
                 pz = xi[S.idx("z")]
-                hgt = pz - h_all[i - 1]
-                hrow = con(hgt - (SL[i] if shape.soft else 0), h_lo, h_hi, "height_window", i)
+                hgt = pz - hg_all[i - 1]  # above the ground below: h+ and the terrain cost
+                hrow = con(pz - h_all[i - 1], h_lo, np.inf, "height_min", i)  # above clearance: h-
                 height_rows.append(hrow)
-                ng_i += 1
+                con(hgt - (SL[i] if shape.soft else 0), -np.inf, h_hi, "height_max", i)
+                ng_i += 2
                 con(v[0] ** 2 + v[1] ** 2, -np.inf, vxy2, "speed_xy", i)
                 ng_i += 1
                 if is_wp[i]:
@@ -557,16 +573,14 @@ class TrajectoryPlanner:
         w = ca.vertcat(*w_parts)
         g_h = ca.vertcat(*g_parts)
         J_h = sum(J_terms.values())
-        if shape.solver == "fatrop":
-            # fatrop differentiates the NLP itself: through the NumPy heights whose
-            # derivatives are the cached gradient and Hessian
-            h_solve = hc.differentiable(pxy[0, :], pxy[1, :])
-        else:
-            # IPOPT differentiates nothing itself (the derivatives are assembled below), so
-            # its cost and constraints take the heights from the NumPy evaluation too: one
-            # evaluation then serves f, g and the derivatives at a point
-            h_solve = hc.derivatives(pxy[0, :], pxy[1, :], 0)
-        J, g, terms_h = ca.substitute([J_h, g_h, ca.vertcat(*J_terms.values())], [h_all], [h_solve])
+        # the solver differentiates the NLP itself (fatrop; IPOPT here, whose production build is
+        # the mapped one): through the NumPy heights whose derivatives are the cached gradient
+        # and Hessian
+        h_solve = hc.differentiable(pxy[0, :], pxy[1, :])
+        hg_solve = hg.differentiable(pxy[0, :], pxy[1, :])
+        J, g, terms_h = ca.substitute(
+            [J_h, g_h, ca.vertcat(*J_terms.values())], [h_all, hg_all], [h_solve, hg_solve]
+        )
         nlp = {"x": w, "p": P, "f": J, "g": g}
         opts: dict[str, Any] = {}
         callback = None
@@ -598,7 +612,6 @@ class TrajectoryPlanner:
                 "calc_lam_p": False,
                 "no_nlp_grad": True,
             }
-            opts.update(self._derivatives(w, P, J_h, g_h, h_all, pxy, ix))
             if self.progress is not None:
                 callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
                 opts["iteration_callback"] = callback
@@ -644,81 +657,9 @@ class TrajectoryPlanner:
             callback=callback,
             problem=nlp,
             options=opts,
-            heights=(J_h, g_h, h_all, pxy, hc),
+            heights=(J_h, g_h, h_all, hg_all, pxy, hc, hg),
         )
 
-    def _derivatives(
-        self, w: ca.SX, P: ca.SX, J: ca.SX, g: ca.SX, h: ca.SX, pxy: ca.SX, ix: np.ndarray
-    ) -> dict[str, ca.Function]:
-        """IPOPT's derivative functions with the terrain's chain rule written out.
-
-        ``J`` and ``g`` depend on ``w`` and on the heights ``h`` (1, M) below
-        nodes 1..M, ``h_i = H(x_i, y_i)``. With ``Jh = dh/dw`` (dH/dx, dH/dy of
-        each node) and ``L = lam_f J + lam_g' g``::
-
-            dg/dw   = g_w + g_h Jh
-            dJ/dw   = J_w + Jh' J_h
-            d2L/dw2 = L_ww + Jh' L_hh Jh + L_wh Jh + (L_wh Jh)' + sum_i L_h,i d2H_i
-
-        Everything but one call of the mapped terrain derivatives
-        (:meth:`TerrainEvaluator.derivatives`) is SX. Letting casadi
-        differentiate through casadi's interpolant instead evaluated the
-        terrain derivatives once per colour of the Jacobian and Hessian (the
-        Hessian took about 2.5x longer on scenario 1). Checked against casadi's
-        own AD through its spline to 1e-10 in the tests.
-
-        Returns
-        -------
-        dict
-            ``hess_lag``, ``jac_g``, ``grad_f`` for ``nlpsol('ipopt')`` options.
-        """
-        M = int(h.numel())
-        hv = ca.vec(h)
-        d = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M) for the Hessian
-        d1 = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 1)  # (3, M) for first derivatives
-        n_w = int(w.numel())
-        cols_x = ix[1:, S.idx("x")].tolist()
-        cols_y = ix[1:, S.idx("y")].tolist()
-
-        def jh(dd: ca.SX) -> ca.SX:
-            out = ca.SX(M, n_w)
-            for i in range(M):
-                out[i, cols_x[i]] = dd[1, i]
-                out[i, cols_y[i]] = dd[2, i]
-            return out
-
-        Jh, Jh1 = jh(d), jh(d1)
-
-        def at_terrain(*ex: ca.SX, dd: ca.SX = d) -> list[ca.SX]:
-            return ca.substitute(list(ex), [hv], [ca.vec(dd[0, :])])
-
-        lam_f = ca.SX.sym("lam_f")
-        lam_g = ca.SX.sym("lam_g", g.numel())
-        lag = lam_f * J + ca.dot(lam_g, g)
-        L_ww, L_w = ca.hessian(lag, w)
-        L_h = ca.gradient(lag, hv)
-        L_hh = ca.jacobian(L_h, hv)
-        L_wh = ca.jacobian(L_w, hv)
-        T = ca.SX(n_w, n_w)
-        for i in range(M):
-            lh = L_h[i]
-            T[cols_x[i], cols_x[i]] = lh * d[3, i]
-            T[cols_x[i], cols_y[i]] = lh * d[4, i]
-            T[cols_y[i], cols_x[i]] = lh * d[4, i]
-            T[cols_y[i], cols_y[i]] = lh * d[5, i]
-        cross = L_wh @ Jh
-        (H,) = at_terrain(ca.triu(L_ww + Jh.T @ (L_hh @ Jh) + cross + cross.T + T))
-        g_val, jac = at_terrain(g, ca.jacobian(g, w) + ca.jacobian(g, hv) @ Jh1, dd=d1)
-        f_val, grad = at_terrain(J, ca.gradient(J, w) + Jh1.T @ ca.gradient(J, hv), dd=d1)
-        return {
-            "hess_lag": ca.Function(
-                "nlp_hess_l", [w, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
-            ),
-            "jac_g": ca.Function("nlp_jac_g", [w, P], [g_val, jac], ["x", "p"], ["g", "jac_g_x"]),
-            "grad_f": ca.Function("nlp_grad_f", [w, P], [f_val, grad], ["x", "p"], ["f", "grad_f_x"]),
-        }
-
-    # -- NLP construction: one node function, mapped over the nodes ---------- #
     def _node_functions(self, soft: bool) -> dict[str, Any]:
         """The per-node SX functions (built once per planner and soft flag, a few ms).
 
@@ -734,23 +675,26 @@ class TrajectoryPlanner:
         nz = NXV + NU + 1 + (1 if soft else 0)
         z = ca.SX.sym("z", nz)
         xp = ca.SX.sym("xp", NXV)
-        hd = ca.SX.sym("hd", 6)
+        hd = ca.SX.sym("hd", 12)  # clearance surface rows 0-5, the ground below rows 6-11
         pn = ca.SX.sym("pn", 3)
         pg = ca.SX.sym("pg", 6)
         x, u, dt = z[:NXV], z[NXV : NXV + NU], z[NXV + NU]
         s = z[NXV + NU + 1] if soft else 0
         hdes, k_tf, k_time, k_a, k_psi, rho = (pg[j] for j in range(6))
         xf = x[_X_POS.tolist()]
-        h = hd[0]
+        h, hg = hd[0], hd[6]
         fi = self._f(xf, u)
         gap = xp - (x - dt * fi[X_VARS.tolist()])
         v = xf[S.sl("v")]
-        hgt = xf[S.idx("z")] - h
+        hgt = xf[S.idx("z")] - h  # above the footprint clearance surface: h-
+        hgt_g = xf[S.idx("z")] - hg  # above the ground below: h+ and the terrain cost (Eq. 11)
         d = xf[S.sl("p")][:2] - pn[:2]
         a = u[U.sl("a")]
-        g = ca.vertcat(gap, a - fi[S.sl("v")], hgt - (s if soft else 0), v[0] ** 2 + v[1] ** 2, ca.dot(d, d))
+        g = ca.vertcat(
+            gap, a - fi[S.sl("v")], hgt, hgt_g - (s if soft else 0), v[0] ** 2 + v[1] ** 2, ca.dot(d, d)
+        )
         terms = ca.vertcat(
-            dt * k_tf * (hgt - hdes) ** 2,
+            dt * k_tf * (hgt_g - hdes) ** 2,
             dt * k_time,
             dt * k_a * ca.dot(a, a),
             dt * k_psi * (xf[S.idx("yaw")] - pn[2]) ** 2,
@@ -766,16 +710,17 @@ class TrajectoryPlanner:
         out["g"] = ca.Function("tf_node_g", [z, xp, hd, pn, pg], [g])
         out["t"] = ca.Function("tf_node_terms", [z, xp, hd, pn, pg], [terms])
         if self.config.solver == "ipopt":
-            # chain rule of h(x, y): Jh = dh/dz, T = sum_i L_h d2H
+            # chain rule of the two heights h_j(x, y): Jh = dh/dz (2, nz), T = sum_j L_h,j d2H_j
             jx, jy = int(_X_POS[S.idx("x")]), int(_X_POS[S.idx("y")])
-            Jhz = ca.SX(1, nz)
+            Jhz = ca.SX(2, nz)
             Jhz[0, jx], Jhz[0, jy] = hd[1], hd[2]
+            Jhz[1, jx], Jhz[1, jy] = hd[7], hd[8]
             y = ca.vertcat(xp, z)
-            Jhy = ca.horzcat(ca.SX(1, NXV), Jhz)
-            hs = ca.SX.sym("h")  # h as a variable to differentiate by, then h = hd[0]
-            g_h, J_h = ca.substitute([g, J], [h], [hs])
+            Jhy = ca.horzcat(ca.SX(2, NXV), Jhz)
+            hs = ca.SX.sym("h", 2)  # the heights as variables to differentiate by, then h = hd[0], hd[6]
+            g_h, J_h = ca.substitute([g, J], [ca.vertcat(h, hg)], [hs])
             jac = ca.jacobian(g_h, y) + ca.jacobian(g_h, hs) @ Jhy
-            grad = ca.gradient(J_h, z) + Jhz.T * ca.gradient(J_h, hs)
+            grad = ca.gradient(J_h, z) + Jhz.T @ ca.gradient(J_h, hs)
             lam = ca.SX.sym("lam", g.numel())
             lam_f = ca.SX.sym("lam_f")
             lag = lam_f * J_h + ca.dot(lam, g_h)
@@ -784,10 +729,13 @@ class TrajectoryPlanner:
             L_hh = ca.jacobian(L_h, hs)
             L_zh = ca.jacobian(L_z, hs)
             T = ca.SX(nz, nz)
-            T[jx, jx], T[jx, jy], T[jy, jx], T[jy, jy] = L_h * hd[3], L_h * hd[4], L_h * hd[4], L_h * hd[5]
+            txx = L_h[0] * hd[3] + L_h[1] * hd[9]
+            txy = L_h[0] * hd[4] + L_h[1] * hd[10]
+            tyy = L_h[0] * hd[5] + L_h[1] * hd[11]
+            T[jx, jx], T[jx, jy], T[jy, jx], T[jy, jy] = txx, txy, txy, tyy
             cross = L_zh @ Jhz
             H = L_zz + Jhz.T @ (L_hh @ Jhz) + cross + cross.T + T
-            jac, grad, H = ca.substitute([jac, grad, H], [hs], [h])
+            jac, grad, H = ca.substitute([jac, grad, H], [hs], [ca.vertcat(h, hg)])
             out["jac"] = ca.Function("tf_node_jac", [z, xp, hd, pn, pg], [jac.nz[:]])
             out["grad"] = ca.Function("tf_node_grad", [z, xp, hd, pn, pg], [grad.nz[:]])
             out["hess"] = ca.Function("tf_node_hess", [z, hd, pn, pg, lam, lam_f], [H.nz[:]])
@@ -920,7 +868,7 @@ class TrajectoryPlanner:
                 & (idt[node_i] != idt[np.maximum(node_i - 1, 0)])
                 & (seg_of[node_i] == seg_of[np.maximum(node_i - 1, 0)])
             )
-        n_rows = 17 + is_wp[node_i].astype(int) + has_ss.astype(int)
+        n_rows = NG - 1 + is_wp[node_i].astype(int) + has_ss.astype(int)
         rstart = np.concatenate([[0], np.cumsum(n_rows)])[:-1]
         n_g = int(n_rows.sum()) + NXV
         init_row = n_g - NXV
@@ -928,8 +876,8 @@ class TrajectoryPlanner:
         # global row of local row q at column j (-1 where dropped)
         grow = rstart[:, None] + q[None, :] + np.where(q[None, :] >= NXV, has_ss[:, None].astype(int), 0)
         grow[~is_wp[node_i], NG - 1] = -1
-        lo_q = np.array([0.0] * NXV + [0.0] * 3 + [h_lo, -np.inf, -np.inf])
-        hi_q = np.array([0.0] * NXV + [0.0] * 3 + [h_hi, vxy2, sig2])
+        lo_q = np.array([0.0] * NXV + [0.0] * 3 + [h_lo, -np.inf, -np.inf, -np.inf])
+        hi_q = np.array([0.0] * NXV + [0.0] * 3 + [np.inf, h_hi, vxy2, sig2])
         lbg = np.zeros(n_g)
         ubg = np.zeros(n_g)
         kinds = np.empty(n_g, dtype=object)
@@ -941,7 +889,7 @@ class TrajectoryPlanner:
         names_q = (
             [f"dynamics[{S.labels[j]}]" for j in X_VARS]
             + [f"a=dv/dt[{lab}]" for lab in U.labels[U.sl("a")]]
-            + ["height_window", "speed_xy", ""]
+            + ["height_min", "height_max", "speed_xy", ""]
         )
         kinds[grow[keep]] = np.broadcast_to(np.array(names_q, dtype=object), grow.shape)[keep]
         wp_cols = np.flatnonzero(is_wp[node_i])
@@ -974,7 +922,7 @@ class TrajectoryPlanner:
         Z, XP = gather(w, zidx), gather(w, xpidx)
         PN, PG = gather(P, pn_idx), P[pg_idx.tolist()]
         pxy = gather(w, pxy_idx)
-        hc = self._hc_sx
+        hc, hg = self._hc_sx, self._hg_sx
 
         def assemble(hd: Any) -> tuple[Any, Any, Any]:
             if stagewise:
@@ -1003,7 +951,7 @@ class TrajectoryPlanner:
             Zs, XPs = gather(ws, zidx), gather(ws, xpidx)
             PNs, PGs = gather(Ps, pn_idx), Ps[pg_idx.tolist()]
             pxys = gather(ws, pxy_idx)
-            hd = ca.vertcat(hc(pxys[0, :], pxys[1, :]), ca.SX(5, M))
+            hd = ca.vertcat(hc(pxys[0, :], pxys[1, :]), ca.SX(5, M), hg(pxys[0, :], pxys[1, :]), ca.SX(5, M))
             G, Tm = fmap(Zs, XPs, hd, PNs, PGs)
             src = [ca.vec(G), ws[xvar[0].tolist()]]
             perm = np.empty(n_g, int)
@@ -1021,7 +969,12 @@ class TrajectoryPlanner:
         opts: dict[str, Any] = {}
         callback = None
         if stagewise:
-            hd = ca.vertcat(hc.differentiable(pxy[0, :], pxy[1, :]), ca.SX(5, M))
+            hd = ca.vertcat(
+                hc.differentiable(pxy[0, :], pxy[1, :]),
+                ca.SX(5, M),
+                hg.differentiable(pxy[0, :], pxy[1, :]),
+                ca.SX(5, M),
+            )
             J, g, terms_e = assemble(hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = {
@@ -1035,7 +988,8 @@ class TrajectoryPlanner:
             }
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:
-            hd = hc.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M): one cached NumPy evaluation
+            # (12, M): one cached NumPy evaluation per surface
+            hd = ca.vertcat(hc.derivatives(pxy[0, :], pxy[1, :], 2), hg.derivatives(pxy[0, :], pxy[1, :], 2))
             J, g, terms_e = assemble(hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = {
@@ -1214,7 +1168,6 @@ class TrajectoryPlanner:
         z = np.zeros(M + 1)
         dt = np.zeros(M + 1)
         seg = np.zeros(M + 1, int)
-        h_des = self.altitude.desired_m
         res = min(self.terrain.clearance.grid.resolution)
         for k in range(K):
             n = int(b[k + 1] - b[k])
@@ -1223,7 +1176,7 @@ class TrajectoryPlanner:
             nf = int(min(max(20 * n, math.ceil(4 * d / res)), 50_000))
             s_f = np.linspace(0.0, 1.0, nf + 1)
             xy_f = a + s_f[:, None] * (e - a)
-            z_f = self.terrain.clearance_height(xy_f[:, 0], xy_f[:, 1]) + h_des
+            z_f = self.guess_height(xy_f[:, 0], xy_f[:, 1])
             if k == 0:
                 z_f[0] = x0[S.idx("z")]
             tau = np.maximum(np.diff(s_f) * d / cruise, np.abs(np.diff(z_f)) / climb)
@@ -1531,7 +1484,7 @@ class TrajectoryPlanner:
         seg = np.repeat(np.arange(len(nodes)), np.asarray(nodes, int))
         dt = np.diff(t)
         x1, u1 = X[1:], Uu[1:]
-        hgt = x1[:, S.idx("z")] - self.terrain.clearance_height(x1[:, 0], x1[:, 1])
+        hgt = x1[:, S.idx("z")] - self.terrain.height(x1[:, 0], x1[:, 1])  # above the ground below
         a = u1[:, U.sl("a")]
         terms = {
             "terrain": float(np.sum(dt * wts.terrain * (hgt - self.altitude.desired_m) ** 2)),
@@ -1572,6 +1525,7 @@ class TrajectoryPlanner:
         terrain_z = self.terrain.height(X[:, 0], X[:, 1])
         clear_z = self.terrain.clearance_height(X[:, 0], X[:, 1])
         agl_c = X[:, S.idx("z")] - clear_z
+        agl_g = X[:, S.idx("z")] - terrain_z
         if self._dense_check:
             dense_min, dense_at = dense_clearance(
                 self.terrain, dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")])
@@ -1583,6 +1537,11 @@ class TrajectoryPlanner:
             "min_m": float(np.min(agl_c[1:])),
             "max_m": float(np.max(agl_c[1:])),
             "rms_error_m": float(np.sqrt(np.mean((agl_c[1:] - self.altitude.desired_m) ** 2))),
+            # above the ground below (the B-spline of the DEM under the vehicle): what h+ and the
+            # terrain cost refer to; the keys above are above the clearance surface (h-)
+            "ground_min_m": float(np.min(agl_g[1:])),
+            "ground_max_m": float(np.max(agl_g[1:])),
+            "ground_rms_error_m": float(np.sqrt(np.mean((agl_g[1:] - self.altitude.desired_m) ** 2))),
             "min_above_terrain_m": float(np.min(X[1:, S.idx("z")] - terrain_z[1:])),
             "dense_min_m": dense_min,
             "dense_min_at": [float(v) for v in dense_at],
@@ -1591,7 +1550,7 @@ class TrajectoryPlanner:
         soft_info = None
         if soft:
             h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
-            excess = np.maximum(agl_c[1:] - h_hi, 0.0)
+            excess = np.maximum(agl_g[1:] - h_hi, 0.0)  # h+ holds above the ground below
             worst = int(np.argmax(excess)) + 1
             soft_info = {
                 "used": True,
