@@ -120,6 +120,41 @@ class SoftMaxHeightWarning(UserWarning):
     """The maximum height h+ could not be held and was relaxed."""
 
 
+FOLLOW_BLEND_M = 0.1
+"""Width of the smooth maximum in the terrain-following target (:func:`follow_height`) [m]."""
+
+
+def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: bool = False) -> Any:
+    """The height Eq. 11 pulls the vehicle to [m]: ``desired_m`` above the ground below, or
+    ``min_m`` above the footprint clearance surface where the footprint needs more.
+
+    ``max(ground + h_des, clearance + h_min)``, smoothed within :data:`FOLLOW_BLEND_M` of a tie
+    (twice differentiable; at most ``FOLLOW_BLEND_M / 6`` above the maximum at a tie, exact
+    beyond). Beside a wall or on a steep slope the desired height above the ground below lies
+    below h- above the clearance surface; a cost measured from the ground alone would pull every
+    node there into the h- bound and reward crossing such places in few, long steps, whose path
+    cuts the footprint's rim between the nodes.
+
+    Parameters
+    ----------
+    ground, clearance : array_like or casadi.SX
+        Heights of the ground below and of the clearance surface [m].
+    h_des : float or casadi.SX
+        Desired height above the ground below [m].
+    h_min : float
+        h- above the clearance surface [m].
+    sx : bool
+        CasADi expressions (``ca.fabs``) instead of NumPy.
+    """
+    a, b = ground + h_des, clearance + h_min
+    fabs = ca.fabs if sx else np.abs
+    fmax = ca.fmax if sx else np.maximum
+    d = fabs(a - b)
+    eps = FOLLOW_BLEND_M
+    # max(a, b) as (a + b + |a - b|) / 2: derivative 1/2 each at an exact tie (ca.fmax takes one side)
+    return 0.5 * (a + b + d) + fmax(eps - d, 0.0) ** 3 / (6.0 * eps**2)
+
+
 # --------------------------------------------------------------------------- #
 # Problem shape and the built NLP
 # --------------------------------------------------------------------------- #
@@ -169,10 +204,8 @@ class _Nlp:
         """The same NLP with the heights from casadi's own spline (the reference for tests)."""
         if len(self.heights) == 1:  # the mapped build: its own SX reference
             return self.heights[0]()
-        J_h, g_h, h_all, hg_all, pxy, hc, hg = self.heights
-        J, g = ca.substitute(
-            [J_h, g_h], [h_all, hg_all], [hc(pxy[0, :], pxy[1, :]), hg(pxy[0, :], pxy[1, :])]
-        )
+        J_h, g_h, h_sym, pxy, evaluators = self.heights
+        J, g = ca.substitute([J_h, g_h], h_sym, [ev(pxy[0, :], pxy[1, :]) for ev in evaluators])
         return {"x": self.problem["x"], "p": self.problem["p"], "f": J, "g": g}
 
     def warm(self) -> ca.Function:
@@ -296,10 +329,10 @@ class TrajectoryPlanner:
         self.progress = progress
         self._f = planner_model(vehicle)
         self._hc_sx = TerrainEvaluator(terrain.clearance)
-        # the ground below the vehicle (h+ and the terrain cost); the same evaluator without a footprint
-        self._hg_sx = (
-            self._hc_sx if terrain.surface is terrain.clearance else TerrainEvaluator(terrain.surface)
-        )
+        # the ground below the vehicle (h+ and the terrain cost); without a footprint the clearance
+        # surface is the ground itself, and the NLP has one height row and one terrain evaluation
+        self._n_surfaces = 1 if terrain.surface is terrain.clearance else 2
+        self._hg_sx = self._hc_sx if self._n_surfaces == 1 else TerrainEvaluator(terrain.surface)
         self._cache: dict[_Shape, _Nlp] = {}
         self._fcache: dict[Any, Any] = {}
         self._dense_check = True
@@ -386,6 +419,35 @@ class TrajectoryPlanner:
                 )
 
     # -- NLP construction --------------------------------------------------- #
+    def _height_rows(
+        self, z: ca.SX, hc: ca.SX, hg: ca.SX, s: ca.SX | float, h_des: ca.SX
+    ) -> tuple[ca.SX, ca.SX]:
+        """The height rows of one node and its terrain-following error (Eq. 11, 12).
+
+        With a footprint (two surfaces): ``z - h_c >= h-`` above the clearance surface and
+        ``z - h_g - s <= h+`` above the ground below (``s`` the soft-h+ slack, 0 when hard); the
+        error is taken from :func:`follow_height`. Without one (``h_c = h_g``): the single row
+        ``h- <= z - h - s <= h+`` and the error ``z - h - h_des``. Bounds and names:
+        :meth:`_height_bounds`.
+
+        Returns
+        -------
+        rows : casadi.SX, shape (1,) or (2,)
+        error : casadi.SX
+            Height minus the height Eq. 11 pulls to [m].
+        """
+        if self._n_surfaces == 1:
+            return z - hc - s, z - hc - h_des
+        err = z - follow_height(hg, hc, h_des, self.altitude.min_m, sx=True)
+        return ca.vertcat(z - hc, z - hg - s), err
+
+    def _height_bounds(self) -> tuple[list[float], list[float], list[str]]:
+        """Lower and upper bounds and names of :meth:`_height_rows`' rows [m]."""
+        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        if self._n_surfaces == 1:
+            return [h_lo], [h_hi], ["height_window"]
+        return [h_lo, -np.inf], [np.inf, h_hi], ["height_min", "height_max"]
+
     def _box_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Box bounds of Eq. 18 and the final state of Eq. 16, as ``PLANNER_STATE``/``PLANNER_INPUT`` rows.
 
@@ -527,7 +589,7 @@ class TrajectoryPlanner:
         init_rows: list[int] = []
         J_terms = {"terrain": 0, "time": 0, "accel": 0, "yaw": 0, "soft_max_height": 0}
         row = 0
-        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        h_lo_q, h_hi_q, h_names = self._height_bounds()
         vxy2 = lim.vxy_max_mps**2
         sig2 = cfg.waypoint_tolerance_m**2
 
@@ -549,7 +611,7 @@ class TrajectoryPlanner:
         # mapped call node at the end
         pxy = ca.horzcat(*[ca.vertcat(X[i][S.idx("x")], X[i][S.idx("y")]) for i in range(1, M + 1)])
         h_all = ca.SX.sym("h_clearance", 1, M)
-        hg_all = ca.SX.sym("h_ground", 1, M)
+        hg_all = ca.SX.sym("h_ground", 1, M) if self._n_surfaces == 2 else h_all
         for i in range(M, -1, -1):
             ng_i = 0
             if i >= 1:
@@ -572,12 +634,11 @@ class TrajectoryPlanner:
                     i,
                 )
                 ng_i += 3
-                pz = xi[S.idx("z")]
-                hgt = pz - hg_all[i - 1]  # above the ground below: h+ and the terrain cost
-                hrow = con(pz - h_all[i - 1], h_lo, np.inf, "height_min", i)  # above clearance: h-
-                height_rows.append(hrow)
-                con(hgt - (SL[i] if shape.soft else 0), -np.inf, h_hi, "height_max", i)
-                ng_i += 2
+                rows_i, err_i = self._height_rows(
+                    xi[S.idx("z")], h_all[i - 1], hg_all[i - 1], SL[i] if shape.soft else 0, p_hdes
+                )
+                height_rows.append(con(rows_i, h_lo_q, h_hi_q, h_names, i))
+                ng_i += len(h_names)
                 con(v[0] ** 2 + v[1] ** 2, -np.inf, vxy2, "speed_xy", i)
                 ng_i += 1
                 if is_wp[i]:
@@ -588,7 +649,7 @@ class TrajectoryPlanner:
                 # cost of node i
                 k = seg_of[i]
                 a = ui[U.sl("a")]
-                J_terms["terrain"] += dti * k_tf * (hgt - p_hdes) ** 2
+                J_terms["terrain"] += dti * k_tf * err_i**2
                 J_terms["time"] += dti * k_time
                 J_terms["accel"] += dti * k_a * ca.dot(a, a)
                 J_terms["yaw"] += dti * k_psi * (xi[S.idx("yaw")] - p_psi[k]) ** 2
@@ -605,11 +666,11 @@ class TrajectoryPlanner:
         # the solver differentiates the NLP itself (fatrop; IPOPT here, whose production build is
         # the mapped one): through the NumPy heights whose derivatives are the cached gradient
         # and Hessian
-        h_solve = hc.differentiable(pxy[0, :], pxy[1, :])
-        hg_solve = hg.differentiable(pxy[0, :], pxy[1, :])
-        J, g, terms_h = ca.substitute(
-            [J_h, g_h, ca.vertcat(*J_terms.values())], [h_all, hg_all], [h_solve, hg_solve]
-        )
+        h_sym, h_solve = [h_all], [hc.differentiable(pxy[0, :], pxy[1, :])]
+        if self._n_surfaces == 2:
+            h_sym.append(hg_all)
+            h_solve.append(hg.differentiable(pxy[0, :], pxy[1, :]))
+        J, g, terms_h = ca.substitute([J_h, g_h, ca.vertcat(*J_terms.values())], h_sym, h_solve)
         nlp = {"x": w, "p": P, "f": J, "g": g}
         opts: dict[str, Any] = {}
         callback = None
@@ -686,44 +747,44 @@ class TrajectoryPlanner:
             callback=callback,
             problem=nlp,
             options=opts,
-            heights=(J_h, g_h, h_all, hg_all, pxy, hc, hg),
+            heights=(J_h, g_h, h_sym, pxy, [hc, hg][: self._n_surfaces]),
         )
 
     def _node_functions(self, soft: bool) -> dict[str, Any]:
         """The per-node SX functions (built once per planner and soft flag, a few ms).
 
         Inputs of node ``i`` (stage ``M - i``): ``z = (X_i, U_i, dt_i[, s_i])``, ``xp = X_{i-1}``,
-        ``hd`` the six terrain rows ``h, h_x, h_y, h_xx, h_xy, h_yy`` below it, ``pn = (w_x, w_y,
-        psi)`` of its segment and ``pg = (h_des, k_tf, k_time, k_a, k_psi, rho)``. Rows of ``g``
-        (``NODE_ROWS``): dynamics (NXV), a = dv/dt (3), height window, speed, waypoint (kept at
-        waypoint nodes only). The derivative functions carry the terrain chain rule, all local.
+        ``hd`` the terrain rows ``h, h_x, h_y, h_xx, h_xy, h_yy`` below it (those of the clearance
+        surface, then, with a footprint, those of the ground below: :attr:`TERRAIN_ROWS` in all),
+        ``pn = (w_x, w_y, psi)`` of its segment and ``pg = (h_des, k_tf, k_time, k_a, k_psi, rho)``.
+        Rows of ``g``: dynamics (NXV), a = dv/dt (3), the height rows (:meth:`_height_rows`),
+        speed, waypoint (kept at waypoint nodes only). The derivative functions carry the terrain
+        chain rule, all local.
         """
         key = ("node", soft)
         if key in self._fcache:
             return self._fcache[key]
+        ns = self._n_surfaces
         nz = NXV + NU + 1 + (1 if soft else 0)
         z = ca.SX.sym("z", nz)
         xp = ca.SX.sym("xp", NXV)
-        hd = ca.SX.sym("hd", 12)  # clearance surface rows 0-5, the ground below rows 6-11
+        hd = ca.SX.sym("hd", 6 * ns)  # rows 0-5 the clearance surface, rows 6-11 the ground below
         pn = ca.SX.sym("pn", 3)
         pg = ca.SX.sym("pg", 6)
         x, u, dt = z[:NXV], z[NXV : NXV + NU], z[NXV + NU]
         s = z[NXV + NU + 1] if soft else 0
         hdes, k_tf, k_time, k_a, k_psi, rho = (pg[j] for j in range(6))
         xf = x[_X_POS.tolist()]
-        h, hg = hd[0], hd[6]
+        heights = ca.vertcat(*[hd[6 * j] for j in range(ns)])  # (clearance[, ground below])
         fi = self._f(xf, u)
         gap = xp - (x - dt * fi[X_VARS.tolist()])
         v = xf[S.sl("v")]
-        hgt = xf[S.idx("z")] - h  # above the footprint clearance surface: h-
-        hgt_g = xf[S.idx("z")] - hg  # above the ground below: h+ and the terrain cost (Eq. 11)
+        rows, err = self._height_rows(xf[S.idx("z")], heights[0], heights[ns - 1], s, hdes)
         d = xf[S.sl("p")][:2] - pn[:2]
         a = u[U.sl("a")]
-        g = ca.vertcat(
-            gap, a - fi[S.sl("v")], hgt, hgt_g - (s if soft else 0), v[0] ** 2 + v[1] ** 2, ca.dot(d, d)
-        )
+        g = ca.vertcat(gap, a - fi[S.sl("v")], rows, v[0] ** 2 + v[1] ** 2, ca.dot(d, d))
         terms = ca.vertcat(
-            dt * k_tf * (hgt_g - hdes) ** 2,
+            dt * k_tf * err**2,
             dt * k_time,
             dt * k_a * ca.dot(a, a),
             dt * k_psi * (xf[S.idx("yaw")] - pn[2]) ** 2,
@@ -739,15 +800,15 @@ class TrajectoryPlanner:
         out["g"] = ca.Function("tf_node_g", [z, xp, hd, pn, pg], [g])
         out["t"] = ca.Function("tf_node_terms", [z, xp, hd, pn, pg], [terms])
         if self.config.solver == "ipopt":
-            # chain rule of the two heights h_j(x, y): Jh = dh/dz (2, nz), T = sum_j L_h,j d2H_j
+            # chain rule of the heights h_j(x, y): Jh = dh/dz (ns, nz), T = sum_j L_h,j d2H_j
             jx, jy = int(_X_POS[S.idx("x")]), int(_X_POS[S.idx("y")])
-            Jhz = ca.SX(2, nz)
-            Jhz[0, jx], Jhz[0, jy] = hd[1], hd[2]
-            Jhz[1, jx], Jhz[1, jy] = hd[7], hd[8]
+            Jhz = ca.SX(ns, nz)
+            for j in range(ns):
+                Jhz[j, jx], Jhz[j, jy] = hd[6 * j + 1], hd[6 * j + 2]
             y = ca.vertcat(xp, z)
-            Jhy = ca.horzcat(ca.SX(2, NXV), Jhz)
-            hs = ca.SX.sym("h", 2)  # the heights as variables to differentiate by, then h = hd[0], hd[6]
-            g_h, J_h = ca.substitute([g, J], [ca.vertcat(h, hg)], [hs])
+            Jhy = ca.horzcat(ca.SX(ns, NXV), Jhz)
+            hs = ca.SX.sym("h", ns)  # the heights as variables to differentiate by, then hd[0], hd[6]
+            g_h, J_h = ca.substitute([g, J], [heights], [hs])
             jac = ca.jacobian(g_h, y) + ca.jacobian(g_h, hs) @ Jhy
             grad = ca.gradient(J_h, z) + Jhz.T @ ca.gradient(J_h, hs)
             lam = ca.SX.sym("lam", g.numel())
@@ -758,13 +819,13 @@ class TrajectoryPlanner:
             L_hh = ca.jacobian(L_h, hs)
             L_zh = ca.jacobian(L_z, hs)
             T = ca.SX(nz, nz)
-            txx = L_h[0] * hd[3] + L_h[1] * hd[9]
-            txy = L_h[0] * hd[4] + L_h[1] * hd[10]
-            tyy = L_h[0] * hd[5] + L_h[1] * hd[11]
+            txx = sum(L_h[j] * hd[6 * j + 3] for j in range(ns))
+            txy = sum(L_h[j] * hd[6 * j + 4] for j in range(ns))
+            tyy = sum(L_h[j] * hd[6 * j + 5] for j in range(ns))
             T[jx, jx], T[jx, jy], T[jy, jx], T[jy, jy] = txx, txy, txy, tyy
             cross = L_zh @ Jhz
             H = L_zz + Jhz.T @ (L_hh @ Jhz) + cross + cross.T + T
-            jac, grad, H = ca.substitute([jac, grad, H], [hs], [ca.vertcat(h, hg)])
+            jac, grad, H = ca.substitute([jac, grad, H], [hs], [heights])
             out["jac"] = ca.Function("tf_node_jac", [z, xp, hd, pn, pg], [jac.nz[:]])
             out["grad"] = ca.Function("tf_node_grad", [z, xp, hd, pn, pg], [grad.nz[:]])
             out["hess"] = ca.Function("tf_node_hess", [z, hd, pn, pg, lam, lam_f], [H.nz[:]])
@@ -867,7 +928,7 @@ class TrajectoryPlanner:
 
         # ---- constraint layout: node rows (NODE_ROWS, waypoint row at waypoint nodes only),
         # fatrop's segment_step rows after the dynamics, the initial state last
-        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        h_lo_q, h_hi_q, h_names = self._height_bounds()
         vxy2 = lim.vxy_max_mps**2
         sig2 = cfg.waypoint_tolerance_m**2
         node_i = np.arange(M, 0, -1)  # column j of the mapped functions holds node M - j
@@ -887,8 +948,8 @@ class TrajectoryPlanner:
         # global row of local row q at column j (-1 where dropped)
         grow = rstart[:, None] + q[None, :] + np.where(q[None, :] >= NXV, has_ss[:, None].astype(int), 0)
         grow[~is_wp[node_i], NG - 1] = -1
-        lo_q = np.array([0.0] * NXV + [0.0] * 3 + [h_lo, -np.inf, -np.inf, -np.inf])
-        hi_q = np.array([0.0] * NXV + [0.0] * 3 + [np.inf, h_hi, vxy2, sig2])
+        lo_q = np.array([0.0] * NXV + [0.0] * 3 + h_lo_q + [-np.inf, -np.inf])
+        hi_q = np.array([0.0] * NXV + [0.0] * 3 + h_hi_q + [vxy2, sig2])
         lbg = np.zeros(n_g)
         ubg = np.zeros(n_g)
         kinds = np.empty(n_g, dtype=object)
@@ -900,7 +961,8 @@ class TrajectoryPlanner:
         names_q = (
             [f"dynamics[{S.labels[j]}]" for j in X_VARS]
             + [f"a=dv/dt[{lab}]" for lab in U.labels[U.sl("a")]]
-            + ["height_min", "height_max", "speed_xy", ""]
+            + h_names
+            + ["speed_xy", ""]
         )
         kinds[grow[keep]] = np.broadcast_to(np.array(names_q, dtype=object), grow.shape)[keep]
         wp_cols = np.flatnonzero(is_wp[node_i])
@@ -933,7 +995,7 @@ class TrajectoryPlanner:
         Z, XP = gather(w, zidx), gather(w, xpidx)
         PN, PG = gather(P, pn_idx), P[pg_idx.tolist()]
         pxy = gather(w, pxy_idx)
-        hc, hg = self._hc_sx, self._hg_sx
+        evaluators = [self._hc_sx, self._hg_sx][: self._n_surfaces]  # terrain rows 0-5, 6-11
 
         def assemble(hd: Any) -> tuple[Any, Any, Any]:
             if stagewise:
@@ -962,7 +1024,7 @@ class TrajectoryPlanner:
             Zs, XPs = gather(ws, zidx), gather(ws, xpidx)
             PNs, PGs = gather(Ps, pn_idx), Ps[pg_idx.tolist()]
             pxys = gather(ws, pxy_idx)
-            hd = ca.vertcat(hc(pxys[0, :], pxys[1, :]), ca.SX(5, M), hg(pxys[0, :], pxys[1, :]), ca.SX(5, M))
+            hd = ca.vertcat(*[ca.vertcat(ev(pxys[0, :], pxys[1, :]), ca.SX(5, M)) for ev in evaluators])
             G, Tm = fmap(Zs, XPs, hd, PNs, PGs)
             src = [ca.vec(G), ws[xvar[0].tolist()]]
             perm = np.empty(n_g, int)
@@ -981,10 +1043,7 @@ class TrajectoryPlanner:
         callback = None
         if stagewise:
             hd = ca.vertcat(
-                hc.differentiable(pxy[0, :], pxy[1, :]),
-                ca.SX(5, M),
-                hg.differentiable(pxy[0, :], pxy[1, :]),
-                ca.SX(5, M),
+                *[ca.vertcat(ev.differentiable(pxy[0, :], pxy[1, :]), ca.SX(5, M)) for ev in evaluators]
             )
             J, g, terms_e = assemble(hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
@@ -1002,7 +1061,7 @@ class TrajectoryPlanner:
             # everything but the terrain is one function of (w, p, terrain rows): expanded to SX
             # (straight-line code, evaluated as fast as the per-node SX build) up to
             # EXPAND_MAX_NODES nodes, a graph of mapped calls above (expansion grows with the nodes)
-            hd_s = ca.MX.sym("hd", 12, M)  # clearance surface rows 0-5, the ground below rows 6-11
+            hd_s = ca.MX.sym("hd", 6 * len(evaluators), M)
             J_s, g_s, terms_s = assemble(hd_s)
             expand = M <= EXPAND_MAX_NODES
 
@@ -1010,8 +1069,8 @@ class TrajectoryPlanner:
                 f = ca.Function(name, ins, outs)
                 return f.expand() if expand else f
 
-            # (12, M): one cached NumPy evaluation per surface
-            hd = ca.vertcat(hc.derivatives(pxy[0, :], pxy[1, :], 2), hg.derivatives(pxy[0, :], pxy[1, :], 2))
+            # (6, M) per surface: one cached NumPy evaluation each
+            hd = ca.vertcat(*[ev.derivatives(pxy[0, :], pxy[1, :], 2) for ev in evaluators])
             J = fn("tf_f", [w, P, hd_s], [J_s])(w, P, hd)
             g = fn("tf_g", [w, P, hd_s], [g_s])(w, P, hd)
             terms_e = fn("tf_terms", [w, P, hd_s], [terms_s])(w, P, hd)
@@ -1356,11 +1415,18 @@ class TrajectoryPlanner:
             warnings.warn(msg, DenseClearanceWarning, stacklevel=3)
         if plan.soft_max_height and plan.soft_max_height.get("max_excess_m", 0.0) > 1e-3:
             s = plan.soft_max_height
+            k = s.get("worst_segment")
+            seg = f" of segment {k} (waypoint {k - 1} -> {k})" if k else ""
             msg = (
                 f"h+ = {self.altitude.max_m} m could not be held: relaxed at {s['nodes_exceeded']} nodes, "
-                f"by up to {s['max_excess_m']:.2f} m at node {s['worst_node']} "
+                f"by up to {s['max_excess_m']:.2f} m at node {s['worst_node']}{seg} "
                 f"(x {s['worst_at'][0]:.1f} m, y {s['worst_at'][1]:.1f} m, t {s['worst_t_s']:.1f} s)"
             )
+            if s.get("worst_window_gap_m", -1.0) > 0:
+                msg += (
+                    f"; the window is empty there: h- = {self.altitude.min_m} m above the footprint "
+                    f"clearance surface lies {s['worst_window_gap_m']:.2f} m above h+ above the ground below"
+                )
             plan.warnings.append(msg)
             warnings.warn(msg, SoftMaxHeightWarning, stacklevel=3)
 
@@ -1511,7 +1577,7 @@ class TrajectoryPlanner:
         hgt = x1[:, S.idx("z")] - self.terrain.height(x1[:, 0], x1[:, 1])  # above the ground below
         a = u1[:, U.sl("a")]
         terms = {
-            "terrain": float(np.sum(dt * wts.terrain * (hgt - self.altitude.desired_m) ** 2)),
+            "terrain": float(np.sum(dt * wts.terrain * self.follow_error(x1) ** 2)),
             "time": float(np.sum(dt * wts.time)),
             "accel": float(np.sum(dt * wts.accel * np.sum(a * a, axis=1))),
             "yaw": float(np.sum(dt * wts.yaw * (x1[:, S.idx("yaw")] - np.asarray(psi)[seg]) ** 2)),
@@ -1524,6 +1590,19 @@ class TrajectoryPlanner:
         assert b[-1] == dt.size
         terms["total"] = float(sum(terms.values()))
         return terms
+
+    def follow_error(self, X: np.ndarray) -> np.ndarray:
+        """Height minus the height the terrain cost (Eq. 11) pulls to, at states ``X`` (n, 15) [m].
+
+        ``desired_m`` above the ground below, raised by :func:`follow_height` where the footprint
+        needs ``min_m`` above the clearance surface; the NLP's own error, in NumPy.
+        """
+        x, y, z = X[:, S.idx("x")], X[:, S.idx("y")], X[:, S.idx("z")]
+        clear = self.terrain.clearance_height(x, y)
+        if self._n_surfaces == 1:
+            return z - clear - self.altitude.desired_m
+        target = follow_height(self.terrain.height(x, y), clear, self.altitude.desired_m, self.altitude.min_m)
+        return z - target
 
     def plan_from_trajectory(
         self,
@@ -1576,14 +1655,22 @@ class TrajectoryPlanner:
             h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
             excess = np.maximum(agl_g[1:] - h_hi, 0.0)  # h+ holds above the ground below
             worst = int(np.argmax(excess)) + 1
+            over = np.flatnonzero(excess > 1e-3) + 1
+            # where h- above the clearance surface lies above h+ above the ground below, no height
+            # holds both: the window is empty there (beside a wall, on a steep ridge)
+            gap = clear_z + self.altitude.min_m - (terrain_z + h_hi)
             soft_info = {
                 "used": True,
                 "max_excess_m": float(np.max(excess)),
-                "nodes_exceeded": int(np.sum(excess > 1e-3)),
+                "nodes_exceeded": int(over.size),
                 "worst_node": worst,
+                "worst_segment": int(np.searchsorted(b, worst)),
                 "worst_at": [float(v) for v in X[worst, :3]],
                 "worst_t_s": float(t[worst]),
-                "exceeded_nodes": [int(i) + 1 for i in np.flatnonzero(excess > 1e-3)],
+                "worst_window_gap_m": float(gap[worst]),
+                "exceeded_nodes": [int(i) for i in over],
+                "exceeded_segments": sorted({int(k) for k in np.searchsorted(b, over)}),
+                "empty_window_nodes": int(np.sum(gap[1:] > 0)),
             }
         plan = Plan(
             status=status,
