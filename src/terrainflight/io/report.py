@@ -135,7 +135,8 @@ def _terrain_window(res: Results, max_cells: int = 160) -> tuple[np.ndarray, np.
 
 
 def _agl_series(res: Results, cols: Mapping[str, np.ndarray]) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Height above the clearance surface (what h-/h+ bound) and above the raw terrain [m]."""
+    """Height above the clearance surface (what h- bounds) and above the ground below, the DEM's
+    surface under the vehicle (what h+ bounds and desired_m refers to) [m]."""
     above_clear = None
     if "clearance_z" in cols and cols["clearance_z"].dtype != object:
         above_clear = cols["z"] - cols["clearance_z"]
@@ -150,17 +151,19 @@ def _agl_series(res: Results, cols: Mapping[str, np.ndarray]) -> tuple[np.ndarra
     return above_clear, above_raw
 
 
+CLEARANCE_COLOUR = "tab:purple"
+"""Colour of the height above the clearance surface and of its bound h-."""
+GROUND_COLOUR = "0.2"
+"""Colour of the height above the ground below and of its bound h+."""
+
+
 def _band(ax: Axes, res: Results) -> None:
-    """Shade the h-/h+ window and draw h_des."""
+    """Shade the h-..h+ band and draw each bound in the colour of the height it bounds: h- above the
+    footprint clearance surface, h+ and h_des above the ground below."""
     h_min, h_des, h_max = res.altitude_window()
     if h_min is not None:
         top = h_max if h_max is not None else ax.get_ylim()[1]
-        label = (
-            f"window h\u207b..h\u207a = {h_min:g}..{h_max:g} m"
-            if h_max is not None
-            else f"allowed: above h\u207b = {h_min:g} m (no h\u207a)"
-        )
-        span = ax.axhspan(h_min, top, color=BAND_COLOUR, alpha=0.15, lw=0, label=label, zorder=0)
+        span = ax.axhspan(h_min, top, color=BAND_COLOUR, alpha=0.12, lw=0, zorder=0)
         if h_max is None:
             # no upper bound: the allowed region runs to the top of the axes, whatever the
             # data later make that; follow the limits instead of freezing today's
@@ -170,11 +173,27 @@ def _band(ax: Axes, res: Results) -> None:
                 span.set_height(max(0.0, max(axes.get_ylim()) - h_min))
 
             ax.callbacks.connect("ylim_changed", follow)
-        ax.axhline(h_min, color=BAND_COLOUR, lw=1.0, zorder=1)
+        ax.axhline(
+            h_min,
+            color=CLEARANCE_COLOUR,
+            lw=1.1,
+            zorder=1,
+            label=f"h\u207b = {h_min:g} m (above clearance surface)",
+        )
         if h_max is not None:
-            ax.axhline(h_max, color=BAND_COLOUR, lw=1.0, zorder=1)
+            ax.axhline(
+                h_max,
+                color=GROUND_COLOUR,
+                lw=1.1,
+                zorder=1,
+                label=f"h\u207a = {h_max:g} m (above the ground below)",
+            )
+        else:
+            ax.plot([], [], color=GROUND_COLOUR, lw=0, label="no h\u207a")
     if h_des is not None:
-        ax.axhline(h_des, color="k", ls="--", lw=0.9, label=f"desired h = {h_des:g} m", zorder=1)
+        ax.axhline(
+            h_des, color="k", ls="--", lw=0.9, label=f"desired h = {h_des:g} m (above the ground)", zorder=1
+        )
 
 
 def _phases(res: Results) -> list[tuple[str, float, float]]:
@@ -455,16 +474,18 @@ def _fig_plan_agl(res: Results) -> Figure:
     a1.legend(loc="upper left", fontsize=8)
     above_clear, above_raw = _agl_series(res, tr)
     _band(a2, res)
+    if above_raw is not None:
+        a2.plot(
+            t, above_raw, color=GROUND_COLOUR, lw=1.4, label="above the ground below (bounded by h\u207a)"
+        )
     if above_clear is not None:
         a2.plot(
             t,
             above_clear,
-            color=PLAN_COLOUR,
-            lw=1.5,
-            label="above clearance surface (bounded by h\u207b, h\u207a)",
+            color=CLEARANCE_COLOUR,
+            lw=1.1,
+            label="above clearance surface (bounded by h\u207b)",
         )
-    if above_raw is not None:
-        a2.plot(t, above_raw, color="0.35", lw=0.9, label="above raw terrain (DEM)")
     for a in (a1, a2):
         _mark_waypoints(a, _waypoint_times(res))
     a2.set_xlabel("time [s]")
@@ -584,10 +605,12 @@ def _fig_flight_agl(res: Results) -> Figure:
     _shade_phases([ax], phases)
     _band(ax, res)
     above_clear, above_raw = _agl_series(res, fl)
-    if above_clear is not None:
-        ax.plot(t, above_clear, color=FLIGHT_COLOUR, lw=1.2, label="flown, above clearance surface")
     if above_raw is not None:
-        ax.plot(t, above_raw, color="0.35", lw=0.8, label="flown, above raw terrain (DEM)")
+        ax.plot(t, above_raw, color=GROUND_COLOUR, lw=1.2, label="flown, above the ground below (h\u207a)")
+    if above_clear is not None:
+        ax.plot(
+            t, above_clear, color=CLEARANCE_COLOUR, lw=1.0, label="flown, above clearance surface (h\u207b)"
+        )
     ax.set_xlabel("time [s]")
     ax.set_ylabel("height above terrain [m]")
     ax.set_title("Height above terrain in flight", fontsize=11, pad=18)
@@ -760,7 +783,10 @@ LABELS: dict[str, str] = {
     "waypoint_errors_m": "waypoint errors [m]",
     "agl.min_m": "lowest height above clearance surface [m]",
     "agl.max_m": "highest height above clearance surface [m]",
-    "agl.rms_error_m": "RMS of height minus desired [m]",
+    "agl.rms_error_m": "RMS of height above clearance surface minus desired [m]",
+    "agl.ground_min_m": "lowest height above the ground below [m]",
+    "agl.ground_max_m": "highest height above the ground below (bounded by h\u207a) [m]",
+    "agl.ground_rms_error_m": "RMS of height above the ground below minus desired [m]",
     "agl.dense_min_m": "lowest height, dense check against the raw DEM [m]",
     "cost.total": "cost, total",
     "crs": "CRS of the local frame",
@@ -890,12 +916,14 @@ CAPTIONS = {
     "plan_3d.png": "Planned path over the terrain surface (3-D).",
     "plan_topdown.png": "Top view: hillshade and contours of the DEM, the planned path and the waypoints; "
     "below, a zoom on each waypoint with its tolerance circle.",
-    "plan_agl.png": "Top: altitude of the plan over the terrain profile. Bottom: height above terrain "
-    "with the h\u207b..h\u207a window the planner keeps (above the footprint clearance surface).",
+    "plan_agl.png": "Top: altitude of the plan over the terrain profile. Bottom: the height above the "
+    "ground below, which h\u207a bounds and the desired height refers to, and the height above the "
+    "footprint clearance surface, which h\u207b bounds.",
     "plan_limits.png": "Speeds, thrust, attitude and accelerations of the plan against the planner's limits.",
     "flight_3d.png": "Flown path (blue) and plan (red) over the terrain (3-D).",
     "flight_topdown.png": "Top view of the flown path and the plan; zooms on each waypoint.",
-    "flight_agl.png": "Height above terrain in flight, flight phases shaded, with the h\u207b..h\u207a window.",
+    "flight_agl.png": "Height in flight, flight phases shaded: above the ground below with its bound "
+    "h\u207a, above the footprint clearance surface with its bound h\u207b.",
     "flight_tracking.png": "Tracking error against the reference, and the state estimate's position error.",
     "flight_mpc.png": "MPC solve time per control step, against the control period.",
     "flight_force.png": "External force estimated by the EKF against the simulated true force.",

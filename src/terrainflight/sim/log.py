@@ -202,7 +202,8 @@ class FlightLog:
         Parameters
         ----------
         desired_agl_m : float, optional
-            Desired height above terrain for ``agl.rms_error_m`` [m].
+            Desired height for ``agl.rms_error_m`` (above the clearance surface) and
+            ``agl.ground_rms_error_m`` (above the ground below, what it is desired above) [m].
         tracking_phases : sequence of str, optional
             Phases whose rows enter the tracking statistics (default: all rows with a reference).
         agl_phases : sequence of str, optional
@@ -213,9 +214,12 @@ class FlightLog:
         track_rows = self.rows_in(tracking_phases) & np.isfinite(err)
         agl_rows = self.rows_in(agl_phases) & (d["airborne"] > 0.5)
         agl = d["agl"][agl_rows]
-        agl_rms = None
+        ground = (d["z"] - d["terrain_z"])[agl_rows]  # above the ground below (the DEM's surface)
+        agl_rms = ground_rms = None
         if desired_agl_m is not None and np.isfinite(agl).any():
             agl_rms = float(np.sqrt(np.mean((_finite(agl) - desired_agl_m) ** 2)))
+        if desired_agl_m is not None and np.isfinite(ground).any():
+            ground_rms = float(np.sqrt(np.mean((_finite(ground) - desired_agl_m) ** 2)))
         solve = _finite(d["solve_time_ms"])
         f_err = np.linalg.norm(
             np.column_stack([d[f"f{a}_est"] - d[f"f{a}_true"] for a in ("x", "y", "z")]), axis=1
@@ -240,7 +244,12 @@ class FlightLog:
                 "max_m": _stat(agl, np.max),
                 "rms_error_m": agl_rms,
                 "desired_m": desired_agl_m,
-                "min_above_terrain_m": _stat((d["z"] - d["terrain_z"])[agl_rows], np.min),  # raw DEM
+                "min_above_terrain_m": _stat(ground, np.min),
+                # above the ground below, what desired_m and h+ refer to; min_m, max_m and
+                # rms_error_m above are taken above the footprint clearance surface (h-)
+                "ground_min_m": _stat(ground, np.min),
+                "ground_max_m": _stat(ground, np.max),
+                "ground_rms_error_m": ground_rms,
             },
             "mpc": {
                 "solve_time_ms": {
