@@ -420,10 +420,18 @@ def test_config_step_bounds_validated() -> None:
     assert PlannerWeights().terrain > 0 and AltitudeConfig().max_m == 3.5
 
 
-def _small_nlp_at_a_random_point(solver: str, seed: int) -> tuple:
+FOOTPRINT = {"enabled": True, "radius_m": 0.6, "margin_m": 0.3}
+"""A footprint: the clearance surface differs from the ground below (two height rows per node)."""
+
+
+def _small_nlp_at_a_random_point(solver: str, seed: int, footprint: bool = False) -> tuple:
     """A small soft-h+ NLP of the hills mission (never solved), a seeded point near its
-    initial guess, its parameters and random constraint multipliers."""
-    m = _mission(HILLS, planner__solver=solver)
+    initial guess, its parameters and random constraint multipliers; with ``footprint`` the
+    h- row is above the clearance surface and the h+ row and the cost above the ground below."""
+    over: dict[str, object] = {"planner__solver": solver}
+    if footprint:
+        over["terrain__footprint"] = FOOTPRINT
+    m = _mission(HILLS, **over)
     terrain = load_terrain(m)
     pl = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
     wp = terrain.waypoints_local
@@ -433,12 +441,14 @@ def _small_nlp_at_a_random_point(solver: str, seed: int) -> tuple:
     return nlp, w, pl._params(wp, 1000.0), rng.standard_normal(nlp.n_g)
 
 
-def test_fatrop_differentiates_the_numpy_heights_like_the_interpolant() -> None:
+@pytest.mark.parametrize("footprint", [False, True])
+def test_fatrop_differentiates_the_numpy_heights_like_the_interpolant(footprint: bool) -> None:
     """fatrop's NLP takes the heights from NumPy with derivatives from the cached gradient and
     Hessian; casadi's AD through it must give what it gives through the interpolant."""
     import casadi as ca
 
-    nlp, w, p, lam_g = _small_nlp_at_a_random_point("fatrop", seed=11)
+    nlp, w, p, lam_g = _small_nlp_at_a_random_point("fatrop", seed=11, footprint=footprint)
+    assert list(nlp.g_kind).count("height_min") == (nlp.shape.nodes[0] * 3 if footprint else 0)
     lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
     out = []
     for prob in (nlp.problem, nlp.reference):
@@ -454,11 +464,13 @@ def test_fatrop_differentiates_the_numpy_heights_like_the_interpolant() -> None:
     assert np.abs(out[1][4]).max() > 0
 
 
-def test_hand_assembled_derivatives_match_casadi() -> None:
-    """IPOPT gets the terrain chain rule written out; it must equal casadi's own AD."""
+@pytest.mark.parametrize("footprint", [False, True])
+def test_hand_assembled_derivatives_match_casadi(footprint: bool) -> None:
+    """IPOPT gets the terrain chain rule written out (of one surface, or of the clearance surface
+    and the ground below with a footprint); it must equal casadi's own AD."""
     import casadi as ca
 
-    nlp, w, p, lam_g = _small_nlp_at_a_random_point("ipopt", seed=7)
+    nlp, w, p, lam_g = _small_nlp_at_a_random_point("ipopt", seed=7, footprint=footprint)
     x, par, f, g = (nlp.reference[k] for k in ("x", "p", "f", "g"))
     lf, lg = ca.SX.sym("lf"), ca.SX.sym("lg", nlp.n_g)
     ref = ca.Function(
@@ -568,13 +580,14 @@ def test_mumps_blas_left_alone_when_the_user_sets_threads(
         assert mumps_blas.openblas_get_num_threads() == threads
 
 
-def test_mapped_build_is_the_per_node_build() -> None:
+@pytest.mark.parametrize("footprint", [False, True])
+def test_mapped_build_is_the_per_node_build(footprint: bool) -> None:
     """The mapped IPOPT build (one node function over all nodes) has the per-node SX build's
     variables, constraints, bounds and order, and the same cost and constraints at a random point."""
     import casadi as ca
 
-    nlp, w, p, _ = _small_nlp_at_a_random_point("ipopt", seed=5)
-    m = _mission(HILLS)
+    nlp, w, p, _ = _small_nlp_at_a_random_point("ipopt", seed=5, footprint=footprint)
+    m = _mission(HILLS, **({"terrain__footprint": FOOTPRINT} if footprint else {}))
     old = TrajectoryPlanner(load_terrain(m), FRIENDS_HEXACOPTER, m.altitude, m.planner)._build_sx(nlp.shape)
     assert (old.n_w, old.n_g, old.n_p) == (nlp.n_w, nlp.n_g, nlp.n_p)
     for name in ("ix", "iu", "idt", "isl", "lbx", "ubx", "lbg", "ubg", "g_node", "g_height", "g_initial"):
