@@ -21,7 +21,7 @@ import yaml
 from terrainflight.config import mission_from_dict
 from terrainflight.io.results import read_csv_columns
 from terrainflight.planning.mission import plan_mission
-from terrainflight.planning.nlp import SoftMaxHeightWarning, TrajectoryPlanner
+from terrainflight.planning.nlp import FOLLOW_MARGIN_M, SoftMaxHeightWarning, TrajectoryPlanner
 from terrainflight.terrain.dem import load_terrain
 from terrainflight.terrain.synthetic import synthetic_height
 from terrainflight.vehicles.dynamics import PLANNER_STATE
@@ -73,11 +73,11 @@ def test_steep_slope_holds_h_plus_above_the_ground_and_h_minus_above_clearance(
     # the window: h- above clearance, h+ above the ground below, at every node
     assert above_clear.min() >= 2.5 - TOL
     assert above_ground.min() >= 2.5 - TOL and above_ground.max() <= 3.5 + TOL
-    # the desired height above the ground is met wherever h- allows it (3 m above the ground
-    # lies lift - 0.5 m below h- above clearance on a slope this steep): within 3 cm of the lowest
-    # height the footprint allows, far closer than the old semantics (3 m above clearance)
+    # the desired height above the ground is met wherever h- allows it; on a slope this steep
+    # 3 m above the ground lies below h- above clearance, and the cost pulls to FOLLOW_MARGIN_M
+    # above h- there: within 3 cm of that, far closer than the old semantics (3 m above clearance)
     rms = float(np.sqrt(np.mean((above_ground - 3.0) ** 2)))
-    floor = max(0.0, lift - 0.5)
+    floor = max(0.0, lift - 0.5 + FOLLOW_MARGIN_M)
     assert rms <= floor + 0.03
     assert plan.agl["ground_rms_error_m"] == pytest.approx(rms, abs=1e-9)
     if solver == "ipopt":
@@ -89,9 +89,9 @@ def test_steep_slope_holds_h_plus_above_the_ground_and_h_minus_above_clearance(
         old_ground, old_clear = _heights(old_plan, terrain)
         old_rms = float(np.sqrt(np.mean((old_ground - 3.0) ** 2)))
         assert np.abs(old_clear - 3.0).max() < 0.05  # it held 3 m above clearance
-        # the RMS of (height above ground - desired): old about lift, new at most lift - 0.5 + 3 cm
+        # the RMS of (height above ground - desired): old about lift, new about lift - 0.4 m
         assert old_rms == pytest.approx(lift, abs=0.05)
-        assert rms < old_rms - 0.4
+        assert rms < old_rms - 0.35
 
 
 def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where() -> None:

@@ -122,18 +122,22 @@ class SoftMaxHeightWarning(UserWarning):
 
 FOLLOW_BLEND_M = 0.1
 """Width of the smooth maximum in the terrain-following target (:func:`follow_height`) [m]."""
+FOLLOW_MARGIN_M = 0.1
+"""Where the footprint binds, the terrain cost pulls this far above h- (at most ``desired_m - min_m``),
+so that the tracking error (a few cm, docs/tracker.md) does not take the flight below h- [m]."""
 
 
 def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: bool = False) -> Any:
-    """The height Eq. 11 pulls the vehicle to [m]: ``desired_m`` above the ground below, or
-    ``min_m`` above the footprint clearance surface where the footprint needs more.
+    """The height Eq. 11 pulls the vehicle to [m]: ``desired_m`` above the ground below, or just
+    above h- above the footprint clearance surface where the footprint needs more.
 
-    ``max(ground + h_des, clearance + h_min)``, smoothed within :data:`FOLLOW_BLEND_M` of a tie
-    (twice differentiable; at most ``FOLLOW_BLEND_M / 6`` above the maximum at a tie, exact
-    beyond). Beside a wall or on a steep slope the desired height above the ground below lies
-    below h- above the clearance surface; a cost measured from the ground alone would pull every
-    node there into the h- bound and reward crossing such places in few, long steps, whose path
-    cuts the footprint's rim between the nodes.
+    ``max(ground + h_des, clearance + h_min + m)`` with ``m = min(FOLLOW_MARGIN_M, h_des - h_min)``,
+    smoothed within :data:`FOLLOW_BLEND_M` of a tie (twice differentiable; at most
+    ``FOLLOW_BLEND_M / 6`` above the maximum at a tie, exact beyond). Beside a wall or on a steep
+    slope the desired height above the ground below lies below h- above the clearance surface;
+    a cost measured from the ground alone would pull every node there into the h- bound (and the
+    flight, with its tracking error, below it) and reward crossing such places in few, long
+    steps, whose path cuts the footprint's rim between the nodes.
 
     Parameters
     ----------
@@ -144,11 +148,12 @@ def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: boo
     h_min : float
         h- above the clearance surface [m].
     sx : bool
-        CasADi expressions (``ca.fabs``) instead of NumPy.
+        CasADi expressions (``ca.fabs``, ``ca.fmin``) instead of NumPy.
     """
-    a, b = ground + h_des, clearance + h_min
     fabs = ca.fabs if sx else np.abs
     fmax = ca.fmax if sx else np.maximum
+    fmin = ca.fmin if sx else np.minimum
+    a, b = ground + h_des, clearance + h_min + fmin(FOLLOW_MARGIN_M, h_des - h_min)
     d = fabs(a - b)
     eps = FOLLOW_BLEND_M
     # max(a, b) as (a + b + |a - b|) / 2: derivative 1/2 each at an exact tie (ca.fmax takes one side)
@@ -401,11 +406,13 @@ class TrajectoryPlanner:
         return S.pack(p=[x0, y0, z0], eta=[0.0, 0.0, self.headings(waypoints)[0]])
 
     def guess_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """``desired_m`` above the ground below, raised to ``min_m`` above the clearance surface where
-        the footprint needs it (the start and the initial guess) [m]."""
+        """The height the terrain cost pulls to (:func:`follow_height`; ``desired_m`` above the
+        ground without a footprint): the start and the initial guess [m]."""
         alt = self.altitude
-        return np.maximum(
-            self.terrain.height(x, y) + alt.desired_m, self.terrain.clearance_height(x, y) + alt.min_m
+        if self._n_surfaces == 1:
+            return self.terrain.clearance_height(x, y) + alt.desired_m
+        return follow_height(
+            self.terrain.height(x, y), self.terrain.clearance_height(x, y), alt.desired_m, alt.min_m
         )
 
     def _check_waypoints(self, waypoints: np.ndarray) -> None:
