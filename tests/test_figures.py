@@ -68,8 +68,9 @@ def test_polynomial_test_without_the_ekf() -> None:
 
 
 # --------------------------------------------------------------------------- #
-# the demo (README: complete; tracking RMS 1.9 cm, max 4.9 cm; height above terrain
-# 2.99-3.02 m; landed 10 cm from the waypoint; 2 segments, 276 s)
+# the demo (README: complete; tracking RMS 1.9 cm, max 4.9 cm; height above the ground below
+# 2.99-3.21 m, above the clearance surface 2.59-3.00 m; landed 6 cm from the waypoint;
+# 2 segments, 276 s)
 # --------------------------------------------------------------------------- #
 @pytest.fixture
 def demo() -> dict:
@@ -86,25 +87,32 @@ def test_demo_figures(demo: dict) -> None:
     assert_figure(demo["plan"]["duration_s"], 276.0, 1.0, "planned flight time [s]")
     assert_figure(100 * demo["tracking"]["rms_m"], 1.9, 0.1, "tracking RMS [cm]")
     assert_figure(100 * demo["tracking"]["max_m"], 4.9, 0.1, "tracking max [cm]")
-    assert_figure(demo["agl"]["min_m"], 2.99, 0.01, "lowest height above the clearance surface [m]")
-    assert_figure(demo["agl"]["max_m"], 3.02, 0.01, "highest height above the clearance surface [m]")
-    assert_figure(100 * demo["landing_error_m"], 10.0, 1.0, "landing error [cm]")
-    # inside the window the README gives (2.5-3.5 m), with no MPC failure
-    assert 2.5 <= demo["agl"]["min_m"] and demo["agl"]["max_m"] <= 3.5
+    assert_figure(demo["agl"]["ground_min_m"], 2.99, 0.01, "lowest height above the ground below [m]")
+    assert_figure(demo["agl"]["ground_max_m"], 3.21, 0.01, "highest height above the ground below [m]")
+    assert_figure(demo["agl"]["min_m"], 2.59, 0.01, "lowest height above the clearance surface [m]")
+    assert_figure(demo["agl"]["max_m"], 3.00, 0.01, "highest height above the clearance surface [m]")
+    assert_figure(100 * demo["landing_error_m"], 6.0, 1.0, "landing error [cm]")
+    # inside the window the README gives (h- = 2.5 m above the clearance surface, h+ = 3.5 m
+    # above the ground below), with no MPC failure
+    assert 2.5 <= demo["agl"]["min_m"] and demo["agl"]["ground_max_m"] <= 3.5
     assert demo["mpc"]["failures"] == 0
 
 
 # --------------------------------------------------------------------------- #
-# plans (README: scenario 1 at 3.00 +- 0.002 m at the nodes, dense re-check 2.89 m;
-# the wall: low k_TF 32 s, high k_TF 45 s holding 2.95-3.06 m)
+# plans (README: scenario 1 at 3.00-3.02 m above the ground below at the nodes, 2.62-2.97 m
+# above the clearance surface, dense re-check 2.62 m; the wall: low k_TF 32 s, high k_TF 45 s
+# holding 2.95-3.06 m)
 # --------------------------------------------------------------------------- #
 def test_scenario_1_plan_figures(dem_dir: Path) -> None:
     plan = plan_mission(load_mission(EXAMPLES / "scenario1_ned.yaml"))
     assert plan.status == "optimal"
-    agl = plan.x[1:, PLANNER_STATE.idx("z")] - plan.clearance_z[1:]
-    # "3.00 +- 0.002 m at the nodes": a bound, not a rounded figure, checked as printed
-    assert np.max(np.abs(agl - 3.0)) <= 0.002
-    assert_figure(plan.agl["dense_min_m"], 2.89, 0.01, "dense re-check [m]")
+    z = plan.x[1:, PLANNER_STATE.idx("z")]
+    ground, clear = z - plan.terrain_z[1:], z - plan.clearance_z[1:]
+    assert_figure(ground.min(), 3.00, 0.01, "lowest height above the ground below at the nodes [m]")
+    assert_figure(ground.max(), 3.02, 0.01, "highest height above the ground below at the nodes [m]")
+    assert_figure(clear.min(), 2.62, 0.01, "lowest height above the clearance surface at the nodes [m]")
+    assert_figure(clear.max(), 2.97, 0.01, "highest height above the clearance surface at the nodes [m]")
+    assert_figure(plan.agl["dense_min_m"], 2.62, 0.01, "dense re-check [m]")
 
 
 @pytest.mark.parametrize(("name", "duration_s"), [("wall_low_ktf", 32.0), ("wall_high_ktf", 45.0)])

@@ -148,8 +148,13 @@ def plan(
             f"solve {s['solve_time_s']:.3f} s"
         )
         a = result.agl
+        ground = (
+            f"above the ground below {a['ground_min_m']:.2f} .. {a['ground_max_m']:.2f} m, "
+            if "ground_min_m" in a
+            else ""
+        )
         typer.echo(
-            f"  height above {a['surface']}: {a['min_m']:.2f} .. {a['max_m']:.2f} m, "
+            f"  height {ground}above {a['surface']} {a['min_m']:.2f} .. {a['max_m']:.2f} m, "
             f"dense minimum {a['dense_min_m']:.2f} m; waypoint errors "
             + ", ".join(f"{e:.2f}" for e in result.waypoint_errors_m)
             + " m"
@@ -216,7 +221,11 @@ def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None
         ("plan", f"{plan.status}, {plan.duration:.1f} s, solve {plan.solver['solve_time_s']:.3f} s"),
         ("tracking RMS / max", f"{fmt(s['tracking']['rms_m'], 'm')} / {fmt(s['tracking']['max_m'], 'm')}"),
         (
-            "height above terrain min / max",
+            "height above the ground below min / max",
+            f"{fmt(s['agl'].get('ground_min_m'), 'm', 2)} / {fmt(s['agl'].get('ground_max_m'), 'm', 2)}",
+        ),
+        (
+            "height above clearance surface min / max",
             f"{fmt(s['agl']['min_m'], 'm', 2)} / {fmt(s['agl']['max_m'], 'm', 2)}",
         ),
         ("landing error", fmt(s.get("landing_error_m"), "m", 2)),
