@@ -213,3 +213,35 @@ def test_report_plots_each_height_with_its_own_bound(tmp_path: Path) -> None:
     assert to_rgba(h_plus.get_color()) == to_rgba(ground.get_color())
     assert to_rgba(h_minus.get_color()) == to_rgba(clear.get_color())
     assert to_rgba(ground.get_color()) != to_rgba(clear.get_color())
+
+
+def _zigzag_on_a_slope(windows: str) -> dict:
+    d = _slope(30.0, windows=windows, window_segments=3, window_commit=2, nodes_per_segment=25)
+    d["terrain"]["synthetic"]["size_m"] = [100, 60]
+    d["waypoints"]["points"] = [[-36.0 + 12.0 * k, (-10.0, 10.0)[k % 2]] for k in range(7)]  # 6 segments
+    return d
+
+
+def test_windowed_plan_carries_the_height_semantics() -> None:
+    """Windows solve the planner's own NLPs: h+ above the ground below and h- above clearance at
+    every stitched node, the stitched cost (NumPy, :meth:`cost_terms`) within 1 % of the full one."""
+    plans = {}
+    for mode in ("never", "always"):
+        mission = mission_from_dict(_zigzag_on_a_slope(mode))
+        terrain = load_terrain(mission)
+        plans[mode] = plan_mission(mission, terrain)
+    full, win = plans["never"], plans["always"]
+    assert full.ok and win.ok and len(win.solver["windows"]) >= 2
+    assert abs(win.cost["total"] - full.cost["total"]) <= 0.01 * full.cost["total"]
+    for plan in (full, win):
+        above_ground, above_clear = _heights(plan, terrain)
+        assert above_clear.min() >= 2.5 - TOL
+        assert above_ground.max() <= 3.5 + TOL
+        assert np.median(above_ground - above_clear) > 0.5  # the slope lifts the clearance surface
+    # the NumPy cost terms (used for stitched plans) equal the NLP's own with two surfaces
+    planner = TrajectoryPlanner(terrain, mission.vehicle_params(), mission.altitude, mission.planner)
+    terms = planner.cost_terms(
+        full.t, full.x, full.u, full.nodes_per_segment, planner.headings(full.waypoints), False
+    )
+    for k in ("terrain", "time", "accel", "yaw", "total"):
+        assert terms[k] == pytest.approx(full.cost[k], rel=1e-9, abs=1e-12), k
