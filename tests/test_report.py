@@ -223,9 +223,14 @@ def test_plan_height_above_clearance_matches_plan_json(folder: Folder) -> None:
     res = load_results(folder.path)
     tr = res.trajectory
     assert res.terrain is not None
-    agl = tr["z"] - res.terrain.clearance(tr["x"], tr["y"])
+    # nodes 1..M: node 0 is the fixed start, which plan.json's figures leave out (it hovers at the
+    # height the cost pulls to, which above the clearance surface may exceed every later node's)
+    agl = (tr["z"] - res.terrain.clearance(tr["x"], tr["y"]))[1:]
     assert abs(agl.min() - res.plan["agl"]["min_m"]) < 1e-6
     assert abs(agl.max() - res.plan["agl"]["max_m"]) < 1e-6
+    ground = (tr["z"] - res.terrain.height(tr["x"], tr["y"]))[1:]
+    assert abs(ground.min() - res.plan["agl"]["ground_min_m"]) < 1e-6
+    assert abs(ground.max() - res.plan["agl"]["ground_max_m"]) < 1e-6
     assert abs(res.terrain.height(tr["x"], tr["y"]) - tr["terrain_z"]).max() < 1e-6
 
 

@@ -922,7 +922,7 @@ CAPTIONS = {
     "plan_limits.png": "Speeds, thrust, attitude and accelerations of the plan against the planner's limits.",
     "flight_3d.png": "Flown path (blue) and plan (red) over the terrain (3-D).",
     "flight_topdown.png": "Top view of the flown path and the plan; zooms on each waypoint.",
-    "flight_agl.png": "Height in flight, flight phases shaded: above the ground below with its bound "
+    "flight_agl.png": "Height above terrain in flight, flight phases shaded: above the ground below with its bound "
     "h\u207a, above the footprint clearance surface with its bound h\u207b.",
     "flight_tracking.png": "Tracking error against the reference, and the state estimate's position error.",
     "flight_mpc.png": "MPC solve time per control step, against the control period.",
