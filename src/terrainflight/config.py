@@ -227,11 +227,13 @@ class SurveyConfig(_Section):
 
 
 class AltitudeConfig(_Section):
-    """Height window above terrain (Eq. 11-12)."""
+    """Height window (Eq. 11-12): h- above the footprint clearance surface, h_des and h+ above the ground below."""
 
-    desired_m: float = Field(3.0, gt=0, description="desired height above terrain h_des [m]")
-    min_m: float = Field(2.5, gt=0, description="minimum height above terrain h- [m]")
-    max_m: float | None = Field(3.5, description="maximum height above terrain h+ [m]; null for none")
+    desired_m: float = Field(3.0, gt=0, description="desired height h_des above the ground below [m]")
+    min_m: float = Field(2.5, gt=0, description="minimum height h- above the footprint clearance surface [m]")
+    max_m: float | None = Field(
+        3.5, description="maximum height h+ above the ground below [m]; null for none"
+    )
     max_agl_m: float = Field(
         120.0, gt=0, description="ceiling for desired_m and max_m [m] (120 m: the common legal limit)"
     )

@@ -19,10 +19,13 @@ and every integral cost is the matching right-end rectangle rule, so each
 cost term depends on one node only: terrain following (Eq. 11) and the
 acceleration and yaw costs (Eq. 15) with the yaw target the heading of the
 segment (unwrapped), and the time cost (Eq. 14) ``k_time sum_i dt_i``. The
-height window (Eq. 12) ``h- <= z - h_c(x, y) <= h+`` holds at every node, where
-``h_c`` is the footprint clearance surface of the terrain; Eq. 16 fixes the
-initial state (hover at the first waypoint, ``desired_m`` above the terrain)
-and bounds the final one (at rest); Eq. 17 limits the horizontal speed; Eq. 18
+height window (Eq. 12) holds at every node: ``z - h_c(x, y) >= h-`` above the
+footprint clearance surface ``h_c`` and ``z - h_g(x, y) <= h+`` above the ground
+below ``h_g`` (the DEM's B-spline under the vehicle); the terrain cost pulls to
+``desired_m`` above the ground below, or just above h- where the footprint needs
+more (:func:`follow_height`). Without a footprint ``h_c = h_g`` and the window is
+the one row ``h- <= z - h_g <= h+``. Eq. 16 fixes the initial state (hover at the
+first waypoint at that height) and bounds the final one (at rest); Eq. 17 limits the horizontal speed; Eq. 18
 are the box bounds of :class:`~terrainflight.vehicles.params.PlannerLimits`. The
 velocity integrator of Eq. 6 is tied to the velocity by ``v_int = v`` at every
 node, so the acceleration input is the true acceleration. That tie is
@@ -45,8 +48,9 @@ needs no stage structure, gets one step variable per segment instead (Eq. 13
 as written) and no equality chain between the node steps; the variables and
 constraints are ordered stage by stage for both.
 
-The terrain below all nodes enters as one call node (:class:`TerrainEvaluator`)
-that evaluates the clearance surface's B-spline at all nodes at once in NumPy,
+The terrain below all nodes enters as one call node per surface (:class:`TerrainEvaluator`;
+the clearance surface and, with a footprint, the ground below) that evaluates its B-spline
+at all nodes at once in NumPy,
 with its exact gradient and Hessian; the rest of the NLP is pure SX. IPOPT gets
 the derivatives of the NLP assembled by hand around that one evaluation;
 fatrop, which differentiates the NLP itself, goes through the same cached
@@ -191,7 +195,7 @@ class _Nlp:
     ubg: np.ndarray
     g_kind: np.ndarray  # (n_g,) constraint names
     g_node: np.ndarray  # (n_g,) node of each constraint row
-    g_height: np.ndarray  # rows of the height window
+    g_height: np.ndarray  # first height row of each node (height_window, or height_min with a footprint)
     g_initial: np.ndarray  # rows fixing X_0 (its entries X_VARS)
     build_time_s: float
     bounds_nodes: np.ndarray  # waypoint nodes b_0..b_K
@@ -199,7 +203,7 @@ class _Nlp:
     n_p: int = 0
     callback: Any = None
     problem: dict[str, Any] = field(default_factory=dict, repr=False)
-    heights: tuple = field(default=(), repr=False)  # (J, g in symbolic heights, heights, node xy, evaluator)
+    heights: tuple = field(default=(), repr=False)  # (J, g in symbolic heights, heights, node xy, evaluators)
     options: dict[str, Any] = field(default_factory=dict, repr=False)
     warm_solver: ca.Function | None = None
     warm_build_time_s: float = 0.0
@@ -306,12 +310,12 @@ class TrajectoryPlanner:
     Parameters
     ----------
     terrain : Terrain
-        Terrain in the local frame; the height window and the terrain cost are
-        measured above ``terrain.clearance``.
+        Terrain in the local frame; h- is measured above ``terrain.clearance``, h+ and the
+        desired height above ``terrain.surface`` (the ground below).
     vehicle : VehicleParams
         Vehicle; its planner model and :attr:`VehicleParams.planner_limits` are used.
     altitude : AltitudeConfig
-        Height window h-, h+ and desired height above the clearance surface.
+        h- above the clearance surface, desired height and h+ above the ground below.
     config : PlannerConfig
         Nodes, tolerances, weights, solver.
     progress : callable, optional
