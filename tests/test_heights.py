@@ -128,6 +128,19 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     assert np.max(above_ground - 3.5) == pytest.approx(s["max_excess_m"], abs=1e-6)
     # every node where h+ was relaxed has an empty window or lies on the climb to one
     assert s["nodes_exceeded"] >= 1 and s["empty_window_nodes"] >= 1
+    # the h+ excess is paid per second, not per node: no crossing of the empty window in a few
+    # long steps whose path cuts the footprint's rim between the nodes (the dense raw-DEM check
+    # holds h- - 0.1 m; a penalty per node stretched this plan to 200 s and 2.17 m)
+    assert plan.agl["dense_min_m"] >= 2.5 - 0.1
+    assert not any(w.startswith("between nodes") for w in plan.warnings)
+    assert plan.duration < 0.6 * 200.0
+    # the NumPy cost terms (what a windowed plan reports) price the excess as the NLP does
+    planner = TrajectoryPlanner(terrain, mission.vehicle_params(), mission.altitude, mission.planner)
+    terms = planner.cost_terms(
+        plan.t, plan.x, plan.u, plan.nodes_per_segment, planner.headings(plan.waypoints), True
+    )
+    assert terms["soft_max_height"] == pytest.approx(plan.cost["soft_max_height"], rel=1e-6)
+    assert terms["total"] == pytest.approx(plan.cost["total"], rel=1e-6)
 
 
 def _short_slope_mission() -> dict:

@@ -289,7 +289,11 @@ class PlannerConfig(_Section):
     soft_max_height: Literal["auto", "never", "always"] = Field(
         "auto", description="make h+ soft: 'auto' retries with slack when infeasible"
     )
-    soft_penalty: float = Field(1000.0, gt=0, description="exact penalty on h+ slack [1/m]")
+    soft_penalty: float = Field(
+        1000.0,
+        gt=0,
+        description="exact penalty on the h+ slack integrated over time, rho sum_i dt_i s_i [1/(m s)]",
+    )
     min_step_s: float = Field(0.01, gt=0, description="lower bound on the node step dt_k [s]")
     max_step_s: float = Field(1.0, gt=0, description="upper bound on the node step dt_k [s]")
     final_speed_tol_mps: float = Field(0.05, ge=0, description="|v| bound at the final node (Eq. 16) [m/s]")

@@ -665,7 +665,7 @@ class TrajectoryPlanner:
                 J_terms["accel"] += dti * k_a * ca.dot(a, a)
                 J_terms["yaw"] += dti * k_psi * (xi[S.idx("yaw")] - p_psi[k]) ** 2
                 if shape.soft:
-                    J_terms["soft_max_height"] += rho * SL[i]
+                    J_terms["soft_max_height"] += dti * rho * SL[i]
             else:
                 init_rows.append(con(X[0], 0.0, 0.0, [f"initial_state[{S.labels[j]}]" for j in X_VARS], 0))
                 ng_i += NXV
@@ -799,7 +799,7 @@ class TrajectoryPlanner:
             dt * k_time,
             dt * k_a * ca.dot(a, a),
             dt * k_psi * (xf[S.idx("yaw")] - pn[2]) ** 2,
-            rho * s if soft else ca.SX(0),
+            dt * rho * s if soft else ca.SX(0),
         )
         J = ca.sum1(terms)
         f_node = ca.Function(
@@ -1596,7 +1596,7 @@ class TrajectoryPlanner:
         }
         if soft and self.altitude.max_m is not None:
             terms["soft_max_height"] = float(
-                self.config.soft_penalty * np.sum(np.maximum(hgt - self.altitude.max_m, 0.0))
+                self.config.soft_penalty * np.sum(dt * np.maximum(hgt - self.altitude.max_m, 0.0))
             )
         assert b[-1] == dt.size
         terms["total"] = float(sum(terms.values()))
