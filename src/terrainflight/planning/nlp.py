@@ -19,10 +19,13 @@ and every integral cost is the matching right-end rectangle rule, so each
 cost term depends on one node only: terrain following (Eq. 11) and the
 acceleration and yaw costs (Eq. 15) with the yaw target the heading of the
 segment (unwrapped), and the time cost (Eq. 14) ``k_time sum_i dt_i``. The
-height window (Eq. 12) ``h- <= z - h_c(x, y) <= h+`` holds at every node, where
-``h_c`` is the footprint clearance surface of the terrain; Eq. 16 fixes the
-initial state (hover at the first waypoint, ``desired_m`` above the terrain)
-and bounds the final one (at rest); Eq. 17 limits the horizontal speed; Eq. 18
+height window (Eq. 12) holds at every node: ``z - h_c(x, y) >= h-`` above the
+footprint clearance surface ``h_c`` and ``z - h_g(x, y) <= h+`` above the ground
+below ``h_g`` (the DEM's B-spline under the vehicle); the terrain cost pulls to
+``desired_m`` above the ground below, or just above h- where the footprint needs
+more (:func:`follow_height`). Without a footprint ``h_c = h_g`` and the window is
+the one row ``h- <= z - h_g <= h+``. Eq. 16 fixes the initial state (hover at the
+first waypoint at that height) and bounds the final one (at rest); Eq. 17 limits the horizontal speed; Eq. 18
 are the box bounds of :class:`~terrainflight.vehicles.params.PlannerLimits`. The
 velocity integrator of Eq. 6 is tied to the velocity by ``v_int = v`` at every
 node, so the acceleration input is the true acceleration. That tie is
@@ -45,8 +48,9 @@ needs no stage structure, gets one step variable per segment instead (Eq. 13
 as written) and no equality chain between the node steps; the variables and
 constraints are ordered stage by stage for both.
 
-The terrain below all nodes enters as one call node (:class:`TerrainEvaluator`)
-that evaluates the clearance surface's B-spline at all nodes at once in NumPy,
+The terrain below all nodes enters as one call node per surface (:class:`TerrainEvaluator`;
+the clearance surface and, with a footprint, the ground below) that evaluates its B-spline
+at all nodes at once in NumPy,
 with its exact gradient and Hessian; the rest of the NLP is pure SX. IPOPT gets
 the derivatives of the NLP assembled by hand around that one evaluation;
 fatrop, which differentiates the NLP itself, goes through the same cached
@@ -120,6 +124,46 @@ class SoftMaxHeightWarning(UserWarning):
     """The maximum height h+ could not be held and was relaxed."""
 
 
+FOLLOW_BLEND_M = 0.1
+"""Width of the smooth maximum in the terrain-following target (:func:`follow_height`) [m]."""
+FOLLOW_MARGIN_M = 0.1
+"""Where the footprint binds, the terrain cost pulls this far above h- (at most ``desired_m - min_m``),
+so that the tracking error (a few cm, docs/tracker.md) does not take the flight below h- [m]."""
+
+
+def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: bool = False) -> Any:
+    """The height Eq. 11 pulls the vehicle to [m]: ``desired_m`` above the ground below, or just
+    above h- above the footprint clearance surface where the footprint needs more.
+
+    ``max(ground + h_des, clearance + h_min + m)`` with ``m = min(FOLLOW_MARGIN_M, h_des - h_min)``,
+    smoothed within :data:`FOLLOW_BLEND_M` of a tie (twice differentiable; at most
+    ``FOLLOW_BLEND_M / 6`` above the maximum at a tie, exact beyond). Beside a wall or on a steep
+    slope the desired height above the ground below lies below h- above the clearance surface;
+    a cost measured from the ground alone would pull every node there into the h- bound (and the
+    flight, with its tracking error, below it) and reward crossing such places in few, long
+    steps, whose path cuts the footprint's rim between the nodes.
+
+    Parameters
+    ----------
+    ground, clearance : array_like or casadi.SX
+        Heights of the ground below and of the clearance surface [m].
+    h_des : float or casadi.SX
+        Desired height above the ground below [m].
+    h_min : float
+        h- above the clearance surface [m].
+    sx : bool
+        CasADi expressions (``ca.fabs``, ``ca.fmin``) instead of NumPy.
+    """
+    fabs = ca.fabs if sx else np.abs
+    fmax = ca.fmax if sx else np.maximum
+    fmin = ca.fmin if sx else np.minimum
+    a, b = ground + h_des, clearance + h_min + fmin(FOLLOW_MARGIN_M, h_des - h_min)
+    d = fabs(a - b)
+    eps = FOLLOW_BLEND_M
+    # max(a, b) as (a + b + |a - b|) / 2: derivative 1/2 each at an exact tie (ca.fmax takes one side)
+    return 0.5 * (a + b + d) + fmax(eps - d, 0.0) ** 3 / (6.0 * eps**2)
+
+
 # --------------------------------------------------------------------------- #
 # Problem shape and the built NLP
 # --------------------------------------------------------------------------- #
@@ -151,7 +195,7 @@ class _Nlp:
     ubg: np.ndarray
     g_kind: np.ndarray  # (n_g,) constraint names
     g_node: np.ndarray  # (n_g,) node of each constraint row
-    g_height: np.ndarray  # rows of the height window
+    g_height: np.ndarray  # first height row of each node (height_window, or height_min with a footprint)
     g_initial: np.ndarray  # rows fixing X_0 (its entries X_VARS)
     build_time_s: float
     bounds_nodes: np.ndarray  # waypoint nodes b_0..b_K
@@ -159,7 +203,7 @@ class _Nlp:
     n_p: int = 0
     callback: Any = None
     problem: dict[str, Any] = field(default_factory=dict, repr=False)
-    heights: tuple = field(default=(), repr=False)  # (J, g in symbolic heights, heights, node xy, evaluator)
+    heights: tuple = field(default=(), repr=False)  # (J, g in symbolic heights, heights, node xy, evaluators)
     options: dict[str, Any] = field(default_factory=dict, repr=False)
     warm_solver: ca.Function | None = None
     warm_build_time_s: float = 0.0
@@ -169,8 +213,8 @@ class _Nlp:
         """The same NLP with the heights from casadi's own spline (the reference for tests)."""
         if len(self.heights) == 1:  # the mapped build: its own SX reference
             return self.heights[0]()
-        J_h, g_h, h_all, pxy, hc = self.heights
-        J, g = ca.substitute([J_h, g_h], [h_all], [hc(pxy[0, :], pxy[1, :])])
+        J_h, g_h, h_sym, pxy, evaluators = self.heights
+        J, g = ca.substitute([J_h, g_h], h_sym, [ev(pxy[0, :], pxy[1, :]) for ev in evaluators])
         return {"x": self.problem["x"], "p": self.problem["p"], "f": J, "g": g}
 
     def warm(self) -> ca.Function:
@@ -266,12 +310,12 @@ class TrajectoryPlanner:
     Parameters
     ----------
     terrain : Terrain
-        Terrain in the local frame; the height window and the terrain cost are
-        measured above ``terrain.clearance``.
+        Terrain in the local frame; h- is measured above ``terrain.clearance``, h+ and the
+        desired height above ``terrain.surface`` (the ground below).
     vehicle : VehicleParams
         Vehicle; its planner model and :attr:`VehicleParams.planner_limits` are used.
     altitude : AltitudeConfig
-        Height window h-, h+ and desired height above the clearance surface.
+        h- above the clearance surface, desired height and h+ above the ground below.
     config : PlannerConfig
         Nodes, tolerances, weights, solver.
     progress : callable, optional
@@ -294,6 +338,10 @@ class TrajectoryPlanner:
         self.progress = progress
         self._f = planner_model(vehicle)
         self._hc_sx = TerrainEvaluator(terrain.clearance)
+        # the ground below the vehicle (h+ and the terrain cost); without a footprint the clearance
+        # surface is the ground itself, and the NLP has one height row and one terrain evaluation
+        self._n_surfaces = 1 if terrain.surface is terrain.clearance else 2
+        self._hg_sx = self._hc_sx if self._n_surfaces == 1 else TerrainEvaluator(terrain.surface)
         self._cache: dict[_Shape, _Nlp] = {}
         self._fcache: dict[Any, Any] = {}
         self._dense_check = True
@@ -356,10 +404,20 @@ class TrajectoryPlanner:
         return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
 
     def initial_state(self, waypoints: np.ndarray) -> np.ndarray:
-        """Hover at the first waypoint, ``desired_m`` above clearance, facing segment 1."""
+        """Hover at the first waypoint, facing segment 1, at :meth:`guess_height`."""
         x0, y0 = waypoints[0]
-        z0 = float(self.terrain.clearance_height(x0, y0)) + self.altitude.desired_m
+        z0 = float(self.guess_height(np.array([x0]), np.array([y0]))[0])
         return S.pack(p=[x0, y0, z0], eta=[0.0, 0.0, self.headings(waypoints)[0]])
+
+    def guess_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The height the terrain cost pulls to (:func:`follow_height`; ``desired_m`` above the
+        ground without a footprint): the start and the initial guess [m]."""
+        alt = self.altitude
+        if self._n_surfaces == 1:
+            return self.terrain.clearance_height(x, y) + alt.desired_m
+        return follow_height(
+            self.terrain.height(x, y), self.terrain.clearance_height(x, y), alt.desired_m, alt.min_m
+        )
 
     def _check_waypoints(self, waypoints: np.ndarray) -> None:
         grid = self.terrain.clearance.grid
@@ -372,6 +430,35 @@ class TrajectoryPlanner:
                 )
 
     # -- NLP construction --------------------------------------------------- #
+    def _height_rows(
+        self, z: ca.SX, hc: ca.SX, hg: ca.SX, s: ca.SX | float, h_des: ca.SX
+    ) -> tuple[ca.SX, ca.SX]:
+        """The height rows of one node and its terrain-following error (Eq. 11, 12).
+
+        With a footprint (two surfaces): ``z - h_c >= h-`` above the clearance surface and
+        ``z - h_g - s <= h+`` above the ground below (``s`` the soft-h+ slack, 0 when hard); the
+        error is taken from :func:`follow_height`. Without one (``h_c = h_g``): the single row
+        ``h- <= z - h - s <= h+`` and the error ``z - h - h_des``. Bounds and names:
+        :meth:`_height_bounds`.
+
+        Returns
+        -------
+        rows : casadi.SX, shape (1,) or (2,)
+        error : casadi.SX
+            Height minus the height Eq. 11 pulls to [m].
+        """
+        if self._n_surfaces == 1:
+            return z - hc - s, z - hc - h_des
+        err = z - follow_height(hg, hc, h_des, self.altitude.min_m, sx=True)
+        return ca.vertcat(z - hc, z - hg - s), err
+
+    def _height_bounds(self) -> tuple[list[float], list[float], list[str]]:
+        """Lower and upper bounds and names of :meth:`_height_rows`' rows [m]."""
+        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        if self._n_surfaces == 1:
+            return [h_lo], [h_hi], ["height_window"]
+        return [h_lo, -np.inf], [np.inf, h_hi], ["height_min", "height_max"]
+
     def _box_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Box bounds of Eq. 18 and the final state of Eq. 16, as ``PLANNER_STATE``/``PLANNER_INPUT`` rows.
 
@@ -503,7 +590,7 @@ class TrajectoryPlanner:
             nu_st.append(nu_i)
 
         # constraints and cost, stage by stage
-        hc = self._hc_sx
+        hc, hg = self._hc_sx, self._hg_sx
         g_parts: list[ca.SX] = []
         lbg: list[float] = []
         ubg: list[float] = []
@@ -513,7 +600,7 @@ class TrajectoryPlanner:
         init_rows: list[int] = []
         J_terms = {"terrain": 0, "time": 0, "accel": 0, "yaw": 0, "soft_max_height": 0}
         row = 0
-        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        h_lo_q, h_hi_q, h_names = self._height_bounds()
         vxy2 = lim.vxy_max_mps**2
         sig2 = cfg.waypoint_tolerance_m**2
 
@@ -534,7 +621,8 @@ class TrajectoryPlanner:
         # the terrain below nodes 1..M: symbols first (pure SX), replaced by one
         # mapped call node at the end
         pxy = ca.horzcat(*[ca.vertcat(X[i][S.idx("x")], X[i][S.idx("y")]) for i in range(1, M + 1)])
-        h_all = ca.SX.sym("h_terrain", 1, M)
+        h_all = ca.SX.sym("h_clearance", 1, M)
+        hg_all = ca.SX.sym("h_ground", 1, M) if self._n_surfaces == 2 else h_all
         for i in range(M, -1, -1):
             ng_i = 0
             if i >= 1:
@@ -557,11 +645,11 @@ class TrajectoryPlanner:
                     i,
                 )
                 ng_i += 3
-                pz = xi[S.idx("z")]
-                hgt = pz - h_all[i - 1]
-                hrow = con(hgt - (SL[i] if shape.soft else 0), h_lo, h_hi, "height_window", i)
-                height_rows.append(hrow)
-                ng_i += 1
+                rows_i, err_i = self._height_rows(
+                    xi[S.idx("z")], h_all[i - 1], hg_all[i - 1], SL[i] if shape.soft else 0, p_hdes
+                )
+                height_rows.append(con(rows_i, h_lo_q, h_hi_q, h_names, i))
+                ng_i += len(h_names)
                 con(v[0] ** 2 + v[1] ** 2, -np.inf, vxy2, "speed_xy", i)
                 ng_i += 1
                 if is_wp[i]:
@@ -572,12 +660,12 @@ class TrajectoryPlanner:
                 # cost of node i
                 k = seg_of[i]
                 a = ui[U.sl("a")]
-                J_terms["terrain"] += dti * k_tf * (hgt - p_hdes) ** 2
+                J_terms["terrain"] += dti * k_tf * err_i**2
                 J_terms["time"] += dti * k_time
                 J_terms["accel"] += dti * k_a * ca.dot(a, a)
                 J_terms["yaw"] += dti * k_psi * (xi[S.idx("yaw")] - p_psi[k]) ** 2
                 if shape.soft:
-                    J_terms["soft_max_height"] += rho * SL[i]
+                    J_terms["soft_max_height"] += dti * rho * SL[i]
             else:
                 init_rows.append(con(X[0], 0.0, 0.0, [f"initial_state[{S.labels[j]}]" for j in X_VARS], 0))
                 ng_i += NXV
@@ -586,16 +674,14 @@ class TrajectoryPlanner:
         w = ca.vertcat(*w_parts)
         g_h = ca.vertcat(*g_parts)
         J_h = sum(J_terms.values())
-        if shape.solver == "fatrop":
-            # fatrop differentiates the NLP itself: through the NumPy heights whose
-            # derivatives are the cached gradient and Hessian
-            h_solve = hc.differentiable(pxy[0, :], pxy[1, :])
-        else:
-            # IPOPT differentiates nothing itself (the derivatives are assembled below), so
-            # its cost and constraints take the heights from the NumPy evaluation too: one
-            # evaluation then serves f, g and the derivatives at a point
-            h_solve = hc.derivatives(pxy[0, :], pxy[1, :], 0)
-        J, g, terms_h = ca.substitute([J_h, g_h, ca.vertcat(*J_terms.values())], [h_all], [h_solve])
+        # the solver differentiates the NLP itself (fatrop; IPOPT here, whose production build is
+        # the mapped one): through the NumPy heights whose derivatives are the cached gradient
+        # and Hessian
+        h_sym, h_solve = [h_all], [hc.differentiable(pxy[0, :], pxy[1, :])]
+        if self._n_surfaces == 2:
+            h_sym.append(hg_all)
+            h_solve.append(hg.differentiable(pxy[0, :], pxy[1, :]))
+        J, g, terms_h = ca.substitute([J_h, g_h, ca.vertcat(*J_terms.values())], h_sym, h_solve)
         nlp = {"x": w, "p": P, "f": J, "g": g}
         opts: dict[str, Any] = {}
         callback = None
@@ -627,7 +713,6 @@ class TrajectoryPlanner:
                 "calc_lam_p": False,
                 "no_nlp_grad": True,
             }
-            opts.update(self._derivatives(w, P, J_h, g_h, h_all, pxy, ix))
             if self.progress is not None:
                 callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
                 opts["iteration_callback"] = callback
@@ -673,117 +758,48 @@ class TrajectoryPlanner:
             callback=callback,
             problem=nlp,
             options=opts,
-            heights=(J_h, g_h, h_all, pxy, hc),
+            heights=(J_h, g_h, h_sym, pxy, [hc, hg][: self._n_surfaces]),
         )
 
-    def _derivatives(
-        self, w: ca.SX, P: ca.SX, J: ca.SX, g: ca.SX, h: ca.SX, pxy: ca.SX, ix: np.ndarray
-    ) -> dict[str, ca.Function]:
-        """IPOPT's derivative functions with the terrain's chain rule written out.
-
-        ``J`` and ``g`` depend on ``w`` and on the heights ``h`` (1, M) below
-        nodes 1..M, ``h_i = H(x_i, y_i)``. With ``Jh = dh/dw`` (dH/dx, dH/dy of
-        each node) and ``L = lam_f J + lam_g' g``::
-
-            dg/dw   = g_w + g_h Jh
-            dJ/dw   = J_w + Jh' J_h
-            d2L/dw2 = L_ww + Jh' L_hh Jh + L_wh Jh + (L_wh Jh)' + sum_i L_h,i d2H_i
-
-        Everything but one call of the mapped terrain derivatives
-        (:meth:`TerrainEvaluator.derivatives`) is SX. Letting casadi
-        differentiate through casadi's interpolant instead evaluated the
-        terrain derivatives once per colour of the Jacobian and Hessian (the
-        Hessian took about 2.5x longer on scenario 1). Checked against casadi's
-        own AD through its spline to 1e-10 in the tests.
-
-        Returns
-        -------
-        dict
-            ``hess_lag``, ``jac_g``, ``grad_f`` for ``nlpsol('ipopt')`` options.
-        """
-        M = int(h.numel())
-        hv = ca.vec(h)
-        d = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M) for the Hessian
-        d1 = self._hc_sx.derivatives(pxy[0, :], pxy[1, :], 1)  # (3, M) for first derivatives
-        n_w = int(w.numel())
-        cols_x = ix[1:, S.idx("x")].tolist()
-        cols_y = ix[1:, S.idx("y")].tolist()
-
-        def jh(dd: ca.SX) -> ca.SX:
-            out = ca.SX(M, n_w)
-            for i in range(M):
-                out[i, cols_x[i]] = dd[1, i]
-                out[i, cols_y[i]] = dd[2, i]
-            return out
-
-        Jh, Jh1 = jh(d), jh(d1)
-
-        def at_terrain(*ex: ca.SX, dd: ca.SX = d) -> list[ca.SX]:
-            return ca.substitute(list(ex), [hv], [ca.vec(dd[0, :])])
-
-        lam_f = ca.SX.sym("lam_f")
-        lam_g = ca.SX.sym("lam_g", g.numel())
-        lag = lam_f * J + ca.dot(lam_g, g)
-        L_ww, L_w = ca.hessian(lag, w)
-        L_h = ca.gradient(lag, hv)
-        L_hh = ca.jacobian(L_h, hv)
-        L_wh = ca.jacobian(L_w, hv)
-        T = ca.SX(n_w, n_w)
-        for i in range(M):
-            lh = L_h[i]
-            T[cols_x[i], cols_x[i]] = lh * d[3, i]
-            T[cols_x[i], cols_y[i]] = lh * d[4, i]
-            T[cols_y[i], cols_x[i]] = lh * d[4, i]
-            T[cols_y[i], cols_y[i]] = lh * d[5, i]
-        cross = L_wh @ Jh
-        (H,) = at_terrain(ca.triu(L_ww + Jh.T @ (L_hh @ Jh) + cross + cross.T + T))
-        g_val, jac = at_terrain(g, ca.jacobian(g, w) + ca.jacobian(g, hv) @ Jh1, dd=d1)
-        f_val, grad = at_terrain(J, ca.gradient(J, w) + Jh1.T @ ca.gradient(J, hv), dd=d1)
-        return {
-            "hess_lag": ca.Function(
-                "nlp_hess_l", [w, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
-            ),
-            "jac_g": ca.Function("nlp_jac_g", [w, P], [g_val, jac], ["x", "p"], ["g", "jac_g_x"]),
-            "grad_f": ca.Function("nlp_grad_f", [w, P], [f_val, grad], ["x", "p"], ["f", "grad_f_x"]),
-        }
-
-    # -- NLP construction: one node function, mapped over the nodes ---------- #
     def _node_functions(self, soft: bool) -> dict[str, Any]:
         """The per-node SX functions (built once per planner and soft flag, a few ms).
 
         Inputs of node ``i`` (stage ``M - i``): ``z = (X_i, U_i, dt_i[, s_i])``, ``xp = X_{i-1}``,
-        ``hd`` the six terrain rows ``h, h_x, h_y, h_xx, h_xy, h_yy`` below it, ``pn = (w_x, w_y,
-        psi)`` of its segment and ``pg = (h_des, k_tf, k_time, k_a, k_psi, rho)``. Rows of ``g``
-        (``NODE_ROWS``): dynamics (NXV), a = dv/dt (3), height window, speed, waypoint (kept at
-        waypoint nodes only). The derivative functions carry the terrain chain rule, all local.
+        ``hd`` the terrain rows ``h, h_x, h_y, h_xx, h_xy, h_yy`` below it (those of the clearance
+        surface, then, with a footprint, those of the ground below: :attr:`TERRAIN_ROWS` in all),
+        ``pn = (w_x, w_y, psi)`` of its segment and ``pg = (h_des, k_tf, k_time, k_a, k_psi, rho)``.
+        Rows of ``g``: dynamics (NXV), a = dv/dt (3), the height rows (:meth:`_height_rows`),
+        speed, waypoint (kept at waypoint nodes only). The derivative functions carry the terrain
+        chain rule, all local.
         """
         key = ("node", soft)
         if key in self._fcache:
             return self._fcache[key]
+        ns = self._n_surfaces
         nz = NXV + NU + 1 + (1 if soft else 0)
         z = ca.SX.sym("z", nz)
         xp = ca.SX.sym("xp", NXV)
-        hd = ca.SX.sym("hd", 6)
+        hd = ca.SX.sym("hd", 6 * ns)  # rows 0-5 the clearance surface, rows 6-11 the ground below
         pn = ca.SX.sym("pn", 3)
         pg = ca.SX.sym("pg", 6)
         x, u, dt = z[:NXV], z[NXV : NXV + NU], z[NXV + NU]
         s = z[NXV + NU + 1] if soft else 0
         hdes, k_tf, k_time, k_a, k_psi, rho = (pg[j] for j in range(6))
         xf = x[_X_POS.tolist()]
-        h = hd[0]
+        heights = ca.vertcat(*[hd[6 * j] for j in range(ns)])  # (clearance[, ground below])
         fi = self._f(xf, u)
         gap = xp - (x - dt * fi[X_VARS.tolist()])
         v = xf[S.sl("v")]
-        hgt = xf[S.idx("z")] - h
+        rows, err = self._height_rows(xf[S.idx("z")], heights[0], heights[ns - 1], s, hdes)
         d = xf[S.sl("p")][:2] - pn[:2]
         a = u[U.sl("a")]
-        g = ca.vertcat(gap, a - fi[S.sl("v")], hgt - (s if soft else 0), v[0] ** 2 + v[1] ** 2, ca.dot(d, d))
+        g = ca.vertcat(gap, a - fi[S.sl("v")], rows, v[0] ** 2 + v[1] ** 2, ca.dot(d, d))
         terms = ca.vertcat(
-            dt * k_tf * (hgt - hdes) ** 2,
+            dt * k_tf * err**2,
             dt * k_time,
             dt * k_a * ca.dot(a, a),
             dt * k_psi * (xf[S.idx("yaw")] - pn[2]) ** 2,
-            rho * s if soft else ca.SX(0),
+            dt * rho * s if soft else ca.SX(0),
         )
         J = ca.sum1(terms)
         f_node = ca.Function(
@@ -795,16 +811,17 @@ class TrajectoryPlanner:
         out["g"] = ca.Function("tf_node_g", [z, xp, hd, pn, pg], [g])
         out["t"] = ca.Function("tf_node_terms", [z, xp, hd, pn, pg], [terms])
         if self.config.solver == "ipopt":
-            # chain rule of h(x, y): Jh = dh/dz, T = sum_i L_h d2H
+            # chain rule of the heights h_j(x, y): Jh = dh/dz (ns, nz), T = sum_j L_h,j d2H_j
             jx, jy = int(_X_POS[S.idx("x")]), int(_X_POS[S.idx("y")])
-            Jhz = ca.SX(1, nz)
-            Jhz[0, jx], Jhz[0, jy] = hd[1], hd[2]
+            Jhz = ca.SX(ns, nz)
+            for j in range(ns):
+                Jhz[j, jx], Jhz[j, jy] = hd[6 * j + 1], hd[6 * j + 2]
             y = ca.vertcat(xp, z)
-            Jhy = ca.horzcat(ca.SX(1, NXV), Jhz)
-            hs = ca.SX.sym("h")  # h as a variable to differentiate by, then h = hd[0]
-            g_h, J_h = ca.substitute([g, J], [h], [hs])
+            Jhy = ca.horzcat(ca.SX(ns, NXV), Jhz)
+            hs = ca.SX.sym("h", ns)  # the heights as variables to differentiate by, then hd[0], hd[6]
+            g_h, J_h = ca.substitute([g, J], [heights], [hs])
             jac = ca.jacobian(g_h, y) + ca.jacobian(g_h, hs) @ Jhy
-            grad = ca.gradient(J_h, z) + Jhz.T * ca.gradient(J_h, hs)
+            grad = ca.gradient(J_h, z) + Jhz.T @ ca.gradient(J_h, hs)
             lam = ca.SX.sym("lam", g.numel())
             lam_f = ca.SX.sym("lam_f")
             lag = lam_f * J_h + ca.dot(lam, g_h)
@@ -813,10 +830,13 @@ class TrajectoryPlanner:
             L_hh = ca.jacobian(L_h, hs)
             L_zh = ca.jacobian(L_z, hs)
             T = ca.SX(nz, nz)
-            T[jx, jx], T[jx, jy], T[jy, jx], T[jy, jy] = L_h * hd[3], L_h * hd[4], L_h * hd[4], L_h * hd[5]
+            txx = sum(L_h[j] * hd[6 * j + 3] for j in range(ns))
+            txy = sum(L_h[j] * hd[6 * j + 4] for j in range(ns))
+            tyy = sum(L_h[j] * hd[6 * j + 5] for j in range(ns))
+            T[jx, jx], T[jx, jy], T[jy, jx], T[jy, jy] = txx, txy, txy, tyy
             cross = L_zh @ Jhz
             H = L_zz + Jhz.T @ (L_hh @ Jhz) + cross + cross.T + T
-            jac, grad, H = ca.substitute([jac, grad, H], [hs], [h])
+            jac, grad, H = ca.substitute([jac, grad, H], [hs], [heights])
             out["jac"] = ca.Function("tf_node_jac", [z, xp, hd, pn, pg], [jac.nz[:]])
             out["grad"] = ca.Function("tf_node_grad", [z, xp, hd, pn, pg], [grad.nz[:]])
             out["hess"] = ca.Function("tf_node_hess", [z, hd, pn, pg, lam, lam_f], [H.nz[:]])
@@ -919,7 +939,7 @@ class TrajectoryPlanner:
 
         # ---- constraint layout: node rows (NODE_ROWS, waypoint row at waypoint nodes only),
         # fatrop's segment_step rows after the dynamics, the initial state last
-        h_lo, h_hi = self.altitude.min_m, (np.inf if self.altitude.max_m is None else self.altitude.max_m)
+        h_lo_q, h_hi_q, h_names = self._height_bounds()
         vxy2 = lim.vxy_max_mps**2
         sig2 = cfg.waypoint_tolerance_m**2
         node_i = np.arange(M, 0, -1)  # column j of the mapped functions holds node M - j
@@ -931,7 +951,7 @@ class TrajectoryPlanner:
                 & (idt[node_i] != idt[np.maximum(node_i - 1, 0)])
                 & (seg_of[node_i] == seg_of[np.maximum(node_i - 1, 0)])
             )
-        n_rows = 17 + is_wp[node_i].astype(int) + has_ss.astype(int)
+        n_rows = NG - 1 + is_wp[node_i].astype(int) + has_ss.astype(int)
         rstart = np.concatenate([[0], np.cumsum(n_rows)])[:-1]
         n_g = int(n_rows.sum()) + NXV
         init_row = n_g - NXV
@@ -939,8 +959,8 @@ class TrajectoryPlanner:
         # global row of local row q at column j (-1 where dropped)
         grow = rstart[:, None] + q[None, :] + np.where(q[None, :] >= NXV, has_ss[:, None].astype(int), 0)
         grow[~is_wp[node_i], NG - 1] = -1
-        lo_q = np.array([0.0] * NXV + [0.0] * 3 + [h_lo, -np.inf, -np.inf])
-        hi_q = np.array([0.0] * NXV + [0.0] * 3 + [h_hi, vxy2, sig2])
+        lo_q = np.array([0.0] * NXV + [0.0] * 3 + h_lo_q + [-np.inf, -np.inf])
+        hi_q = np.array([0.0] * NXV + [0.0] * 3 + h_hi_q + [vxy2, sig2])
         lbg = np.zeros(n_g)
         ubg = np.zeros(n_g)
         kinds = np.empty(n_g, dtype=object)
@@ -952,7 +972,8 @@ class TrajectoryPlanner:
         names_q = (
             [f"dynamics[{S.labels[j]}]" for j in X_VARS]
             + [f"a=dv/dt[{lab}]" for lab in U.labels[U.sl("a")]]
-            + ["height_window", "speed_xy", ""]
+            + h_names
+            + ["speed_xy", ""]
         )
         kinds[grow[keep]] = np.broadcast_to(np.array(names_q, dtype=object), grow.shape)[keep]
         wp_cols = np.flatnonzero(is_wp[node_i])
@@ -985,7 +1006,7 @@ class TrajectoryPlanner:
         Z, XP = gather(w, zidx), gather(w, xpidx)
         PN, PG = gather(P, pn_idx), P[pg_idx.tolist()]
         pxy = gather(w, pxy_idx)
-        hc = self._hc_sx
+        evaluators = [self._hc_sx, self._hg_sx][: self._n_surfaces]  # terrain rows 0-5, 6-11
 
         def assemble(hd: Any) -> tuple[Any, Any, Any]:
             if stagewise:
@@ -1014,7 +1035,7 @@ class TrajectoryPlanner:
             Zs, XPs = gather(ws, zidx), gather(ws, xpidx)
             PNs, PGs = gather(Ps, pn_idx), Ps[pg_idx.tolist()]
             pxys = gather(ws, pxy_idx)
-            hd = ca.vertcat(hc(pxys[0, :], pxys[1, :]), ca.SX(5, M))
+            hd = ca.vertcat(*[ca.vertcat(ev(pxys[0, :], pxys[1, :]), ca.SX(5, M)) for ev in evaluators])
             G, Tm = fmap(Zs, XPs, hd, PNs, PGs)
             src = [ca.vec(G), ws[xvar[0].tolist()]]
             perm = np.empty(n_g, int)
@@ -1032,7 +1053,9 @@ class TrajectoryPlanner:
         opts: dict[str, Any] = {}
         callback = None
         if stagewise:
-            hd = ca.vertcat(hc.differentiable(pxy[0, :], pxy[1, :]), ca.SX(5, M))
+            hd = ca.vertcat(
+                *[ca.vertcat(ev.differentiable(pxy[0, :], pxy[1, :]), ca.SX(5, M)) for ev in evaluators]
+            )
             J, g, terms_e = assemble(hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = {
@@ -1049,7 +1072,7 @@ class TrajectoryPlanner:
             # everything but the terrain is one function of (w, p, terrain rows): expanded to SX
             # (straight-line code, evaluated as fast as the per-node SX build) up to
             # EXPAND_MAX_NODES nodes, a graph of mapped calls above (expansion grows with the nodes)
-            hd_s = ca.MX.sym("hd", 6, M)
+            hd_s = ca.MX.sym("hd", 6 * len(evaluators), M)
             J_s, g_s, terms_s = assemble(hd_s)
             expand = M <= EXPAND_MAX_NODES
 
@@ -1057,7 +1080,8 @@ class TrajectoryPlanner:
                 f = ca.Function(name, ins, outs)
                 return f.expand() if expand else f
 
-            hd = hc.derivatives(pxy[0, :], pxy[1, :], 2)  # (6, M): one cached NumPy evaluation
+            # (6, M) per surface: one cached NumPy evaluation each
+            hd = ca.vertcat(*[ev.derivatives(pxy[0, :], pxy[1, :], 2) for ev in evaluators])
             J = fn("tf_f", [w, P, hd_s], [J_s])(w, P, hd)
             g = fn("tf_g", [w, P, hd_s], [g_s])(w, P, hd)
             terms_e = fn("tf_terms", [w, P, hd_s], [terms_s])(w, P, hd)
@@ -1238,7 +1262,6 @@ class TrajectoryPlanner:
         z = np.zeros(M + 1)
         dt = np.zeros(M + 1)
         seg = np.zeros(M + 1, int)
-        h_des = self.altitude.desired_m
         res = min(self.terrain.clearance.grid.resolution)
         for k in range(K):
             n = int(b[k + 1] - b[k])
@@ -1247,7 +1270,7 @@ class TrajectoryPlanner:
             nf = int(min(max(20 * n, math.ceil(4 * d / res)), 50_000))
             s_f = np.linspace(0.0, 1.0, nf + 1)
             xy_f = a + s_f[:, None] * (e - a)
-            z_f = self.terrain.clearance_height(xy_f[:, 0], xy_f[:, 1]) + h_des
+            z_f = self.guess_height(xy_f[:, 0], xy_f[:, 1])
             if k == 0:
                 z_f[0] = x0[S.idx("z")]
             tau = np.maximum(np.diff(s_f) * d / cruise, np.abs(np.diff(z_f)) / climb)
@@ -1403,11 +1426,18 @@ class TrajectoryPlanner:
             warnings.warn(msg, DenseClearanceWarning, stacklevel=3)
         if plan.soft_max_height and plan.soft_max_height.get("max_excess_m", 0.0) > 1e-3:
             s = plan.soft_max_height
+            k = s.get("worst_segment")
+            seg = f" of segment {k} (waypoint {k - 1} -> {k})" if k else ""
             msg = (
                 f"h+ = {self.altitude.max_m} m could not be held: relaxed at {s['nodes_exceeded']} nodes, "
-                f"by up to {s['max_excess_m']:.2f} m at node {s['worst_node']} "
+                f"by up to {s['max_excess_m']:.2f} m at node {s['worst_node']}{seg} "
                 f"(x {s['worst_at'][0]:.1f} m, y {s['worst_at'][1]:.1f} m, t {s['worst_t_s']:.1f} s)"
             )
+            if s.get("worst_window_gap_m", -1.0) > 0:
+                msg += (
+                    f"; the window is empty there: h- = {self.altitude.min_m} m above the footprint "
+                    f"clearance surface lies {s['worst_window_gap_m']:.2f} m above h+ above the ground below"
+                )
             plan.warnings.append(msg)
             warnings.warn(msg, SoftMaxHeightWarning, stacklevel=3)
 
@@ -1555,10 +1585,10 @@ class TrajectoryPlanner:
         seg = np.repeat(np.arange(len(nodes)), np.asarray(nodes, int))
         dt = np.diff(t)
         x1, u1 = X[1:], Uu[1:]
-        hgt = x1[:, S.idx("z")] - self.terrain.clearance_height(x1[:, 0], x1[:, 1])
+        hgt = x1[:, S.idx("z")] - self.terrain.height(x1[:, 0], x1[:, 1])  # above the ground below
         a = u1[:, U.sl("a")]
         terms = {
-            "terrain": float(np.sum(dt * wts.terrain * (hgt - self.altitude.desired_m) ** 2)),
+            "terrain": float(np.sum(dt * wts.terrain * self.follow_error(x1) ** 2)),
             "time": float(np.sum(dt * wts.time)),
             "accel": float(np.sum(dt * wts.accel * np.sum(a * a, axis=1))),
             "yaw": float(np.sum(dt * wts.yaw * (x1[:, S.idx("yaw")] - np.asarray(psi)[seg]) ** 2)),
@@ -1566,11 +1596,24 @@ class TrajectoryPlanner:
         }
         if soft and self.altitude.max_m is not None:
             terms["soft_max_height"] = float(
-                self.config.soft_penalty * np.sum(np.maximum(hgt - self.altitude.max_m, 0.0))
+                self.config.soft_penalty * np.sum(dt * np.maximum(hgt - self.altitude.max_m, 0.0))
             )
         assert b[-1] == dt.size
         terms["total"] = float(sum(terms.values()))
         return terms
+
+    def follow_error(self, X: np.ndarray) -> np.ndarray:
+        """Height minus the height the terrain cost (Eq. 11) pulls to, at states ``X`` (n, 15) [m].
+
+        ``desired_m`` above the ground below, raised by :func:`follow_height` where the footprint
+        needs ``min_m`` above the clearance surface; the NLP's own error, in NumPy.
+        """
+        x, y, z = X[:, S.idx("x")], X[:, S.idx("y")], X[:, S.idx("z")]
+        clear = self.terrain.clearance_height(x, y)
+        if self._n_surfaces == 1:
+            return z - clear - self.altitude.desired_m
+        target = follow_height(self.terrain.height(x, y), clear, self.altitude.desired_m, self.altitude.min_m)
+        return z - target
 
     def plan_from_trajectory(
         self,
@@ -1608,8 +1651,8 @@ class TrajectoryPlanner:
             "min_m": float(np.min(agl_c[1:])),
             "max_m": float(np.max(agl_c[1:])),
             "rms_error_m": float(np.sqrt(np.mean((agl_c[1:] - self.altitude.desired_m) ** 2))),
-            # above the ground below (the B-spline of the DEM under the vehicle); the keys above
-            # are above the clearance surface, what the window bounds
+            # above the ground below (the B-spline of the DEM under the vehicle): what h+ and the
+            # terrain cost refer to; the keys above are above the clearance surface (h-)
             "ground_min_m": float(np.min(agl_g[1:])),
             "ground_max_m": float(np.max(agl_g[1:])),
             "ground_rms_error_m": float(np.sqrt(np.mean((agl_g[1:] - self.altitude.desired_m) ** 2))),
@@ -1621,16 +1664,24 @@ class TrajectoryPlanner:
         soft_info = None
         if soft:
             h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
-            excess = np.maximum(agl_c[1:] - h_hi, 0.0)
+            excess = np.maximum(agl_g[1:] - h_hi, 0.0)  # h+ holds above the ground below
             worst = int(np.argmax(excess)) + 1
+            over = np.flatnonzero(excess > 1e-3) + 1
+            # where h- above the clearance surface lies above h+ above the ground below, no height
+            # holds both: the window is empty there (beside a wall, on a steep ridge)
+            gap = clear_z + self.altitude.min_m - (terrain_z + h_hi)
             soft_info = {
                 "used": True,
                 "max_excess_m": float(np.max(excess)),
-                "nodes_exceeded": int(np.sum(excess > 1e-3)),
+                "nodes_exceeded": int(over.size),
                 "worst_node": worst,
+                "worst_segment": int(np.searchsorted(b, worst)),
                 "worst_at": [float(v) for v in X[worst, :3]],
                 "worst_t_s": float(t[worst]),
-                "exceeded_nodes": [int(i) + 1 for i in np.flatnonzero(excess > 1e-3)],
+                "worst_window_gap_m": float(gap[worst]),
+                "exceeded_nodes": [int(i) for i in over],
+                "exceeded_segments": sorted({int(k) for k in np.searchsorted(b, over)}),
+                "empty_window_nodes": int(np.sum(gap[1:] > 0)),
             }
         plan = Plan(
             status=status,
