@@ -686,33 +686,7 @@ class TrajectoryPlanner:
         opts: dict[str, Any] = {}
         callback = None
         if shape.solver == "ipopt":
-            opts = {
-                "ipopt": {
-                    "print_level": 0,
-                    "max_iter": cfg.max_iter,
-                    "tol": cfg.tol,
-                    "acceptable_tol": max(cfg.tol * 100, 1e-4),
-                    "acceptable_iter": 10,
-                    # Fiacco-McCormick from mu = 1e-3: one factorization per iteration (the adaptive
-                    # oracle's extra solves cost more than they save here); measured on the paper's
-                    # scenarios: wall, low k_TF 42 -> 31 iterations at half the time, the others alike
-                    "mu_strategy": "monotone",
-                    "mu_init": 1e-3,
-                    "linear_solver": "mumps",
-                    "min_refinement_steps": 0,  # measured: -10..15 % solve time, same iterations
-                    # no MUMPS row/column scaling before each factorization: 4 % fewer instructions
-                    # per solve on scenario 1, 1.5 % on the walls (callgrind), same iterations and
-                    # optima (IPOPT's own gradient-based NLP scaling stays on)
-                    "mumps_scaling": 0,
-                    "mumps_permuting_scaling": 0,
-                    "mumps_pivot_order": _mumps_ordering(int(w.numel()), np.asarray(lbg), np.asarray(ubg)),
-                    "sb": "yes",
-                },
-                "print_time": False,
-                # no parameter sensitivities, no nlp_grad: nothing may differentiate the heights
-                "calc_lam_p": False,
-                "no_nlp_grad": True,
-            }
+            opts = self._ipopt_options(shape, int(w.numel()), np.asarray(lbg), np.asarray(ubg))
             if self.progress is not None:
                 callback = _Progress("planner_progress", int(w.numel()), int(g.numel()), int(P.numel()))
                 opts["iteration_callback"] = callback
@@ -726,7 +700,12 @@ class TrajectoryPlanner:
                 "nu": nu_st,
                 "ng": ng_st,
                 "print_time": False,
-                "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-3},
+                "fatrop": {
+                    "print_level": 0,
+                    "max_iter": self._max_iter(shape),
+                    "tol": cfg.tol,
+                    "mu_init": 1e-3,
+                },
             }
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:  # pragma: no cover - validated by config
@@ -1065,7 +1044,12 @@ class TrajectoryPlanner:
                 "nu": nu_st,
                 "ng": [int(n) for n in n_rows - NXV - has_ss] + [NXV],  # path rows (not the gaps)
                 "print_time": False,
-                "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": 1e-3},
+                "fatrop": {
+                    "print_level": 0,
+                    "max_iter": self._max_iter(shape),
+                    "tol": cfg.tol,
+                    "mu_init": 1e-3,
+                },
             }
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:
@@ -1086,26 +1070,7 @@ class TrajectoryPlanner:
             g = fn("tf_g", [w, P, hd_s], [g_s])(w, P, hd)
             terms_e = fn("tf_terms", [w, P, hd_s], [terms_s])(w, P, hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
-            opts = {
-                "ipopt": {
-                    "print_level": 0,
-                    "max_iter": cfg.max_iter,
-                    "tol": cfg.tol,
-                    "acceptable_tol": max(cfg.tol * 100, 1e-4),
-                    "acceptable_iter": 10,
-                    "mu_strategy": "monotone",
-                    "mu_init": 1e-3,
-                    "linear_solver": "mumps",
-                    "min_refinement_steps": 0,
-                    "mumps_scaling": 0,
-                    "mumps_permuting_scaling": 0,
-                    "mumps_pivot_order": _mumps_ordering(n_w, lbg, ubg),
-                    "sb": "yes",
-                },
-                "print_time": False,
-                "calc_lam_p": False,
-                "no_nlp_grad": True,
-            }
+            opts = self._ipopt_options(shape, n_w, lbg, ubg)
             i_ss = node_i[ss_cols]
             const = (  # constant Jacobian entries: the initial state's identity, the step ties
                 np.concatenate([init_row + np.arange(NXV), ss_rows, ss_rows]),
@@ -1226,6 +1191,46 @@ class TrajectoryPlanner:
         hvals = ca.mtimes(scatter(ukey.size, inv), ca.vec(Hnz)[np.flatnonzero(hkeep).tolist()])
         H = ca.MX(sp_h, hvals)
         return H, jac, grad, lam_f, lam_g
+
+    def _max_iter(self, shape: _Shape) -> int:
+        """Iteration limit of a solve: ``max_iter``, twice that for the soft-h+ retry.
+
+        With soft h+ the window is empty somewhere (a crest, a wall beside the footprint) and
+        the slack and its penalty make a harder problem: across a 30 m ridge of Mount St. Helens
+        it needed 749 iterations where the hard problems of the same terrain need 100-200.
+        """
+        return self.config.max_iter * (2 if shape.soft else 1)
+
+    def _ipopt_options(self, shape: _Shape, n_w: int, lbg: np.ndarray, ubg: np.ndarray) -> dict[str, Any]:
+        """IPOPT's options for both builds (``n_w`` variables, row bounds for the MUMPS ordering)."""
+        cfg = self.config
+        return {
+            "ipopt": {
+                "print_level": 0,
+                "max_iter": self._max_iter(shape),
+                "tol": cfg.tol,
+                "acceptable_tol": max(cfg.tol * 100, 1e-4),
+                "acceptable_iter": 10,
+                # Fiacco-McCormick from mu = 1e-3: one factorization per iteration (the adaptive
+                # oracle's extra solves cost more than they save here); measured on the paper's
+                # scenarios: wall, low k_TF 42 -> 31 iterations at half the time, the others alike
+                "mu_strategy": "monotone",
+                "mu_init": 1e-3,
+                "linear_solver": "mumps",
+                "min_refinement_steps": 0,  # measured: -10..15 % solve time, same iterations
+                # no MUMPS row/column scaling before each factorization: 4 % fewer instructions
+                # per solve on scenario 1, 1.5 % on the walls (callgrind), same iterations and
+                # optima (IPOPT's own gradient-based NLP scaling stays on)
+                "mumps_scaling": 0,
+                "mumps_permuting_scaling": 0,
+                "mumps_pivot_order": _mumps_ordering(n_w, lbg, ubg),
+                "sb": "yes",
+            },
+            "print_time": False,
+            # no parameter sensitivities, no nlp_grad: nothing may differentiate the heights
+            "calc_lam_p": False,
+            "no_nlp_grad": True,
+        }
 
     def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
         return _Shape(nodes=tuple(int(n) for n in nodes), solver=self.config.solver, soft=soft)
