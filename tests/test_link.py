@@ -281,12 +281,18 @@ def test_offboard_with_a_plan_far_from_the_vehicle_exits_2_before_arming(
 # bridge and SITL together
 # --------------------------------------------------------------------------- #
 @contextlib.contextmanager
-def _fly_until_offboard(
-    mission_path: Path, plan_dir: Path, tmp_path: Path, extra_sitl: list[str] | None = None
-) -> Iterator[tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], Client]]:
-    """Start SITL (bridge link + a client link) and bridge; yield once the client sees OFFBOARD."""
-    p_bridge, p_client = free_port(), free_port()
-    client = Client(p_client)
+def start_sitl_and_bridge(
+    mission_path: Path,
+    plan_dir: Path,
+    tmp_path: Path,
+    p_bridge: int,
+    p_client: int,
+    extra_sitl: list[str] | None = None,
+) -> tuple[subprocess.Popen[bytes], subprocess.Popen[bytes]]:
+    """``terrainflight sitl`` with a link to the bridge and one to a client, and the bridge on the first.
+
+    Outputs in ``tmp_path / "sitl"`` and ``tmp_path / "bridge"``, logs beside them.
+    """
     sitl = start(
         [
             "sitl",
@@ -314,6 +320,16 @@ def _fly_until_offboard(
         ],
         tmp_path / "bridge.log",
     )
+    return sitl, bridge
+
+
+def _fly_until_offboard(
+    mission_path: Path, plan_dir: Path, tmp_path: Path, extra_sitl: list[str] | None = None
+) -> Iterator[tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], Client]]:
+    """Start SITL (bridge link + a client link) and bridge; yield once the client sees OFFBOARD."""
+    p_bridge, p_client = free_port(), free_port()
+    client = Client(p_client)
+    sitl, bridge = start_sitl_and_bridge(mission_path, plan_dir, tmp_path, p_bridge, p_client, extra_sitl)
     try:
         client.until(
             lambda: client.mode is not None and client.mode.main == MainMode.OFFBOARD, 90, "OFFBOARD"

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from test_link import flat_files, free_port, start, stop
+from test_link import flat_files, free_port, start, start_sitl_and_bridge, stop
 
 pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -104,32 +104,7 @@ def test_mavsdk_receives_telemetry_arms_and_takes_off(flat_files: tuple[Path, Pa
 def test_mavsdk_sees_offboard_while_the_bridge_flies(flat_files: tuple[Path, Path], tmp_path: Path) -> None:
     mission_path, plan_dir = flat_files
     p_bridge, p_mavsdk = free_port(), free_port()
-    sitl = start(
-        [
-            "sitl",
-            str(mission_path),
-            "--listen",
-            f"udpout:127.0.0.1:{p_bridge}",
-            "--listen",
-            f"udpout:127.0.0.1:{p_mavsdk}",
-            "--out",
-            str(tmp_path / "sitl"),
-            "--timeout",
-            "120",
-        ],
-        tmp_path / "sitl.log",
-    )
-    bridge = start(
-        [
-            "offboard",
-            str(plan_dir),
-            "--connect",
-            f"udpin:127.0.0.1:{p_bridge}",
-            "--out",
-            str(tmp_path / "bridge"),
-        ],
-        tmp_path / "bridge.log",
-    )
+    sitl, bridge = start_sitl_and_bridge(mission_path, plan_dir, tmp_path, p_bridge, p_mavsdk)
 
     async def scenario() -> tuple[Any, Any]:
         mav, system = await _connect(p_mavsdk)
