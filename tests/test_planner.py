@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import ctypes
+import itertools
 import json
 import math
 from collections.abc import Iterator
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from scipy import ndimage
 from typer.testing import CliRunner
 
 from terrainflight.app.cli import app
@@ -519,7 +521,50 @@ def test_dense_clearance_takes_the_higher_of_the_spline_and_the_raw_dem() -> Non
         dense_clearance(terrain, [[12.5, 2.0, 3.0], [12.5, 23.0, 3.0]], spacing_m=0.0)
 
 
-@pytest.fixture
+@pytest.mark.parametrize("roughness_m", [0.2, 3.0])
+def test_dense_clearance_pruned_by_slope_bounds_equals_the_full_stencil(monkeypatch, roughness_m) -> None:
+    """The dense check evaluates the footprint stencil only where a slope bound says the minimum
+    could be; its minimum and place must equal the stencil's at every point.
+
+    A random terrain (2 m grid, gentle or rough), a vehicle of 0.6 m radius, a lawnmower path of
+    about 40 000 points at a wavy height: on the rough terrain the bound prunes less, and the
+    second pass (points beyond the first block whose bound still lies below the minimum) runs.
+    """
+    import terrainflight.planning.clearance as clearance
+
+    rng = np.random.default_rng(11)
+    z = ndimage.gaussian_filter(rng.normal(0.0, roughness_m, (60, 60)), 1.0) * 3.0
+    grid = Grid(np.arange(60) * 2.0, np.arange(60) * 2.0, z)
+    surface = Surface(grid)
+    terrain = Terrain(grid, surface, surface, source="random", footprint_radius_m=0.6, raw_grid=grid)
+    lines = [
+        np.array([[5.0, y, 0.0], [110.0, y, 0.0]])[:: 1 if k % 2 == 0 else -1]
+        for k, y in enumerate(range(5, 115, 10))
+    ]
+    path = np.vstack(lines)
+    path = np.vstack([np.linspace(a, b, 400) for a, b in itertools.pairwise(path)])
+    path[:, 2] = 4.0 + 0.5 * np.sin(path[:, 0] / 7.0) + terrain.height(path[:, 0], path[:, 1])
+    evaluated: list[int] = []
+    exact = terrain.max_height_within
+
+    def counting(x, y, radius_m=None, raw=False):
+        evaluated.append(np.size(x))
+        return exact(x, y, radius_m=radius_m, raw=raw)
+
+    monkeypatch.setattr(terrain, "max_height_within", counting)
+    pruned = dense_clearance(terrain, path, spacing_m=0.03)
+    n_pruned, first = sum(evaluated), clearance.DENSE_FIRST
+    monkeypatch.setattr(clearance, "DENSE_FIRST", 10**9)
+    evaluated.clear()
+    full = dense_clearance(terrain, path, spacing_m=0.03)
+    assert sum(evaluated) > 30_000
+    assert pruned[0] == full[0]
+    np.testing.assert_array_equal(pruned[1], full[1])
+    assert n_pruned < sum(evaluated)
+    if roughness_m > 1.0:
+        assert n_pruned > first  # the second pass ran
+
+
 def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
     """The OpenBLAS copy MUMPS calls (loaded by IPOPT's plugin), or None off the Linux wheel.
 

@@ -229,6 +229,44 @@ def test_clearance_never_below_terrain_within_the_radius(loaded):
     assert np.all(terrain.clearance_grid.z >= terrain.grid.z)
 
 
+@pytest.mark.parametrize("radius", [0.45, 3.0, 25.0])
+def test_slope_bounds_hold_anywhere_within_the_radius(loaded, radius):
+    """The dense check's pruning rests on these bounds: no slope inside the disk exceeds them.
+
+    Spline: the analytic gradient (Surface.derivatives) at random points of each disk. Bilinear
+    raw DEM: central differences of 1 mm, which are exact inside a cell. Radii below, near
+    and above the grid spacing (the 25 m disk spans cells of every DEM).
+    """
+    _, terrain = loaded
+    rng = np.random.default_rng(RNG_SEED)
+    c = _random_points(terrain, 1500)
+    raw = terrain.raw_grid
+    bound_s = terrain.surface.slope_bound(c[:, 0], c[:, 1], radius)
+    bound_r = raw.slope_bound(c[:, 0], c[:, 1], radius)
+    worst_s = worst_r = 0.0
+    met = np.zeros(len(c))  # steepest spline slope met in each disk
+    h = 1e-3
+    for _ in range(20):
+        a = rng.uniform(0.0, 2.0 * math.pi, len(c))
+        d = radius * np.sqrt(rng.uniform(0.0, 1.0, len(c)))
+        qx, qy = c[:, 0] + d * np.cos(a), c[:, 1] + d * np.sin(a)
+        der = terrain.surface.derivatives(qx, qy)
+        slope = np.hypot(der[:, 1], der[:, 2])
+        met = np.maximum(met, slope)
+        worst_s = max(worst_s, float(np.max(slope - bound_s)))
+        gx = (raw.bilinear(qx + h, qy) - raw.bilinear(qx - h, qy)) / (2 * h)
+        gy = (raw.bilinear(qx, qy + h) - raw.bilinear(qx, qy - h)) / (2 * h)
+        worst_r = max(worst_r, float(np.max(np.hypot(gx, gy) - bound_r)))
+    assert worst_s <= 1e-9, worst_s
+    assert worst_r <= 1e-6, worst_r  # the central difference's rounding
+    # and not vacuous: typically within a few times the steepest slope the samples met (up to
+    # 4.8x on the 1 m lidar, whose coefficients oscillate; 20 samples do not find the steepest
+    # point of a 25 m disk, so there the ratio is not checked)
+    if radius <= 3.0:
+        ratio = float(np.median(bound_s / np.maximum(met, 0.01)))
+        assert ratio < 6.0, ratio
+
+
 def test_waypoint_outside_the_dem_is_refused_by_number(loaded):
     path, _ = loaded
     with rasterio.open(path) as ds:

@@ -21,6 +21,9 @@ DENSE_TOLERANCE_M = 0.1
 DENSE_BLOCK = 20_000
 """Points of the dense check evaluated at a time (bounds its memory on a long mission)."""
 
+DENSE_FIRST = 4_096
+"""Points of lowest bound the dense check evaluates first, to find the minimum the rest must beat."""
+
 
 def dense_path(
     t_nodes: np.ndarray, p_nodes: np.ndarray, v_nodes: np.ndarray, step_m: float = 0.1
@@ -84,13 +87,53 @@ def dense_clearance(
     i = np.repeat(np.arange(seg.shape[0]), m)
     frac = (np.arange(i.size) - np.repeat(np.cumsum(m) - m, m) + 1) / m[i]
     p = np.vstack([positions[:1], positions[i] + frac[:, None] * seg[i]])
-    # in blocks: the footprint stencil multiplies the points, and a survey has kilometres of them
-    agl = np.concatenate(
-        [
-            p[j : j + DENSE_BLOCK, 2]
-            - terrain.max_height_within(p[j : j + DENSE_BLOCK, 0], p[j : j + DENSE_BLOCK, 1], raw=True)
-            for j in range(0, p.shape[0], DENSE_BLOCK)
-        ]
-    )
-    k = int(np.argmin(agl))
+    agl = _footprint_agl(terrain, p)
+    k = int(np.nanargmin(agl))
     return float(agl[k]), p[k]
+
+
+def _footprint_agl(terrain: Terrain, p: np.ndarray) -> np.ndarray:
+    """Height above the footprint's highest terrain at each point [m]; NaN where it cannot be the minimum.
+
+    The footprint stencil (:meth:`Terrain.max_height_within`) costs some 70 terrain
+    evaluations per point, and a survey has 10^5 points. A cheap lower bound comes first: the
+    terrain at the centre plus the slope bound within the radius times the radius
+    (:meth:`Surface.slope_bound`, :meth:`Grid.slope_bound`), for the spline and the bilinear
+    raw DEM alike. The stencil is then evaluated at the points of lowest bound, and beyond them
+    only where the bound lies below the minimum found: no point left out could be lower, so
+    the minimum and its place are those of the stencil at every point.
+    """
+    r = terrain.footprint_radius_m
+    n = p.shape[0]
+
+    def exact(idx: np.ndarray) -> np.ndarray:
+        # in blocks: the footprint stencil multiplies the points
+        return np.concatenate(
+            [
+                p[idx[j : j + DENSE_BLOCK], 2]
+                - terrain.max_height_within(
+                    p[idx[j : j + DENSE_BLOCK], 0], p[idx[j : j + DENSE_BLOCK], 1], raw=True
+                )
+                for j in range(0, idx.size, DENSE_BLOCK)
+            ]
+        )
+
+    if r <= 0 or n <= DENSE_FIRST:
+        return exact(np.arange(n))
+    x, y = p[:, 0], p[:, 1]
+    raw = terrain.raw_grid if terrain.raw_grid is not None else terrain.grid
+    top = np.maximum(
+        terrain.height(x, y) + r * terrain.surface.slope_bound(x, y, r),
+        terrain.raw_height(x, y) + r * raw.slope_bound(x, y, r),
+    )
+    lower = p[:, 2] - top
+    order = np.argsort(lower)
+    agl = np.full(n, np.nan)
+    first = order[:DENSE_FIRST]
+    agl[first] = exact(first)
+    best = float(np.min(agl[first]))
+    rest = order[DENSE_FIRST:]
+    cand = rest[lower[rest] < best]
+    if cand.size:
+        agl[cand] = exact(cand)
+    return agl

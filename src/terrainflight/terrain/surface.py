@@ -70,6 +70,29 @@ class Grid:
         x0, y0, x1, y1 = self.bounds
         return (x0 + margin <= x <= x1 - margin) and (y0 + margin <= y <= y1 - margin)
 
+    def slope_bound(self, x: np.ndarray, y: np.ndarray, radius: float) -> np.ndarray:
+        """An upper bound of the bilinear surface's slope [m/m] within ``radius`` [m] of each point.
+
+        In a cell, d/dx of the bilinear interpolant is the y-interpolation of the x-differences
+        of its two edges, so it is bounded by the larger of them (likewise d/dy); the bound is
+        the norm of the two, taken over every cell the disk touches. Points outside are clamped,
+        as :meth:`bilinear` clamps them.
+
+        Parameters
+        ----------
+        x, y : numpy.ndarray, shape (n,)
+            Points [m].
+        radius : float
+            Disk radius [m].
+        """
+        z = self.z.T  # (nx, ny)
+        ddx = np.abs(np.diff(z, axis=0)) / np.diff(self.x)[:, None]
+        ddy = np.abs(np.diff(z, axis=1)) / np.diff(self.y)[None, :]
+        gx = np.maximum(ddx[:, :-1], ddx[:, 1:])
+        gy = np.maximum(ddy[:-1, :], ddy[1:, :])
+        table = np.hypot(gx, gy)  # (nx - 1, ny - 1) cells
+        return _bound_within(table, self.x, self.y, np.asarray(x, float), np.asarray(y, float), radius)
+
     def bilinear(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
         """Piecewise bilinear interpolation of the nodes [m] at ``(x, y)`` [m].
 
@@ -142,6 +165,42 @@ def _span_polynomials(knots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return lo, np.where(width > 0.0, width, 1.0), poly
 
 
+def _bound_within(
+    table: np.ndarray, edges_x: np.ndarray, edges_y: np.ndarray, x: np.ndarray, y: np.ndarray, radius: float
+) -> np.ndarray:
+    """The largest ``table`` entry of the cells that a disk of ``radius`` around each point touches.
+
+    ``table[i, j]`` belongs to the cell ``edges_x[i] <= x < edges_x[i + 1]`` (likewise y). The
+    table is dilated by as many cells as the widest disk spans, then read at each centre's cell:
+    an upper bound (a few cells too many at most), for many points at once.
+    """
+    nx, ny = table.shape
+
+    def cell(e: np.ndarray, u: np.ndarray, n: int) -> np.ndarray:
+        return np.clip(np.searchsorted(e, u, side="right") - 1, 0, n - 1)
+
+    lo_x, hi_x = edges_x[0], edges_x[-1]
+    lo_y, hi_y = edges_y[0], edges_y[-1]
+    cx = cell(edges_x, np.clip(x, lo_x, hi_x), nx)
+    cy = cell(edges_y, np.clip(y, lo_y, hi_y), ny)
+    kx = int(
+        np.max(
+            cell(edges_x, np.clip(x + radius, lo_x, hi_x), nx)
+            - cell(edges_x, np.clip(x - radius, lo_x, hi_x), nx),
+            initial=0,
+        )
+    )
+    ky = int(
+        np.max(
+            cell(edges_y, np.clip(y + radius, lo_y, hi_y), ny)
+            - cell(edges_y, np.clip(y - radius, lo_y, hi_y), ny),
+            initial=0,
+        )
+    )
+    dilated = ndimage.maximum_filter(table, size=(2 * kx + 1, 2 * ky + 1), mode="nearest")
+    return dilated[cx, cy]
+
+
 class Surface:
     """Tensor-product cubic B-spline surface ``h(x, y)`` fitted to a :class:`Grid`.
 
@@ -171,6 +230,7 @@ class Surface:
         self._casadi: dict[str, ca.Function] = {}
         self._scalar: tuple | None = None
         self._poly: tuple | None = None
+        self._slope_table: np.ndarray | None = None
         self._four = np.arange(4)
 
     # -- numeric ------------------------------------------------------------ #
@@ -278,6 +338,40 @@ class Surface:
         gx = self._spline.ev(xc, yc, dx=1).reshape(xb.shape)
         gy = self._spline.ev(xc, yc, dy=1).reshape(xb.shape)
         return gx, gy
+
+    def slope_bound(self, x: np.ndarray, y: np.ndarray, radius: float) -> np.ndarray:
+        """An upper bound of the surface's slope [m/m] within ``radius`` [m] of each point.
+
+        The x-derivative of the tensor cubic B-spline is a spline of degree (2, 3) whose
+        coefficients are the scaled differences of the fitted ones; on a knot span it lies
+        within the range of the 3 x 4 coefficients supporting that span (the convex hull
+        property), likewise the y-derivative. The bound is the norm of the two, taken over every
+        span the disk touches. Points outside are clamped, as :meth:`height` clamps them.
+
+        Parameters
+        ----------
+        x, y : numpy.ndarray, shape (n,)
+            Points [m].
+        radius : float
+            Disk radius [m].
+        """
+        if self._slope_table is None:
+            c, tx, ty = self._coeffs, self._tx, self._ty
+            dx = np.abs(3.0 * np.diff(c, axis=0) / (tx[4:-1] - tx[1:-4])[:, None])  # (ncx - 1, ncy)
+            dy = np.abs(3.0 * np.diff(c, axis=1) / (ty[4:-1] - ty[1:-4])[None, :])  # (ncx, ncy - 1)
+            win = np.lib.stride_tricks.sliding_window_view
+            gx = win(dx, (3, 4)).max(axis=(2, 3))  # (spans x, spans y)
+            gy = win(dy, (4, 3)).max(axis=(2, 3))
+            self._slope_table = np.hypot(gx, gy)
+        # span s covers tx[s + 3] <= x < tx[s + 4]
+        return _bound_within(
+            self._slope_table,
+            self._tx[3:-3],
+            self._ty[3:-3],
+            np.asarray(x, float),
+            np.asarray(y, float),
+            radius,
+        )
 
     def height_grid(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Heights on the tensor grid ``x`` (nx,) by ``y`` (ny,) [m], shape (ny, nx).
