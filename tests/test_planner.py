@@ -11,6 +11,7 @@ import ctypes
 import itertools
 import json
 import math
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -565,6 +566,7 @@ def test_dense_clearance_pruned_by_slope_bounds_equals_the_full_stencil(monkeypa
         assert n_pruned > first  # the second pass ran
 
 
+@pytest.fixture
 def mumps_blas(monkeypatch: pytest.MonkeyPatch) -> Iterator[ctypes.CDLL | None]:
     """The OpenBLAS copy MUMPS calls (loaded by IPOPT's plugin), or None off the Linux wheel.
 
@@ -609,6 +611,39 @@ def test_mumps_blas_runs_on_one_thread(mumps_blas: ctypes.CDLL | None) -> None:
             line.split()[-1] for line in maps.read_text().splitlines() if "libcasadi-tp-openblas" in line
         }
         assert len(copies) == 1
+
+
+def test_a_fresh_process_plans_with_mumps_blas_on_one_thread(tmp_path: Path) -> None:
+    """The first IPOPT build of a process (the mapped one) leaves MUMPS' OpenBLAS on one thread.
+
+    In a fresh interpreter, as a user's ``terrainflight plan`` runs: the setter used to run
+    before the plugin was loaded, found nothing, cached that, and MUMPS ran on every core.
+    """
+    import subprocess
+    import sys
+
+    code = """
+import json, threadpoolctl
+from terrainflight.config import mission_from_dict
+from terrainflight.planning.mission import plan_mission
+from terrainflight.planning.linsolve import CASADI_OPENBLAS_PREFIX
+m = mission_from_dict({"terrain": {"synthetic": {"kind": "flat", "size_m": [60, 60], "resolution_m": 2.0}},
+                       "waypoints": {"crs": "local", "points": [[-10, 0], [10, 0]]}})
+plan = plan_mission(m)
+libs = threadpoolctl.ThreadpoolController().select(prefix=CASADI_OPENBLAS_PREFIX).info()
+print(json.dumps({"ok": plan.ok, "threads": [lib["num_threads"] for lib in libs]}))
+"""
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+    }
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["ok"] and out["threads"] == [1], out
 
 
 def test_mumps_blas_left_alone_when_the_user_sets_threads(

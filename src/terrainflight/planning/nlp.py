@@ -1091,8 +1091,11 @@ class TrajectoryPlanner:
             if self.progress is not None:
                 callback = _Progress("planner_progress", n_w, n_g, n_p)
                 opts["iteration_callback"] = callback
-            _single_threaded_mumps_blas()
             solver = ca.nlpsol("planner", "ipopt", nlp, opts)
+            # after nlpsol: the plugin loads MUMPS' OpenBLAS (called before it, in a fresh process,
+            # this found no library and cached that, and MUMPS ran on two threads: the 42-waypoint
+            # survey took 16.2 s wall and 27.7 s CPU on an idle machine, against 12.1 s on one)
+            _single_threaded_mumps_blas()
 
         terms = ca.Function("planner_cost_terms", [w, P], [terms_e], ["w", "p"], ["terms"])
         return _Nlp(
