@@ -280,7 +280,6 @@ def test_offboard_with_a_plan_far_from_the_vehicle_exits_2_before_arming(
 # --------------------------------------------------------------------------- #
 # bridge and SITL together
 # --------------------------------------------------------------------------- #
-@contextlib.contextmanager
 def start_sitl_and_bridge(
     mission_path: Path,
     plan_dir: Path,
@@ -323,6 +322,7 @@ def start_sitl_and_bridge(
     return sitl, bridge
 
 
+@contextlib.contextmanager
 def _fly_until_offboard(
     mission_path: Path, plan_dir: Path, tmp_path: Path, extra_sitl: list[str] | None = None
 ) -> Iterator[tuple[subprocess.Popen[bytes], subprocess.Popen[bytes], Client]]:
