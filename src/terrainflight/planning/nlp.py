@@ -987,26 +987,31 @@ class TrajectoryPlanner:
         pxy = gather(w, pxy_idx)
         evaluators = [self._hc_sx, self._hg_sx][: self._n_surfaces]  # terrain rows 0-5, 6-11
 
+        # row r of g: entry perm[r] of vertcat(vec(G), [segment steps], X_0)
+        perm = np.empty(n_g, int)
+        perm[grow[keep]] = np.flatnonzero(keep.ravel())
+        nxt = M * NG
+        i_ss = node_i[ss_cols]
+        nxt_dt = np.array([idtn[i] if i in idtn else idt[i] for i in i_ss], int)
+        if ss_cols.size:
+            perm[ss_rows] = nxt + np.arange(ss_cols.size)
+            nxt += ss_cols.size
+        perm[init_row:] = nxt + np.arange(NXV)
+
+        def stack(G: Any, wv: Any) -> Any:
+            """The constraint vector g in its row order, from the node rows ``G`` and the variables ``wv``."""
+            src = [ca.vec(G), wv[xvar[0].tolist()]]
+            if ss_cols.size:
+                src.insert(1, wv[idt[i_ss - 1].tolist()] - wv[nxt_dt.tolist()])
+            return ca.vertcat(*src)[perm.tolist()]
+
         def assemble(hd: Any) -> tuple[Any, Any, Any]:
             if stagewise:
                 G, Tm = fmap(Z, XP, hd, PN, PG)
             else:
                 G, Tm = nf["g"].map(M)(Z, XP, hd, PN, PG), nf["t"].map(M)(Z, XP, hd, PN, PG)
             terms = ca.sum2(Tm)
-            src = [ca.vec(G), w[xvar[0].tolist()]]
-            # row r of g: entry perm[r] of vertcat(vec(G), [segment steps], X_0)
-            perm = np.empty(n_g, int)
-            perm[grow[keep]] = np.flatnonzero(keep.ravel())
-            nxt = M * NG
-            if ss_cols.size:
-                i_ss = node_i[ss_cols]
-                nxt_dt = np.array([idtn[i] if i in idtn else idt[i] for i in i_ss])
-                src.insert(1, w[idt[i_ss - 1].tolist()] - w[nxt_dt.tolist()])
-                perm[ss_rows] = nxt + np.arange(ss_cols.size)
-                nxt += ss_cols.size
-            perm[init_row:] = nxt + np.arange(NXV)
-            g = ca.vertcat(*src)[perm.tolist()]
-            return ca.sum1(terms), g, terms
+            return ca.sum1(terms), stack(G, w), terms
 
         def reference() -> dict[str, Any]:
             """The same NLP in SX with the heights from casadi's spline (for the tests)."""
@@ -1016,18 +1021,7 @@ class TrajectoryPlanner:
             pxys = gather(ws, pxy_idx)
             hd = ca.vertcat(*[ca.vertcat(ev(pxys[0, :], pxys[1, :]), ca.SX(5, M)) for ev in evaluators])
             G, Tm = fmap(Zs, XPs, hd, PNs, PGs)
-            src = [ca.vec(G), ws[xvar[0].tolist()]]
-            perm = np.empty(n_g, int)
-            perm[grow[keep]] = np.flatnonzero(keep.ravel())
-            nxt = M * NG
-            if ss_cols.size:
-                i_ss = node_i[ss_cols]
-                nxt_dt = np.array([idtn[i] if i in idtn else idt[i] for i in i_ss])
-                src.insert(1, ws[idt[i_ss - 1].tolist()] - ws[nxt_dt.tolist()])
-                perm[ss_rows] = nxt + np.arange(ss_cols.size)
-                nxt += ss_cols.size
-            perm[init_row:] = nxt + np.arange(NXV)
-            return {"x": ws, "p": Ps, "f": ca.sum1(ca.sum2(Tm)), "g": ca.vertcat(*src)[perm.tolist()]}
+            return {"x": ws, "p": Ps, "f": ca.sum1(ca.sum2(Tm)), "g": stack(G, ws)}
 
         opts: dict[str, Any] = {}
         callback = None
@@ -1071,7 +1065,6 @@ class TrajectoryPlanner:
             terms_e = fn("tf_terms", [w, P, hd_s], [terms_s])(w, P, hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = self._ipopt_options(shape, n_w, lbg, ubg)
-            i_ss = node_i[ss_cols]
             const = (  # constant Jacobian entries: the initial state's identity, the step ties
                 np.concatenate([init_row + np.arange(NXV), ss_rows, ss_rows]),
                 np.concatenate([xvar[0], idt[i_ss - 1], idt[i_ss]]),
