@@ -60,6 +60,15 @@ def start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     )
 
 
+def start_sitl(
+    mission_path: Path, tmp_path: Path, ports: list[int], timeout_s: int, extra: list[str] | None = None
+) -> subprocess.Popen[bytes]:
+    """``terrainflight sitl`` with one link per port, its output in ``tmp_path / "sitl"``, its log beside it."""
+    links = [a for port in ports for a in ("--listen", f"udpout:127.0.0.1:{port}")]
+    args = ["sitl", str(mission_path), *links, "--out", str(tmp_path / "sitl"), "--timeout", str(timeout_s)]
+    return start([*args, *(extra or [])], tmp_path / "sitl.log")
+
+
 def stop(proc: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
     """SIGINT (the SITL writes its log), then wait; kill if it does not end."""
     if proc.poll() is None:
@@ -156,19 +165,7 @@ def test_sitl_refuses_offboard_before_one_second_of_setpoints_and_holds_on_loss(
     mission_path, _ = flat_files
     port = free_port()
     client = Client(port)
-    sitl = start(
-        [
-            "sitl",
-            str(mission_path),
-            "--listen",
-            f"udpout:127.0.0.1:{port}",
-            "--out",
-            str(tmp_path / "sitl"),
-            "--timeout",
-            "90",
-        ],
-        tmp_path / "sitl.log",
-    )
+    sitl = start_sitl(mission_path, tmp_path, [port], 90)
     try:
         client.until(lambda: client.mode is not None, 30, "the vehicle's heartbeat")
         hb = client.msgs["HEARTBEAT"]
@@ -230,21 +227,7 @@ def test_offboard_with_a_plan_far_from_the_vehicle_exits_2_before_arming(
     mission_path, plan_dir = flat_files
     port = free_port()
     out = tmp_path / "bridge"
-    sitl = start(
-        [
-            "sitl",
-            str(mission_path),
-            "--listen",
-            f"udpout:127.0.0.1:{port}",
-            "--out",
-            str(tmp_path / "sitl"),
-            "--timeout",
-            "60",
-            "--start",
-            "20,-12",
-        ],
-        tmp_path / "sitl.log",
-    )
+    sitl = start_sitl(mission_path, tmp_path, [port], 60, ["--start", "20,-12"])
     try:
         res = subprocess.run(
             [
@@ -292,22 +275,7 @@ def start_sitl_and_bridge(
 
     Outputs in ``tmp_path / "sitl"`` and ``tmp_path / "bridge"``, logs beside them.
     """
-    sitl = start(
-        [
-            "sitl",
-            str(mission_path),
-            "--listen",
-            f"udpout:127.0.0.1:{p_bridge}",
-            "--listen",
-            f"udpout:127.0.0.1:{p_client}",
-            "--out",
-            str(tmp_path / "sitl"),
-            "--timeout",
-            "120",
-            *(extra_sitl or []),
-        ],
-        tmp_path / "sitl.log",
-    )
+    sitl = start_sitl(mission_path, tmp_path, [p_bridge, p_client], 120, extra_sitl)
     bridge = start(
         [
             "offboard",
@@ -408,22 +376,7 @@ def test_demo_sized_mission_over_udp_tracks_within_twice_the_in_process_flight(t
     assert inproc["exit_status"] == "complete"
 
     port = free_port()
-    sitl = start(
-        [
-            "sitl",
-            str(tmp_path / "mission.yaml"),
-            "--listen",
-            f"udpout:127.0.0.1:{port}",
-            "--out",
-            str(tmp_path / "sitl"),
-            "--timeout",
-            "300",
-            "--speed",
-            "0",
-            "--lockstep",
-        ],
-        tmp_path / "sitl.log",
-    )
+    sitl = start_sitl(tmp_path / "mission.yaml", tmp_path, [port], 300, ["--speed", "0", "--lockstep"])
     try:
         bridge = subprocess.run(
             [

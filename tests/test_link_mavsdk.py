@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from test_link import flat_files, free_port, start, start_sitl_and_bridge, stop
+from test_link import flat_files, free_port, start_sitl, start_sitl_and_bridge, stop
 
 pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -47,19 +47,7 @@ async def _connect(port: int) -> tuple[Any, Any]:
 def test_mavsdk_receives_telemetry_arms_and_takes_off(flat_files: tuple[Path, Path], tmp_path: Path) -> None:
     mission_path, _ = flat_files
     port = free_port()
-    sitl = start(
-        [
-            "sitl",
-            str(mission_path),
-            "--listen",
-            f"udpout:127.0.0.1:{port}",
-            "--out",
-            str(tmp_path / "sitl"),
-            "--timeout",
-            "90",
-        ],
-        tmp_path / "sitl.log",
-    )
+    sitl = start_sitl(mission_path, tmp_path, [port], 90)
 
     async def scenario() -> dict[str, Any]:
         mav, system = await _connect(port)
