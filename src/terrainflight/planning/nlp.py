@@ -693,20 +693,7 @@ class TrajectoryPlanner:
             solver = ca.nlpsol("planner", "ipopt", nlp, opts)
             _single_threaded_mumps_blas()  # the plugin has loaded MUMPS' OpenBLAS now
         elif shape.solver == "fatrop":
-            opts = {
-                "structure_detection": "manual",
-                "N": M,
-                "nx": nx_st,
-                "nu": nu_st,
-                "ng": ng_st,
-                "print_time": False,
-                "fatrop": {
-                    "print_level": 0,
-                    "max_iter": self._max_iter(shape),
-                    "tol": cfg.tol,
-                    "mu_init": 1e-3,
-                },
-            }
+            opts = self._fatrop_options(shape, M, nx_st, nu_st, ng_st)
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:  # pragma: no cover - validated by config
             raise InputError(f"planner.solver: unknown solver {shape.solver!r}")
@@ -1031,20 +1018,10 @@ class TrajectoryPlanner:
             )
             J, g, terms_e = assemble(hd)
             nlp = {"x": w, "p": P, "f": J, "g": g}
-            opts = {
-                "structure_detection": "manual",
-                "N": M,
-                "nx": nx_st,
-                "nu": nu_st,
-                "ng": [int(n) for n in n_rows - NXV - has_ss] + [NXV],  # path rows (not the gaps)
-                "print_time": False,
-                "fatrop": {
-                    "print_level": 0,
-                    "max_iter": self._max_iter(shape),
-                    "tol": cfg.tol,
-                    "mu_init": 1e-3,
-                },
-            }
+            # path rows (not the gaps)
+            opts = self._fatrop_options(
+                shape, M, nx_st, nu_st, [int(n) for n in n_rows - NXV - has_ss] + [NXV]
+            )
             solver = ca.nlpsol("planner", "fatrop", nlp, opts)
         else:
             # everything but the terrain is one function of (w, p, terrain rows): expanded to SX
@@ -1226,6 +1203,26 @@ class TrajectoryPlanner:
             # no parameter sensitivities, no nlp_grad: nothing may differentiate the heights
             "calc_lam_p": False,
             "no_nlp_grad": True,
+        }
+
+    def _fatrop_options(
+        self, shape: _Shape, M: int, nx: list[int], nu: list[int], ng: list[int]
+    ) -> dict[str, Any]:
+        """fatrop's options for both builds: the stage structure (``M`` intervals, states,
+        inputs and path rows per stage) given by hand, as the NLP is laid out stage by stage."""
+        return {
+            "structure_detection": "manual",
+            "N": M,
+            "nx": nx,
+            "nu": nu,
+            "ng": ng,
+            "print_time": False,
+            "fatrop": {
+                "print_level": 0,
+                "max_iter": self._max_iter(shape),
+                "tol": self.config.tol,
+                "mu_init": 1e-3,
+            },
         }
 
     def _shape(self, nodes: tuple[int, ...], soft: bool) -> _Shape:
