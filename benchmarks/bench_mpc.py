@@ -168,17 +168,24 @@ def tracker_loop(
     }, tracker
 
 
-def rti_controller(config: ControllerConfig, plan) -> tuple[Callable, NMPC, list[int]]:
-    """The NMPC as a closed-loop controller (and the list its QP iteration counts go to)."""
+def rti_controller(config: ControllerConfig, plan) -> tuple[Callable, NMPC, dict[str, list]]:
+    """The NMPC as a closed-loop controller, and the lists its per-step figures go to.
+
+    ``iterations``: QP iterations; ``prep_ms`` / ``feedback_ms``: the two RTI phases as
+    ``NMPC`` times them (preparation: linearize and build the QP before the estimate
+    arrives; feedback: embed the estimate, solve the QP, clip, form the command).
+    """
     mpc = NMPC(P, config, plan)
-    iterations: list[int] = []
+    figures: dict[str, list] = {"iterations": [], "prep_ms": [], "feedback_ms": []}
 
     def control(t: float, ekf: DisturbanceEKF) -> tuple[np.ndarray, float]:
         cmd = mpc.step(t, ekf.x, ekf.f_ext)
-        iterations.append(cmd.qp_iterations)
+        figures["iterations"].append(cmd.qp_iterations)
+        figures["prep_ms"].append(1e3 * cmd.prep_time_s)
+        figures["feedback_ms"].append(1e3 * cmd.feedback_time_s)
         return cmd.mpc_input(), cmd.yaw_cmd
 
-    return control, mpc, iterations
+    return control, mpc, figures
 
 
 def dompc_controller(config: ControllerConfig, plan, terminal: np.ndarray) -> tuple[Callable, dict]:
@@ -303,7 +310,8 @@ def main() -> None:
         for _ in range(args.repeat):  # fresh controller per run; the least disturbed run is reported
             control, mpc, iters = rti_controller(cfg, plan)
             runs.append((closed_loop(control, plan, args.duration, jit=cfg.jit), mpc, iters))
-        res, mpc, iters = min(runs, key=lambda r: r[0]["p50_ms"])
+        res, mpc, figs = min(runs, key=lambda r: r[0]["p50_ms"])
+        iters = figs["iterations"]
         res = dict(
             res,
             all_runs_p50_ms=[r[0]["p50_ms"] for r in runs],
@@ -319,6 +327,10 @@ def main() -> None:
             fallbacks=mpc.stats.fallbacks,
             reinits=mpc.stats.reinits,
             nmpc_only_ms=mpc.stats.solve_time_ms(),
+            prep_p50_ms=float(np.percentile(figs["prep_ms"], 50)),
+            prep_p99_ms=float(np.percentile(figs["prep_ms"], 99)),
+            feedback_p50_ms=float(np.percentile(figs["feedback_ms"], 50)),
+            feedback_p99_ms=float(np.percentile(figs["feedback_ms"], 99)),
         )
         results[name] = res
         print(
@@ -332,6 +344,10 @@ def main() -> None:
             f"{'':14s} p50 of the {args.repeat} runs: "
             + ", ".join(f"{v:.3f}" for v in res["all_runs_p50_ms"])
         )
+        print(
+            f"{'':14s} NMPC phases: preparation p50 {res['prep_p50_ms']:.3f} ms (p99 {res['prep_p99_ms']:.3f}), "
+            f"feedback p50 {res['feedback_p50_ms']:.3f} ms (p99 {res['feedback_p99_ms']:.3f}; target <= 0.15 ms)"
+        )
     runs_t = [tracker_loop(ControllerConfig(), plan, args.duration) for _ in range(args.repeat)]
     res_t, _ = min(runs_t, key=lambda r: r[0]["p50_ms"])
     res_t = dict(res_t, all_runs_p50_ms=[r[0]["p50_ms"] for r in runs_t])
@@ -342,7 +358,7 @@ def main() -> None:
         f"| tracking RMS {100 * res_t['tracking_rms_m']:.2f} cm | p99/p50 {res_t['p99_ms'] / res_t['p50_ms']:.2f}"
     )
     rti = results.get("rti_hpipm")
-    targets = {"p50_ms": 1.0, "p99_ms": 2.5}
+    targets = {"p50_ms": 1.0, "p99_ms": 2.5, "feedback_p50_ms": 0.15}
     if isinstance(rti, dict):
         results["targets"] = {k: {"target": v, "met": rti[k] <= v} for k, v in targets.items()}
 
