@@ -925,7 +925,7 @@ class NMPC:
                         u = prev[self._uo(k) : self._uo(k) + MPC_INPUT.size]
                     else:
                         u = MPC_INPUT.pack(thrust=GRAVITY)
-        u = np.clip(u, self._u_lo, self._u_hi)
+        u = np.minimum(np.maximum(u, self._u_lo), self._u_hi)  # np.clip's dispatch costs more than the work
         fb_time = time.perf_counter() - tic
         prep_time = float(prep["time"])  # type: ignore[arg-type]
         self.stats.solve_times_s.append(prep_time + fb_time)

@@ -44,6 +44,7 @@ _HPIPM_SYMBOLS = (
     *("d_ocp_qp_strsize", "d_ocp_qp_memsize"),
     *(f"d_ocp_qp{obj}_create" for obj in ("_dim", "", "_sol", "_ipm_arg", "_ipm_ws")),
     *("d_ocp_qp_dim_set_all", "d_ocp_qp_set_all", "d_ocp_qp_sol_set_all", "d_ocp_qp_sol_get_all"),
+    "d_ocp_qp_set_b",
     *("d_ocp_qp_ipm_arg_set_default", "d_ocp_qp_ipm_arg_set_iter_max", "d_ocp_qp_ipm_arg_set_warm_start"),
     *(f"d_ocp_qp_ipm_arg_set_tol_{what}" for what in ("stat", "eq", "ineq", "comp")),
     *("d_ocp_qp_ipm_solve", "d_ocp_qp_ipm_get_status", "d_ocp_qp_ipm_get_iter"),
@@ -187,6 +188,7 @@ class HpipmOcpQp:
         self._sol_set_args = (*(ptrs(guess[k]) for k in _SOL_FIELDS), self._sol)
         self._sol_get = fn("d_ocp_qp_sol_get_all", None, *([vp] * (len(_SOL_FIELDS) + 1)))
         self._sol_get_args = (self._sol, *(ptrs(solution[k]) for k in _SOL_FIELDS))
+        self._set_b = fn("d_ocp_qp_set_b", None, ci, vp, vp)
         self._solve = fn("d_ocp_qp_ipm_solve", None, vp, vp, vp, vp)
         self._get_status = fn("d_ocp_qp_ipm_get_status", None, vp, vp)
         self._get_iter = fn("d_ocp_qp_ipm_get_iter", None, vp, vp)
@@ -203,8 +205,21 @@ class HpipmOcpQp:
             self._warm.value = level
             self._fn_warm(ctypes.addressof(self._warm), self._arg)
 
+    def load(self) -> None:
+        """Copy the whole problem and the guess from their arrays into HPIPM's structures.
+
+        Called once the preparation has written them, before the state estimate is known:
+        the feedback then only replaces the first stage's offset (:meth:`set_first_offset`).
+        """
+        self._set_all(*self._set_args)
+        self._sol_set(*self._sol_set_args)
+
+    def set_first_offset(self, b0: np.ndarray) -> None:
+        """Replace the offset ``b_0`` of the first stage's dynamics (``nx[1]`` entries, C-contiguous)."""
+        self._set_b(0, b0.ctypes.data, self._qp)
+
     def solve(self) -> tuple[int, int]:
-        """Read the data and the guess, solve, write the solution.
+        """Solve the loaded problem, warm-started from the loaded guess; write the solution.
 
         Returns
         -------
@@ -213,8 +228,6 @@ class HpipmOcpQp:
             4 inconsistent equality constraints.
         iterations : int
         """
-        self._set_all(*self._set_args)
-        self._sol_set(*self._sol_set_args)
         self._solve(self._qp, self._sol, self._arg, self._ws)
         self._get_status(self._ws, self._status_p)
         self._get_iter(self._ws, self._iter_p)
@@ -281,6 +294,7 @@ class HpipmDirectQp:
         self._config = config
         self._warm = int(config.qp_warm_start)
         self._duals: dict[str, np.ndarray] = {}  # HPIPM's dual guess and solution
+        self._dual_buf = np.zeros(0)  # the storage of every array in _duals
         self._duals_ok = False  # HPIPM's dual guess is the solution of the QP just before
 
     def build(self, structure: QpStructure, data: QpData) -> None:
@@ -364,7 +378,12 @@ class HpipmDirectQp:
         # the dual guess is the last dual solution (and slacks), as HPIPM wrote it: same arrays
         dual_size = {"ls": n_soft, "us": n_soft, "pi": nx, "lam_lb": ctrl + n_soft, "lam_ub": ctrl + n_soft}
         dual_size.update(lam_ls=n_soft, lam_us=n_soft)
-        self._duals = {k: np.zeros((N + 1, size)) for k, size in dual_size.items()}
+        # one buffer for all of them, so that the finiteness check after a solve is one sum
+        self._dual_buf = np.zeros((N + 1) * sum(dual_size.values()))
+        self._duals, o = {}, 0
+        for k, size in dual_size.items():
+            self._duals[k] = self._dual_buf[o : o + (N + 1) * size].reshape(N + 1, size)
+            o += (N + 1) * size
         guess = {k: [at(zero)] * (N + 1) for k in _SOL_FIELDS}
         solution = {k: [at(scratch)] * (N + 1) for k in _SOL_FIELDS}
         for k, arr in self._duals.items():
@@ -387,8 +406,13 @@ class HpipmDirectQp:
         )
 
     def prepare(self) -> None:
-        """Evaluate the preparation into the arrays HPIPM reads."""
+        """Evaluate the preparation into the arrays HPIPM reads, and load them into HPIPM.
+
+        Everything but the first stage's offset (which needs the state estimate) is in
+        HPIPM's structures after this, so the feedback copies 9 numbers, not the problem.
+        """
         self._prep_eval()
+        self._hpipm.load()
 
     def solve(self, x0: np.ndarray) -> QpSolution:
         """Embed ``x0`` into the first stage's offset and solve, warm-started.
@@ -398,6 +422,7 @@ class HpipmDirectQp:
         """
         np.matmul(self._A0, x0, out=self._b0)
         self._b0 += self._b0_lin  # x1 = B0 u0 + (A0 x0 + b0)
+        self._hpipm.set_first_offset(self._b0)
         warm = self._warm
         self._hpipm.set_warm_start(2 if warm and self._duals_ok else warm)
         status, iters = self._hpipm.solve()
@@ -422,12 +447,11 @@ class HpipmDirectQp:
         after a failed solve they must be cleared, or the failure repeats forever.
         """
         self._duals_ok = False
-        for arr in self._duals.values():
-            arr.fill(0.0)
+        self._dual_buf.fill(0.0)
 
     def _duals_sum(self) -> float:
         """Sum of every entry of HPIPM's dual solution (NaN or inf if any is)."""
-        return sum(float(arr.sum()) for arr in self._duals.values())
+        return float(self._dual_buf.sum())
 
     def prepared_qp(self) -> dict[str, np.ndarray]:
         """The QP the last :meth:`prepare` made, stage-wise, before the feedback embeds the state.
