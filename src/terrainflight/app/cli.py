@@ -384,7 +384,12 @@ def export(
 # --- identify command (owned by vehicles/sysid and io/identify.py) ---
 @app.command()
 def identify(
-    log: Annotated[Path, typer.Argument(help="PX4 ULog (.ulg) or CSV log (t, roll_cmd, ..., yaw).")],
+    log: Annotated[
+        Path,
+        typer.Argument(
+            help="PX4 ULog (.ulg), CSV log (t, roll_cmd, ..., yaw) or a flight folder (flight.parquet)."
+        ),
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Vehicle parameter YAML to write.")],
     window: Annotated[
         str | None,
@@ -408,7 +413,7 @@ def identify(
     no_plot: Annotated[bool, typer.Option("--no-plot", help="Write no plot.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the fit as JSON on stdout.")] = False,
 ) -> None:
-    """Identify the attitude inner-loop models (Eq. 3 and 4) from a flight log."""
+    """Identify the attitude inner-loop models (Eq. 3 and 4) and the rotor drag from a flight log."""
     import json
 
     from terrainflight.io.identify import run_identify

@@ -19,6 +19,10 @@ Pipeline
    Jacobian at the optimum, and a cross-validation (refit on the first part of the
    window, evaluate on the held-back rest); :class:`Identification` (:mod:`.results`)
    turns the result into the ``vehicle:`` mapping of a mission file.
+4. :func:`fit_drag` (:mod:`.drag`) estimates the lumped rotor-drag coefficient (with a
+   steady wind) by linear least squares on the body-plane specific force, from a ULog
+   (:func:`read_drag_ulog`) or a flight folder's log (:class:`DragData`), and refuses when
+   the log cannot excite it; :func:`identify` runs it when given the data.
 
 Numerics here never import matplotlib: the figure of a fit is
 :func:`terrainflight.io.sysid_figures.plot_fit`, and the command line's whole path
@@ -26,12 +30,21 @@ Numerics here never import matplotlib: the figure of a fit is
 :func:`terrainflight.io.identify.run_identify`.
 """
 
+from terrainflight.vehicles.sysid.drag import (
+    DRAG_ULOG_TOPICS,
+    DragData,
+    DragFit,
+    DragOptions,
+    fit_drag,
+    read_drag_ulog,
+)
 from terrainflight.vehicles.sysid.fit import fit_axis, fit_model, identify, nrmse, vaf
 from terrainflight.vehicles.sysid.logs import (
     AXES,
     CSV_COLUMNS,
     ULOG_TOPICS,
     AttitudeLog,
+    attitude_log_from_columns,
     load_log,
     read_csv,
     read_ulog,
@@ -50,22 +63,29 @@ from terrainflight.vehicles.sysid.window import parse_window, select_window
 __all__ = [
     "AXES",
     "CSV_COLUMNS",
+    "DRAG_ULOG_TOPICS",
     "FIRST_ORDER_PARAMS",
     "SECOND_ORDER_PARAMS",
     "ULOG_TOPICS",
     "AttitudeLog",
     "AxisFit",
+    "DragData",
+    "DragFit",
+    "DragOptions",
     "Identification",
     "IdentifyOptions",
     "ModelFit",
+    "attitude_log_from_columns",
     "delayed",
     "fit_axis",
+    "fit_drag",
     "fit_model",
     "identify",
     "load_log",
     "nrmse",
     "parse_window",
     "read_csv",
+    "read_drag_ulog",
     "read_ulog",
     "select_window",
     "simulate_first_order",

@@ -19,6 +19,7 @@ import scipy.optimize
 
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.vehicles.params import PRESETS, VehicleParams, load_vehicle_file
+from terrainflight.vehicles.sysid.drag import DragData, DragOptions, fit_drag
 from terrainflight.vehicles.sysid.logs import AXES, AttitudeLog
 from terrainflight.vehicles.sysid.models import (
     FIRST_ORDER_PARAMS,
@@ -314,8 +315,10 @@ def identify(
     preset: str = "friends-hexacopter",
     *,
     base: str | Path | None = None,
+    drag_data: DragData | None = None,
+    drag_options: DragOptions | None = None,
 ) -> Identification:
-    """Identify the first- and second-order inner-loop models of all three axes.
+    """Identify the first- and second-order inner-loop models of all three axes, and the drag.
 
     Parameters
     ----------
@@ -330,6 +333,10 @@ def identify(
         The vehicle the identified models apply to, instead of ``preset``: a preset
         name or a vehicle file (its airframe and limits are kept; its attitude
         values stand in for unidentified axes).
+    drag_data : DragData, optional
+        The log's data for the rotor-drag estimate (:func:`fit_drag`, over an explicit
+        ``window`` or its own airborne stretch); None: no drag estimate.
+    drag_options : DragOptions, optional
 
     Returns
     -------
@@ -343,6 +350,7 @@ def identify(
     """
     opt = options or IdentifyOptions()
     base_name, base_params = _resolve_base(preset if base is None else base)
+    drag = None if drag_data is None else fit_drag(drag_data, window, drag_options)
     if window is None:
         window = select_window(log, opt)
     else:
@@ -375,6 +383,7 @@ def identify(
         preset=base_name,
         options=opt,
         base_params=base_params,
+        drag=drag,
     )
 
 

@@ -307,17 +307,65 @@ def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
     data = np.array([[cell(r, i, k + 1) for i in cols] for k, r in enumerate(rows)], dtype=float).reshape(
         len(rows), len(cols)
     )
-    data = data[~np.isnan(data[:, : len(CSV_COLUMNS)]).any(axis=1)]
+    airborne = data[:, -1] if has_airborne else None
+    return attitude_log_from_columns(
+        data[:, 0], data[:, 1:4], data[:, 4:7], airborne, str(path), rate_hz, where="CSV log"
+    )
+
+
+def attitude_log_from_columns(
+    t: np.ndarray,
+    cmd: np.ndarray,
+    att: np.ndarray,
+    airborne: np.ndarray | None,
+    source: str,
+    rate_hz: float | None = None,
+    *,
+    where: str = "log",
+    airborne_from: str = "airborne column",
+) -> AttitudeLog:
+    """An :class:`AttitudeLog` of columns in the package's convention (the CSV and the flight log).
+
+    Rows with NaN in ``t``, ``cmd`` or ``att`` (no setpoint yet) are skipped; non-uniform time
+    is resampled (commands held, attitude interpolated) at ``rate_hz`` or the median spacing.
+
+    Parameters
+    ----------
+    t : ndarray, shape (n,)
+        Time [s].
+    cmd, att : ndarray, shape (n, 3)
+        Commanded and actual roll, pitch, yaw [rad], ENU/FLU Z-Y-X.
+    airborne : ndarray, shape (n,), or None
+        1 in the air, 0 on the ground (NaN counts as ground); None: all airborne.
+    source : str
+        File or folder the columns came from (for messages).
+    rate_hz : float, optional
+        Grid rate [Hz].
+    where : str
+        What the columns are, for messages.
+    airborne_from : str
+        What ``airborne`` is, for the window's messages.
+
+    Raises
+    ------
+    InputError
+        Fewer than 10 complete rows, infinite values or non-increasing time.
+    """
+    data = np.column_stack([t, cmd, att]).astype(float)
+    keep = ~np.isnan(data).any(axis=1)
+    data = data[keep]
     if len(data) < 10:
-        raise InputError(f"{path}: CSV log has only {len(data)} complete rows")
-    if not np.isfinite(data[:, : len(CSV_COLUMNS)]).all():
-        raise InputError(f"{path}: CSV log has infinite values")
-    airborne_raw = np.nan_to_num(data[:, -1], nan=0.0) >= 0.5 if has_airborne else None
+        raise InputError(f"{source}: {where} has only {len(data)} complete rows")
+    if not np.isfinite(data).all():
+        raise InputError(f"{source}: {where} has infinite values")
+    airborne_raw = (
+        None if airborne is None else np.nan_to_num(np.asarray(airborne, float)[keep], nan=0.0) >= 0.5
+    )
     t_raw = data[:, 0]
     steps = np.diff(t_raw)
     if (steps <= 0).any():
         row = int(np.flatnonzero(steps <= 0)[0]) + 2
-        raise InputError(f"{path}: column t is not increasing (data row {row})")
+        raise InputError(f"{source}: column t is not increasing (data row {row})")
     dt = 1.0 / rate_hz if rate_hz else float(np.median(steps))
     if rate_hz is None and np.allclose(steps, dt, rtol=1e-6, atol=1e-9):
         t = t_raw
@@ -328,11 +376,9 @@ def read_csv(path: str | Path, rate_hz: float | None = None) -> AttitudeLog:
         t = _grid(t_raw[0], t_raw[-1], dt)
         cmd, att = _on_grid(t, t_raw, data[:, 1:4], t_raw, data[:, 4:7])
     if airborne_raw is None:
-        return AttitudeLog(t=t, cmd=cmd, att=att, airborne=np.ones(len(t), dtype=bool), source=str(path))
-    airborne = _hold(t_raw, airborne_raw, t) if len(t) != len(t_raw) else airborne_raw
-    return AttitudeLog(
-        t=t, cmd=cmd, att=att, airborne=airborne, source=str(path), airborne_from="airborne column"
-    )
+        return AttitudeLog(t=t, cmd=cmd, att=att, airborne=np.ones(len(t), dtype=bool), source=source)
+    on_grid = _hold(t_raw, airborne_raw, t) if len(t) != len(t_raw) else airborne_raw
+    return AttitudeLog(t=t, cmd=cmd, att=att, airborne=on_grid, source=source, airborne_from=airborne_from)
 
 
 def write_csv_log(path: str | Path, t: np.ndarray, cmd: np.ndarray, att: np.ndarray) -> Path:

@@ -12,7 +12,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -22,6 +22,9 @@ from terrainflight.errors import InputError
 from terrainflight.vehicles.params import PRESETS, VehicleParams, resolve_vehicle
 from terrainflight.vehicles.sysid.logs import AXES, AttitudeLog
 from terrainflight.vehicles.sysid.models import FIRST_ORDER_PARAMS, SECOND_ORDER_PARAMS
+
+if TYPE_CHECKING:  # drag imports window, which imports this module
+    from terrainflight.vehicles.sysid.drag import DragFit
 
 
 @dataclass(frozen=True)
@@ -201,6 +204,9 @@ class Identification:
     options : IdentifyOptions
     base_params : VehicleParams
         The base vehicle, resolved.
+    drag : DragFit or None
+        The rotor-drag estimate (:func:`~terrainflight.vehicles.sysid.drag.fit_drag`); None
+        when the log holds no data for it (a CSV log).
     """
 
     status: Literal["ok", "partial"]
@@ -210,6 +216,7 @@ class Identification:
     preset: str
     options: IdentifyOptions
     base_params: VehicleParams
+    drag: DragFit | None = None
 
     def to_json(self, detail: bool = False) -> dict[str, Any]:
         """``{"roll": {"first_order": {...}, "second_order": {...}}, ..., "window_s": [a, b]}``.
@@ -219,7 +226,8 @@ class Identification:
         is ``null``. With ``detail`` (the ``*_fit.json`` report beside the vehicle
         file) every entry also carries the quality figures and standard deviations
         of :meth:`ModelFit.summary`, whether it was ``used`` and why not, plus
-        ``status``, ``log``, ``grid_hz``, ``preset`` and ``options`` at the top.
+        ``status``, ``log``, ``grid_hz``, ``preset``, ``options`` and ``drag`` (the
+        rotor-drag estimate, :meth:`DragFit.summary`, or null) at the top.
         """
         out: dict[str, Any] = {}
         for name in AXES:
@@ -245,6 +253,7 @@ class Identification:
             out["grid_hz"] = _num(1.0 / self.log.dt)
             out["preset"] = self.preset
             out["options"] = {k: getattr(self.options, k) for k in self.options.__dataclass_fields__}
+            out["drag"] = None if self.drag is None else self.drag.summary()
         return out
 
     def kept_from_preset(self) -> list[str]:
@@ -257,6 +266,8 @@ class Identification:
                 lines.append(f"{name} first order (mpc_attitude): {ax.reason_first}; {kept}")
             if not ax.identified_second:
                 lines.append(f"{name} second order (planner_attitude): {ax.reason_second}; {kept}")
+        if self.drag is not None and not self.drag.accepted:
+            lines.append(f"drag_coefficient: {self.drag.reason}; {kept}")
         return lines
 
     def validation_notes(self) -> list[str]:
@@ -288,6 +299,8 @@ class Identification:
                 f"  delay {p2['delay']:.3f} s  VAF {f2.vaf:.3f} ({_val(f2)})"
                 f"{'' if ax.identified_second else '  [not used]'}"
             )
+        if self.drag is not None:
+            lines.append(self.drag.summary_line())
         return lines
 
     def base_spec(self, relative_to: str | Path | None = None) -> dict[str, str]:
@@ -305,7 +318,8 @@ class Identification:
 
         The base (a preset or a vehicle file, see :meth:`base_spec`) brings the airframe
         and the limits; the file stores only what was identified on top of it (the base's
-        values on axes that could not be identified, see :meth:`kept_from_preset`).
+        values on axes that could not be identified, see :meth:`kept_from_preset`): the
+        airframe's ``drag_coefficient`` only when the drag estimate was accepted.
         """
         base = self.base_params
         K1, tau = list(base.mpc_attitude.K), list(base.mpc_attitude.tau)
@@ -322,12 +336,15 @@ class Identification:
                 p = ax.second_order.params
                 K2[i], om[i], xi[i] = p["K"], p["omega"], p["xi"]
         r = lambda v: [round(float(x), 4) for x in v]  # noqa: E731
-        return {
+        spec: dict[str, Any] = {
             **self.base_spec(relative_to),
             "name": f"{base.name} (identified from {Path(self.log.source).name})",
             "mpc_attitude": {"K": r(K1), "tau": r(tau)},
             "planner_attitude": {"K": r(K2), "omega": r(om), "xi": r(xi)},
         }
+        if self.drag is not None and self.drag.accepted:
+            spec["airframe"] = {"drag_coefficient": round(self.drag.drag_coefficient, 5)}
+        return spec
 
     def vehicle_params(self) -> VehicleParams:
         """The base vehicle with the identified inner loops."""
@@ -344,7 +361,8 @@ class Identification:
         head = [
             "Vehicle parameters identified by `terrainflight identify`",
             f"log: {Path(self.log.source).name}, window {a:.2f}-{b:.2f} s, grid {1 / self.log.dt:.1f} Hz",
-            f"base: {self.preset} (airframe and limits; identified values below replace its attitude models)",
+            f"base: {self.preset} (airframe and limits; identified values below replace its attitude models"
+            f"{' and its drag' if self.drag is not None and self.drag.accepted else ''})",
             "use in a mission file as   vehicle: {file: THIS_FILE.yaml}   (overrides may follow)",
         ]
         for name in AXES:
@@ -361,6 +379,12 @@ class Identification:
                     f"{name}: second order K={p['K']:.4f} omega={p['omega']:.3f} rad/s xi={p['xi']:.3f} "
                     f"delay={p['delay']:.3f} s VAF={f2.vaf:.3f} ({_val(f2, 'validation')})"
                 )
+        if self.drag is not None and self.drag.accepted:
+            d = self.drag
+            head.append(
+                f"drag: c_d={d.drag_coefficient:.5f} s/m, 95 % [{d.ci95[0]:.5f}, {d.ci95[1]:.5f}], "
+                f"wind {'fitted' if d.wind_fitted else 'given'} {d.wind_mps[0]:.2f}, {d.wind_mps[1]:.2f} m/s"
+            )
         head += [f"NOT IDENTIFIED: {line}" for line in self.kept_from_preset()]
         head += [f"NOT VALIDATED: {line}" for line in self.validation_notes()]
         body = yaml.safe_dump(self.vehicle_spec(relative_to), sort_keys=False, default_flow_style=None)
