@@ -454,7 +454,12 @@ def test_identified_file_drives_mission_mpc_and_planner(ulog_dir, tmp_path):
     assert vp.mpc_attitude.tau[0] == pytest.approx(f_roll.params["tau"], abs=1e-4)  # type: ignore[union-attr]
     assert vp.mpc_attitude.K[1] == pytest.approx(ident.axes["pitch"].first_order.params["K"], abs=1e-4)  # type: ignore[union-attr]
     assert vp.mpc_attitude.tau[2] == FRIENDS_HEXACOPTER.mpc_attitude.tau[2]
-    assert vp.airframe == FRIENDS_HEXACOPTER.airframe
+    # the base's airframe, with the drag estimated from the log (accepted for this log)
+    drag = sysid.fit_drag(sysid.read_drag_ulog(ulog_dir / "ekf_failure.ulg"))
+    assert drag.accepted
+    assert vp.airframe == FRIENDS_HEXACOPTER.airframe.model_copy(
+        update={"drag_coefficient": round(drag.drag_coefficient, 5)}
+    )
     check = CliRunner().invoke(app, ["check", str(mission)])
     assert check.exit_code == 0, check.output + check.stderr
     assert "identified from ekf_failure.ulg" in check.stdout
