@@ -25,6 +25,7 @@ is reported but not accepted.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass, field
@@ -110,17 +111,24 @@ class DragData:
     ) -> DragData:
         """Data of a log without accelerometer: the specific force from the differentiated velocity.
 
-        ``t`` must be uniform. Samples with a non-finite value count as not airborne
-        (their neighbours' derivative too).
+        Samples with a non-finite value count as not airborne (their neighbours' derivative
+        too).
+
+        Raises
+        ------
+        InputError
+            ``t`` not uniform (the filter and the derivative assume one spacing).
         """
         t, eta, v = np.asarray(t, float), np.asarray(eta, float), np.asarray(v, float)
         thrust = np.asarray(thrust, float)
+        steps = np.diff(t)
+        if len(t) < 3 or not np.allclose(steps, steps[0], rtol=1e-3):
+            raise InputError(f"{source}: the drag estimate needs a log on a uniform time grid")
         ok = np.isfinite(eta).all(axis=1) & np.isfinite(v).all(axis=1) & np.isfinite(thrust)
         ok &= np.asarray(airborne, bool)
         ok[1:-1] &= ok[:-2] & ok[2:]
         eta0, v0 = np.where(ok[:, None], eta, 0.0), np.where(ok[:, None], v, 0.0)
-        dt = float(t[1] - t[0]) if len(t) > 1 else 1.0
-        accel = np.gradient(v0, dt, axis=0) if len(t) > 1 else np.zeros_like(v0)
+        accel = np.gradient(v0, float(steps[0]), axis=0)
         force = _to_body(eta0, accel + np.array([0.0, 0.0, GRAVITY]))
         return cls(
             t=t,
@@ -209,6 +217,8 @@ class DragFit:
         Samples used (of every airborne stretch fitted).
     source, force_from, thrust_from : str
         Where the data came from.
+    options : DragOptions or None
+        The settings of the fit (None for an estimate refused before it, e.g. a log without the topics).
     """
 
     accepted: bool
@@ -226,6 +236,7 @@ class DragFit:
     source: str = ""
     force_from: str = ""
     thrust_from: str = ""
+    options: DragOptions | None = None
 
     def summary(self) -> dict[str, Any]:
         """The JSON entry of the estimate (NaN as null)."""
@@ -245,6 +256,7 @@ class DragFit:
             "samples": self.samples,
             "force_from": self.force_from,
             "thrust_from": self.thrust_from,
+            "options": None if self.options is None else dataclasses.asdict(self.options),
         }
 
     def summary_line(self) -> str:
@@ -302,7 +314,12 @@ def fit_drag(
         Refused (``accepted`` False, the reason given) when the log cannot excite the drag.
     """
     opt = options or DragOptions()
-    meta = {"source": data.source, "force_from": data.force_from, "thrust_from": data.thrust_from}
+    meta = {
+        "source": data.source,
+        "force_from": data.force_from,
+        "thrust_from": data.thrust_from,
+        "options": opt,
+    }
     given_wind = np.asarray(opt.wind_mps, float)
     stretches = _stretches(data, window, opt)
     if not stretches:
