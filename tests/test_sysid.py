@@ -526,6 +526,16 @@ def test_synthetic_ulog_frames_unwrap_and_land_detector(tmp_path):
         assert within(p["tau"], 0.2) and within(p["K"], 1.0), (axis, p)
 
 
+def test_ulog_without_the_drag_topics_refuses_the_drag_only(tmp_path):
+    path = synthetic_ulog(tmp_path / "s.ulg", landed=[(0.0, True), (3.0, False), (37.0, True)])
+    result = run_identify(path, tmp_path / "v.yaml", plot=False)
+    assert result.drag is not None and not result.drag.accepted
+    assert "log has no vehicle_local_position and no accelerometer topic" in result.drag.reason
+    assert result.axes["roll"].identified_first  # the attitude fit is not affected
+    assert "airframe" not in yaml.safe_load((tmp_path / "v.yaml").read_text())
+    assert "NOT IDENTIFIED: drag_coefficient: " in (tmp_path / "v.yaml").read_text()
+
+
 def test_airborne_from_thrust_without_land_detector(tmp_path):
     log = sysid.load_log(synthetic_ulog(tmp_path / "t.ulg", landed=None, thrust=0.45))
     assert log.airborne_from == "thrust" and log.airborne.all()

@@ -195,6 +195,21 @@ def test_exact_model_data_give_the_coefficient():
     assert np.allclose(fit.wind_mps, 0.0, atol=1e-6)
 
 
+def test_window_limits_the_stretch():
+    """An explicit window (``identify --window``) keeps the estimate to it: a hover part is refused."""
+    t = 0.02 * np.arange(3000)
+    moving = t > 30.0
+    v = np.column_stack(
+        [np.where(moving, 4.0 * np.sin(0.3 * t), 0.0), np.where(moving, 3.0 * np.cos(0.2 * t), 0.0)]
+    )
+    data = synthetic(np.column_stack([v, np.zeros_like(t)]), cd=0.05)
+    hover = sysid.fit_drag(data, window=(1.0, 25.0))
+    assert not hover.accepted and "horizontal air-relative speed std 0.00 m/s" in hover.reason
+    assert hover.window_s == pytest.approx((1.0, 25.0), abs=0.021)
+    flight = sysid.fit_drag(data, window=(31.0, 59.0))
+    assert flight.accepted and flight.drag_coefficient == pytest.approx(0.05, rel=1e-6)
+
+
 def test_too_short_flight_is_refused():
     v = np.column_stack([np.linspace(0, 5, 100), np.zeros(100), np.zeros(100)])  # 2 s
     fit = sysid.fit_drag(synthetic(v))

@@ -488,15 +488,15 @@ def read_drag_ulog(path: str | Path, options: DragOptions | None = None) -> Drag
         force_from = "sensor_combined"
     missing = [
         n
-        for n, s in (
+        for n, found in (
             ("vehicle_attitude", att),
             ("vehicle_local_position", vel),
-            ("an accelerometer topic", acc),
+            ("accelerometer topic (vehicle_acceleration or sensor_combined)", acc),
         )
-        if s is None
+        if found is None
     ]
     if missing:
-        raise InputError(f"{path}: no {', no '.join(missing)}; cannot estimate the drag")
+        raise InputError(f"{path}: log has no {' and no '.join(missing)}; cannot estimate the drag")
     assert att is not None and vel is not None and acc is not None
     lo = max(att[0][0], vel[0][0], acc[0][0])
     hi = min(att[0][-1], vel[0][-1], acc[0][-1])
