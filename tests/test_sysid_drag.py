@@ -222,9 +222,9 @@ def test_too_short_flight_is_refused():
 def test_real_logs_outcomes(ulog_dir):
     """Each real log's outcome, as the data allow.
 
-    ekf_failure: stabilized-mode flight up to about 20 m/s in every direction: an estimate with
-    an interval; gps_interference: an offboard hover (speed std about 0.2 m/s): refused for
-    excitation; esc_status_log: about 30 s airborne with its interval too wide: reported, not used.
+    ekf_failure: fast stabilized-mode flight in every direction: an estimate with an interval;
+    gps_interference: an offboard hover: refused for excitation; esc_status_log: a short
+    airborne part whose interval is too wide: reported, not used (docs/sysid.md, Rotor drag).
     """
     fits = {p.stem: sysid.fit_drag(sysid.read_drag_ulog(p)) for p in sorted(ulog_dir.glob("*.ulg"))}
     ekf = fits["ekf_failure"]

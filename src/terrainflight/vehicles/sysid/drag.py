@@ -126,7 +126,7 @@ class DragData:
             raise InputError(f"{source}: the drag estimate needs a log on a uniform time grid")
         ok = np.isfinite(eta).all(axis=1) & np.isfinite(v).all(axis=1) & np.isfinite(thrust)
         ok &= np.asarray(airborne, bool)
-        ok[1:-1] &= ok[:-2] & ok[2:]
+        ok = ok & np.r_[True, ok[:-1]] & np.r_[ok[1:], True]  # the derivative needs both neighbours
         eta0, v0 = np.where(ok[:, None], eta, 0.0), np.where(ok[:, None], v, 0.0)
         accel = np.gradient(v0, float(steps[0]), axis=0)
         force = _to_body(eta0, accel + np.array([0.0, 0.0, GRAVITY]))
