@@ -454,7 +454,12 @@ def test_identified_file_drives_mission_mpc_and_planner(ulog_dir, tmp_path):
     assert vp.mpc_attitude.tau[0] == pytest.approx(f_roll.params["tau"], abs=1e-4)  # type: ignore[union-attr]
     assert vp.mpc_attitude.K[1] == pytest.approx(ident.axes["pitch"].first_order.params["K"], abs=1e-4)  # type: ignore[union-attr]
     assert vp.mpc_attitude.tau[2] == FRIENDS_HEXACOPTER.mpc_attitude.tau[2]
-    assert vp.airframe == FRIENDS_HEXACOPTER.airframe
+    # the base's airframe, with the drag estimated from the log (accepted for this log)
+    drag = sysid.fit_drag(sysid.read_drag_ulog(ulog_dir / "ekf_failure.ulg"))
+    assert drag.accepted
+    assert vp.airframe == FRIENDS_HEXACOPTER.airframe.model_copy(
+        update={"drag_coefficient": round(drag.drag_coefficient, 5)}
+    )
     check = CliRunner().invoke(app, ["check", str(mission)])
     assert check.exit_code == 0, check.output + check.stderr
     assert "identified from ekf_failure.ulg" in check.stdout
@@ -519,6 +524,16 @@ def test_synthetic_ulog_frames_unwrap_and_land_detector(tmp_path):
     for axis in ("roll", "pitch"):
         p = result.axes[axis].first_order.params  # type: ignore[union-attr]
         assert within(p["tau"], 0.2) and within(p["K"], 1.0), (axis, p)
+
+
+def test_ulog_without_the_drag_topics_refuses_the_drag_only(tmp_path):
+    path = synthetic_ulog(tmp_path / "s.ulg", landed=[(0.0, True), (3.0, False), (37.0, True)])
+    result = run_identify(path, tmp_path / "v.yaml", plot=False)
+    assert result.drag is not None and not result.drag.accepted
+    assert "log has no vehicle_local_position and no accelerometer topic" in result.drag.reason
+    assert result.axes["roll"].identified_first  # the attitude fit is not affected
+    assert "airframe" not in yaml.safe_load((tmp_path / "v.yaml").read_text())
+    assert "NOT IDENTIFIED: drag_coefficient: " in (tmp_path / "v.yaml").read_text()
 
 
 def test_airborne_from_thrust_without_land_detector(tmp_path):
