@@ -19,19 +19,22 @@ The detectors run at the control rate on what a flight controller has:
 - :class:`PositionJumpDetector`: a position estimate that moves more than
   ``gps_jump_hold_m`` from where the previous one and its velocity put it.
 
-What is done about a detection (reallocation, hold, climb, land) is the
-simulator's and the flight layer's (``docs/faults.md``).
+:class:`FaultMonitor` runs both for the simulator, logs the faults' onsets and
+makes the simulator's decisions (reallocation, hold); what follows (climb,
+land) is the flight layer's (``docs/faults.md``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from terrainflight.config import FaultsConfig
-from terrainflight.sim.autopilot import Autopilot
+from terrainflight.sim.autopilot import Autopilot, Mode, StateEstimate
 from terrainflight.vehicles.airframes import allocation_matrix
 from terrainflight.vehicles.params import GRAVITY
 
@@ -283,3 +286,112 @@ class PositionJumpDetector:
         d = np.zeros(3)
         d[:2] = p[:2] - p0[:2] - 0.5 * (v[:2] + v0[:2]) * (t - t0)
         return d if float(np.hypot(d[0], d[1])) > self.limit_m else None
+
+
+class FaultMonitor:
+    """The simulator's side of the faults at the control rate: onsets, detections, decisions.
+
+    Logs the injected faults (:meth:`FaultSchedule.onsets`) as they start, runs
+    :class:`MotorFailureDetector` and :class:`PositionJumpDetector`, and makes the
+    autopilot-side decisions. A rotor failure on an airframe of six or more rotors
+    reallocates the mixer without it (the inner loops must then run on the Python
+    route, whose mixer has the reduced allocation); on fewer rotors it is reported only.
+    A jump of the position estimate beyond ``gps_jump_hold_m`` switches an airborne
+    vehicle to hold where the estimate now is, or, holding already, moves the hold
+    point with the jump (the vehicle stays where it physically is). What follows is the
+    flight layer's (:attr:`motor_failure`, :attr:`fault_hold`).
+
+    Parameters
+    ----------
+    schedule : FaultSchedule or None
+        The injected faults; None without any.
+    autopilot : Autopilot
+        Whose rotors and estimate are watched and whose mixer and mode are changed.
+    dt_s : float
+        Interval between :meth:`check` calls [s] (the control period).
+    jump_limit_m : float
+        Horizontal jump of the position estimate that counts [m].
+    events : list of dict
+        The flight's events, appended to (``t``, ``kind``, ``detail``).
+    """
+
+    def __init__(
+        self,
+        schedule: FaultSchedule | None,
+        autopilot: Autopilot,
+        dt_s: float,
+        jump_limit_m: float,
+        events: list[dict[str, Any]],
+    ) -> None:
+        self.schedule = schedule
+        self._ap = autopilot
+        self._events = events
+        self._motor = MotorFailureDetector(autopilot, dt_s)
+        self._jump = PositionJumpDetector(jump_limit_m)
+        self._onsets = [] if schedule is None else schedule.onsets()
+        self.motor_failure: MotorFailure | None = None
+        """The detected rotor failure, None before one."""
+        self.fault_hold: tuple[float, str] | None = None
+        """``(t, reason)`` of the last switch to hold on a detected fault, None before one."""
+
+    def rebase(self) -> None:
+        """Take the onsets again from the schedule (after :meth:`FaultSchedule.rebase`)."""
+        if self.schedule is not None:
+            self._onsets = self.schedule.onsets()
+
+    def check(
+        self, t: float, est: StateEstimate, airborne: bool, note_mode_events: Callable[[], None]
+    ) -> bool:
+        """At the control step at ``t`` [s]: log the onsets due, run the detectors, act on them.
+
+        ``airborne`` says whether the rotor detector may run (near the ground the contact's
+        torques are no rotor's); ``note_mode_events`` copies the autopilot's mode changes into
+        the events (called after a switch to hold, before its decision is logged). Returns
+        whether the mixer was reallocated now (the compiled inner loop no longer applies).
+        """
+        events = self._events
+        while self._onsets and self._onsets[0][0] <= t + 1e-9:
+            t_on, kind, detail = self._onsets.pop(0)
+            events.append({"t": t_on, "kind": kind, "detail": detail})
+        ap = self._ap
+        reallocated = False
+        failure = self._motor.update(t) if airborne else None
+        if failure is not None:
+            self.motor_failure = failure
+            events.append(
+                {
+                    "t": t,
+                    "kind": "fault_detected",
+                    "detail": f"rotor {failure.rotor}: {100 * failure.loss:.0f} % of its thrust missing "
+                    f"(torque residual {failure.residual_nm:.3f} N m)",
+                }
+            )
+            n = ap.params.airframe.rotor_count
+            if n >= 6:
+                ap.reallocate_without(failure.rotor)
+                reallocated = True
+                events.append(
+                    {"t": t, "kind": "decision", "detail": f"mixer reallocated without rotor {failure.rotor}"}
+                )
+            else:
+                events.append(
+                    {
+                        "t": t,
+                        "kind": "decision",
+                        "detail": f"no reallocation: a {n}-rotor airframe cannot hold attitude without a rotor",
+                    }
+                )
+        jump = self._jump.update(t, est.p, est.v)
+        if jump is not None and ap.mode in (Mode.OFFBOARD, Mode.HOLD):
+            reason = f"position estimate jumped {math.hypot(jump[0], jump[1]):.1f} m"
+            events.append({"t": t, "kind": "fault_detected", "detail": reason})
+            if ap.mode is Mode.HOLD:  # move the hold point with the estimate: the vehicle stays put
+                ap.hold(t, est, position=ap.p_sp + jump, reason=reason)
+                detail = "hold point moved with the jump"
+            else:
+                ap.hold(t, est, reason=reason)
+                detail = "hold where the estimate now is"
+            note_mode_events()
+            self.fault_hold = (t, reason)
+            events.append({"t": t, "kind": "decision", "detail": detail})
+        return reallocated

@@ -69,7 +69,7 @@ from terrainflight.sim.autopilot import (
     PositionController,
     StateEstimate,
 )
-from terrainflight.sim.faults import FaultSchedule, MotorFailure, MotorFailureDetector, PositionJumpDetector
+from terrainflight.sim.faults import FaultMonitor, FaultSchedule, MotorFailure
 from terrainflight.sim.inner_loop import Buffered, CompiledInnerLoop, compiled_route_unavailable
 from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo, PhaseRecord
 from terrainflight.sim.wind import Wind
@@ -359,13 +359,6 @@ class Simulator:
         spike = 0 if self.faults is None else self.faults.spike_steps
         self._keep_history = self._delay_steps + spike > 0
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + spike + 1)
-        self._motor_detector = MotorFailureDetector(self.autopilot, 1.0 / control_rate_hz)
-        self._jump_detector = PositionJumpDetector(cfg.faults.gps_jump_hold_m)
-        self.motor_failure: MotorFailure | None = None
-        """The detected rotor failure (:class:`~terrainflight.sim.faults.MotorFailure`), None before one."""
-        self.fault_hold: tuple[float, str] | None = None
-        """``(t, reason)`` of the last switch to hold on a fault the simulator detected, None before one."""
-        self._onsets = [] if self.faults is None else self.faults.onsets()
         self._pos_bias = np.asarray(cfg.position_bias_m, float)
         self._vel_bias = np.asarray(cfg.velocity_bias_mps, float)
         self._att_bias = np.asarray(cfg.attitude_bias_rad, float)
@@ -394,6 +387,10 @@ class Simulator:
         self._extras: list[dict[str, float]] = []
         self.phases: list[PhaseRecord] = []
         self.events: list[dict[str, Any]] = []
+        self.fault_monitor = FaultMonitor(
+            self.faults, self.autopilot, 1.0 / control_rate_hz, cfg.faults.gps_jump_hold_m, self.events
+        )
+        """Fault onsets, detectors and the simulator's decisions (:class:`~terrainflight.sim.faults.FaultMonitor`)."""
         self.status: ExitStatus | None = None
         self.reason = ""
         self.wall_time_s = 0.0
@@ -502,7 +499,7 @@ class Simulator:
         self.faults.rebase(origin_s)
         self._wind_table[:] = self._wind_base
         self.faults.apply_gust(self._wind_table)
-        self._onsets = self.faults.onsets()
+        self.fault_monitor.rebase()
 
     def _delayed(self, k: int) -> np.ndarray:
         """The state the estimate at step ``k`` is made from (the latency, and any spike, ago)."""
@@ -890,66 +887,26 @@ class Simulator:
         """Add an event ``kind`` (e.g. ``decision``) at the current time to the flight's events."""
         self.events.append({"t": self.t, "kind": kind, "detail": detail})
 
-    def _check_faults(self, t: float) -> None:
-        """At a control step: log the injected faults that started, run the detectors, act on them.
+    @property
+    def motor_failure(self) -> MotorFailure | None:
+        """The detected rotor failure (:class:`~terrainflight.sim.faults.MotorFailure`), None before one."""
+        return self.fault_monitor.motor_failure
 
-        A rotor failure on an airframe of six or more rotors reallocates the mixer without it
-        (the inner loops then run on the Python route, whose mixer has the reduced allocation);
-        on fewer rotors it is reported only. A jump of the position estimate beyond
-        ``faults.gps_jump_hold_m`` switches an airborne vehicle to hold where the estimate now is,
-        or, holding already, moves the hold point with the jump (the vehicle stays where it
-        physically is). What follows is the flight layer's
-        (:attr:`motor_failure`, :attr:`fault_hold`).
-        """
-        while self._onsets and self._onsets[0][0] <= t + 1e-9:
-            t_on, kind, detail = self._onsets.pop(0)
-            self.events.append({"t": t_on, "kind": kind, "detail": detail})
-        ap = self.autopilot
+    @property
+    def fault_hold(self) -> tuple[float, str] | None:
+        """``(t, reason)`` of the last switch to hold on a fault the simulator detected, None before one."""
+        return self.fault_monitor.fault_hold
+
+    def _check_faults(self, t: float) -> None:
+        """At a control step: the fault monitor (:class:`~terrainflight.sim.faults.FaultMonitor`);
+        after a reallocation of the mixer the inner loops run on the Python route."""
         # near the ground the contact's torques are no rotor's (the height is the distance sensor's)
         airborne = self.terrain is None or (
             not self.on_ground and self.plant.x[2] - self._last_gz > NEAR_GROUND_M
         )
-        failure = self._motor_detector.update(t) if airborne else None
-        if failure is not None:
-            self.motor_failure = failure
-            self.events.append(
-                {
-                    "t": t,
-                    "kind": "fault_detected",
-                    "detail": f"rotor {failure.rotor}: {100 * failure.loss:.0f} % of its thrust missing "
-                    f"(torque residual {failure.residual_nm:.3f} N m)",
-                }
-            )
-            n = ap.params.airframe.rotor_count
-            if n >= 6:
-                ap.reallocate_without(failure.rotor)
-                self._inner = None
-                self.inner_loop_note = "python after the mixer was reallocated"
-                self.events.append(
-                    {"t": t, "kind": "decision", "detail": f"mixer reallocated without rotor {failure.rotor}"}
-                )
-            else:
-                self.events.append(
-                    {
-                        "t": t,
-                        "kind": "decision",
-                        "detail": f"no reallocation: a {n}-rotor airframe cannot hold attitude without a rotor",
-                    }
-                )
-        est = self.estimate
-        jump = self._jump_detector.update(t, est.p, est.v)
-        if jump is not None and ap.mode in (Mode.OFFBOARD, Mode.HOLD):
-            reason = f"position estimate jumped {math.hypot(jump[0], jump[1]):.1f} m"
-            self.events.append({"t": t, "kind": "fault_detected", "detail": reason})
-            if ap.mode is Mode.HOLD:  # move the hold point with the estimate: the vehicle stays put
-                ap.hold(t, est, position=ap.p_sp + jump, reason=reason)
-                detail = "hold point moved with the jump"
-            else:
-                ap.hold(t, est, reason=reason)
-                detail = "hold where the estimate now is"
-            self._note_events()
-            self.fault_hold = (t, reason)
-            self.events.append({"t": t, "kind": "decision", "detail": detail})
+        if self.fault_monitor.check(t, self.estimate, airborne, self._note_events):
+            self._inner = None
+            self.inner_loop_note = "python after the mixer was reallocated"
 
     def _log_row(self, t: float) -> None:
         self._last_row_k = self.k
