@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from terrainflight._util.jsonio import jsonable
+from terrainflight._util.rotations import quat_to_euler
 from terrainflight.errors import InputError
 from terrainflight.io.flight_files import (
     FLIGHT_JSON,
@@ -35,6 +36,8 @@ from terrainflight.io.flight_files import (
     write_flight_json,
     write_flight_log,
 )
+from terrainflight.sim.autopilot import OffboardSetpoint, StateEstimate
+from terrainflight.vehicles.dynamics import RIGID_BODY_STATE
 
 
 class ExitStatus(StrEnum):
@@ -354,4 +357,150 @@ class FlightLog:
         meta["vehicle"] = s.vehicle
         return cls(
             data, phase, mode, phases, [dict(e) for e in s.events], ExitStatus(s.exit_status), s.reason, meta
+        )
+
+
+def timing_meta(
+    sim_time_s: float, wall_time_s: float, cpu_time_s: float, controller_time_s: float
+) -> dict[str, Any]:
+    """The timing entries of a flight's ``meta``: the times [s] and the real-time factors they give
+    (None where a time is zero): overall, on the CPU, and of the plant and autopilot alone (the
+    wall time less the controller's)."""
+    plant_s = wall_time_s - controller_time_s
+    return {
+        "sim_time_s": sim_time_s,
+        "wall_time_s": wall_time_s,
+        "real_time_factor": sim_time_s / wall_time_s if wall_time_s > 0 else None,
+        "cpu_time_s": cpu_time_s,
+        "cpu_real_time_factor": sim_time_s / cpu_time_s if cpu_time_s > 0 else None,
+        "controller_time_s": controller_time_s,
+        "plant_autopilot_time_s": plant_s,
+        "plant_autopilot_real_time_factor": sim_time_s / plant_s if plant_s > 0 else None,
+    }
+
+
+_P, _V, _Q, _W = (RIGID_BODY_STATE.sl(n) for n in ("p", "v", "q", "w_b"))
+_R = slice(RIGID_BODY_STATE.size, None)
+
+
+class LogRecorder:
+    """The flight log as it is being flown: one row per control step in the layout of :data:`LOG_COLUMNS`.
+
+    Each row also keeps its phase name, the autopilot mode and the extra columns the controller's
+    setpoint and the observer's :class:`LogInfo` carry; :meth:`flight_log` makes the
+    :class:`FlightLog` of all rows.
+    """
+
+    def __init__(self) -> None:
+        self._rows: list[list[float]] = []
+        self._phase: list[str] = []
+        self._mode: list[str] = []
+        self._extras: list[dict[str, float]] = []
+
+    def record(
+        self,
+        t: float,
+        x: np.ndarray,
+        est: StateEstimate,
+        command: tuple[float, np.ndarray],
+        sp: OffboardSetpoint | None,
+        sp_rejected: bool,
+        info: LogInfo | None,
+        external: tuple[np.ndarray, np.ndarray],
+        heights: tuple[float, float],
+        airborne: bool,
+        phase: str,
+        mode: str,
+    ) -> None:
+        """Add the row at ``t`` [s].
+
+        Parameters
+        ----------
+        t : float
+            Time [s].
+        x : numpy.ndarray
+            True plant state (``multirotor_state`` of the airframe).
+        est : StateEstimate
+        command : (float, numpy.ndarray)
+            Collective thrust per unit mass [m/s^2] and attitude setpoint [rad] the inner loops track.
+        sp : OffboardSetpoint or None
+            The controller's setpoint of this step, None without one.
+        sp_rejected : bool
+            Whether the autopilot rejected ``sp`` (non-finite).
+        info : LogInfo or None
+            The observer's diagnostics of this step; the setpoint's reference and force
+            estimate take precedence over its.
+        external : (numpy.ndarray, numpy.ndarray)
+            True external force [N] and wind [m/s], shape (3,) each.
+        heights : (float, float)
+            Terrain and clearance surface height under the vehicle [m] (NaN without terrain).
+        airborne : bool
+        phase, mode : str
+            Phase name and autopilot mode.
+        """
+        ref = sp.reference if sp is not None and sp.reference is not None else None
+        f_est = sp.force_estimate if sp is not None and sp.force_estimate is not None else None
+        if info is not None:
+            ref = info.reference if ref is None else ref
+            f_est = info.force_estimate if f_est is None else f_est
+        nan3 = (math.nan, math.nan, math.nan)
+        ref3 = nan3 if ref is None else tuple(float(a) for a in ref)
+        f3 = nan3 if f_est is None else tuple(float(a) for a in f_est)
+        f_true, wind = external
+        tz, cz = heights
+        rotors = x[_R]
+        xl = x[: _W.stop].tolist()  # plain floats: the row is built from lists, not array elements
+        row = [
+            t,
+            *xl[_P],
+            *xl[_V],
+            *quat_to_euler(x[_Q]).tolist(),
+            *xl[_W],
+            *est.p.tolist(),
+            *est.v.tolist(),
+            *est.eta.tolist(),
+            *ref3,
+            command[0],
+            *command[1].tolist(),
+            *f3,
+            *f_true.tolist(),
+            *wind.tolist(),
+            tz,
+            cz,
+            xl[2] - cz,
+            1.0 if airborne else 0.0,
+            math.nan if sp is None or sp.solve_time_s is None else 1e3 * sp.solve_time_s,
+            math.nan if sp is None else (1.0 if sp.ok and not sp_rejected else 0.0),
+            float(rotors.min()),
+            float(rotors.max()),
+        ]
+        self._rows.append(row)
+        self._phase.append(phase)
+        self._mode.append(mode)
+        extra: dict[str, float] = {}
+        if info is not None:
+            extra.update(info.extra)
+        if sp is not None:
+            extra.update(sp.extra)
+        self._extras.append(extra)
+
+    def flight_log(
+        self,
+        phases: list[PhaseRecord],
+        events: list[dict[str, Any]],
+        status: ExitStatus,
+        reason: str,
+        meta: dict[str, Any],
+    ) -> FlightLog:
+        """The :class:`FlightLog` of the rows so far: the :data:`LOG_COLUMNS`, then every extra
+        column in the order first seen (NaN in the rows without it)."""
+        arr = np.array(self._rows, dtype=float).reshape(-1, len(LOG_COLUMNS))
+        data = {name: arr[:, i].copy() for i, (name, _, _) in enumerate(LOG_COLUMNS)}
+        keys: list[str] = []
+        for e in self._extras:
+            keys.extend(k for k in e if k not in keys and k not in data)
+        for key in keys:
+            data[key] = np.array([e.get(key, math.nan) for e in self._extras], dtype=float)
+        return FlightLog(
+            data, list(self._phase), list(self._mode), list(phases), list(events), status, reason, meta
         )

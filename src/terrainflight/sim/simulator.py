@@ -71,7 +71,7 @@ from terrainflight.sim.autopilot import (
 )
 from terrainflight.sim.faults import FaultMonitor, FaultSchedule, MotorFailure
 from terrainflight.sim.inner_loop import Buffered, CompiledInnerLoop, compiled_route_unavailable
-from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo, PhaseRecord
+from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo, LogRecorder, PhaseRecord, timing_meta
 from terrainflight.sim.wind import Wind
 from terrainflight.terrain.model import Terrain
 from terrainflight.vehicles.dynamics import (
@@ -381,10 +381,7 @@ class Simulator:
         if start_state is not None:
             self.autopilot.hold(0.0, self.estimate, reason="started airborne")
         # bookkeeping
-        self._rows: list[list[float]] = []
-        self._row_phase: list[str] = []
-        self._row_mode: list[str] = []
-        self._extras: list[dict[str, float]] = []
+        self._recorder = LogRecorder()
         self.phases: list[PhaseRecord] = []
         self.events: list[dict[str, Any]] = []
         self.fault_monitor = FaultMonitor(
@@ -910,64 +907,28 @@ class Simulator:
 
     def _log_row(self, t: float) -> None:
         self._last_row_k = self.k
-        x = self.plant.x
-        est = self.estimate
-        ap = self.autopilot
-        eta = quat_to_euler(x[_Q])
-        eta_est = est.eta
+        x, p = self.plant.x, self.plant.p
         cmd = self.command
-        info = self._info if self._info_k == self.k else None
-        sp = self._last_sp if self._last_sp_k == self.k else None
-        ref = sp.reference if sp is not None and sp.reference is not None else None
-        f_est = sp.force_estimate if sp is not None and sp.force_estimate is not None else None
-        if info is not None:
-            ref = info.reference if ref is None else ref
-            f_est = info.force_estimate if f_est is None else f_est
-        nan3 = (math.nan, math.nan, math.nan)
-        ref3 = nan3 if ref is None else tuple(float(a) for a in ref)
-        f3 = nan3 if f_est is None else tuple(float(a) for a in f_est)
-        self.plant.p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
+        p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
         f_true = self.plant.external_force()
         if self.terrain is not None:
-            tz = self.terrain.surface.height_at(float(x[0]), float(x[1]))
-            cz = self._clearance(x[0], x[1])
+            heights = (self.terrain.surface.height_at(float(x[0]), float(x[1])), self._clearance(x[0], x[1]))
         else:
-            tz = cz = math.nan
-        rotors = x[_R]
-        xl = x[: _W.stop].tolist()  # plain floats: the row is built from lists, not array elements
-        row = [
+            heights = (math.nan, math.nan)
+        self._recorder.record(
             t,
-            *xl[_P],
-            *xl[_V],
-            *eta.tolist(),
-            *xl[_W],
-            *est.p.tolist(),
-            *est.v.tolist(),
-            *eta_est.tolist(),
-            *ref3,
-            cmd.thrust_mps2,
-            *cmd.eta.tolist(),
-            *f3,
-            *f_true.tolist(),
-            *self.plant.p[0:3].tolist(),
-            tz,
-            cz,
-            xl[2] - cz,
-            0.0 if self.on_ground else 1.0,
-            math.nan if sp is None or sp.solve_time_s is None else 1e3 * sp.solve_time_s,
-            math.nan if sp is None else (1.0 if sp.ok and not self._last_sp_rejected else 0.0),
-            float(rotors.min()),
-            float(rotors.max()),
-        ]
-        self._rows.append(row)
-        self._row_phase.append(self._current_phase)
-        self._row_mode.append(ap.mode.value)
-        extra: dict[str, float] = {}
-        if info is not None:
-            extra.update(info.extra)
-        if sp is not None:
-            extra.update(sp.extra)
-        self._extras.append(extra)
+            x,
+            self.estimate,
+            (cmd.thrust_mps2, cmd.eta),
+            self._last_sp if self._last_sp_k == self.k else None,
+            self._last_sp_rejected,
+            self._info if self._info_k == self.k else None,
+            (f_true, p[0:3]),
+            heights,
+            not self.on_ground,
+            self._current_phase,
+            self.autopilot.mode.value,
+        )
 
     # -- end -------------------------------------------------------------------------- #
     def abort(self, reason: str) -> None:
@@ -979,27 +940,8 @@ class Simulator:
         """Close the flight and return its :class:`FlightLog`."""
         if self.status is None:
             self.status, self.reason = ExitStatus.COMPLETE, "all phases done"
-        arr = np.array(self._rows, dtype=float).reshape(-1, len(LOG_COLUMNS))
-        data = {name: arr[:, i].copy() for i, (name, _, _) in enumerate(LOG_COLUMNS)}
-        keys: list[str] = []
-        for e in self._extras:
-            keys.extend(k for k in e if k not in keys and k not in data)
-        for key in keys:
-            data[key] = np.array([e.get(key, math.nan) for e in self._extras], dtype=float)
-        sim_time = self.t
         meta = {
-            "sim_time_s": sim_time,
-            "wall_time_s": self.wall_time_s,
-            "real_time_factor": sim_time / self.wall_time_s if self.wall_time_s > 0 else None,
-            "cpu_time_s": self.cpu_time_s,
-            "cpu_real_time_factor": sim_time / self.cpu_time_s if self.cpu_time_s > 0 else None,
-            "controller_time_s": self.controller_time_s,
-            "plant_autopilot_time_s": self.wall_time_s - self.controller_time_s,
-            "plant_autopilot_real_time_factor": (
-                sim_time / (self.wall_time_s - self.controller_time_s)
-                if self.wall_time_s - self.controller_time_s > 0
-                else None
-            ),
+            **timing_meta(self.t, self.wall_time_s, self.cpu_time_s, self.controller_time_s),
             "plant_rate_hz": self.config.plant_rate_hz,
             "estimate_rate_hz": self.config.estimate_rate_hz,
             "control_rate_hz": self.control_rate_hz,
@@ -1010,16 +952,7 @@ class Simulator:
             "wind": self.wind.describe(),
             "vehicle": self.params.name,
         }
-        return FlightLog(
-            data,
-            list(self._row_phase),
-            list(self._row_mode),
-            list(self.phases),
-            list(self.events),
-            self.status,
-            self.reason,
-            meta,
-        )
+        return self._recorder.flight_log(self.phases, self.events, self.status, self.reason, meta)
 
 
 # --------------------------------------------------------------------------- #
