@@ -29,12 +29,17 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
 from terrainflight._util.jit import jit_failure_reason, jit_options
 from terrainflight.sim.autopilot import Autopilot, MixerResult
+from terrainflight.sim.log import ExitStatus
+
+if TYPE_CHECKING:  # pragma: no cover
+    from terrainflight.sim.simulator import Simulator
 
 JIT_FLAGS = ["-O2", "-ffp-contract=off"]
 """C compiler flags: no fused multiply-add, so the compiled route rounds as the interpreter does."""
@@ -51,6 +56,8 @@ N_STEP_IN = 9
 """Per-step inputs: wind [m/s] (3), extra force [N] (3), gyroscope noise [rad/s] (3). The rotor
 factors (one per rotor on its speed command as the plant receives it, 1: healthy) are a separate
 per-step input."""
+UNSTABLE_REASON = "state not finite or vehicle upside down"
+"""Why a flight ends as unstable (both routes check it at the estimate rate)."""
 
 
 class Buffered:
@@ -384,3 +391,127 @@ class CompiledInnerLoop:
         u = self.U[j].copy()
         ap.last_mix = MixerResult(u, ap.mixer.k_n * u**2, m[10], m[11], m[12] > 0)
         ap.last_rate_sp = (m[13], m[14], m[15])
+
+
+class CompiledAdvance:
+    """The simulator's compiled route: the plant and the inner loops from one check to the next.
+
+    Runs :class:`CompiledInnerLoop` over a segment (:meth:`segment_steps`) and does
+    what the Python route does between the same steps, in the same order: after the
+    call the per-step checks (stability at the estimate rate, ground contact) and the
+    estimates inside the segment are replayed on the states of each step. An estimate
+    inside the segment is one the autopilot ignores (:meth:`Autopilot.ignores_estimate`)
+    and nothing reads before the next one: its noise is drawn (the random stream stays
+    the Python route's) and it is made only if the segment ends early. A contact that
+    moves the vehicle ends the segment at that step; the flight goes on from there.
+
+    Parameters
+    ----------
+    inner : CompiledInnerLoop
+        Built for the simulator's plant and autopilot over one control period.
+    """
+
+    def __init__(self, inner: CompiledInnerLoop) -> None:
+        self.inner = inner
+
+    @staticmethod
+    def segment_steps(sim: Simulator, k0: int) -> int:
+        """Plant steps the compiled route may run from ``k0`` in one call.
+
+        Up to the next control step; up to the next estimate step unless that
+        estimate leaves the inner loops' setpoints as they are (disarmed, or in
+        offboard with a setpoint younger than the timeout) and no gyroscope
+        noise is drawn between (its draws would change places with the
+        estimate's); one step standing on the ground (contact every step).
+        """
+        if sim.on_ground:
+            return 1
+        n = sim._ctrl_div - k0 % sim._ctrl_div
+        to_est = sim._est_div - k0 % sim._est_div
+        if to_est >= n:
+            return n
+        if sim.config.gyro_noise_rps > 0:
+            return to_est
+        k_last = k0 + n - 1 - (k0 + n - 1) % sim._est_div  # the last estimate step before the end
+        return n if sim.autopilot.ignores_estimate(k_last * sim.dt) else to_est
+
+    def advance(self, sim: Simulator) -> tuple[ExitStatus, str] | None:
+        """Advance ``sim`` from ``sim.k`` to the end of a segment.
+
+        Returns None when the flight goes on, else how it ends: unstable (at the first
+        estimate step with a non-finite or upside-down state) or crashed (with the
+        contact's description); ``sim`` is then at that step.
+        """
+        inner = self.inner
+        ap, plant, dt = sim.autopilot, sim.plant, sim.dt
+        x = plant.x
+        k0 = sim.k
+        n = self.segment_steps(sim, k0)
+        est_div, terrain, delayed = sim._est_div, sim.terrain, sim._keep_history
+        rng = sim._rng
+        inp = inner.inp  # extra force and gyro noise stay zero unless given
+        wind = sim._wind_table
+        if k0 + n <= wind.shape[0]:
+            inp[:n, 0:3] = wind[k0 : k0 + n]
+        else:
+            inp[:n, 0:3] = wind[np.minimum(np.arange(k0, k0 + n), wind.shape[0] - 1)]
+        if sim.extra_force is not None:
+            for j in range(n):
+                inp[j, 3:6] = sim.extra_force((k0 + j) * dt)
+        if sim.faults is not None:
+            sim.faults.rotor_scales(k0, n, inner.rotor_factor)
+        sigma = sim.config.gyro_noise_rps
+        rng_state = None
+        if sigma > 0:
+            rng_state = rng.bit_generator.state
+            for j in range(n):
+                inp[j, 6:9] = sigma * rng.standard_normal(3)
+        inner.run(x, n, sim._q_bias)
+        rows = inner.X[:n]
+        # the stability check after the steps that start at an estimate step
+        j_bad = n
+        for j in range((-k0) % est_div, n, est_div):
+            r = rows[j]
+            if not np.isfinite(r).all() or 1 - 2 * (r[7] ** 2 + r[8] ** 2) < -0.5:
+                j_bad = j
+                break
+        z = rows[:, 2].tolist()
+        pending: tuple[float, np.ndarray, np.ndarray] | None = None  # a skipped estimate: t, source, noise
+        for j in range(n):
+            k1 = k0 + j + 1
+            if j == j_bad:
+                sim.k = k1
+                x[:] = rows[j]
+                plant.p[:] = inp[j, 0:6]
+                inner.store(j)
+                if pending is not None:
+                    sim.estimate = sim._estimate_from(*pending)
+                return ExitStatus.UNSTABLE, UNSTABLE_REASON
+            if terrain is not None and sim._contact_due(z[j], k1):
+                x[:] = rows[j]
+                failure = sim._contact()
+                if failure or sim.on_ground:  # the state moved (or the flight ends): stop here
+                    sim.k = k1
+                    plant.p[:] = inp[j, 0:6]
+                    inner.store(j)
+                    if rng_state is not None and j < n - 1:  # draw only the gyro noise of the steps taken
+                        rng.bit_generator.state = rng_state
+                        rng.standard_normal(3 * (j + 1))
+                    if pending is not None:
+                        sim.estimate = sim._estimate_from(*pending)
+                    return (ExitStatus.CRASHED, failure) if failure else None
+            if j == n - 1:
+                break
+            if delayed:
+                sim._history.append(rows[j].copy())
+            if k1 % est_div == 0:
+                t = k1 * dt
+                sim._last_est_k = k1
+                src = sim._delayed(k1) if delayed else rows[j]
+                pending = (t, src.copy(), sim._estimate_noise())
+                ap.skip_estimate(t)
+        sim.k = k0 + n
+        x[:] = rows[n - 1]
+        plant.p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
+        inner.store(n - 1)
+        return None

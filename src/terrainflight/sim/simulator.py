@@ -70,7 +70,13 @@ from terrainflight.sim.autopilot import (
     StateEstimate,
 )
 from terrainflight.sim.faults import FaultMonitor, FaultSchedule, MotorFailure
-from terrainflight.sim.inner_loop import Buffered, CompiledInnerLoop, compiled_route_unavailable
+from terrainflight.sim.inner_loop import (
+    UNSTABLE_REASON,
+    Buffered,
+    CompiledAdvance,
+    CompiledInnerLoop,
+    compiled_route_unavailable,
+)
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo, LogRecorder, PhaseRecord, timing_meta
 from terrainflight.sim.wind import Wind
 from terrainflight.terrain.model import Terrain
@@ -246,6 +252,14 @@ class Plant:
         return self.params.airframe.mass_kg * (with_wind - still)
 
 
+def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
+    """Plant steps per period of ``rate_hz``; a ValueError unless the rate divides the plant rate."""
+    div = plant_hz / rate_hz
+    if rate_hz <= 0 or abs(div - round(div)) > 1e-9 or round(div) < 1:
+        raise ValueError(f"{name} ({rate_hz} Hz) must divide the plant rate ({plant_hz} Hz)")
+    return round(div)
+
+
 def _level(q: np.ndarray) -> np.ndarray:
     return euler_to_quat(np.array([0.0, 0.0, quat_to_euler(q)[2]]))
 
@@ -316,12 +330,12 @@ class Simulator:
         self.wind = wind or Wind.calm()
         self._clearance_xy, self._clearance_z = (math.nan, math.nan), math.nan
         self.dt = 1.0 / cfg.plant_rate_hz
-        self._est_div = self._divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
-        self._ctrl_div = self._divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
+        self._est_div = _divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
+        self._ctrl_div = _divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
         self.control_rate_hz = control_rate_hz
         self.plant = Plant(plant_params or params, self.dt)
         self.autopilot = Autopilot(params, gains)
-        self._inner: CompiledInnerLoop | None = None
+        self._compiled: CompiledAdvance | None = None
         self.inner_loop = "python"
         """The route of the inner loop: ``python`` (the reference), ``compiled`` (C) or ``interpreted``
         (the compiled route's function without a C compiler) (:mod:`~terrainflight.sim.inner_loop`)."""
@@ -332,16 +346,17 @@ class Simulator:
         if cfg.inner_loop == "compiled":
             self.inner_loop_note = compiled_route_unavailable(self.autopilot)
             if not self.inner_loop_note:
-                self._inner = CompiledInnerLoop(
+                inner = CompiledInnerLoop(
                     self.autopilot,
                     self.plant.step_function,
                     self.dt,
                     self._ctrl_div,
                     key=(plant_params or params, params, self.autopilot.gains),
                 )
-                self.inner_loop = "compiled" if self._inner.compiled else "interpreted"
-                self.inner_loop_note = self._inner.note
-                self.inner_loop_build_s = self._inner.build_time_s
+                self._compiled = CompiledAdvance(inner)
+                self.inner_loop = "compiled" if inner.compiled else "interpreted"
+                self.inner_loop_note = inner.note
+                self.inner_loop_build_s = inner.build_time_s
         self.observer = observer
         self.extra_force = extra_force
         self._rng = np.random.default_rng(cfg.seed)
@@ -411,17 +426,15 @@ class Simulator:
         terrain: Terrain | None,
         *,
         start_xy: tuple[float, float] | None = None,
-        start_yaw: float = 0.0,
-        observer: Observer | None = None,
-        gains: AutopilotGains | None = None,
-        progress: Callable[[Simulator], None] | None = None,
+        **options: Any,
     ) -> Simulator:
         """The simulator a mission file describes.
 
         Vehicle, wind (Dryden scales at the desired height above terrain),
         simulation settings and control rate come from ``mission``; the vehicle
         stands at ``start_xy`` (default: the terrain's first waypoint, else the
-        origin).
+        origin). ``options`` are the other keywords of :class:`Simulator`
+        (``start_yaw``, ``observer``, ``gains``, ``progress``, ...).
         """
         cfg = mission.simulation
         if start_xy is None:
@@ -430,25 +443,10 @@ class Simulator:
         wind = Wind.from_config(
             mission.wind, 1.0 / cfg.plant_rate_hz, cfg.duration_limit_s(), height_m=mission.altitude.desired_m
         )
+        rate = mission.controller.rate_hz
         return cls(
-            mission.vehicle_params(),
-            terrain,
-            wind,
-            cfg,
-            control_rate_hz=mission.controller.rate_hz,
-            start_xy=start_xy,
-            start_yaw=start_yaw,
-            gains=gains,
-            observer=observer,
-            progress=progress,
+            mission.vehicle_params(), terrain, wind, cfg, control_rate_hz=rate, start_xy=start_xy, **options
         )
-
-    @staticmethod
-    def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
-        div = plant_hz / rate_hz
-        if rate_hz <= 0 or abs(div - round(div)) > 1e-9 or round(div) < 1:
-            raise ValueError(f"{name} ({rate_hz} Hz) must divide the plant rate ({plant_hz} Hz)")
-        return round(div)
 
     # -- views ------------------------------------------------------------------ #
     @property
@@ -506,7 +504,11 @@ class Simulator:
 
     def _make_estimate(self, t: float) -> StateEstimate:
         x = self._delayed(self.k) if self._keep_history and self._history else self.plant.x
-        return self._estimate_from(t, x, self._rng.standard_normal(_ESTIMATE_DRAWS))
+        return self._estimate_from(t, x, self._estimate_noise())
+
+    def _estimate_noise(self) -> np.ndarray:
+        """The standard normal numbers of one estimate (:data:`_ESTIMATE_DRAWS`)."""
+        return self._rng.standard_normal(_ESTIMATE_DRAWS)
 
     def _estimate_from(self, t: float, x: np.ndarray, noise: np.ndarray) -> StateEstimate:
         """The estimate at ``t`` [s] of true state ``x`` with standard normal ``noise`` (position,
@@ -690,10 +692,10 @@ class Simulator:
                         rec, "timeout", f"flight exceeded {self.max_duration_s:g} s", ExitStatus.TIMEOUT
                     )
             # inner loops at the plant rate
-            if self._inner is not None:
-                end = self._advance_compiled(rec)
+            if self._compiled is not None:
+                end = self._compiled.advance(self)
                 if end is not None:
-                    return end
+                    return self._stop(rec, *end)
                 continue
             if biased:
                 q_meas = quat_multiply(x[_Q], q_bias)
@@ -711,129 +713,24 @@ class Simulator:
             plant.step()
             self.k = k + 1
             if k % est_div == 0 and (not np.isfinite(x).all() or 1 - 2 * (x[7] ** 2 + x[8] ** 2) < -0.5):
-                return self._end_phase(
-                    rec, "unstable", "state not finite or vehicle upside down", ExitStatus.UNSTABLE
-                )
+                return self._stop(rec, ExitStatus.UNSTABLE, UNSTABLE_REASON)
             # contact check: every step near the ground, at the estimate rate higher up
             if terrain is not None and (x[2] - self._last_gz < NEAR_GROUND_M or self.k % est_div == 0):
                 failure = self._contact()
                 if failure:
-                    self.events.append({"t": self.t, "kind": "crash", "detail": failure})
-                    self._log_row(self.t)
-                    return self._end_phase(rec, "crashed", failure, ExitStatus.CRASHED)
+                    return self._stop(rec, ExitStatus.CRASHED, failure)
 
-    def _segment_steps(self, k0: int) -> int:
-        """Plant steps the compiled route may run from ``k0`` in one call.
+    def _stop(self, rec: PhaseRecord, status: ExitStatus, reason: str) -> PhaseRecord:
+        """End the phase and the flight as unstable or crashed (a crash is an event with its own log row)."""
+        if status is ExitStatus.CRASHED:
+            self.events.append({"t": self.t, "kind": "crash", "detail": reason})
+            self._log_row(self.t)
+        return self._end_phase(rec, status.value, reason, status)
 
-        Up to the next control step; up to the next estimate step unless that
-        estimate leaves the inner loops' setpoints as they are (disarmed, or in
-        offboard with a setpoint younger than the timeout) and no gyroscope
-        noise is drawn between (its draws would change places with the
-        estimate's); one step standing on the ground (contact every step).
-        """
-        if self.on_ground:
-            return 1
-        n = self._ctrl_div - k0 % self._ctrl_div
-        to_est = self._est_div - k0 % self._est_div
-        if to_est >= n:
-            return n
-        if self.config.gyro_noise_rps > 0:
-            return to_est
-        k_last = k0 + n - 1 - (k0 + n - 1) % self._est_div  # the last estimate step before the end
-        return n if self.autopilot.ignores_estimate(k_last * self.dt) else to_est
-
-    def _advance_compiled(self, rec: PhaseRecord) -> PhaseRecord | None:
-        """The compiled route from ``self.k`` to the end of a segment (:meth:`_segment_steps`).
-
-        Does what the Python route does between the same steps, in the same
-        order: after the call the per-step checks (stability at the estimate
-        rate, ground contact) and the estimates inside the segment are replayed
-        on the states of each step. An estimate inside the segment is one the
-        autopilot ignores (:meth:`Autopilot.ignores_estimate`) and nothing reads
-        before the next one: its noise is drawn (the random stream stays the
-        Python route's) and it is made only if the segment ends early. A
-        contact that moves the vehicle ends the segment at that step; the
-        flight goes on from there.
-        """
-        inner = self._inner
-        assert inner is not None
-        ap, plant, dt = self.autopilot, self.plant, self.dt
-        x = plant.x
-        k0 = self.k
-        n = self._segment_steps(k0)
-        est_div, terrain, delayed = self._est_div, self.terrain, self._keep_history
-        inp = inner.inp  # extra force and gyro noise stay zero unless given
-        wind = self._wind_table
-        if k0 + n <= wind.shape[0]:
-            inp[:n, 0:3] = wind[k0 : k0 + n]
-        else:
-            inp[:n, 0:3] = wind[np.minimum(np.arange(k0, k0 + n), wind.shape[0] - 1)]
-        if self.extra_force is not None:
-            for j in range(n):
-                inp[j, 3:6] = self.extra_force((k0 + j) * dt)
-        if self.faults is not None:
-            self.faults.rotor_scales(k0, n, inner.rotor_factor)
-        sigma = self.config.gyro_noise_rps
-        rng_state = None
-        if sigma > 0:
-            rng_state = self._rng.bit_generator.state
-            for j in range(n):
-                inp[j, 6:9] = sigma * self._rng.standard_normal(3)
-        inner.run(x, n, self._q_bias)
-        rows = inner.X[:n]
-        # the stability check after the steps that start at an estimate step
-        j_bad = n
-        for j in range((-k0) % est_div, n, est_div):
-            r = rows[j]
-            if not np.isfinite(r).all() or 1 - 2 * (r[7] ** 2 + r[8] ** 2) < -0.5:
-                j_bad = j
-                break
-        z = rows[:, 2].tolist()
-        pending: tuple[float, np.ndarray, np.ndarray] | None = None  # a skipped estimate: t, source, noise
-        for j in range(n):
-            k1 = k0 + j + 1
-            if j == j_bad:
-                self.k = k1
-                x[:] = rows[j]
-                plant.p[:] = inp[j, 0:6]
-                inner.store(j)
-                if pending is not None:
-                    self.estimate = self._estimate_from(*pending)
-                return self._end_phase(
-                    rec, "unstable", "state not finite or vehicle upside down", ExitStatus.UNSTABLE
-                )
-            if terrain is not None and (z[j] - self._last_gz < NEAR_GROUND_M or k1 % est_div == 0):
-                x[:] = rows[j]
-                failure = self._contact()
-                if failure or self.on_ground:  # the state moved (or the flight ends): stop here
-                    self.k = k1
-                    plant.p[:] = inp[j, 0:6]
-                    inner.store(j)
-                    if rng_state is not None and j < n - 1:  # draw only the gyro noise of the steps taken
-                        self._rng.bit_generator.state = rng_state
-                        self._rng.standard_normal(3 * (j + 1))
-                    if pending is not None:
-                        self.estimate = self._estimate_from(*pending)
-                    if failure:
-                        self.events.append({"t": self.t, "kind": "crash", "detail": failure})
-                        self._log_row(self.t)
-                        return self._end_phase(rec, "crashed", failure, ExitStatus.CRASHED)
-                    return None
-            if j == n - 1:
-                break
-            if delayed:
-                self._history.append(rows[j].copy())
-            if k1 % est_div == 0:
-                t = k1 * dt
-                self._last_est_k = k1
-                src = self._delayed(k1) if delayed else rows[j]
-                pending = (t, src.copy(), self._rng.standard_normal(_ESTIMATE_DRAWS))
-                ap.skip_estimate(t)
-        self.k = k0 + n
-        x[:] = rows[n - 1]
-        plant.p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
-        inner.store(n - 1)
-        return None
+    def _contact_due(self, z: float, k: int) -> bool:
+        """Whether contact is checked at height ``z`` [m] after step ``k``: every step near the
+        ground, at the estimate rate higher up."""
+        return z - self._last_gz < NEAR_GROUND_M or k % self._est_div == 0
 
     def _contact(self) -> str:
         """Ground contact after a plant step; returns a crash description or ''."""
@@ -902,7 +799,7 @@ class Simulator:
             not self.on_ground and self.plant.x[2] - self._last_gz > NEAR_GROUND_M
         )
         if self.fault_monitor.check(t, self.estimate, airborne, self._note_events):
-            self._inner = None
+            self._compiled = None
             self.inner_loop_note = "python after the mixer was reallocated"
 
     def _log_row(self, t: float) -> None:
