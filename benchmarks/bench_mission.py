@@ -29,13 +29,14 @@ import time
 from pathlib import Path
 
 from terrainflight.flight import polynomial_test, run_demo
+from terrainflight.io.flight_files import FlightSummary
 
 OUT = Path(__file__).resolve().parents[1] / "bench-results" / "mission.json"
 TARGET_RTF = 10.0
 
 
-def _figures(summary: dict, call_wall_s: float) -> dict[str, float]:
-    sim = summary["sim"]
+def _figures(summary: FlightSummary, call_wall_s: float) -> dict[str, float]:
+    sim = summary.sim
     return {
         "sim_time_s": sim["sim_time_s"],
         "loop_wall_time_s": sim["wall_time_s"],
@@ -44,11 +45,11 @@ def _figures(summary: dict, call_wall_s: float) -> dict[str, float]:
         "real_time_factor_cpu": sim["sim_time_s"] / sim["cpu_time_s"],
         "controller_share": sim["controller_time_s"] / sim["wall_time_s"],
         "setup_wall_time_s": call_wall_s - sim["wall_time_s"],
-        "mpc_step_p50_ms": summary["mpc"]["solve_time_ms"]["p50"],
-        "mpc_step_p99_ms": summary["mpc"]["solve_time_ms"]["p99"],
-        "tracking_rms_m": summary["tracking"]["rms_m"],
-        "tracking_max_m": summary["tracking"]["max_m"],
-        "exit_status": summary["exit_status"],
+        "mpc_step_p50_ms": summary.mpc.solve_time_ms.p50,
+        "mpc_step_p99_ms": summary.mpc.solve_time_ms.p99,
+        "tracking_rms_m": summary.tracking.rms_m,
+        "tracking_max_m": summary.tracking.max_m,
+        "exit_status": summary.exit_status,
     }
 
 
@@ -64,7 +65,7 @@ def bench_polynomial() -> dict[str, float]:
     c0 = time.perf_counter()
     log, _ = polynomial_test()
     wall = time.perf_counter() - c0
-    return _figures(log.summary(desired_agl_m=3.0, tracking_phases=["follow"]), wall)
+    return _figures(log.summarize(desired_agl_m=3.0, tracking_phases=["follow"]), wall)
 
 
 def main() -> None:

@@ -24,6 +24,7 @@ import pytest
 
 from resultdata import DEMO_RUN, demo_run
 from terrainflight.config import load_mission
+from terrainflight.io.flight_files import FlightSummary
 from terrainflight.planning.mission import plan_mission
 from terrainflight.sim.log import ExitStatus
 from terrainflight.vehicles.dynamics import PLANNER_STATE
@@ -75,7 +76,7 @@ def test_polynomial_test_without_the_ekf() -> None:
 # 2 segments, 276 s)
 # --------------------------------------------------------------------------- #
 @pytest.fixture
-def demo() -> dict:
+def demo() -> FlightSummary:
     out, result = demo_run()
     assert result.ok, result.log.reason
     assert (out / "flight.json").is_file()
@@ -83,21 +84,21 @@ def demo() -> dict:
 
 
 @DEMO_RUN
-def test_demo_figures(demo: dict) -> None:
-    assert demo["exit_status"] == "complete"
-    assert demo["plan"]["status"] == "optimal"
-    assert_figure(demo["plan"]["duration_s"], 276.0, 1.0, "planned flight time [s]")
-    assert_figure(100 * demo["tracking"]["rms_m"], 1.8, 0.1, "tracking RMS [cm]")
-    assert_figure(100 * demo["tracking"]["max_m"], 4.8, 0.1, "tracking max [cm]")
-    assert_figure(demo["agl"]["ground_min_m"], 2.99, 0.01, "lowest height above the ground below [m]")
-    assert_figure(demo["agl"]["ground_max_m"], 3.21, 0.01, "highest height above the ground below [m]")
-    assert_figure(demo["agl"]["min_m"], 2.59, 0.01, "lowest height above the clearance surface [m]")
-    assert_figure(demo["agl"]["max_m"], 3.00, 0.01, "highest height above the clearance surface [m]")
-    assert_figure(100 * demo["landing_error_m"], 6.0, 1.0, "landing error [cm]")
+def test_demo_figures(demo: FlightSummary) -> None:
+    assert demo.exit_status == "complete"
+    assert demo.extra["plan"]["status"] == "optimal"
+    assert_figure(demo.extra["plan"]["duration_s"], 276.0, 1.0, "planned flight time [s]")
+    assert_figure(100 * demo.tracking.rms_m, 1.8, 0.1, "tracking RMS [cm]")
+    assert_figure(100 * demo.tracking.max_m, 4.8, 0.1, "tracking max [cm]")
+    assert_figure(demo.agl.ground_min_m, 2.99, 0.01, "lowest height above the ground below [m]")
+    assert_figure(demo.agl.ground_max_m, 3.21, 0.01, "highest height above the ground below [m]")
+    assert_figure(demo.agl.min_m, 2.59, 0.01, "lowest height above the clearance surface [m]")
+    assert_figure(demo.agl.max_m, 3.00, 0.01, "highest height above the clearance surface [m]")
+    assert_figure(100 * demo.extra["landing_error_m"], 6.0, 1.0, "landing error [cm]")
     # inside the window the README gives (h- = 2.5 m above the clearance surface, h+ = 3.5 m
     # above the ground below), with no MPC failure
-    assert 2.5 <= demo["agl"]["min_m"] and demo["agl"]["ground_max_m"] <= 3.5
-    assert demo["mpc"]["failures"] == 0
+    assert 2.5 <= demo.agl.min_m and demo.agl.ground_max_m <= 3.5
+    assert demo.mpc.failures == 0
 
 
 # --------------------------------------------------------------------------- #
@@ -148,14 +149,14 @@ def test_preset_time_constants_against_table_2() -> None:
 # --------------------------------------------------------------------------- #
 @pytest.mark.slow
 @DEMO_RUN
-def test_demo_is_deterministic(demo: dict, tmp_path: Path) -> None:
+def test_demo_is_deterministic(demo: FlightSummary, tmp_path: Path) -> None:
     """The premise of the tolerances above: the seeded demo flown again gives the same figures."""
     from terrainflight.flight import demo_mission, run_fly
 
     again = run_fly(demo_mission(), tmp_path, report=False).summary
     for section, key in (("tracking", "rms_m"), ("tracking", "max_m"), ("agl", "min_m"), ("agl", "max_m")):
-        assert again[section][key] == demo[section][key], (section, key)
-    assert again["landing_error_m"] == demo["landing_error_m"]
+        assert getattr(getattr(again, section), key) == getattr(getattr(demo, section), key), (section, key)
+    assert again.extra["landing_error_m"] == demo.extra["landing_error_m"]
 
 
 @pytest.mark.slow
@@ -165,8 +166,8 @@ def test_scenario_1_full_mission(dem_dir: Path, tmp_path: Path) -> None:
 
     mission = load_mission(EXAMPLES / "scenario1_ned.yaml")
     s = run_fly(mission, tmp_path, report=True).summary
-    assert s["exit_status"] == "complete", s["reason"]
-    assert s["landing_error_m"] <= 0.5
-    assert s["agl"]["min_m"] >= mission.altitude.min_m and s["agl"]["max_m"] <= mission.altitude.max_m
-    assert s["mpc"]["failures"] == 0
+    assert s.exit_status == "complete", s.reason
+    assert s.extra["landing_error_m"] <= 0.5
+    assert s.agl.min_m >= mission.altitude.min_m and s.agl.max_m <= mission.altitude.max_m
+    assert s.mpc.failures == 0
     assert (tmp_path / "report.html").is_file()

@@ -79,7 +79,7 @@ def test_a_flight_summary_round_trips_from_the_log(tmp_path: Path) -> None:
     assert isinstance(s, FlightSummary) and s.ekf.phases is None and "phases" not in summary_to_json(s)["ekf"]
     back = summary_from_json(json.loads(write_flight_json(tmp_path / "flight.json", s).read_text()))
     assert back == s
-    assert log.summary(**summary_options(mission)) == summary_to_json(s)
+    assert summary_to_json(log.summarize(**summary_options(mission))) == summary_to_json(s)
     # the figures the mission did not change equal those in the folder's flight.json
     stored = summary_from_json(json.loads((folder / "flight.json").read_text()))
     assert (s.tracking, s.agl, s.mpc, s.rotors) == (stored.tracking, stored.agl, stored.mpc, stored.rotors)

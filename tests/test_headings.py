@@ -41,13 +41,13 @@ def _fly_line(heading_deg: float) -> dict[str, float]:
     a = np.array([-12.0 * c, -12.0 * s, h])
     b = np.array([12.0 * c, 12.0 * s, h])
     log = fly_mission(mission, PolynomialReference([a, b], speed_mps=2.0, yaw=psi), flight_terrain(mission))
-    summary = log.summary(tracking_phases=["follow"])
+    summary = log.summarize(tracking_phases=["follow"])
     flips = int(np.sum(np.abs(np.diff(log["yaw_est"][log.rows_in(["follow"])])) > math.pi))
     return {
         "exit": log.exit_status.value,
-        "rms": summary["tracking"]["rms_m"],
-        "max": summary["tracking"]["max_m"],
-        "failures": summary["mpc"]["failures"],
+        "rms": summary.tracking.rms_m,
+        "max": summary.tracking.max_m,
+        "failures": summary.mpc.failures,
         "flips": flips,
     }
 

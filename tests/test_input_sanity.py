@@ -133,7 +133,7 @@ def test_strong_wind_severe_turbulence_mission_completes_with_a_warning(tmp_path
     with pytest.warns(WindWarning, match="little margin"):
         result = run_fly(mission, tmp_path, report=False)
     s = result.summary
-    assert s["exit_status"] == "complete", s["reason"]
-    takeoff = next(p for p in s["phases"] if p["name"] == "takeoff")
-    assert takeoff["status"] == "done" and takeoff["end"] - takeoff["start"] < 12.0
-    assert s["agl"]["min_m"] >= 2.5 and s["landing_error_m"] < 0.5
+    assert s.exit_status == "complete", s.reason
+    takeoff = next(p for p in s.phases if p.name == "takeoff")
+    assert takeoff.status == "done" and takeoff.end - takeoff.start < 12.0
+    assert s.agl.min_m >= 2.5 and s.extra["landing_error_m"] < 0.5

@@ -386,7 +386,7 @@ def test_bridge_aborts_to_hold_when_telemetry_stops(flat_files: tuple[Path, Path
 # --------------------------------------------------------------------------- #
 @pytest.mark.slow
 def test_demo_sized_mission_over_udp_tracks_within_twice_the_in_process_flight(tmp_path: Path) -> None:
-    from terrainflight.flight import demo_mission, flight_summary, fly_mission, require_ok
+    from terrainflight.flight import demo_mission, fly_mission, require_ok, summarize_flight
     from terrainflight.io.plan_files import write_plan
     from terrainflight.planning.mission import mission_terrain, plan_mission
     from terrainflight.sim.log import FlightLog
@@ -399,8 +399,8 @@ def test_demo_sized_mission_over_udp_tracks_within_twice_the_in_process_flight(t
     data.pop("source")
     data["terrain"]["dem"] = str(mission.dem_path())
     (tmp_path / "mission.yaml").write_text(yaml.safe_dump(data))
-    inproc = flight_summary(mission, plan, fly_mission(mission, plan, terrain))
-    assert inproc["exit_status"] == "complete"
+    inproc = summarize_flight(mission, plan, fly_mission(mission, plan, terrain))
+    assert inproc.exit_status == "complete"
 
     port = free_port()
     sitl = start_sitl(tmp_path / "mission.yaml", tmp_path, [port], 300, ["--speed", "0", "--lockstep"])
@@ -441,7 +441,7 @@ def test_demo_sized_mission_over_udp_tracks_within_twice_the_in_process_flight(t
     err = np.linalg.norm(true_p - ref, axis=1)
     rms = float(np.sqrt(np.mean(err**2)))
     assert tv[-1] - tv[0] >= plan.duration - 0.5
-    assert rms <= 2.0 * inproc["tracking"]["rms_m"], (rms, inproc["tracking"]["rms_m"])
+    assert rms <= 2.0 * inproc.tracking.rms_m, (rms, inproc.tracking.rms_m)
     # no terrain violation: the truth stays inside the height window after hand-over
     off = s.rows_in(["offboard"]) & (s["airborne"] > 0.5)
     assert float(np.min(s["agl"][off])) >= mission.altitude.min_m - 0.3

@@ -79,9 +79,9 @@ def check_long_flight(log: FlightLog, mission: Mission, terrain: Terrain, durati
     duration_s : float
         The plan's duration [s].
     """
-    summary = log.summary(tracking_phases=["follow"])
-    assert log.exit_status.value == "complete", (log.exit_status, summary.get("phases"))
-    assert summary["mpc"]["failures"] == 0, summary["mpc"]
+    summary = log.summarize(tracking_phases=["follow"])
+    assert log.exit_status.value == "complete", (log.exit_status, summary.phases)
+    assert summary.mpc.failures == 0, summary.mpc
 
     err = log.tracking_error()
     report = {}

@@ -16,7 +16,7 @@ import pytest
 
 from missiondata import hills_mission
 from terrainflight.config import Mission, load_mission, mission_from_dict
-from terrainflight.flight import flight_summary, fly_mission, run_demo, run_fly
+from terrainflight.flight import fly_mission, run_demo, run_fly, summarize_flight
 from terrainflight.planning.mission import flight_terrain, plan_mission
 from terrainflight.sim.log import ExitStatus
 
@@ -45,22 +45,22 @@ def hills():
 def hills_flight(hills):
     mission, terrain, plan = hills
     log = fly_mission(mission, plan, terrain)
-    return log, flight_summary(mission, plan, log)
+    return log, summarize_flight(mission, plan, log)
 
 
 def test_mission_completes_in_wind(hills, hills_flight):
     mission, _, _ = hills
     log, summary = hills_flight
     assert log.exit_status is ExitStatus.COMPLETE, log.reason
-    assert [p["name"] for p in summary["phases"]] == ["ground", "takeoff", "handover", "follow", "land"]
+    assert [p.name for p in summary.phases] == ["ground", "takeoff", "handover", "follow", "land"]
     # never below h- - 0.3 m after hand-over, and back on the ground at the end
-    assert summary["agl"]["min_m"] >= mission.altitude.min_m - 0.3
-    assert summary["landing_error_m"] <= 0.5
+    assert summary.agl.min_m >= mission.altitude.min_m - 0.3
+    assert summary.extra["landing_error_m"] <= 0.5
     assert log["airborne"][-1] < 0.5
     # tracking under 4 m/s wind with light turbulence
-    assert summary["tracking"]["rms_m"] < 0.05
-    assert summary["tracking"]["max_m"] < 0.25
-    assert summary["mpc"]["failures"] == 0
+    assert summary.tracking.rms_m < 0.05
+    assert summary.tracking.max_m < 0.25
+    assert summary.mpc.failures == 0
 
 
 def test_ekf_estimates_the_wind_force(hills_flight):
@@ -71,18 +71,15 @@ def test_ekf_estimates_the_wind_force(hills_flight):
     # the wind pushes east: the estimate has the sign and size of the true mean force
     assert np.mean(f_true[:, 0]) > 0.5
     assert np.mean(f_est[:, 0]) == pytest.approx(np.mean(f_true[:, 0]), rel=0.25)
-    assert summary["ekf"]["force_rms_error_n"] < 1.0
+    assert summary.ekf.force_rms_error_n < 1.0
 
 
 def test_without_ekf_tracking_is_clearly_worse(hills, hills_flight):
     mission, terrain, plan = hills
     _, with_ekf = hills_flight
     log = fly_mission(mission, plan, terrain, use_ekf=False)
-    without = flight_summary(mission, plan, log)
-    assert without["tracking"]["rms_m"] > 2.0 * with_ekf["tracking"]["rms_m"], (
-        without["tracking"],
-        with_ekf["tracking"],
-    )
+    without = summarize_flight(mission, plan, log)
+    assert without.tracking.rms_m > 2.0 * with_ekf.tracking.rms_m, (without.tracking, with_ekf.tracking)
 
 
 def test_flying_into_a_wall_without_mpc_crashes():
@@ -145,10 +142,10 @@ def test_full_mission_on_scenario1_dem(tmp_path, dem_dir):
     mission = load_mission(REPO / "examples" / "scenario1_ned.yaml")
     result = run_fly(mission, tmp_path, report=False)
     s = result.summary
-    assert s["exit_status"] == "complete", s["reason"]
-    assert s["agl"]["min_m"] >= mission.altitude.min_m - 0.3
-    assert s["landing_error_m"] <= 0.5
-    assert s["tracking"]["rms_m"] < 0.03
+    assert s.exit_status == "complete", s.reason
+    assert s.agl.min_m >= mission.altitude.min_m - 0.3
+    assert s.extra["landing_error_m"] <= 0.5
+    assert s.tracking.rms_m < 0.03
 
 
 def test_polynomial_path_with_sharp_corners_in_wind():

@@ -49,4 +49,4 @@ def test_a_plan_longer_than_600_s_completes() -> None:
     assert log.exit_status.value == "complete", log.reason
     follow = next(p for p in log.phases if p.name == "follow")
     assert follow.end - follow.start == pytest.approx(ref.duration, abs=FOLLOW_SETTLE_S)
-    assert np.isfinite(log.summary(tracking_phases=["follow"])["tracking"]["max_m"])
+    assert np.isfinite(log.summarize(tracking_phases=["follow"]).tracking.max_m)

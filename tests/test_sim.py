@@ -79,7 +79,7 @@ def test_offboard_position_controller_hovers_within_a_centimetre() -> None:
     assert len(log) > 0 and all(m == "offboard" for m in log.mode)
     # the reference the controller reports is logged
     np.testing.assert_allclose(log["z_ref"], 50.0)
-    assert log.summary()["tracking"]["max_m"] < 0.01
+    assert log.summarize().tracking.max_m < 0.01
 
 
 # --------------------------------------------------------------------------- #
@@ -275,7 +275,7 @@ def test_turbulent_hover_is_seeded_and_reproducible() -> None:
         runs.append(sim.finish())
     np.testing.assert_array_equal(runs[0]["x"], runs[1]["x"])
     assert np.std(runs[0]["wind_x"]) > 0.1
-    assert runs[0].summary()["wind"]["turbulence"]["model"].startswith("dryden")
+    assert runs[0].summarize().wind["turbulence"]["model"].startswith("dryden")
 
 
 # --------------------------------------------------------------------------- #
@@ -449,9 +449,9 @@ def test_terrain_following_over_the_scenario_1_dem(dem_dir) -> None:
     sim.run_phase("land", Land())
     log = sim.finish()
     assert log.exit_status is ExitStatus.COMPLETE
-    summary = log.summary(desired_agl_m=3.0, agl_phases=["track"], tracking_phases=["track"])
-    assert summary["agl"]["min_m"] > 2.5  # inside the paper's window
-    assert summary["agl"]["max_m"] < 3.5
+    summary = log.summarize(desired_agl_m=3.0, agl_phases=["track"], tracking_phases=["track"])
+    assert summary.agl.min_m > 2.5  # inside the paper's window
+    assert summary.agl.max_m < 3.5
     assert math.hypot(log["x"][-1] - b[0], log["y"][-1] - b[1]) < 0.5
 
 
@@ -515,7 +515,7 @@ def test_non_finite_setpoints_are_rejected_and_end_in_hold() -> None:
     assert log.exit_status is ExitStatus.COMPLETE
     assert np.all(np.isfinite(log["x"]))
     assert sim.autopilot.mode is Mode.HOLD and sim.autopilot.rejected_setpoints > 100
-    assert log.summary()["mpc"]["failures"] == sim.autopilot.rejected_setpoints
+    assert log.summarize().mpc.failures == sim.autopilot.rejected_setpoints
     assert sum(e["kind"] == "setpoint" for e in log.events) == 1
     assert np.max(deviation(log, target)) < 0.02
 

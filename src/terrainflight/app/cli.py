@@ -206,9 +206,10 @@ def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None
     import json
 
     from terrainflight.flight import FlightResult
+    from terrainflight.io.flight_files import summary_to_json
 
     assert isinstance(result, FlightResult)
-    s = result.summary
+    s = summary_to_json(result.summary)
     if as_json:
         typer.echo(json.dumps({**s, "files": [str(p) for p in result.files]}, indent=2, default=str))
         return

@@ -20,7 +20,7 @@ from terrainflight.flight.phases import (
 )
 from terrainflight.flight.polynomial import POLYNOMIAL_TEST, polynomial_test
 from terrainflight.flight.run import require_ok, run_demo, run_fly, run_plan
-from terrainflight.flight.summary import flight_summary, summary_options
+from terrainflight.flight.summary import summarize_flight, summary_options
 
 __all__ = [
     "CLIMB_MARGIN",
@@ -36,7 +36,6 @@ __all__ = [
     "Progress",
     "demo_mission",
     "demo_mission_file",
-    "flight_summary",
     "fly_mission",
     "measurement_of",
     "mismatched_params",
@@ -46,5 +45,6 @@ __all__ = [
     "run_demo",
     "run_fly",
     "run_plan",
+    "summarize_flight",
     "summary_options",
 ]

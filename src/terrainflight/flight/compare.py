@@ -53,7 +53,7 @@ from terrainflight.flight.fly import Progress, fly_mission
 from terrainflight.flight.mission_flight import ItemMission, fly_items
 from terrainflight.flight.phases import phase_limits
 from terrainflight.flight.run import require_ok
-from terrainflight.flight.summary import flight_summary
+from terrainflight.flight.summary import summarize_flight
 from terrainflight.io.compare_figures import COMPARE_JSON, compare_figure, compare_rows
 from terrainflight.io.export import MissionExport, MissionItem, clearance_guard, qgc_plan, thin_path
 from terrainflight.io.plan_files import write_plan
@@ -510,7 +510,7 @@ def _write(cmp: Comparison, mission: Mission, folder: Path, tolerance_m: float) 
     nmpc = cmp.flights.get("nmpc")
     if nmpc is not None:
         written += [
-            p.name for p in nmpc.log.write(folder, summary=flight_summary(mission, ctx.plan, nmpc.log))
+            p.name for p in nmpc.log.write(folder, summary=summarize_flight(mission, ctx.plan, nmpc.log))
         ]
     for name, f in cmp.flights.items():
         if name == "nmpc":

@@ -37,6 +37,7 @@ from terrainflight.control.tracker import Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.flight.adapters import DisturbanceObserver, LinkLoss, MpcOffboard, WindAuthorityWatch
 from terrainflight.flight.phases import GROUND_S, HANDOVER_SETTLE_S, phase_limits
+from terrainflight.io.flight_files import FlightSummary
 from terrainflight.planning.plan import Plan
 from terrainflight.sim.log import ExitStatus, FlightLog
 from terrainflight.sim.simulator import Hold, Idle, Land, Offboard, PositionOffboard, Simulator, Takeoff
@@ -58,7 +59,7 @@ class FlightResult:
 
     plan: Plan
     log: FlightLog
-    summary: dict[str, Any]
+    summary: FlightSummary
     files: list[Path] = field(default_factory=list)
 
     @property

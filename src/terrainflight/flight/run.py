@@ -11,7 +11,7 @@ from terrainflight.config import Mission
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.flight.demo import demo_mission
 from terrainflight.flight.fly import FlightResult, Progress, fly_mission
-from terrainflight.flight.summary import flight_summary
+from terrainflight.flight.summary import summarize_flight
 from terrainflight.io.plan_files import read_plan, write_failed_iterate, write_plan
 from terrainflight.io.report import build_report
 from terrainflight.planning.mission import flight_terrain, mission_waypoints, plan_mission
@@ -90,7 +90,7 @@ def run_fly(
         plan = require_ok(plan_mission(mission, plan_terrain, progress=plan_progress), out)
     files = write_plan(plan, out)
     log = fly_mission(mission, plan, terrain, progress=progress)
-    summary = flight_summary(mission, plan, log)
+    summary = summarize_flight(mission, plan, log)
     files.extend(log.write(out, summary=summary))
     if report:
         files.extend(_report(out))

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from terrainflight.config import Mission
-from terrainflight.io.flight_files import EkfSummary, FlightSummary, summary_to_json
+from terrainflight.io.flight_files import EkfSummary, FlightSummary
 from terrainflight.planning.plan import Plan
 from terrainflight.sim.log import FlightLog
 
@@ -50,8 +50,3 @@ def summarize_flight(mission: Mission, plan: Plan, log: FlightLog) -> FlightSumm
         phases=EKF_PHASES,
     )
     return dataclasses.replace(summary, ekf=ekf, extra={**summary.extra, **extra})
-
-
-def flight_summary(mission: Mission, plan: Plan, log: FlightLog) -> dict[str, Any]:
-    """The JSON object of ``flight.json``: :func:`summarize_flight` through ``summary_to_json``."""
-    return summary_to_json(summarize_flight(mission, plan, log))

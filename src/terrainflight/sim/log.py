@@ -287,15 +287,6 @@ class FlightLog:
             events=tuple(jsonable(e) for e in self.events),
         )
 
-    def summary(
-        self,
-        desired_agl_m: float | None = None,
-        tracking_phases: Sequence[str] | None = None,
-        agl_phases: Sequence[str] | None = None,
-    ) -> dict[str, Any]:
-        """The JSON object of ``flight.json``: :meth:`summarize` through :func:`summary_to_json`."""
-        return summary_to_json(self.summarize(desired_agl_m, tracking_phases, agl_phases))
-
     @property
     def log_columns(self) -> dict[str, Any]:
         """The log's columns in file order (:attr:`columns`; ``phase`` and ``mode`` as lists of str)."""
