@@ -714,8 +714,7 @@ class Simulator:
             self.k = k + 1
             if k % est_div == 0 and (not np.isfinite(x).all() or 1 - 2 * (x[7] ** 2 + x[8] ** 2) < -0.5):
                 return self._stop(rec, ExitStatus.UNSTABLE, UNSTABLE_REASON)
-            # contact check: every step near the ground, at the estimate rate higher up
-            if terrain is not None and (x[2] - self._last_gz < NEAR_GROUND_M or self.k % est_div == 0):
+            if terrain is not None and self._contact_due(x[2], self.k):
                 failure = self._contact()
                 if failure:
                     return self._stop(rec, ExitStatus.CRASHED, failure)
