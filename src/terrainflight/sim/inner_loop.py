@@ -19,6 +19,8 @@ measurement. What it takes per step: wind [m/s], extra force [N], gyroscope
 noise [rad/s] and a factor on each rotor's speed command between the mixer and
 the plant (1 unless a rotor fault is injected, :mod:`~terrainflight.sim.faults`). What stays in Python, at the simulator's step boundaries: the
 state estimate, the position loop and mode logic, ground contact and the log.
+:class:`CompiledAdvance` is the simulator's compiled route: it sizes each call and replays the
+per-step checks and estimates of the Python route on the states the call returns.
 
 The mixer is the equal-share branch of :class:`~terrainflight.sim.autopilot.Mixer`
 (symmetric layouts); airframes with unequal thrust shares use the Python route.
