@@ -69,9 +69,15 @@ from terrainflight.sim.autopilot import (
     PositionController,
     StateEstimate,
 )
-from terrainflight.sim.faults import FaultSchedule, MotorFailure, MotorFailureDetector, PositionJumpDetector
-from terrainflight.sim.inner_loop import Buffered, CompiledInnerLoop, compiled_route_unavailable
-from terrainflight.sim.log import LOG_COLUMNS, ExitStatus, FlightLog, LogInfo, PhaseRecord
+from terrainflight.sim.faults import FaultMonitor, FaultSchedule, MotorFailure
+from terrainflight.sim.inner_loop import (
+    UNSTABLE_REASON,
+    Buffered,
+    CompiledAdvance,
+    CompiledInnerLoop,
+    compiled_route_unavailable,
+)
+from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo, LogRecorder, PhaseRecord, timing_meta
 from terrainflight.sim.wind import Wind
 from terrainflight.terrain.model import Terrain
 from terrainflight.vehicles.dynamics import (
@@ -246,6 +252,14 @@ class Plant:
         return self.params.airframe.mass_kg * (with_wind - still)
 
 
+def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
+    """Plant steps per period of ``rate_hz``; a ValueError unless the rate divides the plant rate."""
+    div = plant_hz / rate_hz
+    if rate_hz <= 0 or abs(div - round(div)) > 1e-9 or round(div) < 1:
+        raise ValueError(f"{name} ({rate_hz} Hz) must divide the plant rate ({plant_hz} Hz)")
+    return round(div)
+
+
 def _level(q: np.ndarray) -> np.ndarray:
     return euler_to_quat(np.array([0.0, 0.0, quat_to_euler(q)[2]]))
 
@@ -316,12 +330,12 @@ class Simulator:
         self.wind = wind or Wind.calm()
         self._clearance_xy, self._clearance_z = (math.nan, math.nan), math.nan
         self.dt = 1.0 / cfg.plant_rate_hz
-        self._est_div = self._divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
-        self._ctrl_div = self._divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
+        self._est_div = _divider(cfg.plant_rate_hz, cfg.estimate_rate_hz, "estimate_rate_hz")
+        self._ctrl_div = _divider(cfg.plant_rate_hz, control_rate_hz, "control_rate_hz")
         self.control_rate_hz = control_rate_hz
         self.plant = Plant(plant_params or params, self.dt)
         self.autopilot = Autopilot(params, gains)
-        self._inner: CompiledInnerLoop | None = None
+        self._compiled: CompiledAdvance | None = None
         self.inner_loop = "python"
         """The route of the inner loop: ``python`` (the reference), ``compiled`` (C) or ``interpreted``
         (the compiled route's function without a C compiler) (:mod:`~terrainflight.sim.inner_loop`)."""
@@ -332,16 +346,17 @@ class Simulator:
         if cfg.inner_loop == "compiled":
             self.inner_loop_note = compiled_route_unavailable(self.autopilot)
             if not self.inner_loop_note:
-                self._inner = CompiledInnerLoop(
+                inner = CompiledInnerLoop(
                     self.autopilot,
                     self.plant.step_function,
                     self.dt,
                     self._ctrl_div,
                     key=(plant_params or params, params, self.autopilot.gains),
                 )
-                self.inner_loop = "compiled" if self._inner.compiled else "interpreted"
-                self.inner_loop_note = self._inner.note
-                self.inner_loop_build_s = self._inner.build_time_s
+                self._compiled = CompiledAdvance(inner)
+                self.inner_loop = "compiled" if inner.compiled else "interpreted"
+                self.inner_loop_note = inner.note
+                self.inner_loop_build_s = inner.build_time_s
         self.observer = observer
         self.extra_force = extra_force
         self._rng = np.random.default_rng(cfg.seed)
@@ -359,13 +374,6 @@ class Simulator:
         spike = 0 if self.faults is None else self.faults.spike_steps
         self._keep_history = self._delay_steps + spike > 0
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + spike + 1)
-        self._motor_detector = MotorFailureDetector(self.autopilot, 1.0 / control_rate_hz)
-        self._jump_detector = PositionJumpDetector(cfg.faults.gps_jump_hold_m)
-        self.motor_failure: MotorFailure | None = None
-        """The detected rotor failure (:class:`~terrainflight.sim.faults.MotorFailure`), None before one."""
-        self.fault_hold: tuple[float, str] | None = None
-        """``(t, reason)`` of the last switch to hold on a fault the simulator detected, None before one."""
-        self._onsets = [] if self.faults is None else self.faults.onsets()
         self._pos_bias = np.asarray(cfg.position_bias_m, float)
         self._vel_bias = np.asarray(cfg.velocity_bias_mps, float)
         self._att_bias = np.asarray(cfg.attitude_bias_rad, float)
@@ -388,12 +396,13 @@ class Simulator:
         if start_state is not None:
             self.autopilot.hold(0.0, self.estimate, reason="started airborne")
         # bookkeeping
-        self._rows: list[list[float]] = []
-        self._row_phase: list[str] = []
-        self._row_mode: list[str] = []
-        self._extras: list[dict[str, float]] = []
+        self._recorder = LogRecorder()
         self.phases: list[PhaseRecord] = []
         self.events: list[dict[str, Any]] = []
+        self.fault_monitor = FaultMonitor(
+            self.faults, self.autopilot, 1.0 / control_rate_hz, cfg.faults.gps_jump_hold_m, self.events
+        )
+        """Fault onsets, detectors and the simulator's decisions (:class:`~terrainflight.sim.faults.FaultMonitor`)."""
         self.status: ExitStatus | None = None
         self.reason = ""
         self.wall_time_s = 0.0
@@ -417,17 +426,15 @@ class Simulator:
         terrain: Terrain | None,
         *,
         start_xy: tuple[float, float] | None = None,
-        start_yaw: float = 0.0,
-        observer: Observer | None = None,
-        gains: AutopilotGains | None = None,
-        progress: Callable[[Simulator], None] | None = None,
+        **options: Any,
     ) -> Simulator:
         """The simulator a mission file describes.
 
         Vehicle, wind (Dryden scales at the desired height above terrain),
         simulation settings and control rate come from ``mission``; the vehicle
         stands at ``start_xy`` (default: the terrain's first waypoint, else the
-        origin).
+        origin). ``options`` are the other keywords of :class:`Simulator`
+        (``start_yaw``, ``observer``, ``gains``, ``progress``, ...).
         """
         cfg = mission.simulation
         if start_xy is None:
@@ -436,25 +443,10 @@ class Simulator:
         wind = Wind.from_config(
             mission.wind, 1.0 / cfg.plant_rate_hz, cfg.duration_limit_s(), height_m=mission.altitude.desired_m
         )
+        rate = mission.controller.rate_hz
         return cls(
-            mission.vehicle_params(),
-            terrain,
-            wind,
-            cfg,
-            control_rate_hz=mission.controller.rate_hz,
-            start_xy=start_xy,
-            start_yaw=start_yaw,
-            gains=gains,
-            observer=observer,
-            progress=progress,
+            mission.vehicle_params(), terrain, wind, cfg, control_rate_hz=rate, start_xy=start_xy, **options
         )
-
-    @staticmethod
-    def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
-        div = plant_hz / rate_hz
-        if rate_hz <= 0 or abs(div - round(div)) > 1e-9 or round(div) < 1:
-            raise ValueError(f"{name} ({rate_hz} Hz) must divide the plant rate ({plant_hz} Hz)")
-        return round(div)
 
     # -- views ------------------------------------------------------------------ #
     @property
@@ -502,7 +494,7 @@ class Simulator:
         self.faults.rebase(origin_s)
         self._wind_table[:] = self._wind_base
         self.faults.apply_gust(self._wind_table)
-        self._onsets = self.faults.onsets()
+        self.fault_monitor.rebase()
 
     def _delayed(self, k: int) -> np.ndarray:
         """The state the estimate at step ``k`` is made from (the latency, and any spike, ago)."""
@@ -512,7 +504,11 @@ class Simulator:
 
     def _make_estimate(self, t: float) -> StateEstimate:
         x = self._delayed(self.k) if self._keep_history and self._history else self.plant.x
-        return self._estimate_from(t, x, self._rng.standard_normal(_ESTIMATE_DRAWS))
+        return self._estimate_from(t, x, self._estimate_noise())
+
+    def _estimate_noise(self) -> np.ndarray:
+        """The standard normal numbers of one estimate (:data:`_ESTIMATE_DRAWS`)."""
+        return self._rng.standard_normal(_ESTIMATE_DRAWS)
 
     def _estimate_from(self, t: float, x: np.ndarray, noise: np.ndarray) -> StateEstimate:
         """The estimate at ``t`` [s] of true state ``x`` with standard normal ``noise`` (position,
@@ -696,10 +692,10 @@ class Simulator:
                         rec, "timeout", f"flight exceeded {self.max_duration_s:g} s", ExitStatus.TIMEOUT
                     )
             # inner loops at the plant rate
-            if self._inner is not None:
-                end = self._advance_compiled(rec)
+            if self._compiled is not None:
+                end = self._compiled.advance(self)
                 if end is not None:
-                    return end
+                    return self._stop(rec, *end)
                 continue
             if biased:
                 q_meas = quat_multiply(x[_Q], q_bias)
@@ -717,129 +713,23 @@ class Simulator:
             plant.step()
             self.k = k + 1
             if k % est_div == 0 and (not np.isfinite(x).all() or 1 - 2 * (x[7] ** 2 + x[8] ** 2) < -0.5):
-                return self._end_phase(
-                    rec, "unstable", "state not finite or vehicle upside down", ExitStatus.UNSTABLE
-                )
-            # contact check: every step near the ground, at the estimate rate higher up
-            if terrain is not None and (x[2] - self._last_gz < NEAR_GROUND_M or self.k % est_div == 0):
+                return self._stop(rec, ExitStatus.UNSTABLE, UNSTABLE_REASON)
+            if terrain is not None and self._contact_due(x[2], self.k):
                 failure = self._contact()
                 if failure:
-                    self.events.append({"t": self.t, "kind": "crash", "detail": failure})
-                    self._log_row(self.t)
-                    return self._end_phase(rec, "crashed", failure, ExitStatus.CRASHED)
+                    return self._stop(rec, ExitStatus.CRASHED, failure)
 
-    def _segment_steps(self, k0: int) -> int:
-        """Plant steps the compiled route may run from ``k0`` in one call.
+    def _stop(self, rec: PhaseRecord, status: ExitStatus, reason: str) -> PhaseRecord:
+        """End the phase and the flight as unstable or crashed (a crash is an event with its own log row)."""
+        if status is ExitStatus.CRASHED:
+            self.events.append({"t": self.t, "kind": "crash", "detail": reason})
+            self._log_row(self.t)
+        return self._end_phase(rec, status.value, reason, status)
 
-        Up to the next control step; up to the next estimate step unless that
-        estimate leaves the inner loops' setpoints as they are (disarmed, or in
-        offboard with a setpoint younger than the timeout) and no gyroscope
-        noise is drawn between (its draws would change places with the
-        estimate's); one step standing on the ground (contact every step).
-        """
-        if self.on_ground:
-            return 1
-        n = self._ctrl_div - k0 % self._ctrl_div
-        to_est = self._est_div - k0 % self._est_div
-        if to_est >= n:
-            return n
-        if self.config.gyro_noise_rps > 0:
-            return to_est
-        k_last = k0 + n - 1 - (k0 + n - 1) % self._est_div  # the last estimate step before the end
-        return n if self.autopilot.ignores_estimate(k_last * self.dt) else to_est
-
-    def _advance_compiled(self, rec: PhaseRecord) -> PhaseRecord | None:
-        """The compiled route from ``self.k`` to the end of a segment (:meth:`_segment_steps`).
-
-        Does what the Python route does between the same steps, in the same
-        order: after the call the per-step checks (stability at the estimate
-        rate, ground contact) and the estimates inside the segment are replayed
-        on the states of each step. An estimate inside the segment is one the
-        autopilot ignores (:meth:`Autopilot.ignores_estimate`) and nothing reads
-        before the next one: its noise is drawn (the random stream stays the
-        Python route's) and it is made only if the segment ends early. A
-        contact that moves the vehicle ends the segment at that step; the
-        flight goes on from there.
-        """
-        inner = self._inner
-        assert inner is not None
-        ap, plant, dt = self.autopilot, self.plant, self.dt
-        x = plant.x
-        k0 = self.k
-        n = self._segment_steps(k0)
-        est_div, terrain, delayed = self._est_div, self.terrain, self._keep_history
-        inp = inner.inp  # extra force and gyro noise stay zero unless given
-        wind = self._wind_table
-        if k0 + n <= wind.shape[0]:
-            inp[:n, 0:3] = wind[k0 : k0 + n]
-        else:
-            inp[:n, 0:3] = wind[np.minimum(np.arange(k0, k0 + n), wind.shape[0] - 1)]
-        if self.extra_force is not None:
-            for j in range(n):
-                inp[j, 3:6] = self.extra_force((k0 + j) * dt)
-        if self.faults is not None:
-            self.faults.rotor_scales(k0, n, inner.rotor_factor)
-        sigma = self.config.gyro_noise_rps
-        rng_state = None
-        if sigma > 0:
-            rng_state = self._rng.bit_generator.state
-            for j in range(n):
-                inp[j, 6:9] = sigma * self._rng.standard_normal(3)
-        inner.run(x, n, self._q_bias)
-        rows = inner.X[:n]
-        # the stability check after the steps that start at an estimate step
-        j_bad = n
-        for j in range((-k0) % est_div, n, est_div):
-            r = rows[j]
-            if not np.isfinite(r).all() or 1 - 2 * (r[7] ** 2 + r[8] ** 2) < -0.5:
-                j_bad = j
-                break
-        z = rows[:, 2].tolist()
-        pending: tuple[float, np.ndarray, np.ndarray] | None = None  # a skipped estimate: t, source, noise
-        for j in range(n):
-            k1 = k0 + j + 1
-            if j == j_bad:
-                self.k = k1
-                x[:] = rows[j]
-                plant.p[:] = inp[j, 0:6]
-                inner.store(j)
-                if pending is not None:
-                    self.estimate = self._estimate_from(*pending)
-                return self._end_phase(
-                    rec, "unstable", "state not finite or vehicle upside down", ExitStatus.UNSTABLE
-                )
-            if terrain is not None and (z[j] - self._last_gz < NEAR_GROUND_M or k1 % est_div == 0):
-                x[:] = rows[j]
-                failure = self._contact()
-                if failure or self.on_ground:  # the state moved (or the flight ends): stop here
-                    self.k = k1
-                    plant.p[:] = inp[j, 0:6]
-                    inner.store(j)
-                    if rng_state is not None and j < n - 1:  # draw only the gyro noise of the steps taken
-                        self._rng.bit_generator.state = rng_state
-                        self._rng.standard_normal(3 * (j + 1))
-                    if pending is not None:
-                        self.estimate = self._estimate_from(*pending)
-                    if failure:
-                        self.events.append({"t": self.t, "kind": "crash", "detail": failure})
-                        self._log_row(self.t)
-                        return self._end_phase(rec, "crashed", failure, ExitStatus.CRASHED)
-                    return None
-            if j == n - 1:
-                break
-            if delayed:
-                self._history.append(rows[j].copy())
-            if k1 % est_div == 0:
-                t = k1 * dt
-                self._last_est_k = k1
-                src = self._delayed(k1) if delayed else rows[j]
-                pending = (t, src.copy(), self._rng.standard_normal(_ESTIMATE_DRAWS))
-                ap.skip_estimate(t)
-        self.k = k0 + n
-        x[:] = rows[n - 1]
-        plant.p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
-        inner.store(n - 1)
-        return None
+    def _contact_due(self, z: float, k: int) -> bool:
+        """Whether contact is checked at height ``z`` [m] after step ``k``: every step near the
+        ground, at the estimate rate higher up."""
+        return z - self._last_gz < NEAR_GROUND_M or k % self._est_div == 0
 
     def _contact(self) -> str:
         """Ground contact after a plant step; returns a crash description or ''."""
@@ -890,127 +780,51 @@ class Simulator:
         """Add an event ``kind`` (e.g. ``decision``) at the current time to the flight's events."""
         self.events.append({"t": self.t, "kind": kind, "detail": detail})
 
-    def _check_faults(self, t: float) -> None:
-        """At a control step: log the injected faults that started, run the detectors, act on them.
+    @property
+    def motor_failure(self) -> MotorFailure | None:
+        """The detected rotor failure (:class:`~terrainflight.sim.faults.MotorFailure`), None before one."""
+        return self.fault_monitor.motor_failure
 
-        A rotor failure on an airframe of six or more rotors reallocates the mixer without it
-        (the inner loops then run on the Python route, whose mixer has the reduced allocation);
-        on fewer rotors it is reported only. A jump of the position estimate beyond
-        ``faults.gps_jump_hold_m`` switches an airborne vehicle to hold where the estimate now is,
-        or, holding already, moves the hold point with the jump (the vehicle stays where it
-        physically is). What follows is the flight layer's
-        (:attr:`motor_failure`, :attr:`fault_hold`).
-        """
-        while self._onsets and self._onsets[0][0] <= t + 1e-9:
-            t_on, kind, detail = self._onsets.pop(0)
-            self.events.append({"t": t_on, "kind": kind, "detail": detail})
-        ap = self.autopilot
+    @property
+    def fault_hold(self) -> tuple[float, str] | None:
+        """``(t, reason)`` of the last switch to hold on a fault the simulator detected, None before one."""
+        return self.fault_monitor.fault_hold
+
+    def _check_faults(self, t: float) -> None:
+        """At a control step: the fault monitor (:class:`~terrainflight.sim.faults.FaultMonitor`);
+        after a reallocation of the mixer the inner loops run on the Python route."""
         # near the ground the contact's torques are no rotor's (the height is the distance sensor's)
         airborne = self.terrain is None or (
             not self.on_ground and self.plant.x[2] - self._last_gz > NEAR_GROUND_M
         )
-        failure = self._motor_detector.update(t) if airborne else None
-        if failure is not None:
-            self.motor_failure = failure
-            self.events.append(
-                {
-                    "t": t,
-                    "kind": "fault_detected",
-                    "detail": f"rotor {failure.rotor}: {100 * failure.loss:.0f} % of its thrust missing "
-                    f"(torque residual {failure.residual_nm:.3f} N m)",
-                }
-            )
-            n = ap.params.airframe.rotor_count
-            if n >= 6:
-                ap.reallocate_without(failure.rotor)
-                self._inner = None
-                self.inner_loop_note = "python after the mixer was reallocated"
-                self.events.append(
-                    {"t": t, "kind": "decision", "detail": f"mixer reallocated without rotor {failure.rotor}"}
-                )
-            else:
-                self.events.append(
-                    {
-                        "t": t,
-                        "kind": "decision",
-                        "detail": f"no reallocation: a {n}-rotor airframe cannot hold attitude without a rotor",
-                    }
-                )
-        est = self.estimate
-        jump = self._jump_detector.update(t, est.p, est.v)
-        if jump is not None and ap.mode in (Mode.OFFBOARD, Mode.HOLD):
-            reason = f"position estimate jumped {math.hypot(jump[0], jump[1]):.1f} m"
-            self.events.append({"t": t, "kind": "fault_detected", "detail": reason})
-            if ap.mode is Mode.HOLD:  # move the hold point with the estimate: the vehicle stays put
-                ap.hold(t, est, position=ap.p_sp + jump, reason=reason)
-                detail = "hold point moved with the jump"
-            else:
-                ap.hold(t, est, reason=reason)
-                detail = "hold where the estimate now is"
-            self._note_events()
-            self.fault_hold = (t, reason)
-            self.events.append({"t": t, "kind": "decision", "detail": detail})
+        if self.fault_monitor.check(t, self.estimate, airborne, self._note_events):
+            self._compiled = None
+            self.inner_loop_note = "python after the mixer was reallocated"
 
     def _log_row(self, t: float) -> None:
         self._last_row_k = self.k
-        x = self.plant.x
-        est = self.estimate
-        ap = self.autopilot
-        eta = quat_to_euler(x[_Q])
-        eta_est = est.eta
+        x, p = self.plant.x, self.plant.p
         cmd = self.command
-        info = self._info if self._info_k == self.k else None
-        sp = self._last_sp if self._last_sp_k == self.k else None
-        ref = sp.reference if sp is not None and sp.reference is not None else None
-        f_est = sp.force_estimate if sp is not None and sp.force_estimate is not None else None
-        if info is not None:
-            ref = info.reference if ref is None else ref
-            f_est = info.force_estimate if f_est is None else f_est
-        nan3 = (math.nan, math.nan, math.nan)
-        ref3 = nan3 if ref is None else tuple(float(a) for a in ref)
-        f3 = nan3 if f_est is None else tuple(float(a) for a in f_est)
-        self.plant.p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
+        p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
         f_true = self.plant.external_force()
         if self.terrain is not None:
-            tz = self.terrain.surface.height_at(float(x[0]), float(x[1]))
-            cz = self._clearance(x[0], x[1])
+            heights = (self.terrain.surface.height_at(float(x[0]), float(x[1])), self._clearance(x[0], x[1]))
         else:
-            tz = cz = math.nan
-        rotors = x[_R]
-        xl = x[: _W.stop].tolist()  # plain floats: the row is built from lists, not array elements
-        row = [
+            heights = (math.nan, math.nan)
+        self._recorder.record(
             t,
-            *xl[_P],
-            *xl[_V],
-            *eta.tolist(),
-            *xl[_W],
-            *est.p.tolist(),
-            *est.v.tolist(),
-            *eta_est.tolist(),
-            *ref3,
-            cmd.thrust_mps2,
-            *cmd.eta.tolist(),
-            *f3,
-            *f_true.tolist(),
-            *self.plant.p[0:3].tolist(),
-            tz,
-            cz,
-            xl[2] - cz,
-            0.0 if self.on_ground else 1.0,
-            math.nan if sp is None or sp.solve_time_s is None else 1e3 * sp.solve_time_s,
-            math.nan if sp is None else (1.0 if sp.ok and not self._last_sp_rejected else 0.0),
-            float(rotors.min()),
-            float(rotors.max()),
-        ]
-        self._rows.append(row)
-        self._row_phase.append(self._current_phase)
-        self._row_mode.append(ap.mode.value)
-        extra: dict[str, float] = {}
-        if info is not None:
-            extra.update(info.extra)
-        if sp is not None:
-            extra.update(sp.extra)
-        self._extras.append(extra)
+            x,
+            self.estimate,
+            (cmd.thrust_mps2, cmd.eta),
+            self._last_sp if self._last_sp_k == self.k else None,
+            self._last_sp_rejected,
+            self._info if self._info_k == self.k else None,
+            (f_true, p[0:3]),
+            heights,
+            not self.on_ground,
+            self._current_phase,
+            self.autopilot.mode.value,
+        )
 
     # -- end -------------------------------------------------------------------------- #
     def abort(self, reason: str) -> None:
@@ -1022,27 +836,8 @@ class Simulator:
         """Close the flight and return its :class:`FlightLog`."""
         if self.status is None:
             self.status, self.reason = ExitStatus.COMPLETE, "all phases done"
-        arr = np.array(self._rows, dtype=float).reshape(-1, len(LOG_COLUMNS))
-        data = {name: arr[:, i].copy() for i, (name, _, _) in enumerate(LOG_COLUMNS)}
-        keys: list[str] = []
-        for e in self._extras:
-            keys.extend(k for k in e if k not in keys and k not in data)
-        for key in keys:
-            data[key] = np.array([e.get(key, math.nan) for e in self._extras], dtype=float)
-        sim_time = self.t
         meta = {
-            "sim_time_s": sim_time,
-            "wall_time_s": self.wall_time_s,
-            "real_time_factor": sim_time / self.wall_time_s if self.wall_time_s > 0 else None,
-            "cpu_time_s": self.cpu_time_s,
-            "cpu_real_time_factor": sim_time / self.cpu_time_s if self.cpu_time_s > 0 else None,
-            "controller_time_s": self.controller_time_s,
-            "plant_autopilot_time_s": self.wall_time_s - self.controller_time_s,
-            "plant_autopilot_real_time_factor": (
-                sim_time / (self.wall_time_s - self.controller_time_s)
-                if self.wall_time_s - self.controller_time_s > 0
-                else None
-            ),
+            **timing_meta(self.t, self.wall_time_s, self.cpu_time_s, self.controller_time_s),
             "plant_rate_hz": self.config.plant_rate_hz,
             "estimate_rate_hz": self.config.estimate_rate_hz,
             "control_rate_hz": self.control_rate_hz,
@@ -1053,16 +848,7 @@ class Simulator:
             "wind": self.wind.describe(),
             "vehicle": self.params.name,
         }
-        return FlightLog(
-            data,
-            list(self._row_phase),
-            list(self._row_mode),
-            list(self.phases),
-            list(self.events),
-            self.status,
-            self.reason,
-            meta,
-        )
+        return self._recorder.flight_log(self.phases, self.events, self.status, self.reason, meta)
 
 
 # --------------------------------------------------------------------------- #
