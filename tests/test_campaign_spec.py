@@ -180,3 +180,63 @@ def test_mismatch_parameters() -> None:
     heavy = mission_from_dict({**TINY, "simulation": {"mismatch": {"mass_scale": 6.0}}})
     with pytest.raises(InputError, match=r"simulation\.mismatch"):
         mismatched_params(heavy)
+
+
+def test_summary_counts_outcomes_per_cell_and_summarizes_an_older_folder(tmp_path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from terrainflight.campaign.store import BASE_FIELDS, ResultStore, row_for, schema
+    from terrainflight.campaign.summary import summary_lines, write_summary
+
+    spec = load_campaign(_campaign(tmp_path, factors={"mass_scale": {"grid": [1.0, 1.1]}}))
+    runs = spec.runs()
+    sch = schema(spec)
+    out = tmp_path / "out"
+    store = ResultStore(out, sch)
+    new = {"outcome", "fault_time_s", "fault_detected", "time_to_detect_s", "min_height_after_fault_m"}
+    new |= {"qp_failures", "ekf_rejections", "ekf_inflations", "ekf_reinits"}
+    assert new <= {n for n, _ in BASE_FIELDS}
+    old_sch = pa.schema([f for f in sch if f.name not in new])  # a folder of an earlier version
+    base = {"status": "ok", "exit_status": "complete", "success": True, "collision": False}
+    base |= {"window_violation": False, "min_clearance_m": 2.6, "min_height_above_terrain_m": 3.0}
+    later = [("landed", 0, 0.11, 2.9), ("landed", 1, 0.12, 3.1), ("crashed", 2, 0.10, 0.4)]
+    for run in runs:
+        if run.values["mass_scale"] == 1.0:
+            row = row_for(run, base, 1, None, old_sch)
+            path = store.parts / f"{run.run_id}.parquet"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.Table.from_pylist([row], schema=old_sch), path)
+        else:
+            outcome, reinits, detect, low = later.pop(0)
+            res = {**base, "outcome": outcome, "collision": outcome == "crashed", "fault_time_s": 20.0}
+            res |= {"fault_detected": True, "time_to_detect_s": detect, "min_height_after_fault_m": low}
+            res |= {
+                "qp_failures": 0,
+                "ekf_rejections": 3 * reinits,
+                "ekf_inflations": 0,
+                "ekf_reinits": reinits,
+            }
+            store.write(row_for(run, res, 1, None, sch))
+    table = store.table()
+    assert table.num_rows == 6 and table.schema == sch
+    doc = write_summary(spec, runs, table, out)
+    old, cell = doc["outcomes"]["cells"]
+    assert old["cell"] == {"mission": "flat", "mass_scale": 1.0}
+    assert old["flown"] == old["unknown"] == 3 and old["faulted"] == 0
+    assert all(r["n"] == 0 for r in old["outcomes"].values())
+    assert cell["cell"]["mass_scale"] == 1.1 and cell["unknown"] == 0
+    assert cell["outcomes"]["landed"]["count"] == 2 and cell["outcomes"]["crashed"]["count"] == 1
+    assert cell["outcomes"]["continued"]["count"] == 0
+    assert cell["outcomes"]["landed"]["ci95"] == list(wilson_interval(2, 3))
+    assert cell["detected"]["count"] == 3 and cell["time_to_detect_s"]["max"] == pytest.approx(0.12)
+    assert cell["min_height_after_fault_m"]["min"] == pytest.approx(0.4)
+    assert doc["outcomes"]["all"]["outcomes"]["crashed"]["n"] == 3
+    reinit = doc["tracker"]["ekf_reinits"]
+    assert (reinit["runs_with"]["count"], reinit["runs_with"]["n"], reinit["total"]) == (2, 3, 3)
+    lines = "\n".join(summary_lines(doc))
+    assert "flat mass_scale=1.10: 3 flown: continued 0/3" in lines and "crashed 1/3" in lines
+    assert "3 without an outcome (older folder)" in lines
+    assert "EKF re-initializations in 2/3 runs (total 3)" in lines
+    page = (out / "report.html").read_text()
+    assert "<h2>Outcomes</h2>" in page and "Tracker counters" in page

@@ -13,6 +13,7 @@ import json
 import numpy as np
 import pytest
 
+from terrainflight.campaign.run import measure
 from terrainflight.campaign.spec import apply_factors
 from terrainflight.config import FaultsConfig, SimulationConfig, mission_from_dict
 from terrainflight.flight import demo_mission, fly_mission
@@ -68,6 +69,12 @@ def _landed(log: FlightLog) -> bool:
     return log.exit_status is ExitStatus.COMPLETE and log.mode[-1] == "landed"
 
 
+def _row(short, log: FlightLog) -> dict:
+    """The campaign's row of a flight (``campaign.run.measure``): outcome, detection, counters."""
+    mission, _, plan = short
+    return measure(mission, plan, log)
+
+
 def test_mixer_without_a_rotor_gives_the_wrench_where_it_fits() -> None:
     af = FRIENDS_HEXACOPTER.airframe
     mixer = Mixer(FRIENDS_HEXACOPTER, 0.0, failed=(2,))
@@ -116,6 +123,16 @@ def test_hexacopter_rotor_out_is_detected_and_lands_clear_of_the_terrain(short) 
     assert any(d.startswith("rotor 1 failed: end the mission; climb") for d in decisions)
     assert _min_height_before_landing(log) > 1.5
     assert _landed(log)
+    # after the detection the autopilot's own modes fly (hold, land), not the tracker (docs/faults.md)
+    after = np.asarray(log.data["t"]) > detected["t"] + 0.05
+    assert "offboard" not in set(np.asarray(log.mode)[after])
+    row = _row(short, log)
+    assert row["outcome"] == "landed" and not row["collision"]
+    assert row["fault_detected"] and row["fault_time_s"] == pytest.approx(t_fault, abs=0.01)
+    assert row["time_to_detect_s"] == pytest.approx(detected["t"] - onset["t"])
+    assert 0.0 < row["time_to_detect_s"] <= 0.3
+    assert row["min_height_after_fault_m"] > 1.5
+    assert row["qp_failures"] == 0 and row["ekf_reinits"] is not None
 
 
 def test_quadrotor_rotor_out_is_detected_and_reported(short) -> None:
@@ -127,6 +144,9 @@ def test_quadrotor_rotor_out_is_detected_and_reported(short) -> None:
     assert any("cannot hold attitude" in e["detail"] for e in _events(log, "decision"))
     # counted honestly: without a rotor the quadrotor does not hold attitude and comes down
     assert log.exit_status in (ExitStatus.CRASHED, ExitStatus.UNSTABLE)
+    row = _row(short, log)
+    assert row["outcome"] == "crashed" and row["fault_detected"]
+    assert 0.0 < row["time_to_detect_s"] <= 0.3
 
 
 def test_gps_jump_is_rejected_by_the_ekf_and_switches_to_hold(short) -> None:
@@ -160,6 +180,11 @@ def test_gps_jump_is_rejected_by_the_ekf_and_switches_to_hold(short) -> None:
     assert np.ptp(d["y"][k]) < 1.0
     assert _min_height_before_landing(log) > 1.5
     assert _landed(log)
+    # the campaign's row counts the same as the ekf event
+    row = _row(short, log)
+    assert row["outcome"] == "landed" and row["time_to_detect_s"] <= 0.03
+    assert (row["ekf_rejections"], row["ekf_reinits"]) == (rejected, reinit)
+    assert row["min_height_after_fault_m"] > 1.5
 
 
 def test_estimate_delay_spike_is_flown_through(short) -> None:
@@ -169,6 +194,9 @@ def test_estimate_delay_spike_is_flown_through(short) -> None:
     assert not _events(log, "fault_detected")
     assert _min_height_before_landing(log) > 1.5
     assert log.exit_status is ExitStatus.COMPLETE and "land" in [p.name for p in log.phases]  # continued
+    row = _row(short, log)
+    assert row["outcome"] == "continued" and not row["fault_detected"] and row["time_to_detect_s"] is None
+    assert row["min_height_after_fault_m"] > 1.5
 
 
 def test_gust_beyond_authority_holds_and_lands_without_sliding_into_the_slope(short, tmp_path) -> None:

@@ -457,6 +457,7 @@ def campaign(
 ) -> None:
     """Run a Monte-Carlo campaign of seeded flights on Dask; results.parquet, campaign.json, report.html."""
     from terrainflight.campaign.runner import run_campaign
+    from terrainflight.campaign.summary import summary_lines
 
     res = guarded(
         lambda: run_campaign(
@@ -487,6 +488,8 @@ def campaign(
             f"window violations {s['window_violations']['count']}, errors {sum(s['errors'].values())}, "
             f"worst clearance {'-' if worst is None else f'{worst:.2f} m'}"
         )
+        for line in summary_lines(s):
+            typer.echo(line)
     typer.echo(f"  results in {out / 'results.parquet'}; report: {out / 'report.html'}")
 
 

@@ -131,10 +131,54 @@ def _rms_error(values: np.ndarray, target: float) -> float | None:
     return float(np.sqrt(np.mean((v - target) ** 2))) if v.size else None
 
 
+FAULT_LANDING = "fault_land"
+"""The phase of a fault landing (``flight/fly.py``: climb, hold, land where the vehicle is)."""
+LANDING_PHASES = ("land", FAULT_LANDING)
+"""Phases that descend to the ground on purpose (left out of the lowest height after a fault)."""
+OUTCOMES = ("continued", "landed", "crashed", "unfinished")
+"""Fault outcomes of a flown run (:func:`fault_outcome`)."""
+TRACKER_COUNTERS = ("qp_failures", "ekf_rejections", "ekf_inflations", "ekf_reinits")
+"""The tracker's counters a row keeps (:class:`~terrainflight.control.tracker.TrackerCounters`)."""
+
+
+def fault_outcome(log: Any, collision: bool) -> str:
+    """How a flight ended, from its phases and end state.
+
+    ``crashed``: a collision (a crash, or the centre below the true terrain while it followed or
+    held after a fault) or an unstable end (non-finite state, turned over); ``landed``: otherwise,
+    a fault landing (phase ``fault_land``) that ended complete; ``continued``: otherwise, the
+    mission's own landing ended complete; ``unfinished``: a phase ran out of time or could not
+    start.
+    """
+    if collision or log.exit_status in (ExitStatus.CRASHED, ExitStatus.UNSTABLE):
+        return "crashed"
+    if log.exit_status is not ExitStatus.COMPLETE:
+        return "unfinished"
+    return "landed" if any(p.name == FAULT_LANDING for p in log.phases) else "continued"
+
+
+def _fault_times(events: list[dict[str, Any]]) -> tuple[float | None, float | None]:
+    """``(onset, detection)`` [s]: the first injected fault's start, the first detection at or after it
+    (``fault_detected``; any detection when nothing was injected); None where there is none."""
+    onsets = [float(e["t"]) for e in events if e.get("kind") == "fault"]
+    onset = min(onsets) if onsets else None
+    seen = [float(e["t"]) for e in events if e.get("kind") == "fault_detected"]
+    seen = [t for t in seen if onset is None or t >= onset - 1e-9]
+    return onset, (min(seen) if seen else None)
+
+
+def _counters(log: Any) -> dict[str, int | None]:
+    c = log.meta.get("tracker") or {}
+    return {k: (int(c[k]) if c.get(k) is not None else None) for k in TRACKER_COUNTERS}
+
+
 def measure(m: Mission, plan: Any, log: Any, phases: tuple[str, ...] = TERRAIN_FOLLOWING) -> dict[str, Any]:
     """The campaign's figures of one flight (see :data:`~terrainflight.campaign.store.SCHEMA`).
 
     ``phases`` are the terrain-following phases measured (an AUTO.MISSION flight's: ``mission``).
+    After an injected fault (the first ``fault`` event) the lowest height above the true terrain
+    is taken over every airborne row outside the landings (:data:`LANDING_PHASES`): the rest of
+    the follow phase and the fault hold.
     """
     s = summarize_flight(m, plan, log)
     air = log["airborne"] > 0.5
@@ -142,8 +186,13 @@ def measure(m: Mission, plan: Any, log: Any, phases: tuple[str, ...] = TERRAIN_F
     rows = log.rows_in(list(phases)) & air
     min_h = _finite_min(height[rows])
     min_c = _finite_min(log["agl"][rows])  # above the true footprint clearance surface
+    onset, detected = _fault_times(log.events)
+    min_after = None
+    if onset is not None:
+        after = air & (log["t"] >= onset) & ~log.rows_in(list(LANDING_PHASES))
+        min_after = _finite_min(height[after])
     crashed = log.exit_status is ExitStatus.CRASHED
-    collision = crashed or (min_h is not None and min_h < 0.0)
+    collision = crashed or any(h is not None and h < 0.0 for h in (min_h, min_after))
     h_min = m.altitude.min_m
     window = min_c is not None and min_c < h_min - WINDOW_TOLERANCE_M
     complete = log.exit_status is ExitStatus.COMPLETE
@@ -166,6 +215,12 @@ def measure(m: Mission, plan: Any, log: Any, phases: tuple[str, ...] = TERRAIN_F
         "plan_duration_s": float(plan.duration),
         "plan_min_m": (plan.altitude or {}).get("min_m"),
         "real_time_factor": s.sim.get("real_time_factor"),
+        "outcome": fault_outcome(log, collision),
+        "fault_time_s": onset,
+        "fault_detected": detected is not None,
+        "time_to_detect_s": None if onset is None or detected is None else detected - onset,
+        "min_height_after_fault_m": min_after,
+        **_counters(log),
     }
 
 

@@ -52,7 +52,18 @@ BASE_FIELDS: list[tuple[str, pa.DataType]] = [
     ("sim_time_s", pa.float64()),
     ("plan_duration_s", pa.float64()),
     ("plan_min_m", pa.float64()),
+    ("outcome", pa.string()),
+    ("fault_time_s", pa.float64()),
+    ("fault_detected", pa.bool_()),
+    ("time_to_detect_s", pa.float64()),
+    ("min_height_after_fault_m", pa.float64()),
+    ("qp_failures", pa.int64()),
+    ("ekf_rejections", pa.int64()),
+    ("ekf_inflations", pa.int64()),
+    ("ekf_reinits", pa.int64()),
 ]
+"""The columns every campaign has (factor and timing columns follow). A part written before the
+fault and tracker columns existed reads back with them null (:meth:`ResultStore.table`)."""
 TIMING_FIELDS: list[tuple[str, pa.DataType]] = [
     ("wall_time_s", pa.float64()),
     ("setup_time_s", pa.float64()),

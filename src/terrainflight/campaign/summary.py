@@ -4,9 +4,12 @@ The summary reads only the result table (``results.parquet``): success rate with
 a Wilson 95 % interval, collisions (height above the true terrain below 0, or a
 crash), window violations (height above the clearance surface below h- - 0.3 m),
 the distributions of tracking error, minimum clearance and landing error and how
-each depends on every factor, and the worst runs, each with its seed and the one
-``terrainflight fly`` command that replays it with a report (its mission file is
-written to ``DIR/replay/``).
+each depends on every factor, the fault outcomes (continued / landed / crashed /
+unfinished, with Wilson intervals) per grid cell, the tracker's counters (EKF
+rejections, inflations, re-initializations, QP failures), and the worst runs, each
+with its seed and the one ``terrainflight fly`` command that replays it with a
+report (its mission file is written to ``DIR/replay/``). A folder written before
+the fault and tracker columns existed summarizes with them empty.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import pyarrow as pa
 import yaml
 
 from terrainflight._util.files import atomic_write_text
-from terrainflight.campaign.run import WINDOW_TOLERANCE_M
+from terrainflight.campaign.run import OUTCOMES, TRACKER_COUNTERS, WINDOW_TOLERANCE_M
 from terrainflight.campaign.spec import CampaignSpec, RunSpec, factor_of
 from terrainflight.campaign.store import FACTOR_PREFIX
 from terrainflight.io.campaign_figures import campaign_figures
@@ -121,6 +124,47 @@ def _collision_rates(
     return out
 
 
+def _cells(rows: list[dict[str, Any]], grid: list[str]) -> list[tuple[dict[str, Any], list[dict[str, Any]]]]:
+    """The runs by mission and grid cell (the grid factors' values), in the order of first appearance."""
+    out: dict[tuple[str, ...], tuple[dict[str, Any], list[dict[str, Any]]]] = {}
+    for r in rows:
+        label = {"mission": r["mission"], **{f: r.get(FACTOR_PREFIX + f) for f in grid}}
+        key = tuple(str(v) for v in label.values())
+        out.setdefault(key, (label, []))[1].append(r)
+    return list(out.values())
+
+
+def _outcomes(g: list[dict[str, Any]]) -> dict[str, Any]:
+    """Outcome counts of the flown runs of ``g`` with Wilson intervals, detection and heights after the fault.
+
+    Runs of a folder without the outcome column count as ``unknown``.
+    """
+    flown = [r for r in g if r["status"] == "ok"]
+    known = [r for r in flown if r.get("outcome") is not None]
+    faulted = [r for r in flown if r.get("fault_time_s") is not None]
+    return {
+        "runs": len(g),
+        "flown": len(flown),
+        "unknown": len(flown) - len(known),
+        "outcomes": {o: _rate(sum(r["outcome"] == o for r in known), len(known)) for o in OUTCOMES},
+        "collisions": _rate(sum(bool(r["collision"]) for r in flown), len(flown)),
+        "faulted": len(faulted),
+        "detected": _rate(sum(bool(r.get("fault_detected")) for r in faulted), len(faulted)),
+        "time_to_detect_s": _stats([r.get("time_to_detect_s") for r in faulted]),
+        "min_height_after_fault_m": _stats([r.get("min_height_after_fault_m") for r in faulted]),
+    }
+
+
+def _tracker(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per counter of :data:`~terrainflight.campaign.run.TRACKER_COUNTERS`: the runs where it is
+    above 0 (with a Wilson interval, over the runs that have it) and its total."""
+    out: dict[str, Any] = {}
+    for k in TRACKER_COUNTERS:
+        have = [int(r[k]) for r in rows if r["status"] == "ok" and r.get(k) is not None]
+        out[k] = {"runs_with": _rate(sum(v > 0 for v in have), len(have)), "total": sum(have)}
+    return out
+
+
 def varied_factors(spec: CampaignSpec) -> list[str]:
     """The factors that vary (grids and distributions; not constants, not the seed)."""
     return [
@@ -175,6 +219,11 @@ def summarize(spec: CampaignSpec, table: pa.Table, out: Path) -> dict[str, Any]:
                 nums = sorted(float(v) for v in zero if v.replace(".", "", 1).isdigit())
                 entry["smallest_value_without_collision"] = nums[0] if nums else None
         doc["factors"][f] = entry
+    doc["outcomes"] = {
+        "all": _outcomes(rows),
+        "cells": [{"cell": label, **_outcomes(g)} for label, g in _cells(rows, sorted(grid))],
+    }
+    doc["tracker"] = _tracker(rows)
     if "strategy" in spec.factors:
         doc["strategies"] = _by_strategy(rows)
     wall = [r["wall_time_s"] for r in rows if r["wall_time_s"] is not None]
@@ -236,6 +285,7 @@ def _brief(r: dict[str, Any], out: Path, factors: list[str]) -> dict[str, Any]:
         "min_clearance_m": r["min_clearance_m"],
         "min_height_above_terrain_m": r["min_height_above_terrain_m"],
         "tracking_rms_m": r["tracking_rms_m"],
+        "outcome": r.get("outcome"),
         "factors": {f: r[FACTOR_PREFIX + f] for f in factors},
         "replay": replay_command(out, r),
     }
@@ -258,6 +308,78 @@ def _pct(rate: dict[str, Any]) -> str:
     )
 
 
+def _count(rate: dict[str, Any]) -> str:
+    """``k/n (95 % CI lo-hi %)``, or ``-`` for no runs."""
+    if not rate["n"]:
+        return "-"
+    lo, hi = rate["ci95"]
+    return f"{rate['count']}/{rate['n']} (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)"
+
+
+def _cell_label(cell: dict[str, Any]) -> str:
+    rest = [f"{k}={_fmt(v)}" for k, v in cell.items() if k != "mission"]
+    return " ".join([str(cell["mission"]), *rest])
+
+
+def _range(st: dict[str, Any], unit: str, digits: int = 2) -> str:
+    """``median (min-max) unit`` of a :func:`_stats` entry, or ``-``."""
+    if not st.get("n"):
+        return "-"
+    return f"{st['p50']:.{digits}f} ({st['min']:.{digits}f}-{st['max']:.{digits}f}) {unit}"
+
+
+def summary_lines(doc: dict[str, Any]) -> list[str]:
+    """The outcome table and the tracker's counters as lines of text (what ``terrainflight campaign`` prints)."""
+    lines = []
+    for c in doc["outcomes"]["cells"]:
+        counts = ", ".join(f"{o} {_count(c['outcomes'][o])}" for o in OUTCOMES if o != "unfinished" or c["outcomes"][o]["count"])
+        unknown = f", {c['unknown']} without an outcome (older folder)" if c["unknown"] else ""
+        lines.append(f"  {_cell_label(c['cell'])}: {c['flown']} flown: {counts or '-'}{unknown}")
+        if c["faulted"]:
+            lines.append(
+                f"    faults {c['faulted']}, detected {c['detected']['count']}, time to detect "
+                f"{_range(c['time_to_detect_s'], 's')}, lowest height above the terrain after the fault "
+                f"{_range(c['min_height_after_fault_m'], 'm')}"
+            )
+    t = doc["tracker"]
+    lines.append(
+        "  tracker: "
+        + ", ".join(
+            f"{name} in {t[k]['runs_with']['count']}/{t[k]['runs_with']['n']} runs (total {t[k]['total']})"
+            for k, name in (
+                ("ekf_reinits", "EKF re-initializations"),
+                ("ekf_inflations", "inflations"),
+                ("ekf_rejections", "rejections"),
+                ("qp_failures", "QP failures"),
+            )
+        )
+    )
+    return lines
+
+
+def _outcomes_html(doc: dict[str, Any]) -> list[str]:
+    parts = [
+        "<h2>Outcomes</h2><table><tr><th>cell</th><th>flown</th>"
+        + "".join(f"<th>{o}</th>" for o in OUTCOMES)
+        + "<th>faults detected</th><th>time to detect, median (min-max)</th>"
+        "<th>lowest height above the terrain after the fault, median (min-max)</th></tr>"
+    ]
+    for c in doc["outcomes"]["cells"]:
+        parts.append(
+            f"<tr><td>{html.escape(_cell_label(c['cell']))}</td><td>{c['flown']}</td>"
+            + "".join(f"<td>{_count(c['outcomes'][o])}</td>" for o in OUTCOMES)
+            + f"<td>{_count(c['detected'])}</td><td>{_range(c['time_to_detect_s'], 's')}</td>"
+            f"<td>{_range(c['min_height_after_fault_m'], 'm')}</td></tr>"
+        )
+    parts.append(
+        "</table><h3>Tracker counters</h3><table><tr><th>counter</th><th>runs with one</th><th>total</th></tr>"
+    )
+    for k, e in doc["tracker"].items():
+        parts.append(f"<tr><td>{k}</td><td>{_count(e['runs_with'])}</td><td>{e['total']}</td></tr>")
+    parts.append("</table>")
+    return parts
+
+
 def _html(doc: dict[str, Any], figs: list[tuple[str, str]]) -> str:
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'>",
@@ -275,6 +397,7 @@ def _html(doc: dict[str, Any], figs: list[tuple[str, str]]) -> str:
         f"{_fmt(doc['metrics']['min_height_above_terrain_m'].get('min'))} m above the terrain</td></tr>",
         f"<tr><th>exit status</th><td>{html.escape(json.dumps(doc['exit_status']))}</td></tr>",
         "</table>",
+        *_outcomes_html(doc),
     ]
     if "strategies" in doc:
         st = doc["strategies"]

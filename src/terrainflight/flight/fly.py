@@ -23,6 +23,7 @@ early; then ``fault_hold`` climbs (where the envelope allows) to
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -120,6 +121,8 @@ def fly_mission(
     Returns
     -------
     FlightLog
+        Its ``meta["tracker"]`` holds the tracker's counters at the end of the flight
+        (:class:`~terrainflight.control.tracker.TrackerCounters` as a dict).
     """
     if isinstance(plan, Plan) and not plan.ok:
         raise MethodFailure(f"cannot fly a plan with status {plan.status!r}")
@@ -226,14 +229,16 @@ def fly_mission(
             _fault_landing(sim, terrain, fault[0], watch, limits.land_s)
     if not sim.finished and not sim.phases[-1].name.startswith("fault_"):
         sim.run_phase("land", Land(xy=land_xy, max_duration_s=limits.land_s))
+    c = tracker.counters
     if sim.faults is not None:
-        c = tracker.counters
         sim.note_event(
             "ekf",
             f"measurements rejected by the gate {c.ekf_rejections}, covariance inflations {c.ekf_inflations}, "
             f"re-initializations {c.ekf_reinits}",
         )
-    return sim.finish()
+    log = sim.finish()
+    log.meta["tracker"] = dataclasses.asdict(c)  # flight.json's sim.tracker; the campaign's counters
+    return log
 
 
 FAULT_GROUND_RADIUS_M = 10.0
