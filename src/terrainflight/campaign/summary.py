@@ -332,7 +332,11 @@ def summary_lines(doc: dict[str, Any]) -> list[str]:
     """The outcome table and the tracker's counters as lines of text (what ``terrainflight campaign`` prints)."""
     lines = []
     for c in doc["outcomes"]["cells"]:
-        counts = ", ".join(f"{o} {_count(c['outcomes'][o])}" for o in OUTCOMES if o != "unfinished" or c["outcomes"][o]["count"])
+        counts = ", ".join(
+            f"{o} {_count(c['outcomes'][o])}"
+            for o in OUTCOMES
+            if o != "unfinished" or c["outcomes"][o]["count"]
+        )
         unknown = f", {c['unknown']} without an outcome (older folder)" if c["unknown"] else ""
         lines.append(f"  {_cell_label(c['cell'])}: {c['flown']} flown: {counts or '-'}{unknown}")
         if c["faulted"]:
