@@ -19,10 +19,20 @@
    ``ODOMETRY``) and ``ATTITUDE_QUATERNION``;
 5. **ending** -- AUTO.LAND (waiting for the disarm) or AUTO.LOITER.
 
-Abort conditions (stale telemetry, an estimate jump, height above the
-clearance surface under ``min_m - margin``, tracking error over a limit, the
-vehicle leaving OFFBOARD, Ctrl-C) switch the vehicle to AUTO.LOITER and end the
-flight as ``aborted`` with the reason logged.
+Abort conditions (stale telemetry, height above the clearance surface under
+``min_m - margin``, tracking error over a limit, the vehicle leaving OFFBOARD,
+Ctrl-C) switch the vehicle to AUTO.LOITER and end the flight as ``aborted``
+with the reason logged.
+
+Faults the vehicle reports once OFFBOARD is accepted
+(:class:`~terrainflight.link.fault_watch.FaultWatch`: unhealthy motor outputs,
+GPS or estimator in ``SYS_STATUS``, a GPS glitch in ``ESTIMATOR_STATUS``, an ESC
+offline or failing in ``ESC_INFO``) and a jump of the estimate stop the
+trajectory instead: the vehicle climbs in AUTO.LOITER to the mission's
+``simulation.faults.safe_height_m`` above the highest ground around (where the
+envelope allows), holds, and lands (or keeps holding with ``end='hold'``); the
+detection and each decision are events of ``flight.json`` with the vehicle
+time (``t_vehicle``), and the flight ends ``aborted`` with the fault as reason.
 
 The tracker is the project's one EKF + NMPC wiring, the public
 :class:`~terrainflight.control.tracker.Tracker`, built from the plan's mission
@@ -70,8 +80,10 @@ from terrainflight.control.nmpc import HoverReference, Reference
 from terrainflight.control.tracker import Measurement, Setpoint, Tracker
 from terrainflight.errors import InputError, MethodFailure
 from terrainflight.flight import mismatched_params
+from terrainflight.flight.fly import FAULT_GROUND_RADIUS_M, FAULT_HOLD_S
 from terrainflight.io.plan_files import PLAN_JSON, TERRAIN_NPZ, TRAJECTORY_CSV, plan_from_files, write_plan
 from terrainflight.io.results import TerrainGrid, load_results
+from terrainflight.link.fault_watch import Fault, FaultWatch
 from terrainflight.link.frames import thrust_to_normalized
 from terrainflight.link.px4 import LAND, LOITER, OFFBOARD, MainMode, mavlink
 from terrainflight.link.vehicle import VehicleLink, enu_state
@@ -82,6 +94,11 @@ from terrainflight.vehicles.dynamics import PLANNER_STATE
 
 M = mavlink
 FLYING_STATES = (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF, M.MAV_LANDED_STATE_LANDING)
+CLIMB_TOLERANCE_M = 0.3
+"""A fault climb has reached the safe height within this distance [m]."""
+MIN_ROTORS_TO_CLIMB = 6
+"""A vehicle with fewer rotors does not climb after a motor or ESC fault (it cannot hold attitude
+without one; it lands where it is) [-]."""
 
 
 @dataclass
@@ -129,6 +146,15 @@ class Abort(Exception):
     def __init__(self, reason: str, hold: bool = True) -> None:
         super().__init__(reason)
         self.hold = hold
+
+
+class FaultDetected(Abort):
+    """A fault the vehicle reports (:class:`~terrainflight.link.fault_watch.Fault`): the bridge stops
+    the trajectory and flies the fault response instead of a plain hold."""
+
+    def __init__(self, fault: Fault) -> None:
+        super().__init__(f"fault: {fault.detail}")
+        self.fault = fault
 
 
 class _Timing:
@@ -225,6 +251,7 @@ class OffboardBridge:
         self._prev_pos: tuple[float, np.ndarray, np.ndarray] | None = None
         self._in_offboard = False
         self._offboard_wall = math.inf
+        self.watch = FaultWatch()
 
     # ------------------------------------------------------------------ start-up
     def connect(self) -> None:
@@ -333,6 +360,11 @@ class OffboardBridge:
             raise Abort(
                 f"telemetry stale: no position/attitude for {age:.2f} s (limit {cfg.telemetry_timeout_s:g} s)"
             )
+        for severity, text in link.take_texts():
+            self._event("mavlink", f"vehicle says ({severity}): {text}", t_vehicle=est.t)
+        fault = self.watch.check(link.last, est.t)
+        if fault is not None:
+            raise FaultDetected(fault)
         loc = link.local_state()
         assert loc is not None
         if self._prev_pos is not None and loc[0] > self._prev_pos[0]:
@@ -340,7 +372,11 @@ class OffboardBridge:
             pred = p0 + v0 * (loc[0] - t0)
             jump = float(np.linalg.norm(loc[1] - pred))
             if jump > cfg.estimate_jump_m:
-                raise Abort(f"estimate jump of {jump:.2f} m (limit {cfg.estimate_jump_m:g} m)")
+                raise FaultDetected(
+                    Fault(
+                        "position", f"estimate jump of {jump:.2f} m (limit {cfg.estimate_jump_m:g} m)", loc[0]
+                    )
+                )
         if self._prev_pos is None or loc[0] > self._prev_pos[0]:
             self._prev_pos = loc
         h_min = self.mission.altitude.min_m - cfg.agl_margin_m
@@ -399,8 +435,9 @@ class OffboardBridge:
         rec = self.phases[-1]
         rec.end, rec.status, rec.reason = time.monotonic() - self._wall0, status, reason
 
-    def _event(self, kind: str, detail: str) -> None:
-        self.events.append({"t": time.monotonic() - self._wall0, "kind": kind, "detail": detail})
+    def _event(self, kind: str, detail: str, **extra: float) -> None:
+        """An event at the bridge's clock ``t`` [s]; ``extra`` adds fields (``t_vehicle`` [s])."""
+        self.events.append({"t": time.monotonic() - self._wall0, "kind": kind, "detail": detail, **extra})
         self.say(detail)
 
     # ------------------------------------------------------------------ flight
@@ -547,6 +584,7 @@ class OffboardBridge:
                 raise Abort(f"the vehicle refused OFFBOARD (result {r})")
             self._event("mavlink", "OFFBOARD accepted")
             self._in_offboard, self._offboard_wall = True, time.monotonic()
+            self.watch.start(link.last)  # what is unhealthy now is the vehicle's normal state
             self.tracker.reset_estimator()  # from now on the vehicle flies the tracker's commands
             start = self.start
             settle: list[float] = []
@@ -573,6 +611,14 @@ class OffboardBridge:
             self._control("follow", plan, t0[0], done, plan.duration + 20.0)
             self._in_offboard = False
             self._finish_flight()
+        except FaultDetected as exc:
+            try:
+                self._fault_response(exc.fault)
+            except (Abort, KeyboardInterrupt) as again:
+                self._abort(str(again) if isinstance(again, Abort) else "interrupted (Ctrl-C)")
+            except Exception as again:
+                self.say(traceback.format_exc().rstrip())
+                self._abort(f"error: {type(again).__name__}: {again}")
         except (Abort, KeyboardInterrupt) as exc:
             reason = str(exc) if isinstance(exc, Abort) else "interrupted (Ctrl-C)"
             self._abort(reason, hold=not isinstance(exc, Abort) or exc.hold)
@@ -592,8 +638,14 @@ class OffboardBridge:
             r = link.set_mode(LOITER)
             self._event("mavlink", f"plan done: AUTO.LOITER (result {r})")
             return
+        self._land("plan done")
+
+    def _land(self, why: str) -> None:
+        """AUTO.LAND, then wait for the landing and the disarm (phase ``land``)."""
+        link = self.link
+        assert link is not None
         r = link.set_mode(LAND)
-        self._event("mavlink", f"plan done: AUTO.LAND (result {r})")
+        self._event("mavlink", f"{why}: AUTO.LAND (result {r})")
         if r != M.MAV_RESULT_ACCEPTED:
             raise Abort(f"the vehicle refused AUTO.LAND (result {r})")
         self._phase("land")
@@ -605,6 +657,85 @@ class OffboardBridge:
         )
         self._end_phase("done", "landed and disarmed")
         self._event("mavlink", "landed and disarmed")
+
+    def _highest_ground(self, x: float, y: float) -> float:
+        """The highest clearance surface within ``FAULT_GROUND_RADIUS_M`` of ``(x, y)`` (5 x 5 samples) [m]."""
+        g = np.linspace(-FAULT_GROUND_RADIUS_M, FAULT_GROUND_RADIUS_M, 5)
+        gx, gy = np.meshgrid(x + g, y + g)
+        z = np.asarray(self.terrain.clearance(gx.ravel(), gy.ravel()), float)
+        below = float(self.terrain.clearance(np.array(x), np.array(y)))
+        return float(np.nanmax(np.append(z, below)))
+
+    def _fault_response(self, fault: Fault) -> None:
+        """What the bridge does on a fault the vehicle reports (``docs/link.md``, "Faults").
+
+        The trajectory stops (no more setpoints); the vehicle climbs in AUTO.LOITER
+        (``MAV_CMD_DO_REPOSITION`` here, at the safe height) to ``simulation.faults.safe_height_m``
+        above the highest clearance surface within ``FAULT_GROUND_RADIUS_M`` (where it is higher
+        already it stays; after a motor or ESC fault a vehicle of fewer than six rotors does not
+        climb), holds ``FAULT_HOLD_S`` of vehicle time there and lands (AUTO.LAND), or keeps
+        holding with ``end='hold'``. Each step is an event with the vehicle time.
+        """
+        link = self.link
+        assert link is not None
+        self._in_offboard = False
+        reason = f"fault: {fault.detail}"
+        self.status, self.reason = ExitStatus.ABORTED, reason
+        if self.phases and math.isnan(self.phases[-1].end):
+            self._end_phase("aborted", reason)
+        self._event("fault_detected", f"{fault.kind}: {fault.detail}", t_vehicle=fault.t_vehicle)
+        est = self._estimate()
+        assert est is not None
+        x, y, z = (float(c) for c in est.p)
+        safe = self.mission.simulation.faults.safe_height_m
+        ground = self._highest_ground(x, y)
+        rotors = self.mission.vehicle_params().airframe.rotor_count
+        climb = not (fault.kind in ("motor", "esc") and rotors < MIN_ROTORS_TO_CLIMB)
+        z_safe = max(z, ground + safe) if climb else z
+        then = "land here" if self.config.end == "land" else "keep holding"
+        how = (
+            f"climb {z_safe - z:.1f} m to {safe:g} m above the highest ground within {FAULT_GROUND_RADIUS_M:g} m"
+            if climb
+            else f"no climb (a {rotors}-rotor vehicle after a {fault.kind} fault)"
+        )
+        self._event(
+            "decision", f"stop the trajectory; {how}, hold {FAULT_HOLD_S:g} s, {then}", t_vehicle=est.t
+        )
+        self._phase("fault_hold")
+        r = None
+        if z_safe - z > 0.05:
+            home = link.last["HOME_POSITION"].msg
+            lon, lat = self.geo.to_wgs84(x, y)
+            alt = home.altitude / 1000.0 + (z_safe - self._home_z())
+            r = link.command_int(
+                M.MAV_CMD_DO_REPOSITION,
+                M.MAV_FRAME_GLOBAL,
+                (-1.0, float(M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, math.nan),
+                float(lat),
+                float(lon),
+                alt,
+            )
+            self._event("mavlink", f"climb: DO_REPOSITION to {z_safe:.2f} m (result {r})", t_vehicle=est.t)
+        if r != M.MAV_RESULT_ACCEPTED:
+            r = link.set_mode(LOITER, tries=3, wait_s=0.3)
+            self._event("mavlink", f"hold: AUTO.LOITER (result {r})", t_vehicle=est.t)
+        reached: list[float] = []
+
+        def held() -> bool:
+            e = self._estimate()
+            if e is None:
+                return False
+            if not reached and e.p[2] >= z_safe - CLIMB_TOLERANCE_M:
+                reached.append(e.t)
+            return bool(reached) and e.t - reached[0] >= FAULT_HOLD_S
+
+        self._wait_state("fault_hold", held, 30.0 + 2.0 * (z_safe - z), "fault climb and hold")
+        self._end_phase("done", f"held {FAULT_HOLD_S:g} s at {z_safe:.2f} m")
+        if self.config.end == "hold":
+            self.reason = f"{reason}; holding"
+            return
+        self._land("fault")
+        self.reason = f"{reason}; landed"
 
     def _abort(self, reason: str, hold: bool = True) -> None:
         self.status, self.reason = ExitStatus.ABORTED, reason

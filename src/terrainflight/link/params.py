@@ -89,6 +89,7 @@ def px4_params(hover_thrust: float, disarm_preflight_s: float) -> dict[str, Para
         "RTL_RETURN_ALT": Param(60.0, lo=0.0, hi=150.0),
         "RTL_DESCEND_ALT": Param(30.0, lo=2.0, hi=100.0),
         "BAT1_N_CELLS": Param(4, INT32, lo=1, hi=16),
+        "SYS_FAILURE_EN": Param(0, INT32, lo=0, hi=1),
     }
 
 

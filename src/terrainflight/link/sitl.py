@@ -12,7 +12,8 @@
   :class:`~terrainflight.sim.battery.Battery`;
 * commands, each answered by ``COMMAND_ACK``: arm/disarm, take-off, land,
   set mode (POSCTL, AUTO.LOITER/TAKEOFF/LAND/MISSION/RTL, OFFBOARD), RTL,
-  mission start, reposition (goto), request message, message interval;
+  mission start, reposition (goto), request message, message interval,
+  failure injection (``SYS_FAILURE_EN``, :mod:`~terrainflight.link.sitl_faults`);
   anything else ``UNSUPPORTED``; a parameter that is not finite or out of range
   ``DENIED`` (never an exception);
 * parameters: PX4's names for what is modelled (:mod:`~terrainflight.link.params`);
@@ -29,6 +30,7 @@
 The vehicle is put together from parts with one concern each:
 :class:`~terrainflight.link.sitl_endpoint.Endpoint` (links, guarded dispatch),
 :class:`~terrainflight.link.sitl_commands.CommandHandler` (COMMAND_LONG/INT),
+:class:`~terrainflight.link.sitl_faults.FailureInjection` (injected failures and their reports),
 :class:`~terrainflight.link.sitl_offboard.OffboardIntake` (offboard setpoints),
 :class:`~terrainflight.link.sitl_telemetry.Telemetry` (streams),
 :class:`~terrainflight.link.mission_protocol.MissionServer` and
@@ -83,6 +85,7 @@ from terrainflight.link.mission_protocol import MissionServer
 from terrainflight.link.params import Param, ParamServer, px4_params
 from terrainflight.link.sitl_commands import CommandHandler
 from terrainflight.link.sitl_endpoint import Endpoint
+from terrainflight.link.sitl_faults import FailureInjection
 from terrainflight.link.sitl_modes import DISARM_PREFLIGHT_S, FlightModes
 from terrainflight.link.sitl_offboard import OffboardIntake
 from terrainflight.link.sitl_telemetry import Telemetry
@@ -211,6 +214,7 @@ class SitlVehicle:
         self.endpoint = Endpoint(self, config.urls)
         self.telemetry = Telemetry(self, self.endpoint.links, config.link_mode)
         self.commands = CommandHandler(self)
+        self.failures = FailureInjection(self)
         self.missions = MissionServer(self.modes.mission_changed, self.modes.mission_set_current, self.event)
         self.param_server = ParamServer(self.params, self._apply_params, self.refuse)
 
@@ -292,6 +296,7 @@ class SitlVehicle:
                 sim.run_phase(self.modes.phase, Idle(dt))
                 self.battery.step(dt, self.sim.autopilot.thrust_sp, self.modes.is_armed)
                 self.modes.follow_autopilot()
+                self.failures.step()
                 if sim.finished:
                     end_reason = sim.reason
                     break
@@ -342,6 +347,7 @@ class SitlVehicle:
             "setpoints_received": self.setpoints.count,
             "offboard_rejections": self.modes.offboard_rejections,
             "offboard_losses": self.modes.offboard_losses,
+            "failures_injected": self.failures.injected,
             "refused": dict(self.refused),
             "mission_items_reached": self.modes.reached_log,
             "battery": dataclasses.asdict(self.battery.state),

@@ -3,7 +3,8 @@
 Commands as PX4's commander and navigator take them: arm/disarm, take-off,
 land, set mode (POSCTL, AUTO.LOITER/TAKEOFF/LAND/MISSION/RTL, OFFBOARD), RTL,
 mission start, set mission current, change speed, reposition (goto), request
-message, set/get message interval. Anything else is ``UNSUPPORTED``; a
+message, set/get message interval, inject failure
+(:class:`~terrainflight.link.sitl_faults.FailureInjection`). Anything else is ``UNSUPPORTED``; a
 parameter that is not finite or out of range is ``DENIED`` with a log line,
 never an exception.
 """
@@ -124,6 +125,8 @@ class CommandHandler:
         if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             v.telemetry.autopilot_version(link)
             return ok
+        if cmd == M.MAV_CMD_INJECT_FAILURE:
+            return v.failures.inject(p[0], p[1], p[2])
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(link, p[0], p[1])
         if cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:

@@ -7,7 +7,8 @@ not, the mode the heartbeat reports, the automatic mode being flown
 autopilot), offboard (attitude or position) with its lift-off from the ground,
 and the phase names of the truth log. Each step :meth:`FlightModes.drive`
 gives the autopilot this step's setpoints and :meth:`FlightModes.follow_autopilot`
-reacts to the autopilot's own mode changes (setpoint loss, landing).
+reacts to the autopilot's own mode changes (setpoint loss, a hold on a jumped
+position estimate, landing).
 
 Mode changes follow PX4's commander: OFFBOARD is accepted armed on the ground
 or in the air once the last setpoint is younger than ``COM_OF_LOSS_T`` (a
@@ -49,6 +50,9 @@ if TYPE_CHECKING:
 M = mavlink
 DISARM_PREFLIGHT_S = 10.0
 """Armed on the ground without a take-off this long: disarm (PX4 COM_DISARM_PRFLT) [s]."""
+FAULT_HOLD_REASON = "position estimate jumped"
+"""How the simulator's hold on a jumped position estimate starts its reason: it ends offboard and the
+automatic modes (the vehicle reports AUTO.LOITER)."""
 NAV_KINDS = {
     M.MAV_CMD_NAV_WAYPOINT: NavKind.WAYPOINT,
     M.MAV_CMD_NAV_TAKEOFF: NavKind.TAKEOFF,
@@ -432,6 +436,11 @@ class FlightModes:
                 if int(v.params["COM_OBL_RC_ACT"].value) == 4:
                     ap.land(v.t, v.sim.estimate)
                     mode = Mode.LAND.value
+            elif mode == Mode.HOLD.value and reason.startswith(FAULT_HOLD_REASON):
+                # the simulator's own reaction to a jumped estimate: the vehicle holds (AUTO.LOITER)
+                if self.auto is not None or self.offboard is not None:
+                    v.event(f"failsafe: AUTO.LOITER ({reason})")
+                self.end_auto()
             if mode == Mode.LANDED.value:
                 if self.offboard is not None:
                     self.ground_mode = OFFBOARD

@@ -4,15 +4,17 @@
 :class:`~terrainflight.link.streams.StreamSchedule` (PX4's defaults of the link
 mode, changed by ``MAV_CMD_SET_MESSAGE_INTERVAL``): ``HEARTBEAT`` (vehicle
 type of the airframe, autopilot PX4, PX4's packed ``custom_mode``),
-``SYS_STATUS`` and ``BATTERY_STATUS`` (from
-:class:`~terrainflight.sim.battery.Battery`), ``HOME_POSITION``,
+``SYS_STATUS`` (sensor health, with what an injected failure clears) and
+``BATTERY_STATUS`` (from :class:`~terrainflight.sim.battery.Battery`),
+``ESTIMATOR_STATUS`` (flags and test ratios, a GPS glitch when an injected
+GPS failure is rejected), ``HOME_POSITION``,
 ``EXTENDED_SYS_STATE``, ``ATTITUDE`` and ``ATTITUDE_QUATERNION``,
 ``GPS_RAW_INT`` (the truth plus the estimate's position noise),
 ``LOCAL_POSITION_NED``, ``ODOMETRY``, ``GLOBAL_POSITION_INT`` and
 ``MISSION_CURRENT`` (with ``MISSION_ITEM_REACHED`` repeated after a reach).
 Everything but GPS is the **estimate**, what PX4 would report, not the truth.
 On request it also sends ``AUTOPILOT_VERSION`` (a real version, UID and
-capabilities).
+capabilities); ``STATUSTEXT`` carries the failure detections.
 """
 
 from __future__ import annotations
@@ -121,12 +123,29 @@ class Telemetry:
             | M.MAV_SYS_STATUS_SENSOR_GPS
             | M.MAV_SYS_STATUS_PREARM_CHECK
             | M.MAV_SYS_STATUS_SENSOR_BATTERY
+            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            | M.MAV_SYS_STATUS_AHRS
         )
         b = self.v.battery.state
         link.mav.sys_status_send(
-            s, s, s, 100, round(b.voltage_v * 1000), min(round(b.current_a * 100), 32767),
+            s, s, s & ~self.v.failures.unhealthy(), 100, round(b.voltage_v * 1000), min(round(b.current_a * 100), 32767),
             round(b.remaining * 100), 0, 0, 0, 0, 0, 0,
         )  # fmt: skip
+
+    def estimator_status(self, link: Any, ms: int) -> None:
+        """``ESTIMATOR_STATUS``: solution flags, test ratios and accuracies of the estimate."""
+        f = self.v.failures
+        cfg = self.v.sim_config
+        link.mav.estimator_status_send(
+            ms * 1000, f.estimator_flags(), 0.1, f.position_test_ratio(), 0.1, 0.1, 0.0, 0.0,
+            max(cfg.position_noise_m, 0.01), max(cfg.position_noise_m, 0.01),
+        )  # fmt: skip
+
+    def statustext(self, severity: int, text: str) -> None:
+        """``STATUSTEXT`` on every link (and an event of the truth log)."""
+        self.v.event(f"STATUSTEXT: {text}")
+        for link in self.links:
+            link.mav.statustext_send(severity, text.encode()[:50])
 
     def battery_status(self, link: Any) -> None:
         """``BATTERY_STATUS``: cell voltages, current, charge drawn and remaining."""
@@ -229,6 +248,8 @@ class Telemetry:
             self.sys_status(link)
         elif name == "BATTERY_STATUS":
             self.battery_status(link)
+        elif name == "ESTIMATOR_STATUS":
+            self.estimator_status(link, ms)
         elif name == "HOME_POSITION":
             self.home(link)
         elif name == "MISSION_CURRENT":

@@ -2,7 +2,8 @@
 
 :class:`VehicleLink` keeps the latest of each message the bridge needs
 (heartbeat, local position, odometry, attitude, home, landed state, parameter
-values, command acknowledgements) with the wall-clock time it arrived, sends
+values, command acknowledgements, the health and estimator status) with the
+wall-clock time it arrived, queues the vehicle's ``STATUSTEXT`` lines, sends
 the companion's own heartbeat at 1 Hz, and runs commands with PX4's
 retransmission habit (a bounded number of tries, each waiting for the ACK).
 Everything here is bounded in time.
@@ -50,6 +51,8 @@ QUAT_NORM_TOL = 0.1
 """A quaternion whose norm differs from 1 by more than this is nonsense [-]."""
 PX4_MAIN_MODES = range(1, 11)
 """PX4's main modes, MANUAL (1) to TERMINATION (10) (``px4_custom_mode.h``)."""
+MAX_TEXTS = 100
+"""``STATUSTEXT`` lines kept until taken (later ones are dropped) [-]."""
 LANDED_STATES = range(M.MAV_LANDED_STATE_UNDEFINED, M.MAV_LANDED_STATE_LANDING + 1)
 
 
@@ -139,6 +142,8 @@ class VehicleLink:
         self.last: dict[str, Stamped] = {}
         self.acks: dict[int, Stamped] = {}
         self.params: dict[str, float] = {}
+        self.texts: list[tuple[int, str]] = []
+        """``STATUSTEXT`` (severity, text) received and not yet taken by :meth:`take_texts`."""
         self.target_system = 1
         self._hb_next = 0.0
 
@@ -197,7 +202,14 @@ class VehicleLink:
             return
         elif kind == "PARAM_VALUE":
             self.params[msg.param_id] = param_value_from_wire(msg.param_value, msg.param_type)
+        elif kind == "STATUSTEXT" and len(self.texts) < MAX_TEXTS:
+            self.texts.append((int(msg.severity), str(msg.text)))
         self.last[kind] = Stamped(msg, now)
+
+    def take_texts(self) -> list[tuple[int, str]]:
+        """The ``STATUSTEXT`` lines received since the last call."""
+        out, self.texts = self.texts, []
+        return out
 
     def age(self, kind: str) -> float:
         """Seconds since the last ``kind`` message arrived (inf if never)."""
@@ -288,6 +300,30 @@ class VehicleLink:
                     if ack.msg.result == M.MAV_RESULT_IN_PROGRESS:
                         end = time.monotonic() + wait_s
                         continue
+                    return int(ack.msg.result)
+        return None
+
+    def command_int(
+        self,
+        cmd: int,
+        frame: int,
+        p1_4: tuple[float, float, float, float],
+        lat: float,
+        lon: float,
+        alt: float,
+    ) -> int | None:
+        """Send COMMAND_INT ``cmd`` (latitude/longitude [deg] as degrees * 1e7, ``alt`` [m] in ``frame``)
+        up to three times until acknowledged; the result or None."""
+        for _ in range(3):
+            sent = time.monotonic()
+            self.conn.mav.command_int_send(
+                self.target_system, AUTOPILOT_COMPONENT, frame, cmd, 0, 0, *p1_4,
+                round(lat * 1e7), round(lon * 1e7), float(alt),
+            )  # fmt: skip
+            while time.monotonic() < sent + 1.0:
+                self.pump(0.02)
+                ack = self.acks.get(cmd)
+                if ack is not None and ack.wall >= sent and ack.msg.result != M.MAV_RESULT_IN_PROGRESS:
                     return int(ack.msg.result)
         return None
 

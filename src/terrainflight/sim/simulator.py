@@ -60,7 +60,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from terrainflight._util.rotations import euler_to_quat, quat_multiply, quat_to_euler
-from terrainflight.config import Mission, SimulationConfig
+from terrainflight.config import FaultsConfig, Mission, SimulationConfig
 from terrainflight.sim.autopilot import (
     Autopilot,
     AutopilotGains,
@@ -503,6 +503,21 @@ class Simulator:
         self._wind_table[:] = self._wind_base
         self.faults.apply_gust(self._wind_table)
         self._onsets = self.faults.onsets()
+
+    def inject_faults(self, faults: FaultsConfig) -> None:
+        """Replace the scheduled faults by ``faults`` while the simulation runs (a fault injected over
+        MAVLink), their times counting from the current origin (t = 0 unless rebased).
+
+        Faults that started before now are not logged again. A delay spike is limited to the
+        estimate history the simulator keeps (its construction-time ``estimate_delay_s`` and spike).
+        """
+        origin = 0.0 if self.faults is None else self.faults.origin_s
+        self.faults = FaultSchedule(faults, self.plant.layout.size - S.size, self.dt)
+        if self._wind_base is None:
+            self._wind_base = self._wind_table.copy()
+        self._jump_detector.limit_m = faults.gps_jump_hold_m
+        self.rebase_faults(origin)
+        self._onsets = [o for o in self._onsets if o[0] >= self.t - 1e-9]
 
     def _delayed(self, k: int) -> np.ndarray:
         """The state the estimate at step ``k`` is made from (the latency, and any spike, ago)."""
