@@ -183,8 +183,10 @@ def test_mavsdk_failure_plugin_is_disabled_until_sys_failure_en_then_stops_a_mot
         except FailureError as exc:
             refused = exc.result
         await param.set_param_int("SYS_FAILURE_EN", 1)
-        await asyncio.sleep(0.5)
-        accepted = await failure.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 1)
+        assert await param.get_param_int("SYS_FAILURE_EN") == 1
+        # the plugin reads SYS_FAILURE_EN when it is created (a later change set by this client
+        # does not reach the first one): a fresh one sees it enabled
+        accepted = await FailureAsync(system).inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 1)
         return refused, accepted
 
     try:
@@ -193,8 +195,9 @@ def test_mavsdk_failure_plugin_is_disabled_until_sys_failure_en_then_stops_a_mot
     finally:
         stop(sitl)
         client.close()
-    # MAVSDK reads SYS_FAILURE_EN first (an INT32 parameter) and does not send the command while it is 0
-    assert refused == FailureResult.DISABLED
+    # MAVSDK reads SYS_FAILURE_EN (an INT32 parameter) and does not send the command while it is 0
+    # (DISABLED); when that read has not come back yet it sends it and the vehicle refuses (DENIED)
+    assert refused in (FailureResult.DISABLED, FailureResult.DENIED)
     assert accepted == FailureResult.SUCCESS
     truth = read_json(tmp_path / "sitl" / "flight.json")
     assert [(i["unit"], i["type"], i["instance"]) for i in truth["sitl"]["failures_injected"]] == [
