@@ -235,7 +235,8 @@ def _fly_and_inject(
         client.until(lambda: _vehicle_t(client) >= t_off + INJECT_AFTER_OFFBOARD_S, 120, "the plan flown")
         t_inject = _vehicle_t(client)
         assert _inject(client, unit, kind, instance) == M.MAV_RESULT_ACCEPTED
-        assert bridge.wait(300) == 0, (tmp_path / "bridge.log").read_text()[-3000:]
+        # exit 1: the flight ended 'aborted' (the plan was not flown to its end), the vehicle safe
+        assert bridge.wait(300) == 1, (tmp_path / "bridge.log").read_text()[-3000:]
         assert sitl.wait(120) == 0
     finally:
         stop(bridge)
