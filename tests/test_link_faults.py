@@ -11,10 +11,18 @@ import asyncio
 import time
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
 
+from terrainflight.link.esc_messages import (
+    ESC_INFO_FIELDS,
+    ESC_STATUS_FIELDS,
+    crc_extra,
+    esc_info,
+    esc_status,
+)
 from terrainflight.link.fault_watch import FaultWatch
 from terrainflight.link.px4 import LOITER, MainMode, mavlink, param_value_to_wire
 from terrainflight.sim.log import FlightLog
@@ -58,17 +66,20 @@ def _health(client: Client) -> int:
     return int(s.onboard_control_sensors_health)  # type: ignore[attr-defined]
 
 
-class Texts(Client):
-    """The test client, keeping every STATUSTEXT."""
+class FaultClient(Client):
+    """The test client, keeping every STATUSTEXT and the latest ESC message of each batch."""
 
     def __init__(self, port: int) -> None:
         super().__init__(port)
         self.texts: list[str] = []
+        self.esc: dict[tuple[str, int], Any] = {}
 
-    def receive(self, kind: str, msg: object) -> None:
+    def receive(self, kind: str, msg: Any) -> None:
         super().receive(kind, msg)
         if kind == "STATUSTEXT":
-            self.texts.append(str(msg.text))  # type: ignore[attr-defined]
+            self.texts.append(str(msg.text))
+        elif kind in ("ESC_INFO", "ESC_STATUS"):
+            self.esc[(kind, int(msg.index))] = msg
 
 
 # --------------------------------------------------------------------------- #
@@ -79,10 +90,16 @@ def test_sitl_takes_inject_failure_as_px4_and_reports_motor_and_gps_faults(
 ) -> None:
     mission_path, _ = flat_files
     port = free_port()
-    client = Texts(port)
+    client = FaultClient(port)
     sitl = start_sitl(mission_path, tmp_path, [port], 120, ["--speed", "2"])
     try:
-        client.until(lambda: "SYS_STATUS" in client.msgs and "ESTIMATOR_STATUS" in client.msgs, 30, "status")
+        client.until(
+            lambda: all(
+                k in client.msgs for k in ("SYS_STATUS", "ESTIMATOR_STATUS", "ESC_INFO", "ESC_STATUS")
+            ),
+            30,
+            "status messages",
+        )
         present = int(client.msgs["SYS_STATUS"].onboard_control_sensors_present)  # type: ignore[attr-defined]
         assert present & M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS and present & M.MAV_SYS_STATUS_SENSOR_GPS
         assert _health(client) & M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
@@ -118,6 +135,12 @@ def test_sitl_takes_inject_failure_as_px4_and_reports_motor_and_gps_faults(
         assert _vehicle_t(client) - t_inject <= DETECT_WITHIN_S
         client.until(lambda: any(t.startswith("Motor failure detected") for t in client.texts), 3, "text")
         assert "Motor failure detected: motor 2" in client.texts
+        # its ESC went offline at the injection, its telemetry reads 0 (PX4's FailureInjector)
+        info, esc = client.esc[("ESC_INFO", 0)], client.esc[("ESC_STATUS", 0)]
+        assert info.count == 6 and info.info == 0b111101 and list(info.failure_flags) == [0] * 4
+        assert esc.rpm[1] == 0 and esc.voltage[1] == 0.0 and esc.current[1] == 0.0
+        assert min(esc.rpm[0], esc.rpm[2], esc.rpm[3]) > 1000 and esc.voltage[0] > 10.0
+        assert client.esc[("ESC_INFO", 4)].info == 0b111101
         # the hexacopter flies on five rotors, holding its height
         client.pump(3.0)
         assert client.mode == LOITER
@@ -273,18 +296,16 @@ def _check_response(bridge: dict, truth: dict, tmp_path: Path, t_inject: float, 
     assert float(np.nanmax(b["t_vehicle"][follow_or_handover])) <= detected[0]["t_vehicle"] + 0.05
 
 
-@pytest.mark.slow
 def test_bridge_climbs_holds_and_lands_when_a_motor_of_the_hexacopter_fails(
     flat_files: tuple[Path, Path], tmp_path: Path
 ) -> None:
     bridge, truth, t_inject = _fly_and_inject(
         flat_files, tmp_path, M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF, 3
     )
-    _check_response(bridge, truth, tmp_path, t_inject, {"motor"})
+    _check_response(bridge, truth, tmp_path, t_inject, {"motor", "esc"})
     assert any(e["detail"] == "mixer reallocated without rotor 2" for e in truth["events"])
 
 
-@pytest.mark.slow
 def test_bridge_climbs_holds_and_lands_on_a_gps_jump(flat_files: tuple[Path, Path], tmp_path: Path) -> None:
     bridge, truth, t_inject = _fly_and_inject(
         flat_files, tmp_path, M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_WRONG, 0
@@ -293,8 +314,50 @@ def test_bridge_climbs_holds_and_lands_on_a_gps_jump(flat_files: tuple[Path, Pat
 
 
 # --------------------------------------------------------------------------- #
-# the watch on messages a real PX4 sends and this pymavlink cannot decode (ESC_INFO)
+# the messages and the watch without a vehicle
 # --------------------------------------------------------------------------- #
+def test_esc_messages_have_mavgens_wire_format_and_crc(tmp_path: Path) -> None:
+    """ESC_INFO / ESC_STATUS as added to the dialect agree with what pymavlink's generator makes of
+    their common.xml definitions (CRC extra, wire length), and survive a pack/decode round trip."""
+    from pymavlink.generator import mavparse
+
+    fields = {"ESC_INFO": ESC_INFO_FIELDS, "ESC_STATUS": ESC_STATUS_FIELDS}
+    body = "".join(
+        f'<message id="{290 + k}" name="{name}"><description>-</description>'
+        + "".join(
+            f'<field type="{t}{f"[{n}]" if n else ""}" name="{f}">-</field>' for f, t, n in fields[name]
+        )
+        + "</message>"
+        for k, name in enumerate(fields)
+    )
+    xml = tmp_path / "esc.xml"
+    xml.write_text(f'<?xml version="1.0"?><mavlink><version>3</version><messages>{body}</messages></mavlink>')
+    parsed = {m.name: m for m in mavparse.MAVXML(str(xml), mavparse.PROTOCOL_2_0).message}
+    for name, f in fields.items():
+        cls = M.mavlink_map[parsed[name].id]
+        assert cls.crc_extra == parsed[name].crc_extra == crc_extra(name, f)
+        assert cls.unpacker.size == parsed[name].wire_length
+    assert (parsed["ESC_INFO"].crc_extra, parsed["ESC_STATUS"].crc_extra) == (251, 10)
+    mav = M.MAVLink(None, 1, 1)
+    back = mav.decode(bytearray(esc_info(M, 4, 1234, 7, 6, 0b101111, [0, 1, 0, 0]).pack(mav)))
+    assert (back.get_type(), back.index, back.count, back.info, back.failure_flags) == (
+        "ESC_INFO",
+        4,
+        6,
+        0b101111,
+        [0, 1, 0, 0],
+    )
+    back = mav.decode(
+        bytearray(esc_status(M, 0, 99, [1, -2, 3, 4], [16.0, 0.0, 16.5, 1.0], [1, 0, 2, 3]).pack(mav))
+    )
+    assert (back.get_type(), back.rpm, back.voltage, back.current) == (
+        "ESC_STATUS",
+        [1, -2, 3, 4],
+        [16.0, 0.0, 16.5, 1.0],
+        [1.0, 0.0, 2.0, 3.0],
+    )
+
+
 def test_fault_watch_reports_only_what_became_unhealthy_after_start() -> None:
     stamped = lambda msg: SimpleNamespace(msg=msg, wall=time.monotonic())  # noqa: E731
     bits = M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_AHRS

@@ -12,7 +12,8 @@
 Opening connections (:func:`connect`) also lives here: MAVLink 2 from the
 first packet with the ``common`` dialect on each link (pymavlink's process-wide
 dialect left alone), and a ``udpout`` socket bound to the loopback so that
-nothing listens on other interfaces.
+nothing listens on other interfaces. The dialect gets ``ESC_INFO`` and
+``ESC_STATUS`` where pymavlink lacks them (:mod:`~terrainflight.link.esc_messages`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from terrainflight.errors import InputError
+from terrainflight.link.esc_messages import register
+
+register(mavlink)  # ESC_INFO / ESC_STATUS, which this pymavlink's common module lacks
 
 # ``mavlink``: the MAVLink 2 ``common`` dialect module (message classes and enums), used by
 # every link this package opens, whatever pymavlink's process-wide dialect is.

@@ -21,7 +21,9 @@ a simulator does not implement):
 The simulator detects and handles the fault as in an in-process flight
 (:mod:`~terrainflight.sim.faults`): a hexarotor's mixer is reallocated without
 the rotor, a jumped estimate makes the autopilot hold. The SITL reports it as
-PX4 does: ``SYS_STATUS`` clears the health bit of ``MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS``
+PX4 does: a stopped motor's ESC goes offline at once in ``ESC_INFO.info`` and its
+``ESC_STATUS`` rpm, voltage and current read 0 (PX4's ``FailureInjector`` clears the
+blocked ESC's telemetry the same way), ``SYS_STATUS`` clears the health bit of ``MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS``
 once the rotor failure is detected and of ``MAV_SYS_STATUS_SENSOR_GPS`` while the
 GPS is rejected, ``ESTIMATOR_STATUS`` sets ``ESTIMATOR_GPS_GLITCH`` (and drops
 ``ESTIMATOR_POS_HORIZ_ABS``) while the GPS is rejected, and each detection is a
@@ -68,6 +70,9 @@ class FailureInjection:
         """The simulator's faults: the mission's, then with each injection."""
         self.injected: list[dict[str, float]] = []
         """Accepted injections: time [s], unit, type, instance."""
+        self.esc_offline = 0
+        """ESCs that stopped reporting, one bit per motor (PX4's FailureInjector blocks a motor's ESC
+        telemetry from the injection on)."""
         self._motor_reported = False
         self._gps_since: float | None = None
         """Since when the estimator rejects the GPS (an injected jump is on) [s]; None: it does not."""
@@ -89,6 +94,7 @@ class FailureInjection:
             if self.faults.rotor_time_s is not None:
                 return M.MAV_RESULT_UNSUPPORTED  # one rotor fault per flight in the simulator
             self._apply(rotor=i - 1, rotor_time_s=t, rotor_thrust_factor=0.0)
+            self.esc_offline |= 1 << (i - 1)
             detail = f"motor {i} off (rotor {i - 1})"
         elif u == M.FAILURE_UNIT_SENSOR_GPS and k == M.FAILURE_TYPE_WRONG and i in (0, 1):
             if self._gps_active(t):

@@ -7,7 +7,9 @@ type of the airframe, autopilot PX4, PX4's packed ``custom_mode``),
 ``SYS_STATUS`` (sensor health, with what an injected failure clears) and
 ``BATTERY_STATUS`` (from :class:`~terrainflight.sim.battery.Battery`),
 ``ESTIMATOR_STATUS`` (flags and test ratios, a GPS glitch when an injected
-GPS failure is rejected), ``HOME_POSITION``,
+GPS failure is rejected), ``ESC_INFO`` and ``ESC_STATUS`` (one ESC per rotor:
+online flags, rpm of the true rotor speed, the battery's voltage, the battery
+current shared by thrust), ``HOME_POSITION``,
 ``EXTENDED_SYS_STATE``, ``ATTITUDE`` and ``ATTITUDE_QUATERNION``,
 ``GPS_RAW_INT`` (the truth plus the estimate's position noise),
 ``LOCAL_POSITION_NED``, ``ODOMETRY``, ``GLOBAL_POSITION_INT`` and
@@ -25,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from terrainflight._util.rotations import quat_to_rotation
+from terrainflight.link.esc_messages import ESC_BATCH, esc_info, esc_status
 from terrainflight.link.frames import (
     enu_to_ned,
     euler_enu_flu_to_ned_frd,
@@ -72,6 +75,7 @@ class Telemetry:
         """The last mission item reached (-1: none since the mission changed)."""
         self._reached_repeats = 0
         self._gps_rng = np.random.default_rng(7)
+        self._esc_counter = 0
 
     def schedule(self, link: Any) -> StreamSchedule:
         """The stream schedule of one link."""
@@ -140,6 +144,30 @@ class Telemetry:
             ms * 1000, f.estimator_flags(), 0.1, f.position_test_ratio(), 0.1, 0.1, 0.0, 0.0,
             max(cfg.position_noise_m, 0.01), max(cfg.position_noise_m, 0.01),
         )  # fmt: skip
+
+    def escs(self, link: Any, name: str, ms: int) -> None:
+        """``ESC_INFO`` or ``ESC_STATUS``, one message per four ESCs (one ESC per rotor, in airframe order)."""
+        v = self.v
+        n = v.vehicle_params.airframe.rotor_count
+        off = v.failures.esc_offline
+        w = np.asarray(v.sim.state[-n:], float)  # the plant's rotor speeds [rad/s]
+        rpm = np.where([(off >> i) & 1 for i in range(n)], 0.0, w * 60.0 / (2.0 * math.pi))
+        share = rpm**2 / max(float(np.sum(rpm**2)), 1e-9)
+        b = v.battery.state
+        self._esc_counter += 1
+        for first in range(0, n, ESC_BATCH):
+            idx = range(first, first + ESC_BATCH)
+            if name == "ESC_INFO":
+                msg = esc_info(M, first, ms * 1000, self._esc_counter, n, ((1 << n) - 1) & ~off)
+            else:
+                on = [i < n and not (off >> i) & 1 for i in idx]
+                msg = esc_status(
+                    M, first, ms * 1000,
+                    [round(float(rpm[i])) if i < n else 0 for i in idx],
+                    [b.voltage_v if ok else 0.0 for ok in on],
+                    [float(b.current_a * share[i]) if ok else 0.0 for i, ok in zip(idx, on, strict=True)],
+                )  # fmt: skip
+            link.mav.send(msg)
 
     def statustext(self, severity: int, text: str) -> None:
         """``STATUSTEXT`` on every link (and an event of the truth log)."""
@@ -250,6 +278,8 @@ class Telemetry:
             self.battery_status(link)
         elif name == "ESTIMATOR_STATUS":
             self.estimator_status(link, ms)
+        elif name in ("ESC_INFO", "ESC_STATUS"):
+            self.escs(link, name, ms)
         elif name == "HOME_POSITION":
             self.home(link)
         elif name == "MISSION_CURRENT":

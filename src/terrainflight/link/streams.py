@@ -18,6 +18,8 @@ RATES_HZ: dict[str, dict[str, float]] = {
         "ATTITUDE": 100.0,
         "ATTITUDE_QUATERNION": 50.0,
         "BATTERY_STATUS": 0.5,
+        "ESC_INFO": 10.0,
+        "ESC_STATUS": 10.0,
         "ESTIMATOR_STATUS": 1.0,
         "EXTENDED_SYS_STATE": 5.0,
         "GLOBAL_POSITION_INT": 50.0,
@@ -32,6 +34,8 @@ RATES_HZ: dict[str, dict[str, float]] = {
     "normal": {
         "ATTITUDE": 15.0,
         "BATTERY_STATUS": 0.5,
+        "ESC_INFO": 1.0,
+        "ESC_STATUS": 1.0,
         "ESTIMATOR_STATUS": 0.5,
         "EXTENDED_SYS_STATE": 1.0,
         "GLOBAL_POSITION_INT": 5.0,
