@@ -371,8 +371,8 @@ def test_fault_watch_reports_only_what_became_unhealthy_after_start() -> None:
             )
         )
 
-    def esc_info(info: int, flags: list[int]) -> SimpleNamespace:
-        return stamped(SimpleNamespace(index=0, count=4, info=info, failure_flags=flags))
+    def esc_info(info: int, flags: list[int], index: int = 0) -> SimpleNamespace:
+        return stamped(SimpleNamespace(index=index, count=6, info=info, failure_flags=flags))
 
     watch = FaultWatch()
     last = {
@@ -382,17 +382,18 @@ def test_fault_watch_reports_only_what_became_unhealthy_after_start() -> None:
     assert watch.check(last, 1.0) is None  # before start: nothing
     watch.start(last)  # GPS unhealthy already (no fix yet): the vehicle's normal state
     assert watch.check(last, 1.0) is None
-    last["ESC_INFO"] = esc_info(0b1011, [0] * 4)
+    # the message of ESCs 5-6 also says ESC 3 is offline: `info` is the bitmask of all of them
+    last["ESC_INFO"] = esc_info(0b111011, [0] * 4, index=4)
     fault = watch.check(last, 2.0)
     assert fault is not None and (fault.kind, fault.detail, fault.t_vehicle) == (
         "esc",
         "ESC_INFO: ESC 3 offline",
         2.0,
     )
-    last["ESC_INFO"] = esc_info(0b1111, [0, ESC_FAILURE_OVER_CURRENT, 0, 0])
+    last["ESC_INFO"] = esc_info(0b111111, [0, ESC_FAILURE_OVER_CURRENT, 0, 0])
     fault = watch.check(last, 3.0)
     assert fault is not None and fault.detail == "ESC_INFO: ESC 2 failure flags 0x0001"
-    last["ESC_INFO"] = esc_info(0b1111, [0] * 4)
+    last["ESC_INFO"] = esc_info(0b111111, [0] * 4)
     last["SYS_STATUS"] = sys_status(
         bits & ~M.MAV_SYS_STATUS_SENSOR_GPS & ~M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     )

@@ -65,18 +65,13 @@ def _sys_status_bad(msg: Any) -> int:
 
 
 def _esc_bad(msg: Any) -> dict[int, str]:
-    """ESC index -> what is wrong, from one ``ESC_INFO`` (offline ESCs, failure flags)."""
-    out: dict[int, str] = {}
-    first = int(msg.index)
-    count = int(msg.count)
-    info = int(msg.info)
+    """ESC index -> what is wrong, from one ``ESC_INFO``: offline ESCs (``info`` is the online
+    bitmask of all of them, as PX4 fills it), failure flags of the ESCs of this message."""
+    first, count, info = int(msg.index), int(msg.count), int(msg.info)
+    out = {i: "offline" for i in range(min(count, 8)) if not info & (1 << i)}
     for j, flags in enumerate(msg.failure_flags):
         i = first + j
-        if i >= count:
-            break
-        if not info & (1 << i):
-            out[i] = "offline"
-        elif int(flags):
+        if i < count and int(flags) and i not in out:
             out[i] = f"failure flags 0x{int(flags):04x}"
     return out
 
