@@ -377,7 +377,7 @@ def test_fault_watch_reports_only_what_became_unhealthy_after_start() -> None:
     watch = FaultWatch()
     last = {
         "SYS_STATUS": sys_status(bits & ~M.MAV_SYS_STATUS_SENSOR_GPS),
-        "ESC_INFO": esc_info(0b1111, [0] * 4),
+        "ESC_INFO": esc_info(0b111111, [0] * 4),
     }
     assert watch.check(last, 1.0) is None  # before start: nothing
     watch.start(last)  # GPS unhealthy already (no fix yet): the vehicle's normal state
