@@ -339,6 +339,13 @@ class FaultMonitor:
         if self.schedule is not None:
             self._onsets = self.schedule.onsets()
 
+    def replace_schedule(self, schedule: FaultSchedule, jump_limit_m: float, t: float) -> None:
+        """Watch ``schedule`` from now on (faults injected at run time); onsets before ``t`` [s]
+        are not logged again, and a jump counts beyond ``jump_limit_m`` [m]."""
+        self.schedule = schedule
+        self._jump.limit_m = jump_limit_m
+        self._onsets = [o for o in schedule.onsets() if o[0] >= t - 1e-9]
+
     def check(
         self, t: float, est: StateEstimate, airborne: bool, note_mode_events: Callable[[], None]
     ) -> bool:
