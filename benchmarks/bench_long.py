@@ -197,8 +197,8 @@ def child(path: str, windows: str) -> None:
         warnings.simplefilter("ignore")
         plan = pl.solve(wp)
     total = time.perf_counter() - t0
-    att = plan.solver.get("attempts", [])
-    wins = plan.solver.get("windows", [])
+    att = plan.solver.attempts
+    wins = plan.solver.windows or ()
     # a window (or the one NLP) solved more than once
     twice = sum(w.get("solves", 1) > 1 for w in wins) if wins else int(len(att) > 1)
     print(
@@ -207,11 +207,11 @@ def child(path: str, windows: str) -> None:
                 "waypoints": len(wp),
                 "segments": len(wp) - 1,
                 "nodes": int(sum(plan.nodes_per_segment)),
-                "windows": len(plan.solver.get("windows", [])) or None,
+                "windows": len(plan.solver.windows or ()) or None,
                 "route_m": float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1))),
                 "plan_duration_s": float(plan.t[-1]),
                 "status": plan.status,
-                "cost": float(plan.cost["total"]),
+                "cost": float(plan.cost.total),
                 "load_s": t_load,
                 "build_s": float(sum(a["build_time_s"] for a in att)),
                 "solve_s": float(sum(a["solve_time_s"] for a in att)),
@@ -221,11 +221,13 @@ def child(path: str, windows: str) -> None:
                 "iterations": int(sum(a["iterations"] for a in att)),
                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "waypoint_error_max_m": float(np.max(plan.waypoint_errors_m)),
-                "dense_min_m": float(plan.agl["dense_min_m"]),
+                "dense_min_m": float(plan.agl.dense_min_m),
                 "solved_twice": twice,
-                "relaxed_h_plus_nodes": len((plan.solver.get("relaxed_h_plus") or {}).get("nodes", [])),
-                "h_plus_exceeded_nodes": (plan.soft_max_height or {}).get("nodes_exceeded", 0),
-                "diagnosis": (plan.diagnosis or {}).get("message"),
+                "relaxed_h_plus_nodes": len(plan.solver.relaxed_h_plus.nodes)
+                if plan.solver.relaxed_h_plus
+                else 0,
+                "h_plus_exceeded_nodes": plan.soft_max_height.nodes_exceeded if plan.soft_max_height else 0,
+                "diagnosis": plan.diagnosis.message if plan.diagnosis else None,
             }
         )
     )

@@ -72,9 +72,9 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
     cold_t, cold_cpu, cold_it, statuses = [], [], [], []
     for _ in range(solves):
         p = planner.solve(wp)
-        cold_t.append(p.solver["solve_time_s"])
-        cold_cpu.append(p.solver["solve_cpu_s"])
-        cold_it.append(p.solver["iterations"])
+        cold_t.append(p.solver.solve_time_s)
+        cold_cpu.append(p.solver.solve_cpu_s)
+        cold_it.append(p.solver.iterations)
         statuses.append(p.status)
     rng = np.random.default_rng(seed)
     warm_t, warm_cpu, warm_it = [], [], []
@@ -82,9 +82,9 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
     for _ in range(solves):
         moved = wp + np.vstack([[0.0, 0.0], rng.uniform(-0.2, 0.2, (wp.shape[0] - 1, 2))])
         p = planner.solve(moved, warm_start=prev if prev.ok else None)
-        warm_t.append(p.solver["solve_time_s"])
-        warm_cpu.append(p.solver["solve_cpu_s"])
-        warm_it.append(p.solver["iterations"])
+        warm_t.append(p.solver.solve_time_s)
+        warm_cpu.append(p.solver.solve_cpu_s)
+        warm_it.append(p.solver.iterations)
         statuses.append(p.status)
         prev = p
     cold = _stats(cold_t)
@@ -92,8 +92,8 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
         "scenario": name,
         "solver": solver,
         "nodes": int(sum(first.nodes_per_segment)),
-        "variables": first.solver["variables"],
-        "build_time_s": first.solver["build_time_s"],
+        "variables": first.solver.variables,
+        "build_time_s": first.solver.build_time_s,
         "first_solve_wall_s": first_wall,
         "cold_solve_s": cold,
         "cold_solve_cpu_s": _stats(cold_cpu),
@@ -101,7 +101,7 @@ def bench_scenario(name: str, solver: str, solves: int, seed: int = 0) -> dict:
         "warm_solve_s": _stats(warm_t),
         "warm_solve_cpu_s": _stats(warm_cpu),
         "warm_iterations_median": float(np.median(warm_it)),
-        "warm_build_time_s": p.solver.get("warm_build_time_s", 0.0),
+        "warm_build_time_s": p.solver.warm_build_time_s or 0.0,
         "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
         "duration_s": first.duration,
         "paper_mean_s": paper,
@@ -214,9 +214,9 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
         times, cpu, iters, ok = [], [], [], []
         for _ in range(solves):
             p = planner.solve(terrain.waypoints_local)
-            times.append(p.solver["solve_time_s"])
-            cpu.append(p.solver["solve_cpu_s"])
-            iters.append(p.solver["iterations"])
+            times.append(p.solver.solve_time_s)
+            cpu.append(p.solver.solve_cpu_s)
+            iters.append(p.solver.iterations)
             ok.append(p.ok)
         med = float(np.median(times))
         med_cpu = float(np.median(cpu))
@@ -225,7 +225,7 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
                 "solver": solver,
                 "segments": k,
                 "nodes": k * nodes,
-                "build_time_s": first.solver["build_time_s"],
+                "build_time_s": first.solver.build_time_s,
                 "solve_median_s": med,
                 "solve_per_segment_s": med / k,
                 "solve_cpu_median_s": med_cpu,
@@ -235,7 +235,7 @@ def bench_scaling(solver: str, sizes: list[int], nodes: int, solves: int) -> lis
             }
         )
         print(
-            f"  {solver:6s} {k:3d} segments {k * nodes:5d} nodes  build {first.solver['build_time_s']:6.2f} s  "
+            f"  {solver:6s} {k:3d} segments {k * nodes:5d} nodes  build {first.solver.build_time_s:6.2f} s  "
             f"solve {med:7.3f} s  per segment {1e3 * med / k:7.2f} ms  CPU per segment {1e3 * med_cpu / k:7.2f} ms  "
             f"it {np.median(iters):5.0f}  "
             f"{'ok' if all(ok) else 'FAILED'}",

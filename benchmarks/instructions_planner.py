@@ -62,10 +62,10 @@ def child(solver: str, case: str) -> None:
         "RESULT "
         + json.dumps(
             {
-                "iterations": plan.solver["iterations"],
+                "iterations": plan.solver.iterations,
                 "status": plan.status,
                 "nodes": int(sum(plan.nodes_per_segment)),
-                "cost": plan.cost["total"],
+                "cost": plan.cost.total,
             }
         ),
         flush=True,

@@ -162,7 +162,7 @@ def test_uncertainty_applied_when_planning() -> None:
     plan = plan_mission(mission_from_dict({**TINY, "terrain": {**TINY["terrain"], "uncertainty_m": 1.0}}))
     assert plan.ok
     assert plan.altitude["min_m"] == pytest.approx(3.5)
-    assert plan.agl["min_m"] >= 3.5 - 0.05
+    assert plan.agl.min_m >= 3.5 - 0.05
 
 
 def test_mismatch_parameters() -> None:

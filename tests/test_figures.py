@@ -114,7 +114,7 @@ def test_scenario_1_plan_figures(dem_dir: Path) -> None:
     assert_figure(ground.max(), 3.02, 0.01, "highest height above the ground below at the nodes [m]")
     assert_figure(clear.min(), 2.62, 0.01, "lowest height above the clearance surface at the nodes [m]")
     assert_figure(clear.max(), 2.97, 0.01, "highest height above the clearance surface at the nodes [m]")
-    assert_figure(plan.agl["dense_min_m"], 2.62, 0.01, "dense re-check [m]")
+    assert_figure(plan.agl.dense_min_m, 2.62, 0.01, "dense re-check [m]")
 
 
 @pytest.mark.parametrize(("name", "duration_s"), [("wall_low_ktf", 32.0), ("wall_high_ktf", 45.0)])
@@ -123,10 +123,10 @@ def test_wall_plan_figures(name: str, duration_s: float) -> None:
     assert plan.status == "optimal"
     assert_figure(plan.duration, duration_s, 1.0, f"{name} flight time [s]")
     if name == "wall_high_ktf":
-        assert_figure(plan.agl["min_m"], 2.95, 0.01, "lowest height above the wall's terrain [m]")
-        assert_figure(plan.agl["max_m"], 3.06, 0.01, "highest height above the wall's terrain [m]")
+        assert_figure(plan.agl.min_m, 2.95, 0.01, "lowest height above the wall's terrain [m]")
+        assert_figure(plan.agl.max_m, 3.06, 0.01, "highest height above the wall's terrain [m]")
     else:  # arcs over the wall: far above 3 m on top of it, never below h- = 2.5 m
-        assert plan.agl["min_m"] >= 2.5 - 1e-6 and plan.agl["max_m"] > 6.0
+        assert plan.agl.min_m >= 2.5 - 1e-6 and plan.agl.max_m > 6.0
 
 
 # --------------------------------------------------------------------------- #

@@ -41,8 +41,8 @@ def test_rows_left_out_where_h_plus_cannot_bind_give_the_same_plan(
     assert lean.ok
     dropped = lean.iterate.shape.no_max
     assert len(dropped) > 0.5 * sum(lean.nodes_per_segment)  # most nodes: a 1 m window, gentle hills
-    assert len(lean.solver["attempts"]) == 1  # h+ held at every node without its row: no re-solve
-    kinds = lean.solver["constraints"]
+    assert len(lean.solver.attempts) == 1  # h+ held at every node without its row: no re-solve
+    kinds = lean.solver.constraints
     # the same NLP with every row
     full_pl, _ = _planner(_hills(3.5, solver))
     monkeypatch.setattr(
@@ -50,8 +50,8 @@ def test_rows_left_out_where_h_plus_cannot_bind_give_the_same_plan(
     )
     full = full_pl.solve(wp)
     assert full.ok and full.iterate.shape.no_max == ()
-    assert full.solver["constraints"] == kinds + len(dropped)
-    assert lean.solver["iterations"] == full.solver["iterations"]
+    assert full.solver.constraints == kinds + len(dropped)
+    assert lean.solver.iterations == full.solver.iterations
     np.testing.assert_allclose(lean.x, full.x, atol=1e-6)
     np.testing.assert_allclose(lean.t, full.t, atol=1e-6)
     # and h+ holds above the ground below at every node, dropped row or not

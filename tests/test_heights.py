@@ -80,7 +80,7 @@ def test_steep_slope_holds_h_plus_above_the_ground_and_h_minus_above_clearance(
     rms = float(np.sqrt(np.mean((above_ground - 3.0) ** 2)))
     floor = max(0.0, lift - 0.5 + FOLLOW_MARGIN_M)
     assert rms <= floor + 0.03
-    assert plan.agl["ground_rms_error_m"] == pytest.approx(rms, abs=1e-9)
+    assert plan.agl.ground_rms_error_m == pytest.approx(rms, abs=1e-9)
     if solver == "ipopt":
         # the old semantics: the same planner on a terrain whose "ground" is the clearance surface
         old_terrain = dataclasses.replace(terrain, surface=terrain.clearance)
@@ -108,20 +108,20 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
         plan = plan_mission(mission, terrain)
     assert plan.ok
     # one solve, with h+ relaxed before it (no hard solve that fails first)
-    assert [a["soft"] for a in plan.solver["attempts"]] == [True]
-    relaxed = plan.solver["relaxed_h_plus"]
-    assert relaxed["mode"] == "auto" and relaxed["segments"] == [1]
+    assert [a["soft"] for a in plan.solver.attempts] == [True]
+    relaxed = plan.solver.relaxed_h_plus
+    assert relaxed is not None and relaxed.mode == "auto" and relaxed.segments == (1,)
     msg = str(next(w.message for w in record if issubclass(w.category, SoftMaxHeightWarning)))
     s = plan.soft_max_height
     assert s is not None
     # exactly there: every node above h+ was relaxed, and the relaxed nodes are a few beside the
     # wall, not the whole mission
-    assert set(s["exceeded_nodes"]) <= set(relaxed["nodes"])
-    assert len(relaxed["nodes"]) < 0.5 * sum(plan.nodes_per_segment)
-    near = np.abs(plan.x[relaxed["nodes"], 0])
+    assert set(s.exceeded_nodes) <= set(relaxed.nodes)
+    assert len(relaxed.nodes) < 0.5 * sum(plan.nodes_per_segment)
+    near = np.abs(plan.x[list(relaxed.nodes), 0])
     assert near.max() < 0.45 + 0.9 + 5.0
-    assert f"h+ relaxed before solving at {len(relaxed['nodes'])} nodes of segment(s) 1" in msg
-    node = s["worst_node"]
+    assert f"h+ relaxed before solving at {len(relaxed.nodes)} nodes of segment(s) 1" in msg
+    node = s.worst_node
     x, y = plan.x[node, :2]
     # the warning names the node, its segment, x, y and t, and that the window is empty there
     assert f"at node {node} of segment 1 (waypoint 0 -> 1)" in msg
@@ -133,17 +133,17 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     # ... h- above the clearance surface lies above h+ above the ground below
     gap = float(terrain.clearance_height(x, y)) + 2.5 - (float(terrain.height(x, y)) + 3.5)
     assert gap > 1.0
-    assert s["worst_window_gap_m"] == pytest.approx(gap, abs=1e-9)
+    assert s.worst_window_gap_m == pytest.approx(gap, abs=1e-9)
     assert f"{gap:.2f} m above h+" in msg
     above_ground, above_clear = _heights(plan, terrain)
     assert above_clear.min() >= 2.5 - TOL  # h- stays hard
-    assert np.max(above_ground - 3.5) == pytest.approx(s["max_excess_m"], abs=1e-6)
+    assert np.max(above_ground - 3.5) == pytest.approx(s.max_excess_m, abs=1e-6)
     # every node where h+ was relaxed has an empty window or lies on the climb to one
-    assert s["nodes_exceeded"] >= 1 and s["empty_window_nodes"] >= 1
+    assert s.nodes_exceeded >= 1 and s.empty_window_nodes >= 1
     # the h+ excess is paid per second, not per node: no crossing of the empty window in a few
     # long steps whose path cuts the footprint's rim between the nodes (the dense raw-DEM check
     # holds h- - 0.1 m; a penalty per node stretched this plan to 200 s and 2.17 m)
-    assert plan.agl["dense_min_m"] >= 2.5 - 0.1
+    assert plan.agl.dense_min_m >= 2.5 - 0.1
     assert not any(w.startswith("between nodes") for w in plan.warnings)
     assert plan.duration < 0.6 * 200.0
     # the NumPy cost terms (what a windowed plan reports) price the excess as the NLP does
@@ -151,8 +151,8 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     terms = planner.assessment.cost_terms(
         plan.t, plan.x, plan.u, plan.nodes_per_segment, planner.headings(plan.waypoints), True
     )
-    assert terms["soft_max_height"] == pytest.approx(plan.cost["soft_max_height"], rel=1e-6)
-    assert terms["total"] == pytest.approx(plan.cost["total"], rel=1e-6)
+    assert terms["soft_max_height"] == pytest.approx(plan.cost.soft_max_height, rel=1e-6)
+    assert terms["total"] == pytest.approx(plan.cost.total, rel=1e-6)
 
 
 def _short_slope_mission() -> dict:
@@ -256,8 +256,8 @@ def test_windowed_plan_carries_the_height_semantics() -> None:
         terrain = flight_terrain(mission)
         plans[mode] = plan_mission(mission, terrain)
     full, win = plans["never"], plans["always"]
-    assert full.ok and win.ok and len(win.solver["windows"]) >= 2
-    assert abs(win.cost["total"] - full.cost["total"]) <= 0.01 * full.cost["total"]
+    assert full.ok and win.ok and len(win.solver.windows) >= 2
+    assert abs(win.cost.total - full.cost.total) <= 0.01 * full.cost.total
     for plan in (full, win):
         above_ground, above_clear = _heights(plan, terrain)
         assert above_clear.min() >= 2.5 - TOL
@@ -269,4 +269,4 @@ def test_windowed_plan_carries_the_height_semantics() -> None:
         full.t, full.x, full.u, full.nodes_per_segment, planner.headings(full.waypoints), False
     )
     for k in ("terrain", "time", "accel", "yaw", "total"):
-        assert terms[k] == pytest.approx(full.cost[k], rel=1e-9, abs=1e-12), k
+        assert terms[k] == pytest.approx(getattr(full.cost, k), rel=1e-9, abs=1e-12), k

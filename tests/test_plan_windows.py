@@ -53,7 +53,7 @@ def test_window_overlap_warm_start_takes_fewer_iterations(windowed: tuple[Trajec
     _, plans = windowed
     warm, cold = plans[True], plans[False]
     assert warm.ok and cold.ok
-    ww, wc = warm.solver["windows"], cold.solver["windows"]
+    ww, wc = warm.solver.windows, cold.solver.windows
     assert len(ww) == len(wc) >= 3
     assert ww[0]["start"] == wc[0]["start"] == "guess"  # the first window has no predecessor
     assert all(w["start"] == "previous window's overlap" for w in ww[1:])
@@ -61,11 +61,11 @@ def test_window_overlap_warm_start_takes_fewer_iterations(windowed: tuple[Trajec
     # window 2 from window 1's overlap: fewer iterations than from the straight line, and the
     # windows together too
     assert ww[1]["iterations"] < wc[1]["iterations"]
-    assert warm.solver["iterations"] < cold.solver["iterations"]
+    assert warm.solver.iterations < cold.solver.iterations
     # the same plan, to the solver's tolerance
     assert warm.x.shape == cold.x.shape
     assert np.max(np.abs(warm.x[:, :3] - cold.x[:, :3])) < 0.05
-    assert warm.cost["total"] == pytest.approx(cold.cost["total"], rel=1e-3)
+    assert warm.cost.total == pytest.approx(cold.cost.total, rel=1e-3)
 
 
 def test_every_window_is_solved_once_and_plan_json_says_so(windowed: tuple[TrajectoryPlanner, dict]) -> None:

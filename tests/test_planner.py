@@ -126,7 +126,7 @@ def test_flat_terrain_gives_constant_height() -> None:
     assert plan.ok
     z = plan.x[:, S.idx("z")]
     np.testing.assert_allclose(z, 12.0 + 3.0, atol=1e-4)
-    assert plan.agl["rms_error_m"] < 1e-4
+    assert plan.agl.rms_error_m < 1e-4
 
 
 def test_waypoints_window_and_bounds_on_hills(hills_plan: Plan) -> None:
@@ -150,9 +150,9 @@ def test_waypoints_window_and_bounds_on_hills(hills_plan: Plan) -> None:
 
 def test_costs_by_term_add_up(hills_plan: Plan) -> None:
     c = hills_plan.cost
-    parts = c["terrain"] + c["time"] + c["accel"] + c["yaw"] + c["soft_max_height"]
-    assert math.isclose(parts, c["total"], rel_tol=1e-12)
-    assert math.isclose(c["time"], hills_plan.duration * 1.0, rel_tol=1e-9)  # k_time = 1
+    parts = c.terrain + c.time + c.accel + c.yaw + c.soft_max_height
+    assert math.isclose(parts, c.total, rel_tol=1e-12)
+    assert math.isclose(c.time, hills_plan.duration * 1.0, rel_tol=1e-9)  # k_time = 1
 
 
 def test_sample_is_consistent_with_nodes(hills_plan: Plan) -> None:
@@ -235,19 +235,19 @@ def test_warm_start_and_fatrop_agree_with_ipopt(hills_plan: Plan) -> None:
     )
     p_f = fat.solve(wp)
     assert p_f.ok
-    assert p_f.cost["total"] == pytest.approx(hills_plan.cost["total"], rel=1e-3)
+    assert p_f.cost.total == pytest.approx(hills_plan.cost.total, rel=1e-3)
     assert p_f.duration == pytest.approx(hills_plan.duration, rel=1e-3)
     w_f = fat.solve(wp, warm_start=p_f)  # fatrop re-solves from the plan with its cold settings
-    assert w_f.ok and w_f.solver["iterations"] < p_f.solver["iterations"]
-    assert w_f.cost["total"] == pytest.approx(p_f.cost["total"], rel=1e-6)
+    assert w_f.ok and w_f.solver.iterations < p_f.solver.iterations
+    assert w_f.cost.total == pytest.approx(p_f.cost.total, rel=1e-6)
     ip = TrajectoryPlanner(terrain, FRIENDS_HEXACOPTER, m.altitude, m.planner)
     cold = ip.solve(wp)
     warm = ip.solve(wp, warm_start=cold)
-    assert warm.ok and warm.solver["iterations"] <= cold.solver["iterations"]
-    assert warm.cost["total"] == pytest.approx(cold.cost["total"], rel=1e-6)
-    assert warm.solver["warm_start"] == "primal-dual"
+    assert warm.ok and warm.solver.iterations <= cold.solver.iterations
+    assert warm.cost.total == pytest.approx(cold.cost.total, rel=1e-6)
+    assert warm.solver.warm_start == "primal-dual"
     again = ip.solve(wp)
-    assert again.solver["build_time_s"] == cold.solver["build_time_s"]  # the NLP was built once
+    assert again.solver.build_time_s == cold.solver.build_time_s  # the NLP was built once
     np.testing.assert_allclose(again.x, cold.x, atol=1e-9)  # same cold solve, same answer
 
 
@@ -272,8 +272,8 @@ def test_plan_iterate_round_trips_through_json_and_warm_starts(hills_plan: Plan)
     start = copy.copy(hills_plan)
     start.iterate = back
     warm = ip.solve(terrain.waypoints_local, warm_start=start)
-    assert warm.ok and warm.solver["warm_start"] == "primal-dual"
-    assert warm.cost["total"] == pytest.approx(hills_plan.cost["total"], rel=1e-6)
+    assert warm.ok and warm.solver.warm_start == "primal-dual"
+    assert warm.cost.total == pytest.approx(hills_plan.cost.total, rel=1e-6)
 
 
 def test_auto_nodes_follow_segment_length() -> None:
@@ -308,7 +308,7 @@ def test_scenario1_real_dem(dem_dir: Path) -> None:
     assert np.all(plan.waypoint_errors_m <= 0.5 + TOL)
     agl = plan.x[1:, S.idx("z")] - plan.clearance_z[1:]
     assert agl.min() >= 2.5 - TOL and agl.max() <= 3.5 + TOL
-    assert plan.agl["dense_min_m"] >= 2.5 - 0.1
+    assert plan.agl.dense_min_m >= 2.5 - 0.1
     assert np.ptp(plan.terrain_z) > 5.0  # real relief under the path
     assert plan.crs is not None and plan.crs.startswith("EPSG:")
     assert plan.origin["lon"] == pytest.approx(-79.12, abs=0.05)
@@ -326,13 +326,13 @@ def test_wall_high_ktf_keeps_height_and_takes_longer(wall_plans: tuple[Plan, Pla
     low, high = wall_plans
     assert low.ok and high.ok
     for p in (low, high):
-        assert p.agl["min_m"] >= 2.5 - TOL
-        assert p.agl["dense_min_m"] >= 2.5 - 0.1
+        assert p.agl.min_m >= 2.5 - TOL
+        assert p.agl.dense_min_m >= 2.5 - 0.1
         _check_bounds(p)
     assert high.duration > low.duration + 5.0
     # height above ground stays near h_des with high k_TF; the low one arcs far above it
-    assert high.agl["rms_error_m"] < 0.1 < 1.0 < low.agl["rms_error_m"]
-    assert high.agl["max_m"] < low.agl["max_m"] - 2.0
+    assert high.agl.rms_error_m < 0.1 < 1.0 < low.agl.rms_error_m
+    assert high.agl.max_m < low.agl.max_m - 2.0
     # the climb is nearly vertical: the vehicle gains 7 m within ~2 m horizontally of the wall
     x, z = high.x[:, S.idx("x")], high.x[:, S.idx("z")]
     rising = (z > 3.5) & (z < 9.5) & (x < 0)
@@ -345,8 +345,8 @@ def test_wall_footprint_keeps_horizontal_clearance() -> None:
     plan = plan_mission(mission_from_dict(d))
     assert plan.ok
     r = 0.6
-    assert plan.agl["footprint_radius_m"] == pytest.approx(r)
-    assert plan.agl["dense_min_m"] >= 2.5 - 0.1
+    assert plan.agl.footprint_radius_m == pytest.approx(r)
+    assert plan.agl.dense_min_m >= 2.5 - 0.1
     # dense path: no point within r horizontally of the wall (|x| <= 0.45) is below 7 m + h-
     ts = np.linspace(0, plan.duration, 20_000)
     xs, _ = plan.sample_many(ts)
@@ -364,28 +364,28 @@ def test_infeasible_max_height_fails_once_and_always_soft_relaxes_it(solver: str
     d = _wall(altitude__max_m=3.5, planner__nodes_per_segment=34, planner__solver=solver)
     hard = plan_mission(mission_from_dict(d))
     assert not hard.ok
-    tries = hard.solver["attempts"]
+    tries = hard.solver.attempts
     assert [t["soft"] for t in tries] == [False]
     assert "Succe" not in tries[0]["return_status"] and "SUCCESS" not in tries[0]["return_status"]
-    assert hard.solver["relaxed_h_plus"]["nodes"] == []
+    assert hard.solver.relaxed_h_plus is not None and hard.solver.relaxed_h_plus.nodes == ()
     assert hard.diagnosis is not None
-    if hard.diagnosis["constraint"] in ("height_window", "height_max"):
-        assert "planner.soft_max_height: always" in hard.diagnosis["message"]
+    if hard.diagnosis.constraint in ("height_window", "height_max"):
+        assert "planner.soft_max_height: always" in hard.diagnosis.message
     # 'always' relaxes h+ at every node: the arc, in one solve
     d["planner"]["soft_max_height"] = "always"
     with pytest.warns(SoftMaxHeightWarning, match="could not be held"):
         plan = plan_mission(mission_from_dict(d))
     assert plan.ok
-    assert [t["soft"] for t in plan.solver["attempts"]] == [True]
+    assert [t["soft"] for t in plan.solver.attempts] == [True]
     s = plan.soft_max_height
-    assert s is not None and s["max_excess_m"] > 0.5
-    assert abs(s["worst_at"][0]) < 5.0  # exceeded at the wall
+    assert s is not None and s.max_excess_m > 0.5
+    assert abs(s.worst_at[0]) < 5.0  # exceeded at the wall
     agl = plan.x[1:, S.idx("z")] - plan.clearance_z[1:]
     assert agl.min() >= 2.5 - TOL  # h- stays hard
-    assert np.max(agl - 3.5) == pytest.approx(s["max_excess_m"], abs=1e-6)
+    assert np.max(agl - 3.5) == pytest.approx(s.max_excess_m, abs=1e-6)
     assert any(w.startswith("h+ = 3.5 m could not be held") for w in plan.warnings)
     # so few nodes cut the wall's corners between nodes: the dense re-check says so
-    assert plan.agl["dense_min_m"] < 2.4
+    assert plan.agl.dense_min_m < 2.4
     assert any("between nodes" in w for w in plan.warnings)
 
 
@@ -757,4 +757,4 @@ def test_warm_start_with_a_progress_callback() -> None:
     warm = planner.solve(terrain.waypoints_local, warm_start=cold)
     assert cold.ok and warm.ok
     assert n_cold > 0
-    assert warm.cost["total"] == pytest.approx(cold.cost["total"], rel=1e-6)
+    assert warm.cost.total == pytest.approx(cold.cost.total, rel=1e-6)

@@ -231,13 +231,13 @@ def test_windowed_plan_matches_full_plan_and_keeps_every_guarantee():
     full = plan_mission(_zigzag_mission("never"))
     win = plan_mission(_zigzag_mission("always"))
     assert full.ok and win.ok
-    assert len(win.solver["windows"]) == 4  # segments 0-3, 2-5, 4-7, 6-8
+    assert len(win.solver.windows) == 4  # segments 0-3, 2-5, 4-7, 6-8
     # cost within 1 % of the full problem's (the NumPy cost of a full plan is its NLP cost)
-    assert abs(win.cost["total"] - full.cost["total"]) <= 0.01 * full.cost["total"]
+    assert abs(win.cost.total - full.cost.total) <= 0.01 * full.cost.total
     nodes = tuple(full.nodes_per_segment)
     pl_cost = win.cost
     assert win.x.shape == full.x.shape and tuple(win.nodes_per_segment) == nodes
-    assert pl_cost["time"] == pytest.approx(win.t[-1], rel=1e-9)
+    assert pl_cost.time == pytest.approx(win.t[-1], rel=1e-9)
     # the dynamics (Eq. 9) hold at every node, joins included: the state is continuous there
     f = planner_model(FRIENDS_HEXACOPTER)
     dt = np.diff(win.t)
@@ -249,7 +249,7 @@ def test_windowed_plan_matches_full_plan_and_keeps_every_guarantee():
     assert agl.min() >= 2.5 - 1e-5 and agl.max() <= 3.5 + 1e-5
     assert np.all(win.waypoint_errors_m <= 0.5 + 1e-5)
     assert np.abs(win.x[-1, S.sl("v")]).max() <= 0.05 + 1e-5
-    assert math.isfinite(win.agl["dense_min_m"])
+    assert math.isfinite(win.agl.dense_min_m)
 
 
 def test_cost_terms_in_numpy_equal_the_nlp_terms():
@@ -263,7 +263,7 @@ def test_cost_terms_in_numpy_equal_the_nlp_terms():
     plan = pl.solve(wp)
     terms = pl.assessment.cost_terms(plan.t, plan.x, plan.u, plan.nodes_per_segment, pl.headings(wp), False)
     for k in ("terrain", "time", "accel", "yaw", "total"):
-        assert terms[k] == pytest.approx(plan.cost[k], rel=1e-9, abs=1e-12), k
+        assert terms[k] == pytest.approx(getattr(plan.cost, k), rel=1e-9, abs=1e-12), k
 
 
 def test_endurance_warning_in_check_and_plan(tmp_path):
@@ -319,11 +319,11 @@ def test_windowed_20_waypoint_survey_within_one_percent_of_full(dem_dir, tmp_pat
         assert len(m.waypoints.points) == 20
         plans[mode] = plan_mission(m)
     full, win = plans["never"], plans["always"]
-    assert full.ok and win.ok and len(win.solver["windows"]) >= 3
-    assert abs(win.cost["total"] - full.cost["total"]) <= 0.01 * full.cost["total"]
+    assert full.ok and win.ok and len(win.solver.windows) >= 3
+    assert abs(win.cost.total - full.cost.total) <= 0.01 * full.cost.total
     assert np.all(win.waypoint_errors_m <= 0.5 + 1e-5)
-    assert win.agl["min_m"] >= 2.5 - 1e-5 and win.agl["max_m"] <= 3.5 + 1e-5
-    assert win.agl["dense_min_m"] == pytest.approx(full.agl["dense_min_m"], abs=0.05)
+    assert win.agl.min_m >= 2.5 - 1e-5 and win.agl.max_m <= 3.5 + 1e-5
+    assert win.agl.dense_min_m == pytest.approx(full.agl.dense_min_m, abs=0.05)
 
 
 def test_plan_reports_height_above_the_ground_below_and_above_clearance():
@@ -348,9 +348,9 @@ def test_plan_reports_height_above_the_ground_below_and_above_clearance():
     z = plan.x[1:, S.idx("z")]
     above_ground = z - plan.terrain_z[1:]
     above_clear = z - plan.clearance_z[1:]
-    assert plan.agl["ground_min_m"] == pytest.approx(above_ground.min(), abs=1e-9)
-    assert plan.agl["ground_max_m"] == pytest.approx(above_ground.max(), abs=1e-9)
-    assert plan.agl["min_m"] == pytest.approx(above_clear.min(), abs=1e-9)
+    assert plan.agl.ground_min_m == pytest.approx(above_ground.min(), abs=1e-9)
+    assert plan.agl.ground_max_m == pytest.approx(above_ground.max(), abs=1e-9)
+    assert plan.agl.min_m == pytest.approx(above_clear.min(), abs=1e-9)
     # a 30 deg slope lifts the footprint's clearance 0.9 m x tan 30 deg ~ 0.5 m above the ground below
     assert np.median(above_ground - above_clear) > 0.3
     assert above_clear.min() >= 2.5 - 1e-5

@@ -149,18 +149,18 @@ def plan(
         s = result.solver
         typer.echo(
             f"plan {result.status}: {result.duration:.1f} s over {len(result.nodes_per_segment)} segment(s), "
-            f"{s['name']} {s['iterations']} iterations, build {s['build_time_s']:.2f} s, "
-            f"solve {s['solve_time_s']:.3f} s"
+            f"{s.name} {s.iterations} iterations, build {s.build_time_s:.2f} s, "
+            f"solve {s.solve_time_s:.3f} s"
         )
         a = result.agl
         ground = (
-            f"above the ground below {a['ground_min_m']:.2f} .. {a['ground_max_m']:.2f} m, "
-            if "ground_min_m" in a
+            f"above the ground below {a.ground_min_m:.2f} .. {a.ground_max_m:.2f} m, "
+            if a.ground_min_m is not None
             else ""
         )
         typer.echo(
-            f"  height {ground}above {a['surface']} {a['min_m']:.2f} .. {a['max_m']:.2f} m, "
-            f"dense minimum {a['dense_min_m']:.2f} m; waypoint errors "
+            f"  height {ground}above {a.surface} {a.min_m:.2f} .. {a.max_m:.2f} m, "
+            f"dense minimum {a.dense_min_m:.2f} m; waypoint errors "
             + ", ".join(f"{e:.2f}" for e in result.waypoint_errors_m)
             + " m"
         )
@@ -223,7 +223,7 @@ def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None
     table = Table(title=f"flight {s['exit_status']}: {s.get('reason', '')}", show_header=False)
     plan = result.plan
     rows = [
-        ("plan", f"{plan.status}, {plan.duration:.1f} s, solve {plan.solver['solve_time_s']:.3f} s"),
+        ("plan", f"{plan.status}, {plan.duration:.1f} s, solve {plan.solver.solve_time_s:.3f} s"),
         ("tracking RMS / max", f"{fmt(s['tracking']['rms_m'], 'm')} / {fmt(s['tracking']['max_m'], 'm')}"),
         (
             "height above the ground below min / max",

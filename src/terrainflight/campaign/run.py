@@ -102,7 +102,7 @@ def plan_task(mission: dict[str, Any]) -> dict[str, Any]:
         }
     error = None
     if not plan.ok:
-        error = f"plan {plan.status}: {(plan.diagnosis or {}).get('message', '')}".strip()
+        error = f"plan {plan.status}: {plan.diagnosis.message if plan.diagnosis else ''}".strip()
     with tempfile.TemporaryDirectory(prefix="terrainflight-plan-") as tmp:
         plan.terrain = None  # the files the flight needs; terrain.npz is not one of them
         write_plan(plan, tmp)

@@ -30,10 +30,8 @@ def require_ok(plan: Plan, out_dir: str | Path) -> Plan:
     """
     if not plan.ok:
         path = write_failed_iterate(plan, out_dir)
-        diag = plan.diagnosis or {}
-        raise MethodFailure(
-            f"trajectory optimization failed: {diag.get('message', plan.status)}; last iterate in {path}"
-        )
+        why = plan.diagnosis.message if plan.diagnosis else plan.status
+        raise MethodFailure(f"trajectory optimization failed: {why}; last iterate in {path}")
     return plan
 
 

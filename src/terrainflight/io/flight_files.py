@@ -23,10 +23,8 @@ from __future__ import annotations
 import csv
 import json
 import math
-import types
-import typing
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +36,7 @@ import pyarrow.parquet as pq
 from terrainflight._util.files import atomic_write, atomic_write_text
 from terrainflight._util.jsonio import jsonable
 from terrainflight.errors import InputError
+from terrainflight.io.sections import section_from_json, section_to_json
 
 FLIGHT_JSON = "flight.json"
 FLIGHT_PARQUET = "flight.parquet"
@@ -240,97 +239,12 @@ class FlightSummary:
     extra: Mapping[str, Any] = field(default_factory=dict, metadata={"spread": True})
 
 
-def _section_to_json(obj: Any) -> Any:
-    if is_dataclass(obj) and not isinstance(obj, type):
-        out: dict[str, Any] = {}
-        for f in fields(obj):
-            v = getattr(obj, f.name)
-            if f.metadata.get("omit_none") and v is None:
-                continue
-            if f.metadata.get("spread"):
-                out.update({str(k): jsonable(x) for k, x in v.items()})
-                continue
-            out[f.name] = _section_to_json(v)
-        return out
-    if isinstance(obj, tuple):
-        return [_section_to_json(v) for v in obj]
-    return jsonable(obj)
-
-
 def summary_to_json(summary: FlightSummary) -> dict[str, Any]:
     """``summary`` as the JSON object of ``flight.json`` (strict JSON data, NaN as None).
 
     The keys are those of the dataclass fields in their order, then ``extra``'s.
     """
-    return _section_to_json(summary)  # type: ignore[no-any-return]
-
-
-_HINTS: dict[type, dict[str, Any]] = {}
-
-
-def _hints(cls: type) -> dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = typing.get_type_hints(cls)
-    return _HINTS[cls]
-
-
-def _dataclass_in(hint: Any) -> type | None:
-    """The dataclass a field's type names (``X`` or ``X | None``), or None."""
-    args = typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,)
-    for a in args:
-        if isinstance(a, type) and is_dataclass(a):
-            return a
-    return None
-
-
-def _section_from_json(cls: type, data: Any, where: str) -> Any:
-    if not isinstance(data, Mapping):
-        raise InputError(f"{where}: expected a JSON object, got {type(data).__name__}")
-    hints = _hints(cls)
-    kwargs: dict[str, Any] = {}
-    for f in fields(cls):
-        if f.metadata.get("spread"):
-            known = {g.name for g in fields(cls)}
-            kwargs[f.name] = {k: v for k, v in data.items() if k not in known}
-            continue
-        if f.name not in data:
-            continue  # an older file without this key: the field's default
-        v = data[f.name]
-        hint = hints[f.name]
-        sub = _dataclass_in(hint)
-        if sub is not None and v is not None:
-            v = _section_from_json(sub, v, f"{where}.{f.name}")
-        elif _is_tuple(hint) and v is not None:
-            if not isinstance(v, list):
-                raise InputError(f"{where}.{f.name}: expected a JSON list")
-            item = _item_type(hint)
-            v = tuple(
-                _section_from_json(item, x, f"{where}.{f.name}[{i}]") if item is not None else x
-                for i, x in enumerate(v)
-            )
-        kwargs[f.name] = v
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:
-        raise InputError(f"{where}: {exc}") from None
-
-
-def _tuples_in(hint: Any) -> list[Any]:
-    return [t for t in (hint, *typing.get_args(hint)) if typing.get_origin(t) is tuple]
-
-
-def _is_tuple(hint: Any) -> bool:
-    """Whether a field's type is ``tuple[...]`` (or ``tuple[...] | None``)."""
-    return bool(_tuples_in(hint))
-
-
-def _item_type(hint: Any) -> type | None:
-    """The dataclass of a ``tuple[X, ...]`` field's items, or None for plain JSON items."""
-    for t in _tuples_in(hint):
-        args = typing.get_args(t)
-        if args and isinstance(args[0], type) and is_dataclass(args[0]):
-            return args[0]
-    return None
+    return section_to_json(summary)  # type: ignore[no-any-return]
 
 
 def summary_from_json(data: Mapping[str, Any], where: str = FLIGHT_JSON) -> FlightSummary:
@@ -346,7 +260,7 @@ def summary_from_json(data: Mapping[str, Any], where: str = FLIGHT_JSON) -> Flig
     """
     if "exit_status" not in data:
         raise InputError(f"{where}: missing 'exit_status'")
-    return _section_from_json(FlightSummary, data, where)  # type: ignore[no-any-return]
+    return section_from_json(FlightSummary, data, where)  # type: ignore[no-any-return]
 
 
 def write_flight_json(path: str | Path, content: FlightSummary | Mapping[str, Any]) -> Path:

@@ -4,6 +4,11 @@ The file names and the ``trajectory.csv`` columns are defined here (ARCHITECTURE
 "Contracts"); :mod:`terrainflight.io.results` reads the same folder for reports and
 exports with these names. ``failed_iterate.json``, the last iterate of a plan that did
 not converge, is written here as well.
+
+The plan's summaries (``solver``, ``agl``, ``cost``, ``soft_max_height``, ``diagnosis``) are the
+frozen dataclasses of :mod:`terrainflight.planning.plan`, written by :func:`plan_summary` and read
+by :func:`plan_from_files` through :mod:`terrainflight.io.sections`: the keys are the fields'
+names, those every earlier version wrote; a key an older file lacks takes the field's default.
 """
 
 from __future__ import annotations
@@ -20,7 +25,15 @@ import numpy as np
 from terrainflight._util.files import atomic_write, atomic_write_text
 from terrainflight._util.jsonio import jsonable
 from terrainflight.errors import InputError
-from terrainflight.planning.plan import Plan
+from terrainflight.io.sections import section_from_json, section_to_json
+from terrainflight.planning.plan import (
+    Plan,
+    PlanAglSummary,
+    PlanCost,
+    PlanDiagnosis,
+    SoftMaxHeightSummary,
+    SolverSummary,
+)
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
 
 S = PLANNER_STATE
@@ -44,19 +57,19 @@ def plan_summary(plan: Plan) -> dict[str, Any]:
     """The content of ``plan.json``: status, solver, timing, waypoints, heights, costs, mission."""
     return {
         "status": plan.status,
-        "solver": jsonable(plan.solver),
+        "solver": section_to_json(plan.solver),
         "total_time_s": plan.duration,
         "segment_durations_s": [float(v) for v in plan.segment_durations_s],
         "nodes_per_segment": [int(n) for n in plan.nodes_per_segment],
         "waypoints_local_m": plan.waypoints.tolist(),
         "waypoint_tolerance_m": plan.waypoint_tolerance_m,
         "waypoint_errors_m": [float(v) for v in plan.waypoint_errors_m],
-        "agl": jsonable(plan.agl),
+        "agl": section_to_json(plan.agl),
         "altitude": jsonable(plan.altitude),
-        "cost": {k: float(v) for k, v in plan.cost.items()},
-        "soft_max_height": jsonable(plan.soft_max_height),
+        "cost": section_to_json(plan.cost),
+        "soft_max_height": section_to_json(plan.soft_max_height),
         "warnings": list(plan.warnings),
-        "diagnosis": jsonable(plan.diagnosis),
+        "diagnosis": section_to_json(plan.diagnosis),
         "crs": plan.crs,
         "origin": jsonable(plan.origin),
         "state_layout": list(S.labels),
@@ -125,8 +138,8 @@ def write_failed_iterate(plan: Plan, out_dir: str | Path) -> Path:
     path = out / FAILED_ITERATE_JSON
     data = {
         "status": plan.status,
-        "diagnosis": jsonable(plan.diagnosis),
-        "solver": jsonable(plan.solver),
+        "diagnosis": section_to_json(plan.diagnosis),
+        "solver": section_to_json(plan.solver),
         "nodes_per_segment": plan.nodes_per_segment,
         "waypoints_local_m": plan.waypoints.tolist(),
         "state_layout": list(S.labels),
@@ -228,22 +241,28 @@ def plan_from_files(
             nodes_per_segment=list(info["nodes_per_segment"]),
             segment_durations_s=np.asarray(info["segment_durations_s"], float),
             waypoint_errors_m=np.asarray(info["waypoint_errors_m"], float),
-            cost=dict(info["cost"]),
-            solver=dict(info["solver"]),
-            agl=dict(info["agl"]),
+            cost=section_from_json(PlanCost, info["cost"], f"{plan_path}: cost"),
+            solver=section_from_json(SolverSummary, info["solver"], f"{plan_path}: solver"),
+            agl=section_from_json(PlanAglSummary, info["agl"], f"{plan_path}: agl"),
             altitude=dict(info.get("altitude", {})),
             terrain_z=terrain_z,
             clearance_z=clearance_z,
             waypoint_tolerance_m=float(info.get("waypoint_tolerance_m", 0.5)),
             warnings=list(info.get("warnings", [])),
-            soft_max_height=info.get("soft_max_height"),
-            diagnosis=info.get("diagnosis"),
+            soft_max_height=_optional(SoftMaxHeightSummary, info, "soft_max_height", plan_path),
+            diagnosis=_optional(PlanDiagnosis, info, "diagnosis", plan_path),
             crs=info.get("crs"),
             origin=dict(info.get("origin", {})),
             mission=info.get("mission"),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{plan_path}: missing or malformed entry ({exc})") from None
+
+
+def _optional(cls: type, info: Mapping[str, Any], key: str, plan_path: Path) -> Any:
+    """The ``cls`` section ``key`` of ``plan.json``, None when absent or null."""
+    data = info.get(key)
+    return None if data is None else section_from_json(cls, data, f"{plan_path}: {key}")
 
 
 def _agl_nodes_from(info: Mapping[str, Any], x: np.ndarray, terrain_z: np.ndarray) -> np.ndarray:

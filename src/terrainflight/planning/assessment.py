@@ -10,14 +10,21 @@ raw-DEM check, the soft-h+ report). The full problem and the windowed one both u
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Mapping
 
 import numpy as np
 
 from terrainflight.config import AltitudeConfig, PlannerConfig
 from terrainflight.planning.clearance import dense_clearance, dense_path, empty_window_near
 from terrainflight.planning.formulation import FOLLOW_BLEND_M, FOLLOW_MARGIN_M, S, U, follow_height
-from terrainflight.planning.plan import Plan, PlanStatus
+from terrainflight.planning.plan import (
+    Plan,
+    PlanAglSummary,
+    PlanCost,
+    PlanStatus,
+    SoftMaxHeightSummary,
+    SolverSummary,
+)
 from terrainflight.terrain.model import Terrain
 
 H_MAX_FREE_MARGIN_M = 0.25
@@ -190,10 +197,10 @@ class TrajectoryAssessment:
         Uu: np.ndarray,
         wp: np.ndarray,
         nodes: tuple[int, ...] | list[int],
-        cost: dict[str, float],
+        cost: Mapping[str, float],
         soft: bool,
         status: PlanStatus,
-        solver: dict[str, Any],
+        solver: SolverSummary,
         dense_check: bool = True,
     ) -> Plan:
         """A :class:`Plan` from node times, states and inputs: waypoint errors, heights above the
@@ -216,22 +223,22 @@ class TrajectoryAssessment:
             )
         else:  # a window of a windowed plan: the stitched plan is checked once
             dense_min, dense_at = float("nan"), (float("nan"),) * 3
-        agl = {
-            "surface": "clearance" if self.terrain.footprint_radius_m > 0 else "terrain",
-            "min_m": float(np.min(agl_c[1:])),
-            "max_m": float(np.max(agl_c[1:])),
-            "rms_error_m": float(np.sqrt(np.mean((agl_c[1:] - self.altitude.desired_m) ** 2))),
+        agl = PlanAglSummary(
+            surface="clearance" if self.terrain.footprint_radius_m > 0 else "terrain",
+            min_m=float(np.min(agl_c[1:])),
+            max_m=float(np.max(agl_c[1:])),
+            rms_error_m=float(np.sqrt(np.mean((agl_c[1:] - self.altitude.desired_m) ** 2))),
             # above the ground below (the B-spline of the DEM under the vehicle): what h+ and the
-            # terrain cost refer to; the keys above are above the clearance surface (h-)
-            "ground_min_m": float(np.min(agl_g[1:])),
-            "ground_max_m": float(np.max(agl_g[1:])),
-            "ground_rms_error_m": float(np.sqrt(np.mean((agl_g[1:] - self.altitude.desired_m) ** 2))),
-            "min_above_terrain_m": float(np.min(X[1:, S.idx("z")] - terrain_z[1:])),
-            "dense_min_m": dense_min,
-            "dense_min_at": [float(v) for v in dense_at],
-            "footprint_radius_m": float(self.terrain.footprint_radius_m),
-        }
-        soft_info = None
+            # terrain cost refer to; the fields above are above the clearance surface (h-)
+            ground_min_m=float(np.min(agl_g[1:])),
+            ground_max_m=float(np.max(agl_g[1:])),
+            ground_rms_error_m=float(np.sqrt(np.mean((agl_g[1:] - self.altitude.desired_m) ** 2))),
+            min_above_terrain_m=float(np.min(X[1:, S.idx("z")] - terrain_z[1:])),
+            dense_min_m=dense_min,
+            dense_min_at=tuple(float(v) for v in dense_at),
+            footprint_radius_m=float(self.terrain.footprint_radius_m),
+        )
+        soft_info: SoftMaxHeightSummary | None = None
         if soft:
             h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
             excess = np.maximum(agl_g[1:] - h_hi, 0.0)  # h+ holds above the ground below
@@ -240,19 +247,19 @@ class TrajectoryAssessment:
             # where h- above the clearance surface lies above h+ above the ground below, no height
             # holds both: the window is empty there (beside a wall, on a steep ridge)
             gap = clear_z + self.altitude.min_m - (terrain_z + h_hi)
-            soft_info = {
-                "used": True,
-                "max_excess_m": float(np.max(excess)),
-                "nodes_exceeded": int(over.size),
-                "worst_node": worst,
-                "worst_segment": int(np.searchsorted(b, worst)),
-                "worst_at": [float(v) for v in X[worst, :3]],
-                "worst_t_s": float(t[worst]),
-                "worst_window_gap_m": float(gap[worst]),
-                "exceeded_nodes": [int(i) for i in over],
-                "exceeded_segments": sorted({int(k) for k in np.searchsorted(b, over)}),
-                "empty_window_nodes": int(np.sum(gap[1:] > 0)),
-            }
+            soft_info = SoftMaxHeightSummary(
+                used=True,
+                max_excess_m=float(np.max(excess)),
+                nodes_exceeded=int(over.size),
+                worst_node=worst,
+                worst_segment=int(np.searchsorted(b, worst)),
+                worst_at=tuple(float(v) for v in X[worst, :3]),
+                worst_t_s=float(t[worst]),
+                worst_window_gap_m=float(gap[worst]),
+                exceeded_nodes=tuple(int(i) for i in over),
+                exceeded_segments=tuple(sorted({int(k) for k in np.searchsorted(b, over)})),
+                empty_window_nodes=int(np.sum(gap[1:] > 0)),
+            )
         plan = Plan(
             status=status,
             t=t,
@@ -262,7 +269,7 @@ class TrajectoryAssessment:
             nodes_per_segment=[int(n) for n in nodes],
             segment_durations_s=seg_dur,
             waypoint_errors_m=wp_err,
-            cost=cost,
+            cost=PlanCost(**cost),
             solver=solver,
             agl=agl,
             altitude={

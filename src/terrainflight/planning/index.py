@@ -9,11 +9,11 @@ points at.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from terrainflight.planning.formulation import NU, S, U
+from terrainflight.planning.plan import PlanDiagnosis
 
 
 @dataclass(frozen=True)
@@ -113,7 +113,7 @@ class NlpIndex:
         bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         X: np.ndarray,
         t: np.ndarray,
-    ) -> dict[str, Any]:
+    ) -> PlanDiagnosis:
         """Most violated constraint or bound of the iterate ``w`` (with ``g`` its constraints and
         ``bounds = (lbx, ubx, lbg, ubg)``), where it is and by how much."""
         lbx, ubx, lbg, ubg = bounds
@@ -130,16 +130,16 @@ class NlpIndex:
             entries.append((float(viol_x[j]), name, node))
         amount, name, node = max(entries) if entries else (0.0, "none", 0)
         pos = X[node, :3]
-        return {
-            "solver_status": ret,
-            "constraint": name,
-            "node": node,
-            "t_s": float(t[node]),
-            "position_m": [float(v) for v in pos],
-            "violation": amount,
-            "max_constraint_violation": float(max(np.max(viol_g, initial=0.0), np.max(viol_x, initial=0.0))),
-            "message": (
+        return PlanDiagnosis(
+            solver_status=ret,
+            constraint=name,
+            node=node,
+            t_s=float(t[node]),
+            position_m=tuple(float(v) for v in pos),
+            violation=amount,
+            max_constraint_violation=float(max(np.max(viol_g, initial=0.0), np.max(viol_x, initial=0.0))),
+            message=(
                 f"solver {solver} ended with {ret}; most violated: {name} at node {node} "
                 f"(x {pos[0]:.1f}, y {pos[1]:.1f}, z {pos[2]:.1f} m, t {t[node]:.1f} s) by {amount:.3g}"
             ),
-        }
+        )

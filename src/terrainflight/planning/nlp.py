@@ -29,6 +29,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -54,7 +55,7 @@ from terrainflight.planning.formulation import (
     follow_height,
 )
 from terrainflight.planning.iterate import PlanIterate, ProblemShape
-from terrainflight.planning.plan import Plan, PlanStatus
+from terrainflight.planning.plan import Plan, PlanStatus, RelaxedHPlus, SolverSummary
 from terrainflight.planning.terrain_eval import TerrainEvaluator
 from terrainflight.planning.windows import solve_windowed
 from terrainflight.terrain.model import Terrain
@@ -420,60 +421,63 @@ class TrajectoryPlanner:
             above = plan.x[i, S.idx("z")] - self.terrain.height(plan.x[i, 0], plan.x[i, 1])
             if np.max(above) > self.altitude.max_m:  # type: ignore[operator]
                 plan = self._attempt(soft, relax, (), wp, x0, nodes, None, plan, *run[5:])
-        plan.solver["attempts"] = attempts
-        plan.solver["h_max_rows_dropped"] = len(plan.iterate.shape.no_max) if plan.iterate is not None else 0
+        dropped = len(plan.iterate.shape.no_max) if plan.iterate is not None else 0
+        plan.solver = plan.solver.updated(attempts=tuple(attempts), h_max_rows_dropped=dropped)
         d = plan.diagnosis
         if (
             d is not None
-            and not relax[min(int(d.get("node", 0)), relax.size - 1)]  # h+ held at that node
+            and not relax[min(d.node, relax.size - 1)]  # h+ held at that node
             and self.formulation.has_max
-            and d.get("constraint") in ("height_max", "height_window")
+            and d.constraint in ("height_max", "height_window")
         ):
-            d["message"] = (
-                f"{d['message']}; h+ = {self.altitude.max_m} m was held there"
+            plan.diagnosis = replace(
+                d,
+                message=f"{d.message}; h+ = {self.altitude.max_m} m was held there"
                 + (" (planner.soft_max_height: never)" if mode == "never" else "")
                 + ": planner.soft_max_height: always relaxes it at every node, a wider window or more "
-                "nodes per segment may hold it"
+                "nodes per segment may hold it",
             )
         b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
         where = np.flatnonzero(relax)
-        plan.solver["relaxed_h_plus"] = {
-            "mode": mode,
-            "nodes": [int(i) for i in where],
-            "segments": sorted({int(k) for k in np.searchsorted(b, where)}),
-        }
+        plan.solver = plan.solver.updated(
+            relaxed_h_plus=RelaxedHPlus(
+                mode=mode,
+                nodes=tuple(int(i) for i in where),
+                segments=tuple(sorted({int(k) for k in np.searchsorted(b, where)})),
+            )
+        )
         return plan
 
     def _report(self, plan: Plan) -> None:
         """The dense-check and soft-h+ warnings of a finished plan (in ``plan.warnings`` too)."""
-        dense = plan.agl["dense_min_m"]
-        if plan.ok and dense < self.altitude.min_m - DENSE_TOLERANCE_M:
-            at = plan.agl["dense_min_at"]
+        dense = plan.agl.dense_min_m
+        if plan.ok and dense is not None and dense < self.altitude.min_m - DENSE_TOLERANCE_M:
+            at = plan.agl.dense_min_at
             msg = (
                 f"between nodes the path comes to {dense:.2f} m above the terrain (h- = {self.altitude.min_m} m) "
                 f"at x {at[0]:.1f} m, y {at[1]:.1f} m, z {at[2]:.1f} m; more nodes per segment would help"
             )
             plan.warnings.append(msg)
             warnings.warn(msg, DenseClearanceWarning, stacklevel=3)
-        if plan.soft_max_height and plan.soft_max_height.get("max_excess_m", 0.0) > 1e-3:
+        if plan.soft_max_height and plan.soft_max_height.max_excess_m > 1e-3:
             s = plan.soft_max_height
-            k = s.get("worst_segment")
+            k = s.worst_segment
             seg = f" of segment {k} (waypoint {k - 1} -> {k})" if k else ""
             msg = (
-                f"h+ = {self.altitude.max_m} m could not be held: relaxed at {s['nodes_exceeded']} nodes, "
-                f"by up to {s['max_excess_m']:.2f} m at node {s['worst_node']}{seg} "
-                f"(x {s['worst_at'][0]:.1f} m, y {s['worst_at'][1]:.1f} m, t {s['worst_t_s']:.1f} s)"
+                f"h+ = {self.altitude.max_m} m could not be held: relaxed at {s.nodes_exceeded} nodes, "
+                f"by up to {s.max_excess_m:.2f} m at node {s.worst_node}{seg} "
+                f"(x {s.worst_at[0]:.1f} m, y {s.worst_at[1]:.1f} m, t {s.worst_t_s:.1f} s)"
             )
-            if s.get("worst_window_gap_m", -1.0) > 0:
+            if (s.worst_window_gap_m or -1.0) > 0:
                 msg += (
                     f"; the window is empty there: h- = {self.altitude.min_m} m above the footprint "
-                    f"clearance surface lies {s['worst_window_gap_m']:.2f} m above h+ above the ground below"
+                    f"clearance surface lies {s.worst_window_gap_m:.2f} m above h+ above the ground below"
                 )
-            relaxed = plan.solver.get("relaxed_h_plus") or {}
-            if relaxed.get("mode") == "auto" and relaxed.get("nodes"):
-                segs = ", ".join(str(k) for k in relaxed["segments"])
+            relaxed = plan.solver.relaxed_h_plus
+            if relaxed is not None and relaxed.mode == "auto" and relaxed.nodes:
+                segs = ", ".join(str(k) for k in relaxed.segments)
                 msg += (
-                    f" (h+ relaxed before solving at {len(relaxed['nodes'])} nodes of segment(s) {segs}, "
+                    f" (h+ relaxed before solving at {len(relaxed.nodes)} nodes of segment(s) {segs}, "
                     "where the window may be empty within their reach; held everywhere else)"
                 )
             plan.warnings.append(msg)
@@ -554,10 +558,11 @@ class TrajectoryPlanner:
         )
         bounds = (lbx, ubx, lbg, ubg)
         plan = self._make_plan(nlp, wopt, gopt, p, bounds, status, ret, stats, solve_time, wp, dense_check)
-        plan.solver["solve_cpu_s"] = solve_cpu
-        plan.solver["warm_start"] = "primal-dual" if duals else ("primal" if prior is not None else "none")
-        if duals:
-            plan.solver["warm_build_time_s"] = nlp.warm_build_time_s
+        plan.solver = plan.solver.updated(
+            solve_cpu_s=solve_cpu,
+            warm_start="primal-dual" if duals else ("primal" if prior is not None else "none"),
+            warm_build_time_s=nlp.warm_build_time_s if duals else None,
+        )
         plan.iterate = PlanIterate(
             shape=nlp.shape,
             w=wopt,
@@ -587,16 +592,16 @@ class TrajectoryPlanner:
         terms = np.asarray(nlp.terms(w, p)).ravel()
         cost = {n: float(v) for n, v in zip(COST_TERMS, terms, strict=True)}
         cost["total"] = float(np.sum(terms))
-        solver = {
-            "name": nlp.shape.solver,
-            "iterations": int(stats.get("iter_count", -1)),
-            "solve_time_s": solve_time,
-            "build_time_s": nlp.build_time_s,
-            "return_status": ret,
-            "soft_max_height": nlp.shape.soft,
-            "variables": nlp.n_w,
-            "constraints": nlp.n_g,
-        }
+        solver = SolverSummary(
+            name=nlp.shape.solver,
+            iterations=int(stats.get("iter_count", -1)),
+            solve_time_s=solve_time,
+            build_time_s=nlp.build_time_s,
+            return_status=ret,
+            soft_max_height=nlp.shape.soft,
+            variables=nlp.n_w,
+            constraints=nlp.n_g,
+        )
         plan = self.assessment.plan_from_trajectory(
             t, X, Uu, wp, nlp.shape.nodes, cost, nlp.shape.soft, status, solver, dense_check
         )

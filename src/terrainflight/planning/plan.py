@@ -1,11 +1,15 @@
-"""The planner's result: :class:`Plan` and the Hermite curve that samples it.
+"""The planner's result: :class:`Plan`, its typed summaries and the Hermite curve that samples it.
 
-Its files are written and read by :mod:`terrainflight.io.plan_files`.
+The summaries (:class:`SolverSummary`, :class:`PlanAglSummary`, :class:`PlanCost`,
+:class:`SoftMaxHeightSummary`, :class:`PlanDiagnosis`) are frozen dataclasses whose field names
+are the keys of their ``plan.json`` sections; the file is written and read by
+:mod:`terrainflight.io.plan_files`, which gives every field an older file lacks its default.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from typing import Any, Literal
 
@@ -18,6 +22,238 @@ from terrainflight.vehicles.dynamics import PLANNER_STATE
 S = PLANNER_STATE
 
 PlanStatus = Literal["optimal", "acceptable", "failed"]
+
+_OMIT_NONE = {"omit_none": True}
+"""Field metadata: no key in ``plan.json`` while the value is None (a key only some plans have)."""
+
+
+# --------------------------------------------------------------------------- #
+# Plan summaries
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class RelaxedHPlus:
+    """Where h+ was relaxed before solving (``planner.soft_max_height``).
+
+    Attributes
+    ----------
+    mode : str
+        ``auto``, ``always`` or ``never``.
+    nodes, segments : tuple of int
+        The nodes where h+ was soft and the segments they lie in.
+    """
+
+    mode: str = "auto"
+    nodes: tuple[int, ...] = ()
+    segments: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class SolverSummary:
+    """How the plan was solved: the ``solver`` section of ``plan.json``.
+
+    Attributes
+    ----------
+    name : str
+        Back-end (``planner.solver``).
+    iterations : int
+        Iterations of the solve (a windowed plan: of all its windows); -1 if unknown.
+    solve_time_s, solve_cpu_s, build_time_s : float or None
+        Wall and CPU time of the solve and the time to build the NLP [s].
+    return_status : str
+        The solver's return status (a windowed plan: how many windows).
+    soft_max_height : bool
+        Whether h+ was soft anywhere.
+    variables, constraints : int or None
+        Size of the NLP (None for a windowed plan).
+    warm_start : str or None
+        ``primal-dual``, ``primal`` or ``none`` (a full solve only).
+    warm_build_time_s : float or None
+        Time to build the warm-started solver [s] (a primal-dual warm start only).
+    wall_time_s, cpu_time_s : float or None
+        Wall and CPU time of a windowed plan, all windows together [s].
+    windows : tuple of mapping or None
+        A windowed plan's windows (segments, solves, iterations, times, where h+ was relaxed,
+        how each was started), JSON data.
+    windows_solved_twice : int or None
+        Windows solved more than once (a windowed plan).
+    attempts : tuple of mapping
+        Every solve (soft or not, rows dropped, return status, iterations, times), JSON data.
+    h_max_rows_dropped : int or None
+        ``height_max`` rows left out of the NLP (a full solve only).
+    relaxed_h_plus : RelaxedHPlus or None
+        Where h+ was relaxed before solving (None in older files).
+    extra : mapping
+        Further keys of the section (what a newer planner adds), kept as they are.
+    """
+
+    name: str = ""
+    iterations: int = -1
+    solve_time_s: float | None = None
+    solve_cpu_s: float | None = None
+    build_time_s: float | None = None
+    wall_time_s: float | None = field(default=None, metadata=_OMIT_NONE)
+    cpu_time_s: float | None = field(default=None, metadata=_OMIT_NONE)
+    return_status: str = ""
+    soft_max_height: bool = False
+    variables: int | None = None
+    constraints: int | None = None
+    warm_start: str | None = field(default=None, metadata=_OMIT_NONE)
+    warm_build_time_s: float | None = field(default=None, metadata=_OMIT_NONE)
+    windows: tuple[Mapping[str, Any], ...] | None = field(default=None, metadata=_OMIT_NONE)
+    windows_solved_twice: int | None = field(default=None, metadata=_OMIT_NONE)
+    attempts: tuple[Mapping[str, Any], ...] = ()
+    h_max_rows_dropped: int | None = field(default=None, metadata=_OMIT_NONE)
+    relaxed_h_plus: RelaxedHPlus | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict, metadata={"spread": True})
+
+    def updated(self, **entries: Any) -> SolverSummary:
+        """A copy with ``entries`` set: the fields' by name, any other key kept in ``extra``.
+
+        Lets the planner add what it learns after a solve (attempts, warm start, ...) to a
+        frozen summary, and keeps a key no field names instead of losing it.
+        """
+        names = {f.name for f in fields(self)} - {"extra"}
+        known = {k: v for k, v in entries.items() if k in names}
+        extra = {**self.extra, **{k: v for k, v in entries.items() if k not in names}}
+        return replace(self, **known, extra=extra)
+
+
+@dataclass(frozen=True)
+class PlanAglSummary:
+    """Heights of the plan's nodes (node 0, the start, excluded): the ``agl`` section of ``plan.json``.
+
+    Attributes
+    ----------
+    surface : str
+        What ``min_m``, ``max_m``, ``rms_error_m`` are above: ``clearance`` (the footprint
+        clearance surface, with a footprint) or ``terrain``.
+    min_m, max_m, rms_error_m : float or None
+        Lowest and highest height above that surface (h-) and RMS of it minus the desired
+        height [m].
+    ground_min_m, ground_max_m, ground_rms_error_m : float or None
+        The same above the ground below (the surface planned on: what h+ and the desired
+        height refer to) [m].
+    min_above_terrain_m : float or None
+        Lowest height above the ground below the centre [m].
+    dense_min_m : float or None
+        Lowest height above the clearance of the raw DEM with the footprint on a dense
+        resampling of the path [m] (None or NaN when not checked: a window of a windowed plan).
+    dense_min_at : tuple of float
+        Where that minimum is (x, y, z) [m].
+    footprint_radius_m : float
+        The vehicle's footprint radius [m].
+    """
+
+    surface: str = "terrain"
+    min_m: float | None = None
+    max_m: float | None = None
+    rms_error_m: float | None = None
+    ground_min_m: float | None = None
+    ground_max_m: float | None = None
+    ground_rms_error_m: float | None = None
+    min_above_terrain_m: float | None = None
+    dense_min_m: float | None = None
+    dense_min_at: tuple[float | None, ...] = ()
+    footprint_radius_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlanCost:
+    """The cost terms of the plan (Eq. 11, 14, 15 and the h+ penalty): the ``cost`` section.
+
+    Attributes
+    ----------
+    terrain, time, accel, yaw : float or None
+        The terms of the objective (None in a file without them).
+    soft_max_height : float
+        The soft-h+ penalty (0 where h+ was held).
+    total : float or None
+        Their sum.
+    """
+
+    terrain: float | None = None
+    time: float | None = None
+    accel: float | None = None
+    yaw: float | None = None
+    soft_max_height: float = 0.0
+    total: float | None = None
+
+
+@dataclass(frozen=True)
+class SoftMaxHeightSummary:
+    """Where a soft h+ was exceeded: the ``soft_max_height`` section (None while h+ is hard).
+
+    Attributes
+    ----------
+    used : bool
+        h+ was soft.
+    max_excess_m : float
+        Largest height above h+ over the ground below [m].
+    nodes_exceeded : int
+        Nodes more than 1 mm above h+.
+    worst_node, worst_segment : int
+        Node of the largest excess and its segment.
+    worst_at : tuple of float
+        Its position (x, y, z) [m].
+    worst_t_s : float
+        Its time [s].
+    worst_window_gap_m : float or None
+        How far h- above the clearance surface lies above h+ there [m] (> 0: the window is
+        empty).
+    exceeded_nodes, exceeded_segments : tuple of int
+        The nodes above h+ and their segments.
+    empty_window_nodes : int
+        Nodes where the window is empty.
+    """
+
+    used: bool = True
+    max_excess_m: float = 0.0
+    nodes_exceeded: int = 0
+    worst_node: int = 0
+    worst_segment: int = 0
+    worst_at: tuple[float, ...] = ()
+    worst_t_s: float = 0.0
+    worst_window_gap_m: float | None = None
+    exceeded_nodes: tuple[int, ...] = ()
+    exceeded_segments: tuple[int, ...] = ()
+    empty_window_nodes: int = 0
+
+
+@dataclass(frozen=True)
+class PlanDiagnosis:
+    """Why a solve failed: its most violated constraint or bound (the ``diagnosis`` section).
+
+    Attributes
+    ----------
+    solver_status : str
+        The solver's return status.
+    constraint : str
+        Name of the most violated row or bound (``none`` if none is violated).
+    node : int
+        Its node.
+    t_s : float or None
+        The node's time [s].
+    position_m : tuple of float
+        The node's position (x, y, z) [m].
+    violation : float or None
+        By how much it is violated (the row's units).
+    max_constraint_violation : float or None
+        The largest violation of any row or bound.
+    message : str
+        One line saying all this, for the user.
+    window_segments : tuple of int or None
+        The segments of the window that failed (a windowed plan).
+    """
+
+    solver_status: str = ""
+    constraint: str = "none"
+    node: int = 0
+    t_s: float | None = None
+    position_m: tuple[float, ...] = ()
+    violation: float | None = None
+    max_constraint_violation: float | None = None
+    message: str = ""
+    window_segments: tuple[int, ...] | None = field(default=None, metadata=_OMIT_NONE)
 
 
 # --------------------------------------------------------------------------- #
@@ -46,19 +282,21 @@ class Plan:
         Delta T_k [s].
     waypoint_errors_m : numpy.ndarray, shape (K,)
         Horizontal distance of node ``b_k`` from waypoint ``k`` [m].
-    cost : dict
-        ``terrain``, ``time``, ``accel``, ``yaw``, ``soft_max_height``, ``total``.
-    solver : dict
-        ``name``, ``iterations``, ``solve_time_s``, ``build_time_s``,
-        ``return_status``, ``attempts``.
-    agl : dict
-        ``min_m``, ``max_m``, ``rms_error_m`` at the nodes above the clearance
-        surface, ``dense_min_m`` on a dense resampling against the raw DEM with
-        the footprint, ``dense_min_at`` where that minimum occurs.
+    cost : PlanCost
+        The cost terms.
+    solver : SolverSummary
+        How it was solved.
+    agl : PlanAglSummary
+        Heights at the nodes above the clearance surface, the ground below and the raw DEM,
+        and the dense re-check against the raw DEM with the footprint.
     altitude : dict
         The window used: ``desired_m``, ``min_m``, ``max_m``.
     terrain_z, clearance_z : numpy.ndarray, shape (n,)
         Terrain and clearance surface heights below each node [m].
+    soft_max_height : SoftMaxHeightSummary or None
+        Where a soft h+ was exceeded; None while h+ was held everywhere.
+    diagnosis : PlanDiagnosis or None
+        Why the solve failed; None for a plan that can be flown.
     iterate : PlanIterate or None
         The solver's last primal-dual iterate (a warm start of the same NLP); None for a
         stitched windowed plan, whose iterate no single NLP holds, and for a loaded plan.
@@ -72,16 +310,16 @@ class Plan:
     nodes_per_segment: list[int]
     segment_durations_s: np.ndarray
     waypoint_errors_m: np.ndarray
-    cost: dict[str, float]
-    solver: dict[str, Any]
-    agl: dict[str, Any]
+    cost: PlanCost
+    solver: SolverSummary
+    agl: PlanAglSummary
     altitude: dict[str, float | None]
     terrain_z: np.ndarray
     clearance_z: np.ndarray
     waypoint_tolerance_m: float = 0.5
     warnings: list[str] = field(default_factory=list)
-    soft_max_height: dict[str, Any] | None = None
-    diagnosis: dict[str, Any] | None = None
+    soft_max_height: SoftMaxHeightSummary | None = None
+    diagnosis: PlanDiagnosis | None = None
     crs: str | None = None
     origin: dict[str, float | None] = field(
         default_factory=lambda: {"x": 0.0, "y": 0.0, "lon": None, "lat": None}

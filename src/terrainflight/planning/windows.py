@@ -36,10 +36,12 @@ docs/planner.md).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from terrainflight.planning.plan import RelaxedHPlus, SolverSummary
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -92,9 +94,9 @@ def solve_windowed(
     Returns
     -------
     Plan
-        The stitched plan; ``solver['windows']`` lists every window (segments,
+        The stitched plan; ``solver.windows`` lists every window (segments,
         solves (always 1), iterations, solve and CPU time, build time, where h+ was
-        relaxed, how it was started), ``solver['windows_solved_twice']`` counts the
+        relaxed, how it was started), ``solver.windows_solved_twice`` counts the
         windows solved more than once (0). A window that fails ends the chain: the
         plan is then 'failed' with that window's diagnosis.
     """
@@ -133,11 +135,12 @@ def solve_windowed(
             dense_check=False,
             start_prefix=prefix if warm_overlap else None,
         )
-        soft = soft or bool(part.solver.get("soft_max_height"))
-        tries = part.solver.get("attempts", [])
+        soft = soft or part.solver.soft_max_height
+        tries = list(part.solver.attempts)
         attempts += tries
         first = int(sum(kept_nodes))  # node 0 of this window in the stitched plan
-        where = [first + i for i in part.solver["relaxed_h_plus"]["nodes"]]
+        assert part.solver.relaxed_h_plus is not None  # solve_fixed records it
+        where = [first + i for i in part.solver.relaxed_h_plus.nodes]
         relaxed += [i for i in where if i <= first + int(sum(sub_nodes[:keep]))]
         info.append(
             {
@@ -145,11 +148,11 @@ def solve_windowed(
                 "kept": keep,
                 "status": part.status,
                 "solves": len(tries),
-                "iterations": part.solver["iterations"],
-                "solve_time_s": part.solver["solve_time_s"],
+                "iterations": part.solver.iterations,
+                "solve_time_s": part.solver.solve_time_s,
                 "solve_cpu_s": float(sum(a["solve_cpu_s"] for a in tries)),
                 "build_time_s": sum(a["build_time_s"] for a in tries),
-                "soft_max_height": bool(part.solver.get("soft_max_height")),
+                "soft_max_height": part.solver.soft_max_height,
                 "relaxed_h_plus_nodes": where,
                 "start": "previous window's overlap" if prefix is not None and warm_overlap else "guess",
             }
@@ -172,20 +175,26 @@ def solve_windowed(
     wall, cpu = time.perf_counter() - t_start, time.process_time() - c_start
     twice = sum(w["solves"] > 1 for w in info)
     if failed is not None:
-        failed.solver["windows"] = info
-        failed.solver["attempts"] = attempts
-        failed.solver["windows_solved_twice"] = twice
         # in the mission's nodes and segments
-        failed.solver["relaxed_h_plus"]["nodes"] = info[-1]["relaxed_h_plus_nodes"]
         k_fail = info[-1]["segments"][0]
-        failed.solver["relaxed_h_plus"]["segments"] = [
-            k_fail + j for j in failed.solver["relaxed_h_plus"]["segments"]
-        ]
+        rel = failed.solver.relaxed_h_plus
+        assert rel is not None  # solve_fixed records it
+        failed.solver = failed.solver.updated(
+            windows=tuple(info),
+            attempts=tuple(attempts),
+            windows_solved_twice=twice,
+            relaxed_h_plus=replace(
+                rel,
+                nodes=tuple(info[-1]["relaxed_h_plus_nodes"]),
+                segments=tuple(k_fail + j for j in rel.segments),
+            ),
+        )
         if failed.diagnosis is not None:
             k0 = info[-1]["segments"][0]
-            failed.diagnosis["window_segments"] = info[-1]["segments"]
-            failed.diagnosis["message"] = f"window of segments {k0 + 1}..{info[-1]['segments'][1]}: " + str(
-                failed.diagnosis.get("message", "")
+            failed.diagnosis = replace(
+                failed.diagnosis,
+                window_segments=tuple(info[-1]["segments"]),
+                message=f"window of segments {k0 + 1}..{info[-1]['segments'][1]}: {failed.diagnosis.message}",
             )
         return failed
     t = np.concatenate(chunks_t)
@@ -193,25 +202,25 @@ def solve_windowed(
     Uu = np.concatenate([chunks_u[0][:1], *chunks_u])  # u[0] = u[1], as in a full plan
     assert tuple(kept_nodes) == tuple(nodes)  # every segment kept once, in order
     cost = planner.assessment.cost_terms(t, X, Uu, kept_nodes, psi_all, soft)
-    solver = {
-        "name": cfg.solver,
-        "iterations": int(sum(w["iterations"] for w in info)),
-        "solve_time_s": float(sum(w["solve_time_s"] for w in info)),
-        "solve_cpu_s": float(sum(w["solve_cpu_s"] for w in info)),
-        "build_time_s": float(sum(w["build_time_s"] for w in info)),
-        "wall_time_s": wall,
-        "cpu_time_s": cpu,
-        "return_status": f"windowed: {len(info)} windows",
-        "soft_max_height": soft,
-        "variables": None,
-        "constraints": None,
-        "windows": info,
-        "windows_solved_twice": twice,
-        "attempts": attempts,
-        "relaxed_h_plus": {
-            "mode": cfg.soft_max_height,
-            "nodes": relaxed,
-            "segments": sorted({int(j) for j in np.searchsorted(np.cumsum([0, *nodes]), relaxed)}),
-        },
-    }
+    solver = SolverSummary(
+        name=cfg.solver,
+        iterations=int(sum(w["iterations"] for w in info)),
+        solve_time_s=float(sum(w["solve_time_s"] for w in info)),
+        solve_cpu_s=float(sum(w["solve_cpu_s"] for w in info)),
+        build_time_s=float(sum(w["build_time_s"] for w in info)),
+        wall_time_s=wall,
+        cpu_time_s=cpu,
+        return_status=f"windowed: {len(info)} windows",
+        soft_max_height=soft,
+        variables=None,
+        constraints=None,
+        windows=tuple(info),
+        windows_solved_twice=twice,
+        attempts=tuple(attempts),
+        relaxed_h_plus=RelaxedHPlus(
+            mode=cfg.soft_max_height,
+            nodes=tuple(relaxed),
+            segments=tuple(sorted({int(j) for j in np.searchsorted(np.cumsum([0, *nodes]), relaxed)})),
+        ),
+    )
     return planner.assessment.plan_from_trajectory(t, X, Uu, wp, kept_nodes, cost, soft, status, solver)  # type: ignore[arg-type]
