@@ -72,6 +72,32 @@ def test_vehicle_mapping_overrides_preset(tmp_path):
     assert m.vehicle_params().airframe.mass_kg == 2.4
 
 
+def test_vehicle_file_is_read_by_the_loader_not_the_validator(tmp_path, monkeypatch):
+    import terrainflight.config as config
+    from terrainflight.config import Mission
+    from terrainflight.vehicles.params import resolve_vehicle
+
+    spec = {"file": "vehicles/quad.yaml", "airframe": {"mass_kg": 2.4}}
+    # validation checks the entry's shape only: a file that does not exist is no error yet
+    Mission.model_validate({**GOOD, "vehicle": spec})
+    (tmp_path / "vehicles").mkdir()
+    (tmp_path / "vehicles" / "quad.yaml").write_text(yaml.safe_dump({"preset": "x500-quad"}))
+    calls = []
+    monkeypatch.setattr(config, "resolve_vehicle", lambda *a: calls.append(a) or resolve_vehicle(*a))
+    m = load_mission(_write(tmp_path, _with("vehicle", spec)))
+    assert len(calls) == 1  # read once, by the loader
+    (tmp_path / "vehicles" / "quad.yaml").unlink()
+    assert m.vehicle_params().airframe.mass_kg == 2.4  # and not again
+    assert len(calls) == 1
+    # overrides that do not apply to the file name the mission, the field and the override
+    bad = _with("vehicle", {"file": "q.yaml", "airframe": {"mass_kg": -1}})
+    (tmp_path / "q.yaml").write_text(yaml.safe_dump({"preset": "x500-quad"}))
+    with pytest.raises(InputError, match=r"mission\.yaml: vehicle: airframe\.mass_kg"):
+        load_mission(_write(tmp_path, bad))
+    result = CliRunner().invoke(app, ["check", str(tmp_path / "mission.yaml")])
+    assert result.exit_code == 2 and "vehicle: airframe.mass_kg" in result.stderr
+
+
 # (mutation, text that must appear in the message: the field path)
 MALFORMED = [
     (_with("colour", "red"), "colour: unknown key"),
@@ -99,6 +125,8 @@ MALFORMED = [
     (_with("planner.solver", "snopt"), "planner.solver"),
     (_with("vehicle", "no-such-drone"), "vehicle: unknown vehicle preset"),
     (_with("vehicle", {"airframe": {"mass_kg": -2}}), "vehicle"),
+    (_with("vehicle", {"file": "missing.yaml"}), "vehicle: "),
+    (_with("vehicle", {"file": 3}), "vehicle: 'file' must be the path"),
     (_with("controller.horizon", 0), "controller.horizon"),
     (_with("controller.qp_solver", "gurobi"), "controller.qp_solver"),
     (_with("wind.mean_mps", [4, 0]), "wind.mean_mps"),

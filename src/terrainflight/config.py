@@ -17,8 +17,8 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
-    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -635,20 +635,19 @@ class Mission(_Section):
     wind: WindConfig = WindConfig()
     simulation: SimulationConfig = SimulationConfig()
     source: Path | None = Field(None, description="file the mission was loaded from (set by the loader)")
+    _vehicle_read: tuple[str | dict[str, Any], VehicleParams] | None = PrivateAttr(None)
+    """The vehicle entry the loader read and its parameters (:func:`read_vehicle_file`)."""
 
     @field_validator("vehicle")
     @classmethod
-    def _vehicle(cls, v: str | dict[str, Any], info: ValidationInfo) -> str | dict[str, Any]:
+    def _vehicle(cls, v: str | dict[str, Any]) -> str | dict[str, Any]:
         if isinstance(v, dict) and "file" in v:
-            # a vehicle file (e.g. from `terrainflight identify`), with overrides; loaded now
-            # when the loader says where the mission lives, otherwise by vehicle_params()
+            # a vehicle file (e.g. from `terrainflight identify`), with overrides: only its shape
+            # here; the loader reads it after validation (read_vehicle_file)
             if not isinstance(v["file"], str):
                 raise ValueError("'file' must be the path of a vehicle YAML file")
-            base = (info.context or {}).get("base_dir")
-            if base is not None:
-                resolve_vehicle(v, base)  # InputError is a ValueError
             return v
-        resolve_vehicle(v)  # raises ValueError naming the field
+        resolve_vehicle(v)  # a preset and its overrides, no file: raises ValueError naming the field
         return v
 
     @model_validator(mode="after")
@@ -673,7 +672,12 @@ class Mission(_Section):
         return generate_survey(self.survey, self.base_dir(), self.dem_path())
 
     def vehicle_params(self) -> VehicleParams:
-        """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission)."""
+        """The resolved vehicle parameters (a ``vehicle: {file: ...}`` is read relative to the mission).
+
+        A file the loader has read (:func:`read_vehicle_file`) is not read again.
+        """
+        if self._vehicle_read is not None and self._vehicle_read[0] == self.vehicle:
+            return self._vehicle_read[1]
         return resolve_vehicle(self.vehicle, self.base_dir())
 
     def base_dir(self) -> Path:
@@ -728,11 +732,36 @@ def mission_from_dict(data: Mapping[str, Any], source: Path | None = None) -> Mi
     if "source" in data:
         raise InputError(f"{name}: source: unknown key")
     try:
-        base_dir = source.parent if source is not None else Path.cwd()
-        mission = Mission.model_validate({**data, "source": source}, context={"base_dir": base_dir})
+        mission = Mission.model_validate({**data, "source": source})
     except ValidationError as exc:
         raise InputError(format_validation_error(exc, name)) from None
-    return expand_survey(mission)
+    return expand_survey(read_vehicle_file(mission))
+
+
+def read_vehicle_file(mission: Mission) -> Mission:
+    """The mission with its ``vehicle: {file: ...}`` read (the mission itself without a file).
+
+    Run after validation, which only checks the entry's shape: the file is read here, once,
+    relative to the mission file, and :meth:`Mission.vehicle_params` returns its parameters
+    without reading it again.
+
+    Raises
+    ------
+    InputError
+        Naming the mission file, the ``vehicle`` field and the vehicle file: a missing or
+        invalid file, or overrides that do not apply to it.
+    """
+    if not (isinstance(mission.vehicle, dict) and "file" in mission.vehicle):
+        return mission
+    name = str(mission.source) if mission.source is not None else "mission"
+    try:
+        params = resolve_vehicle(mission.vehicle, mission.base_dir())
+    except ValidationError as exc:
+        raise InputError(format_validation_error(exc, f"{name}: vehicle")) from None
+    except ValueError as exc:  # InputError (the file) is a ValueError too
+        raise InputError(f"{name}: vehicle: {exc}") from None
+    mission._vehicle_read = (mission.vehicle, params)
+    return mission
 
 
 def expand_survey(mission: Mission) -> Mission:
