@@ -4,8 +4,8 @@
 outside any NLP: the cost terms in NumPy (the same rule as the NLP, for stitched windowed
 plans), the height the terrain cost pulls to, the nodes where h+ is relaxed before solving or
 where its row can be left out, and the :class:`~terrainflight.planning.plan.Plan` with its
-figures (waypoint errors, heights above the ground and the clearance surface, the dense
-raw-DEM check, the soft-h+ report). The full problem and the windowed one both use it.
+figures (waypoint errors, heights above the ground, the clearance surface and the raw DEM, the
+dense raw-DEM check, the soft-h+ report). The full problem and the windowed one both use it.
 """
 
 from __future__ import annotations
@@ -217,12 +217,17 @@ class TrajectoryAssessment:
         clear_z = self.terrain.clearance_height(X[:, 0], X[:, 1])
         agl_c = X[:, S.idx("z")] - clear_z
         agl_g = X[:, S.idx("z")] - terrain_z
+        agl_r = X[:, S.idx("z")] - self.terrain.raw_height(X[:, 0], X[:, 1])  # above the raw DEM
+        under = X[:, :2]
         if dense_check:
-            dense_min, dense_at = dense_clearance(
-                self.terrain, dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")])
-            )
+            path = dense_path(t, X[:, S.sl("p")], X[:, S.sl("v")])
+            dense_min, dense_at = dense_clearance(self.terrain, path)
+            under = np.vstack([under, path[:, :2]])
         else:  # a window of a windowed plan: the stitched plan is checked once
             dense_min, dense_at = float("nan"), (float("nan"),) * 3
+        departure = self.terrain.height(under[:, 0], under[:, 1]) - self.terrain.raw_height(
+            under[:, 0], under[:, 1]
+        )
         agl = PlanAglSummary(
             surface="clearance" if self.terrain.footprint_radius_m > 0 else "terrain",
             min_m=float(np.min(agl_c[1:])),
@@ -237,6 +242,11 @@ class TrajectoryAssessment:
             dense_min_m=dense_min,
             dense_min_at=tuple(float(v) for v in dense_at),
             footprint_radius_m=float(self.terrain.footprint_radius_m),
+            # above the raw DEM (bilinear, no spline): how far the window holds there
+            raw_min_m=float(np.min(agl_r[1:])),
+            raw_max_m=float(np.max(agl_r[1:])),
+            raw_rms_error_m=float(np.sqrt(np.mean((agl_r[1:] - self.altitude.desired_m) ** 2))),
+            raw_departure_max_m=float(np.max(np.abs(departure))),
         )
         soft_info: SoftMaxHeightSummary | None = None
         if soft:

@@ -142,6 +142,13 @@ class PlanAglSummary:
         Where that minimum is (x, y, z) [m].
     footprint_radius_m : float
         The vehicle's footprint radius [m].
+    raw_min_m, raw_max_m, raw_rms_error_m : float or None
+        The same above the raw DEM (its samples interpolated bilinearly, no spline) [m]; the
+        window holds there within the surface's departure from it. None in older files.
+    raw_departure_max_m : float or None
+        Largest distance between the surface planned on (the ground below) and the raw DEM
+        under the path, at the nodes and along the dense resampling [m]; at most
+        :data:`~terrainflight.terrain.surface.RAW_TOLERANCE_M` on a DEM fitted as it is.
     """
 
     surface: str = "terrain"
@@ -155,6 +162,10 @@ class PlanAglSummary:
     dense_min_m: float | None = None
     dense_min_at: tuple[float | None, ...] = ()
     footprint_radius_m: float = 0.0
+    raw_min_m: float | None = field(default=None, metadata=_OMIT_NONE)
+    raw_max_m: float | None = field(default=None, metadata=_OMIT_NONE)
+    raw_rms_error_m: float | None = field(default=None, metadata=_OMIT_NONE)
+    raw_departure_max_m: float | None = field(default=None, metadata=_OMIT_NONE)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,15 @@ from terrainflight._util.geo import invert_transform, utm_crs_for
 from terrainflight.config import FootprintConfig, SyntheticTerrain, TerrainConfig
 from terrainflight.errors import InputError
 from terrainflight.terrain.model import Terrain
-from terrainflight.terrain.surface import Grid, Surface, clearance_surface, disk_max_filter
+from terrainflight.terrain.surface import (
+    RAW_TOLERANCE_M,
+    Grid,
+    Surface,
+    clearance_surface,
+    disk_max_filter,
+    fit_near_raw,
+    raw_departure,
+)
 from terrainflight.terrain.synthetic import synthetic_grid
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -106,6 +114,26 @@ def _segment_distance(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarr
     ab = b - a
     t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(float(ab @ ab), 1e-300), 0.0, 1.0)
     return np.hypot(px - a[0] - t * ab[0], py - a[1] - t * ab[1])
+
+
+def corridor_cells(grid: Grid, waypoints: np.ndarray, halfwidth_m: float) -> np.ndarray:
+    """The cells of ``grid`` that reach within ``halfwidth_m`` [m] of the waypoint polyline.
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (ny - 1, nx - 1)
+        Whether a part of the cell may lie within the corridor (its centre within
+        ``halfwidth_m`` plus half its diagonal); every cell for a single waypoint's corridor
+        of no length.
+    """
+    cx, cy = 0.5 * (grid.x[:-1] + grid.x[1:]), 0.5 * (grid.y[:-1] + grid.y[1:])
+    px, py = np.meshgrid(cx, cy)
+    reach = halfwidth_m + 0.5 * math.hypot(*grid.resolution)
+    pts = np.asarray(waypoints, float)
+    near = np.zeros(px.shape, bool)
+    for k in range(pts.shape[0] - 1):
+        near |= _segment_distance(px, py, pts[k], pts[k + 1]) <= reach
+    return near if pts.shape[0] > 1 else np.ones(px.shape, bool)
 
 
 def fill_nodata(
@@ -696,7 +724,24 @@ def prepare_terrain(
             base = resample_grid(fine, cfg.resolution_m, "max", crs)
         notes.append(f"resampled from {max(dx, dy):g} m to {cfg.resolution_m:g} m (GDAL)")
     t_fit = time.perf_counter()
-    surface = Surface(grid, smoothing=cfg.smoothing)
+    cells = corridor_cells(raw, local, halfwidth)
+    if grid is raw and synthetic is None and cfg.smoothing == 0:
+        # a DEM fitted as it is: refined where the spline would swing away from the raw DEM
+        surface, factor, departure = fit_near_raw(raw, cells)
+        grid = surface.grid
+        if factor > 1:
+            notes.append(
+                f"fitted to the raw DEM refined {factor}x to {min(grid.resolution):g} m: the surface departs "
+                f"from the raw DEM by at most {departure:.2f} m within the corridor"
+                + (
+                    ""
+                    if departure <= RAW_TOLERANCE_M
+                    else f" (above the {RAW_TOLERANCE_M:g} m tolerance: refinement limit)"
+                )
+            )
+    else:  # resampled, smoothed or synthetic: the surface asked for, its departure measured
+        surface = Surface(grid, smoothing=cfg.smoothing)
+        departure = raw_departure(surface, raw, cells)
     t_clear = time.perf_counter()
     if radius > 0:
         clear, clear_grid, more = clearance_surface(surface, reach, base, fine)
@@ -723,6 +768,7 @@ def prepare_terrain(
         dem_crs=dem_crs,
         footprint_margin_m=margin,
         clearance_grid=clear_grid,
+        raw_departure_m=departure,
         synthetic=synthetic,
         notes=[*notes_before, *notes, *notes_after],
         timings=timings,

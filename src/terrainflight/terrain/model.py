@@ -50,6 +50,11 @@ class Terrain:
         Horizontal margin added to the radius in the clearance surface [m].
     clearance_grid : Grid or None
         Nodes of the clearance surface [m].
+    raw_departure_m : float or None
+        Largest distance between ``surface`` and the raw DEM (``raw_grid`` interpolated
+        bilinearly, :meth:`raw_height`) within the corridor [m]; a DEM fitted as it is is
+        refined until it is at most :data:`~terrainflight.terrain.surface.RAW_TOLERANCE_M`
+        (:func:`~terrainflight.terrain.surface.fit_near_raw`). None when not measured.
     synthetic : SyntheticTerrain or None
         The specification of a synthetic terrain (its exact shape).
     notes : list of str
@@ -77,6 +82,7 @@ class Terrain:
     dem_crs: str | None = None
     footprint_margin_m: float = 0.0
     clearance_grid: Grid | None = field(default=None, repr=False)
+    raw_departure_m: float | None = None
     synthetic: SyntheticTerrain | None = None
     notes: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
@@ -224,5 +230,6 @@ class Terrain:
                 "z_max_m": float(np.max(self.grid.z)),
             },
             "footprint": {"radius_m": self.footprint_radius_m, "margin_m": self.footprint_margin_m},
+            "raw_departure_m": self.raw_departure_m,
             "notes": list(self.notes),
         }

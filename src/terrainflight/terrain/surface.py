@@ -1,4 +1,4 @@
-"""Cubic B-spline terrain surfaces and the footprint clearance surface."""
+"""Cubic B-spline terrain surfaces, their fit close to the raw DEM, and the footprint clearance surface."""
 
 from __future__ import annotations
 
@@ -21,6 +21,15 @@ CLEARANCE_TOL_M = 1e-3
 CLEARANCE_OVERSHOOT = 1.25
 #: Rounds of local correction before the clearance surface is shifted globally.
 CLEARANCE_ROUNDS = 3
+RAW_TOLERANCE_M = 0.5
+"""Largest departure of a DEM's surface from the raw DEM (its samples interpolated bilinearly)
+within the corridor that :func:`fit_near_raw` allows [m] (docs/terrain.md)."""
+REFINE_MAX_NODES = 4_000_000
+"""Most nodes :func:`fit_near_raw` refines a grid to; beyond, the departure reached is noted."""
+REFINE_MIN_SPACING_M = 0.5
+"""Finest node spacing :func:`fit_near_raw` refines a grid to [m]."""
+REFINE_ROUNDS = 4
+"""Refinements :func:`fit_near_raw` tries before it keeps the departure it reached."""
 
 
 # --------------------------------------------------------------------------- #
@@ -405,6 +414,111 @@ class Surface:
             xy = ca.vertcat(ca.fmin(ca.fmax(xs, x0), x1), ca.fmin(ca.fmax(ys, y0), y1))
             self._casadi[name] = ca.Function(name, [xs, ys], [bs(xy)], ["x", "y"], ["h"])
         return self._casadi[name]
+
+
+# --------------------------------------------------------------------------- #
+# a surface close to the raw DEM
+# --------------------------------------------------------------------------- #
+def refine_grid(grid: Grid, factor: int) -> Grid:
+    """``grid``'s bilinear interpolant (the raw DEM) sampled ``factor`` times more finely on each axis.
+
+    The original nodes are kept, so the refined grid's own bilinear interpolant is the
+    original one exactly.
+    """
+    if factor == 1:
+        return grid
+    frac = np.arange(factor) / factor
+
+    def axis(v: np.ndarray) -> np.ndarray:
+        return np.concatenate([(v[:-1, None] + np.diff(v)[:, None] * frac).ravel(), v[-1:]])
+
+    x, y = axis(grid.x), axis(grid.y)
+    xx, yy = np.meshgrid(x, y)
+    return Grid(x, y, grid.bilinear(xx, yy))
+
+
+def raw_departure(surface: Surface, raw: Grid, cells: np.ndarray) -> float:
+    """Largest ``|surface - raw DEM|`` [m] over the cells of ``raw`` where ``cells`` is True.
+
+    Sampled at the nodes of the finer of ``surface.grid`` and ``raw`` and the midpoints between
+    them (:func:`_lattice`), row of cells by row of cells; 0 without a cell.
+
+    Parameters
+    ----------
+    surface : Surface
+    raw : Grid
+        The raw DEM: its nodes interpolated bilinearly (:meth:`Grid.bilinear`).
+    cells : numpy.ndarray of bool, shape (ny - 1, nx - 1)
+        The cells of ``raw`` that count (those of the corridor).
+    """
+    fine = surface.grid if min(surface.grid.resolution) < min(raw.resolution) else raw
+    xs, ys = _lattice(fine.x), _lattice(fine.y)
+    ci = np.clip(np.searchsorted(raw.x, xs, side="right") - 1, 0, raw.x.size - 2)
+    rj = np.clip(np.searchsorted(raw.y, ys, side="right") - 1, 0, raw.y.size - 2)
+    worst = 0.0
+    for j in np.flatnonzero(cells.any(axis=1)):
+        cols = np.flatnonzero(cells[j])
+        sx = (ci >= cols[0]) & (ci <= cols[-1])
+        sy = rj == j
+        x, y = xs[sx], ys[sy]
+        xx, yy = np.meshgrid(x, y)
+        d = np.abs(surface.height_grid(x, y) - raw.bilinear(xx, yy))
+        worst = max(worst, float(np.max(d[:, cells[j][ci[sx]]], initial=0.0)))
+    return worst
+
+
+def fit_near_raw(
+    raw: Grid, cells: np.ndarray, tolerance_m: float = RAW_TOLERANCE_M
+) -> tuple[Surface, int, float]:
+    """The interpolating surface of ``raw``, fitted to a refined copy until it lies within
+    ``tolerance_m`` of the raw DEM over ``cells``.
+
+    A cubic spline through coarse samples swings between them: over a ridge of a 30 m DEM it
+    lies metres above the raw DEM (the samples interpolated bilinearly), so a plan that holds
+    its height window on the spline leaves it on the raw DEM. Fitted instead to the raw DEM
+    sampled ``factor`` times more finely (:func:`refine_grid`), the spline passes through the
+    raw DEM every ``spacing / factor`` and departs from it only near the raw DEM's creases, by
+    an amount that falls with the refined spacing. The smallest factor found whose departure
+    (:func:`raw_departure`) is within the tolerance is kept; :data:`REFINE_MAX_NODES` and
+    :data:`REFINE_MIN_SPACING_M` bound the refinement, after :data:`REFINE_ROUNDS` tries the
+    departure reached is kept.
+
+    Parameters
+    ----------
+    raw : Grid
+        The raw DEM's nodes (filled, cropped) [m].
+    cells : numpy.ndarray of bool, shape (ny - 1, nx - 1)
+        The cells where the departure counts (the corridor).
+    tolerance_m : float
+        Largest departure allowed [m].
+
+    Returns
+    -------
+    surface : Surface
+        The fitted surface; ``surface.grid`` is the grid it interpolates (``raw`` itself
+        when no refinement was needed).
+    factor : int
+        The refinement (1: none).
+    departure_m : float
+        Its largest departure from the raw DEM over ``cells`` [m].
+    """
+    ny, nx = raw.shape
+    limit = min(
+        math.isqrt(max(REFINE_MAX_NODES // max(nx * ny, 1), 1)),
+        max(1, math.floor(min(raw.resolution) / REFINE_MIN_SPACING_M)),
+    )
+    factor = 1
+    surface = Surface(raw)
+    departure = raw_departure(surface, raw, cells)
+    for _ in range(REFINE_ROUNDS):
+        if departure <= tolerance_m or factor >= limit:
+            break
+        # the departure falls a little faster than the refined spacing (the coarse spline swings
+        # most); a first factor that undershoots is raised in the next round
+        factor = min(limit, max(factor + 1, math.ceil(0.6 * factor * departure / tolerance_m)))
+        surface = Surface(refine_grid(raw, factor))
+        departure = raw_departure(surface, raw, cells)
+    return surface, factor, departure
 
 
 # --------------------------------------------------------------------------- #

@@ -1,5 +1,6 @@
 """The plan's figures: 3-D path and top-down map, height above terrain with the
-h-/h+ band, speeds / thrust / attitude / acceleration against their limits.
+h-/h+ band (and what the plan says about the raw DEM), speeds / thrust / attitude /
+acceleration against their limits.
 """
 
 from __future__ import annotations
@@ -66,9 +67,34 @@ def _fig_plan_agl(res: Results) -> Figure:
     a2.set_title("Height above terrain", fontsize=11)
     _fit_band_ylim(a2, [above_clear, above_raw], res)
     a2.legend(loc="upper right", fontsize=8, ncol=2)
+    raw = _raw_dem_note(res.plan.get("agl") or {})
+    if raw:
+        a2.text(
+            0.01,
+            0.03,
+            raw,
+            transform=a2.transAxes,
+            fontsize=8,
+            va="bottom",
+            ha="left",
+            bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"},
+        )
     fig.align_ylabels()
     fig.subplots_adjust(left=0.09, right=0.98, bottom=0.08, top=0.94, hspace=0.25)
     return fig
+
+
+def _raw_dem_note(agl: dict) -> str:
+    """What the plan's ``agl`` says about the raw DEM (its samples interpolated bilinearly, no
+    spline): the height above it at the nodes and how far the surface planned on departs from it
+    under the path; empty for a plan written without these figures."""
+    lo, hi, dep = agl.get("raw_min_m"), agl.get("raw_max_m"), agl.get("raw_departure_max_m")
+    if lo is None or hi is None or dep is None:
+        return ""
+    return (
+        f"above the raw DEM at the nodes: {lo:.2f} .. {hi:.2f} m; "
+        f"surface planned on departs from the raw DEM by up to {dep:.2f} m under the path"
+    )
 
 
 def _limit_lines(ax: Axes, lo: float | None, hi: float | None, label: str = "limit") -> None:
