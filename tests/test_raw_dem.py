@@ -104,7 +104,7 @@ def test_a_30m_ridge_holds_the_window_on_the_raw_dem_within_the_tolerance(ridge_
     assert plan.ok
     # the 30 m DEM was refined: its surface departs from the raw DEM by at most the tolerance
     assert terrain.raw_departure_m is not None and terrain.raw_departure_m <= RAW_TOLERANCE_M
-    assert min(terrain.grid.resolution) < min(terrain.raw_grid.resolution)
+    assert min(terrain.surface.grid.resolution) < min(terrain.grid.resolution) == 30.0
     # at every node (the start excepted) the height above the raw DEM is inside the window,
     # widened by the tolerance: measured here, independently of the plan's own figures
     x, y, z = plan.x[1:, 0], plan.x[1:, 1], plan.x[1:, S.idx("z")]

@@ -228,7 +228,7 @@ def test_clearance_never_below_terrain_within_the_radius(loaded):
     clear = terrain.clearance_height(pts[:, 0], pts[:, 1])
     top = terrain.max_height_within(pts[:, 0], pts[:, 1], radius_m=r)
     assert np.all(clear >= top), f"worst {np.min(clear - top):.4f} m"
-    assert np.all(terrain.clearance_grid.z >= terrain.grid.z)
+    assert np.all(terrain.clearance_grid.z >= terrain.surface.grid.z)  # on the grid the spline interpolates
 
 
 @pytest.mark.parametrize("radius", [0.45, 3.0, 25.0])

@@ -728,10 +728,9 @@ def prepare_terrain(
     if grid is raw and synthetic is None and cfg.smoothing == 0:
         # a DEM fitted as it is: refined where the spline would swing away from the raw DEM
         surface, factor, departure = fit_near_raw(raw, cells)
-        grid = surface.grid
         if factor > 1:
             notes.append(
-                f"fitted to the raw DEM refined {factor}x to {min(grid.resolution):g} m: the surface departs "
+                f"fitted to the raw DEM refined {factor}x to {min(surface.grid.resolution):g} m: the surface departs "
                 f"from the raw DEM by at most {departure:.2f} m within the corridor"
                 + (
                     ""
@@ -747,7 +746,7 @@ def prepare_terrain(
         clear, clear_grid, more = clearance_surface(surface, reach, base, fine)
         notes += more
     else:
-        clear, clear_grid = surface, grid
+        clear, clear_grid = surface, surface.grid
     timings = {
         "fill_resample_s": t_fit - tic,
         "fit_s": t_clear - t_fit,

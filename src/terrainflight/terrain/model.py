@@ -26,7 +26,9 @@ class Terrain:
     grid : Grid
         The (filled, cropped, possibly resampled) planning grid [m].
     surface : Surface
-        B-spline of ``grid``.
+        B-spline of ``grid``, or of its refined copy ``surface.grid`` where the spline of
+        ``grid`` would depart too far from the raw DEM
+        (:func:`~terrainflight.terrain.surface.fit_near_raw`).
     clearance : Surface
         Surface the planner keeps its height above: the footprint-dilated
         terrain, or ``surface`` itself for a point vehicle.

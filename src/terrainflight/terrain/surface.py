@@ -24,7 +24,7 @@ CLEARANCE_ROUNDS = 3
 RAW_TOLERANCE_M = 0.5
 """Largest departure of a DEM's surface from the raw DEM (its samples interpolated bilinearly)
 within the corridor that :func:`fit_near_raw` allows [m] (docs/terrain.md)."""
-REFINE_MAX_NODES = 4_000_000
+REFINE_MAX_NODES = 1_000_000
 """Most nodes :func:`fit_near_raw` refines a grid to; beyond, the departure reached is noted."""
 REFINE_MIN_SPACING_M = 0.5
 """Finest node spacing :func:`fit_near_raw` refines a grid to [m]."""
