@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from terrainflight.app.cli import app
 from terrainflight.flight import demo_mission_file
-from terrainflight.io.plan_files import read_plan
+from terrainflight.io.plan_files import plan_summary, read_plan
 from terrainflight.io.results import load_results
 
 LEGACY = Path(__file__).resolve().parent / "data" / "legacy_result"
@@ -35,6 +35,35 @@ def test_an_older_result_folder_loads_with_its_figures(folder: Path) -> None:
     # the reloaded plan samples the stored trajectory at its nodes
     x0, _ = plan.sample(0.0)
     assert abs(x0[0] - res.trajectory["x"][0]) < 1e-6
+
+
+def test_an_older_plan_json_reads_into_typed_summaries_and_writes_back_the_same(folder: Path) -> None:
+    stored = json.loads((folder / "plan.json").read_text())
+    plan = read_plan(folder)
+    # typed: the figures as fields, what the older file lacks at its default
+    assert plan.solver.name == "ipopt" and plan.solver.iterations == stored["solver"]["iterations"]
+    assert plan.solver.relaxed_h_plus is None and plan.solver.extra == {}
+    assert plan.agl.dense_min_m == stored["agl"]["dense_min_m"] and plan.agl.raw_min_m is None
+    assert plan.cost.total == stored["cost"]["total"]
+    assert plan.soft_max_height is None and plan.diagnosis is None
+    # written back, every section keeps its keys and values
+    again = json.loads(json.dumps(plan_summary(plan)))
+    for key in ("solver", "agl", "cost", "soft_max_height", "diagnosis"):
+        assert again[key] == stored[key], key
+
+
+def test_a_solver_key_no_field_names_is_kept(folder: Path, tmp_path: Path) -> None:
+    data = json.loads((folder / "plan.json").read_text())
+    data["solver"]["from_a_newer_planner"] = {"rows": 3}
+    shutil.copy(folder / "trajectory.csv", tmp_path / "trajectory.csv")
+    (tmp_path / "plan.json").write_text(json.dumps(data))
+    plan = read_plan(tmp_path)
+    assert plan.solver.extra == {"from_a_newer_planner": {"rows": 3}}
+    assert plan_summary(plan)["solver"]["from_a_newer_planner"] == {"rows": 3}
+    assert plan.solver.updated(iterations=4, later=1).extra == {
+        "from_a_newer_planner": {"rows": 3},
+        "later": 1,
+    }
 
 
 def test_an_older_result_folder_reports_and_exports(folder: Path) -> None:

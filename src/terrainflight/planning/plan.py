@@ -103,7 +103,7 @@ class SolverSummary:
     windows_solved_twice: int | None = field(default=None, metadata=_OMIT_NONE)
     attempts: tuple[Mapping[str, Any], ...] = ()
     h_max_rows_dropped: int | None = field(default=None, metadata=_OMIT_NONE)
-    relaxed_h_plus: RelaxedHPlus | None = None
+    relaxed_h_plus: RelaxedHPlus | None = field(default=None, metadata=_OMIT_NONE)
     extra: Mapping[str, Any] = field(default_factory=dict, metadata={"spread": True})
 
     def updated(self, **entries: Any) -> SolverSummary:
