@@ -222,6 +222,14 @@ def child(path: str, windows: str) -> None:
                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "waypoint_error_max_m": float(np.max(plan.waypoint_errors_m)),
                 "dense_min_m": float(plan.agl["dense_min_m"]),
+                # the plan's quality: heights above the clearance surface and the ground below [m]
+                "agl_min_m": float(plan.agl["min_m"]),
+                "ground_min_m": float(plan.agl["ground_min_m"]),
+                "ground_max_m": float(plan.agl["ground_max_m"]),
+                "ground_rms_error_m": float(plan.agl["ground_rms_error_m"]),
+                "ceiling_raised_max_m": max(
+                    (plan.solver.get("relaxed_h_plus") or {}).get("raised_m") or [0.0]
+                ),
                 "solved_twice": twice,
                 "relaxed_h_plus_nodes": len((plan.solver.get("relaxed_h_plus") or {}).get("nodes", [])),
                 "h_plus_exceeded_nodes": (plan.soft_max_height or {}).get("nodes_exceeded", 0),
@@ -289,6 +297,9 @@ def dem_suite(timeout_s: float, only: list[str] | None = None, reference: bool =
                     f"{row['total_s'] / row['segments']:5.2f} s/seg (cpu {row['total_cpu_s'] / row['segments']:5.2f}), "
                     f"{row['iterations']:4d} it, h+ relaxed at {row['relaxed_h_plus_nodes']} nodes "
                     f"(exceeded at {row['h_plus_exceeded_nodes']}), solved twice {row['solved_twice']}, "
+                    f"above ground {row['ground_min_m']:.2f}-{row['ground_max_m']:.2f} m "
+                    f"(RMS {row['ground_rms_error_m']:.2f}), above clearance >= {row['agl_min_m']:.2f} m, "
+                    f"dense {row['dense_min_m']:.2f} m, "
                     f"{row['status']}, load {row['loadavg'][0]:.1f}",
                     flush=True,
                 )

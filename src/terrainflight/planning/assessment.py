@@ -2,8 +2,8 @@
 
 :class:`TrajectoryAssessment` holds what the planner's problem says about a trajectory
 outside any NLP: the cost terms in NumPy (the same rule as the NLP, for stitched windowed
-plans), the height the terrain cost pulls to, the nodes where h+ is relaxed before solving or
-where its row can be left out, and the :class:`~terrainflight.planning.plan.Plan` with its
+plans), the height the terrain cost pulls to, the ceiling h+ is raised to where the window is empty,
+the nodes where the row of h+ can be left out, and the :class:`~terrainflight.planning.plan.Plan` with its
 figures (waypoint errors, heights above the ground and the clearance surface, the dense
 raw-DEM check, the soft-h+ report). The full problem and the windowed one both use it.
 """
@@ -16,7 +16,15 @@ import numpy as np
 
 from terrainflight.config import AltitudeConfig, PlannerConfig
 from terrainflight.planning.clearance import dense_clearance, dense_path, empty_window_near
-from terrainflight.planning.formulation import FOLLOW_BLEND_M, FOLLOW_MARGIN_M, S, U, follow_height
+from terrainflight.planning.formulation import (
+    CEILING_PENALTY,
+    FOLLOW_BLEND_M,
+    FOLLOW_MARGIN_M,
+    S,
+    U,
+    ceiling_lift,
+    follow_height,
+)
 from terrainflight.planning.plan import Plan, PlanStatus
 from terrainflight.terrain.model import Terrain
 
@@ -25,7 +33,9 @@ H_MAX_FREE_MARGIN_M = 0.25
 ``height_max`` row to be left out (:meth:`TrajectoryAssessment.unbinding_nodes`) [m]."""
 RELAX_REACH_STEPS = 3.0
 """How far a node may move from where it starts while the NLP is solved, in its longer step to a
-neighbour: the reach within which an empty window relaxes h+ at it (:meth:`TrajectoryAssessment.relaxed_nodes`)."""
+neighbour: the reach within which h+ may bind at it (:meth:`TrajectoryAssessment.unbinding_nodes`)."""
+EXCESS_TOL_M = 1e-3
+"""Height above h+ above the ground below beyond which a node counts as exceeding h+ [m]."""
 
 
 class TrajectoryAssessment:
@@ -42,15 +52,37 @@ class TrajectoryAssessment:
     n_surfaces : int
         Terrain surfaces the problem evaluates: 1 (no footprint: the clearance surface is the
         ground) or 2.
+    ceiling : bool
+        h+ is held below the ceiling of :func:`~terrainflight.planning.formulation.ceiling_lift`
+        (:attr:`Formulation.ceiling`).
     """
 
     def __init__(
-        self, terrain: Terrain, altitude: AltitudeConfig, config: PlannerConfig, n_surfaces: int
+        self,
+        terrain: Terrain,
+        altitude: AltitudeConfig,
+        config: PlannerConfig,
+        n_surfaces: int,
+        ceiling: bool = False,
     ) -> None:
         self.terrain = terrain
         self.altitude = altitude
         self.config = config
         self.n_surfaces = n_surfaces
+        self.ceiling = ceiling
+
+    def ceiling_lift(self, X: np.ndarray) -> np.ndarray:
+        """How far the ceiling lies above h+ above the ground below at states ``X`` (n, 15) [m]:
+        :func:`~terrainflight.planning.formulation.ceiling_lift` in NumPy, 0 without the ceiling."""
+        if not self.ceiling or self.altitude.max_m is None:
+            return np.zeros(X.shape[0])
+        x, y = X[:, S.idx("x")], X[:, S.idx("y")]
+        return ceiling_lift(
+            self.terrain.height(x, y),
+            self.terrain.clearance_height(x, y),
+            self.altitude.min_m,
+            self.altitude.max_m,
+        )
 
     def reach(self, positions: np.ndarray) -> np.ndarray:
         """How far each node may move from ``positions`` (M+1, 2) while the NLP is solved [m]:
@@ -96,29 +128,6 @@ class TrajectoryAssessment:
         binds[0] = True  # node 0 has no height_max row to leave out
         return ~binds
 
-    def relaxed_nodes(self, positions: np.ndarray) -> np.ndarray:
-        """The nodes where h+ is relaxed before solving: the window may be empty within their reach.
-
-        Node ``i`` starts at ``positions[i]`` (the initial guess or the warm start) and moves while
-        the NLP is solved; its reach is :data:`RELAX_REACH_STEPS` times the longer of its two steps
-        to its neighbours, and at least the waypoint tolerance and the footprint (radius and
-        margin). Where :func:`empty_window_near` finds the window possibly empty within that reach
-        (h- above the clearance surface above h+ above the ground below: a property of the two
-        surfaces), h+ is soft; everywhere else it is held, so a solve never has to be repeated
-        with a soft h+.
-
-        Parameters
-        ----------
-        positions : numpy.ndarray, shape (M+1, 2)
-            Horizontal node positions [m].
-
-        Returns
-        -------
-        numpy.ndarray of bool, shape (M+1,)
-            Whether h+ is relaxed at each node (never at node 0, the fixed start).
-        """
-        return self._window_may_be_empty(positions, self.altitude.min_m)
-
     def _window_may_be_empty(self, positions: np.ndarray, h_min_m: float) -> np.ndarray:
         """Per node, whether ``h_min_m`` above the clearance surface may lie above h+ above the
         ground below somewhere within the node's reach (:func:`empty_window_near`); never at node 0
@@ -145,7 +154,8 @@ class TrajectoryAssessment:
 
         The same right-end rectangle rule as the NLP: node ``i`` of segment ``k`` weighs
         its step ``t_i - t_(i-1)``; the soft-h+ slack is taken as the excess over h+ (its
-        value at a solution of the exact penalty). Used for stitched windowed plans, whose
+        value at a solution of the exact penalty); with the ceiling the penalty is on its lift above
+        h+ at the node's position. Used for stitched windowed plans, whose
         cost no single NLP holds; checked against the NLP's own terms in the tests.
         """
         wts = self.config.weights
@@ -162,7 +172,9 @@ class TrajectoryAssessment:
             "yaw": float(np.sum(dt * wts.yaw * (x1[:, S.idx("yaw")] - np.asarray(psi)[seg]) ** 2)),
             "soft_max_height": 0.0,
         }
-        if soft and self.altitude.max_m is not None:
+        if self.ceiling:  # the penalty on the ceiling's lift above h+, as the NLP's
+            terms["soft_max_height"] = float(CEILING_PENALTY * np.sum(dt * self.ceiling_lift(x1)))
+        elif soft and self.altitude.max_m is not None:
             terms["soft_max_height"] = float(
                 self.config.soft_penalty * np.sum(dt * np.maximum(hgt - self.altitude.max_m, 0.0))
             )
@@ -198,7 +210,8 @@ class TrajectoryAssessment:
     ) -> Plan:
         """A :class:`Plan` from node times, states and inputs: waypoint errors, heights above the
         terrain and the clearance surface, the dense raw-DEM check (unless ``dense_check`` is
-        False: its figures are then NaN), the soft-h+ report.
+        False: its figures are then NaN), the soft-h+ report (with ``soft``, or with the ceiling
+        where a node lies more than :data:`EXCESS_TOL_M` above h+).
 
         Shared by the full problem and the windowed one (:mod:`terrainflight.planning.windows`),
         so both report the same quantities the same way.
@@ -232,11 +245,11 @@ class TrajectoryAssessment:
             "footprint_radius_m": float(self.terrain.footprint_radius_m),
         }
         soft_info = None
-        if soft:
-            h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
-            excess = np.maximum(agl_g[1:] - h_hi, 0.0)  # h+ holds above the ground below
+        h_hi = self.altitude.max_m if self.altitude.max_m is not None else np.inf
+        excess = np.maximum(agl_g[1:] - h_hi, 0.0)  # h+ holds above the ground below
+        if soft or (self.ceiling and float(np.max(excess, initial=0.0)) > EXCESS_TOL_M):
             worst = int(np.argmax(excess)) + 1
-            over = np.flatnonzero(excess > 1e-3) + 1
+            over = np.flatnonzero(excess > EXCESS_TOL_M) + 1
             # where h- above the clearance surface lies above h+ above the ground below, no height
             # holds both: the window is empty there (beside a wall, on a steep ridge)
             gap = clear_z + self.altitude.min_m - (terrain_z + h_hi)

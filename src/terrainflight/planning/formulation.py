@@ -16,8 +16,10 @@ footprint clearance surface ``h_c`` and ``z - h_g(x, y) <= h+`` above the ground
 below ``h_g`` (the DEM's B-spline under the vehicle); the terrain cost pulls to
 ``desired_m`` above the ground below, or just above h- where the footprint needs
 more (:func:`follow_height`). Without a footprint ``h_c = h_g`` and the window is
-the one row ``h- <= z - h_g <= h+``. Without h+ (``max_m`` null) the node has no
-``height_max`` row at all: a row with an infinite bound still costs IPOPT a slack
+the one row ``h- <= z - h_g <= h+``. With ``soft_max_height: auto`` the upper row is held
+below the ceiling ``max(h_g + h+, h_c + h- + margin)`` (:func:`ceiling_lift`): h+ itself
+wherever the two surfaces leave the window open, raised exactly where they empty it, with no
+slack and no penalty. Without h+ (``max_m`` null) the node has no ``height_max`` row at all: a row with an infinite bound still costs IPOPT a slack
 and its multiplier per node. Eq. 16 fixes the initial state (hover at the
 first waypoint at that height) and bounds the final one (at rest); Eq. 17 limits
 the horizontal speed; Eq. 18 are the box bounds of
@@ -70,6 +72,17 @@ FOLLOW_BLEND_M = 0.1
 FOLLOW_MARGIN_M = 0.1
 """Where the footprint binds, the terrain cost pulls this far above h- (at most ``desired_m - min_m``),
 so that the tracking error (a few cm, docs/tracker.md) does not take the flight below h- [m]."""
+CEILING_MARGIN_M = 0.15
+"""Narrowest height window [m]: where h- above the footprint clearance surface comes closer than this
+to h+ above the ground below, the ceiling is raised to this far above h- (:func:`ceiling_lift`);
+above the terrain cost's target there (:data:`FOLLOW_MARGIN_M` above h-, blend included)."""
+CEILING_BLEND_M = 0.05
+"""Width of the smooth maximum of the ceiling (:func:`ceiling_lift`) [m]."""
+CEILING_PENALTY = 10.0
+"""Cost of the ceiling's lift above h+, ``CEILING_PENALTY * sum_i dt_i lift_i`` [1/(m s)]: a function
+of the node's position only, it steers the path round an empty window where that costs little and
+lets it cross where it must; of the order of the terrain weight's default (``k_TF`` of a 1 m error),
+far below an exact penalty, whose steep valley IPOPT crosses in many short steps."""
 
 
 def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: bool = False) -> Any:
@@ -95,14 +108,39 @@ def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: boo
     sx : bool
         CasADi expressions (``ca.fabs``, ``ca.fmin``) instead of NumPy.
     """
-    fabs = ca.fabs if sx else np.abs
-    fmax = ca.fmax if sx else np.maximum
     fmin = ca.fmin if sx else np.minimum
     a, b = ground + h_des, clearance + h_min + fmin(FOLLOW_MARGIN_M, h_des - h_min)
+    return smooth_max(a, b, FOLLOW_BLEND_M, sx)
+
+
+def smooth_max(a: Any, b: Any, eps: float, sx: bool = False) -> Any:
+    """``max(a, b)`` smoothed within ``eps`` of a tie: twice differentiable, at most ``eps / 6``
+    above the maximum at a tie and exactly the maximum (value and derivatives) beyond ``eps``.
+
+    ``sx`` takes CasADi expressions (``ca.fabs``, ``ca.fmax``) instead of NumPy.
+    """
+    fabs = ca.fabs if sx else np.abs
+    fmax = ca.fmax if sx else np.maximum
     d = fabs(a - b)
-    eps = FOLLOW_BLEND_M
     # max(a, b) as (a + b + |a - b|) / 2: derivative 1/2 each at an exact tie (ca.fmax takes one side)
     return 0.5 * (a + b + d) + fmax(eps - d, 0.0) ** 3 / (6.0 * eps**2)
+
+
+def ceiling_lift(ground: Any, clearance: Any, h_min: float, h_max: float, sx: bool = False) -> Any:
+    """How far the ceiling of the height window lies above h+ above the ground below [m].
+
+    The ceiling is ``max(ground + h+, clearance + h- + CEILING_MARGIN_M)``: h+ above the ground
+    below wherever that leaves the window at least :data:`CEILING_MARGIN_M` wide, else the
+    margin above h- above the footprint clearance surface -- the lowest ceiling that keeps the
+    window non-empty, a property of the two surfaces at the node's position, known before solving
+    (beside a wall, on a slope steeper than the footprint allows). The returned lift is
+    ``max(0, clearance + h- + CEILING_MARGIN_M - ground - h+)`` smoothed within
+    :data:`CEILING_BLEND_M` (:func:`smooth_max`); it is exactly 0, with zero derivatives, where
+    the window is wider than the margin and the blend, so the row ``z - ground - lift <= h+``
+    is then bit for bit the plain h+ row.
+    """
+    q = clearance + h_min + CEILING_MARGIN_M - (ground + h_max)
+    return smooth_max(0.0, q, CEILING_BLEND_M, sx)
 
 
 @dataclass(frozen=True)
@@ -156,6 +194,9 @@ class Formulation:
         self.n_surfaces = len(evaluators)
         self.model = planner_model(vehicle)
         self.has_max = altitude.max_m is not None
+        # h+ below the ceiling of :func:`ceiling_lift` ('auto'): with two surfaces the window can be
+        # empty (with one, h- and h+ are over the same surface)
+        self.ceiling = self.has_max and self.n_surfaces == 2 and config.soft_max_height == "auto"
         self._nodes: dict[bool, NodeFunctions] = {}
 
     def height_rows(
@@ -164,8 +205,9 @@ class Formulation:
         """The height rows of one node and its terrain-following error (Eq. 11, 12).
 
         With a footprint (two surfaces): ``z - h_c >= h-`` above the clearance surface and
-        ``z - h_g - s <= h+`` above the ground below (``s`` the soft-h+ slack, 0 when hard; the
-        second row only with an h+); the error is taken from :func:`follow_height`. Without one
+        ``z - h_g - lift - s <= h+`` above the ground below (``lift`` the ceiling's
+        :func:`ceiling_lift` with :attr:`ceiling`, else 0; ``s`` the soft-h+ slack, 0 when hard;
+        the second row only with an h+); the error is taken from :func:`follow_height`. Without one
         (``h_c = h_g``): the single row ``h- <= z - h - s <= h+`` and the error ``z - h - h_des``.
         Bounds and names: :meth:`height_bounds`.
 
@@ -180,7 +222,15 @@ class Formulation:
         err = z - follow_height(hg, hc, h_des, self.altitude.min_m, sx=True)
         if not self.has_max:
             return z - hc, err
-        return ca.vertcat(z - hc, z - hg - s), err
+        upper = z - hg
+        if self.ceiling:
+            upper = upper - self.lift(hc, hg)
+        return ca.vertcat(z - hc, upper - s), err
+
+    def lift(self, hc: ca.SX, hg: ca.SX) -> ca.SX:
+        """The ceiling above h+ (:func:`ceiling_lift`) over the clearance surface ``hc`` and the
+        ground below ``hg`` [m]."""
+        return ceiling_lift(hg, hc, self.altitude.min_m, self.altitude.max_m, sx=True)  # type: ignore[arg-type]
 
     def height_bounds(self) -> tuple[list[float], list[float], list[str]]:
         """Lower and upper bounds and names of :meth:`height_rows`' rows [m]."""
@@ -283,7 +333,11 @@ class Formulation:
             dt * k_time,
             dt * k_a * ca.dot(a, a),
             dt * k_psi * (xf[S.idx("yaw")] - pn[2]) ** 2,
-            dt * rho * s if soft else ca.SX(0),
+            # the h+ penalty: on the slack of a soft h+, or on the ceiling's lift above h+ (a function
+            # of the position: it steers the path off empty windows where it can go round them)
+            dt * rho * s
+            if soft
+            else (dt * CEILING_PENALTY * self.lift(heights[0], heights[1]) if self.ceiling else ca.SX(0)),
         )
         ins, names = [z, xp, hd, pn, pg], ["z", "xp", "hd", "pn", "pg"]
         # one function per output as well: a map call evaluates all of its outputs, and IPOPT asks

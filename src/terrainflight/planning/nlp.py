@@ -42,6 +42,7 @@ from terrainflight.planning.clearance import (
     DenseClearanceWarning,
 )
 from terrainflight.planning.formulation import (
+    CEILING_MARGIN_M,
     COST_TERMS,
     FOLLOW_BLEND_M,
     FOLLOW_MARGIN_M,
@@ -106,7 +107,9 @@ class TrajectoryPlanner:
             (hc,) if terrain.surface is terrain.clearance else (hc, TerrainEvaluator(terrain.surface))
         )
         self.formulation = Formulation(vehicle, altitude, config, evaluators)
-        self.assessment = TrajectoryAssessment(terrain, altitude, config, self.formulation.n_surfaces)
+        self.assessment = TrajectoryAssessment(
+            terrain, altitude, config, self.formulation.n_surfaces, self.formulation.ceiling
+        )
         self.backend = make_backend(self.formulation, progress)
         self._cache: dict[ProblemShape, Nlp] = {}
 
@@ -383,10 +386,12 @@ class TrajectoryPlanner:
     ) -> Plan:
         """One NLP over all of ``wp``, solved once, with h+ relaxed where ``soft_max_height`` says.
 
-        ``'auto'`` relaxes h+ before solving exactly at the nodes where the window may be empty
-        (:meth:`relaxed_nodes`) and holds it everywhere else; ``'always'`` relaxes it at every
-        node, ``'never'`` at none. There is no second solve: a solve that fails ends in the plan's
-        diagnosis. ``psi`` overrides the yaw targets, ``free_end`` lifts Eq. 16's final bounds (a
+        ``'auto'`` (with a footprint) holds every node below the ceiling of
+        :func:`~terrainflight.planning.formulation.ceiling_lift`: h+ where the window is open,
+        raised where the two surfaces empty it -- a hard row, a function of the node's position,
+        so the relaxation is exactly where the surfaces say and needs no slack; ``'always'``
+        relaxes h+ with a penalized slack at every node, ``'never'`` holds it everywhere. There is
+        no second solve: a solve that fails ends in the plan's diagnosis. ``psi`` overrides the yaw targets, ``free_end`` lifts Eq. 16's final bounds (a
         window that the next one continues), ``dense_check=False`` skips the dense raw-DEM check (a
         window of a windowed plan: the stitched plan is checked once). ``start_prefix = (X, Uu,
         dt)`` replaces the first nodes of the straight-line guess (states of nodes ``0..n``, inputs
@@ -404,8 +409,6 @@ class TrajectoryPlanner:
         relax = np.zeros(X.shape[0], bool)
         if self.formulation.has_max and mode == "always":
             relax[1:] = True
-        elif self.formulation.has_max and mode == "auto":
-            relax = self.assessment.relaxed_nodes(positions)
         no_max = tuple(int(i) for i in np.flatnonzero(self.assessment.unbinding_nodes(positions) & ~relax))
         attempts: list[dict[str, Any]] = []
         start = warm_start.iterate if warm_start is not None else None
@@ -418,7 +421,7 @@ class TrajectoryPlanner:
             # from this solution (recorded as a second attempt)
             i = np.asarray(no_max)
             above = plan.x[i, S.idx("z")] - self.terrain.height(plan.x[i, 0], plan.x[i, 1])
-            if np.max(above) > self.altitude.max_m:  # type: ignore[operator]
+            if np.max(above - self.assessment.ceiling_lift(plan.x[i])) > self.altitude.max_m:  # type: ignore[operator]
                 plan = self._attempt(soft, relax, (), wp, x0, nodes, None, plan, *run[5:])
         plan.solver["attempts"] = attempts
         plan.solver["h_max_rows_dropped"] = len(plan.iterate.shape.no_max) if plan.iterate is not None else 0
@@ -436,11 +439,16 @@ class TrajectoryPlanner:
                 "nodes per segment may hold it"
             )
         b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
-        where = np.flatnonzero(relax)
+        lift = self.assessment.ceiling_lift(plan.x)
+        lift[0] = 0.0  # the fixed start has no height rows
+        where = np.flatnonzero(relax | (lift > 0.0))
         plan.solver["relaxed_h_plus"] = {
             "mode": mode,
+            "form": "ceiling" if self.formulation.ceiling else ("slack" if relax.any() else "held"),
             "nodes": [int(i) for i in where],
             "segments": sorted({int(k) for k in np.searchsorted(b, where)}),
+            # the ceiling above h+ at those nodes (0 where a slack relaxes h+) [m]
+            "raised_m": [float(lift[i]) for i in where],
         }
         return plan
 
@@ -470,11 +478,13 @@ class TrajectoryPlanner:
                     f"clearance surface lies {s['worst_window_gap_m']:.2f} m above h+ above the ground below"
                 )
             relaxed = plan.solver.get("relaxed_h_plus") or {}
-            if relaxed.get("mode") == "auto" and relaxed.get("nodes"):
+            if relaxed.get("form") == "ceiling" and relaxed.get("nodes"):
                 segs = ", ".join(str(k) for k in relaxed["segments"])
                 msg += (
-                    f" (h+ relaxed before solving at {len(relaxed['nodes'])} nodes of segment(s) {segs}, "
-                    "where the window may be empty within their reach; held everywhere else)"
+                    f" (h+ relaxed at {len(relaxed['nodes'])} nodes of segment(s) {segs}, by up to "
+                    f"{max(relaxed['raised_m']):.2f} m: the ceiling is raised to {CEILING_MARGIN_M:g} m above "
+                    f"h- above the footprint clearance surface where the window is narrower than that, "
+                    "known before solving; h+ held everywhere else)"
                 )
             plan.warnings.append(msg)
             warnings.warn(msg, SoftMaxHeightWarning, stacklevel=3)

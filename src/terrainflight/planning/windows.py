@@ -16,8 +16,9 @@ What the full problem guarantees holds for the stitched plan:
   and every waypoint node lies within the waypoint tolerance (Eq. 10);
 - a join is a node of both windows with the same state, so position, velocity
   and attitude are continuous there (exactly, not to a tolerance);
-- h+ is relaxed per window before it is solved, where the window may be empty
-  (:meth:`TrajectoryAssessment.relaxed_nodes`), and the stitched plan reports where;
+- h+ is relaxed where the window is empty by the ceiling of every node's height row
+  (:func:`~terrainflight.planning.formulation.ceiling_lift`, a function of the node's
+  position known before solving), and the stitched plan reports where and by how much;
   every window is solved once;
 - the dense raw-DEM check runs on the stitched trajectory, as on a full plan.
 
@@ -112,6 +113,8 @@ def solve_windowed(
     failed: Plan | None = None
     kept_nodes: list[int] = []
     relaxed: list[int] = []
+    raised: list[float] = []
+    form = "held"
     prefix: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     t_start, c_start = time.perf_counter(), time.process_time()
     plan_windows = window_starts(len(nodes), cfg.window_segments, cfg.window_commit)
@@ -137,8 +140,12 @@ def solve_windowed(
         tries = part.solver.get("attempts", [])
         attempts += tries
         first = int(sum(kept_nodes))  # node 0 of this window in the stitched plan
-        where = [first + i for i in part.solver["relaxed_h_plus"]["nodes"]]
-        relaxed += [i for i in where if i <= first + int(sum(sub_nodes[:keep]))]
+        rel = part.solver["relaxed_h_plus"]
+        form = rel["form"]
+        where = [first + i for i in rel["nodes"]]
+        kept_where = [j for j, i in enumerate(where) if i <= first + int(sum(sub_nodes[:keep]))]
+        relaxed += [where[j] for j in kept_where]
+        raised += [rel["raised_m"][j] for j in kept_where]
         info.append(
             {
                 "segments": [k, end],
@@ -210,8 +217,10 @@ def solve_windowed(
         "attempts": attempts,
         "relaxed_h_plus": {
             "mode": cfg.soft_max_height,
+            "form": form,
             "nodes": relaxed,
             "segments": sorted({int(j) for j in np.searchsorted(np.cumsum([0, *nodes]), relaxed)}),
+            "raised_m": raised,
         },
     }
     return planner.assessment.plan_from_trajectory(t, X, Uu, wp, kept_nodes, cost, soft, status, solver)  # type: ignore[arg-type]
