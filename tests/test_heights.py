@@ -23,6 +23,7 @@ from terrainflight.io.flight_files import read_flight_log
 from terrainflight.io.plan_files import write_plan
 from terrainflight.io.results import read_csv_columns
 from terrainflight.planning.mission import flight_terrain, plan_mission
+from terrainflight.planning.formulation import CEILING_BLEND_M, CEILING_MARGIN_M
 from terrainflight.planning.nlp import FOLLOW_MARGIN_M, SoftMaxHeightWarning, TrajectoryPlanner
 from terrainflight.terrain.synthetic import synthetic_height
 from terrainflight.vehicles.dynamics import PLANNER_STATE
@@ -98,7 +99,8 @@ def test_steep_slope_holds_h_plus_above_the_ground_and_h_minus_above_clearance(
 def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where() -> None:
     """Beside the 7 m wall a 0.6 m footprint (0.3 m margin) needs 9.5 m while h+ allows 3.5 m
     above the ground below: no height is in the window there, known before solving. h+ is relaxed
-    up front there and only there, the NLP is solved once, and a warning names where."""
+    there and only there (the ceiling of the height row raised by the two surfaces), the NLP is
+    solved once, and a warning names where."""
     d = yaml.safe_load((EXAMPLES / "wall_high_ktf.yaml").read_text())
     d["terrain"]["footprint"] = dict(FOOTPRINT)
     d["altitude"]["max_m"] = 3.5
@@ -107,10 +109,17 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     with pytest.warns(SoftMaxHeightWarning) as record:
         plan = plan_mission(mission, terrain)
     assert plan.ok
-    # one solve, with h+ relaxed before it (no hard solve that fails first)
-    assert [a["soft"] for a in plan.solver["attempts"]] == [True]
+    # one solve, h+ relaxed by the ceiling of its row (no slack; no hard solve that fails first)
+    assert [a["soft"] for a in plan.solver["attempts"]] == [False]
     relaxed = plan.solver["relaxed_h_plus"]
-    assert relaxed["mode"] == "auto" and relaxed["segments"] == [1]
+    assert relaxed["mode"] == "auto" and relaxed["form"] == "ceiling" and relaxed["segments"] == [1]
+    # the ceiling's lift recorded per relaxed node: max(ground + h+, clearance + h- + margin) - (ground + h+)
+    xr, yr = plan.x[relaxed["nodes"], 0], plan.x[relaxed["nodes"], 1]
+    lift = np.maximum(
+        terrain.clearance_height(xr, yr) + 2.5 + CEILING_MARGIN_M - terrain.height(xr, yr) - 3.5, 0.0
+    )
+    np.testing.assert_allclose(relaxed["raised_m"], lift, atol=CEILING_BLEND_M / 6 + 1e-9)
+    assert min(relaxed["raised_m"]) > 0.0
     msg = str(next(w.message for w in record if issubclass(w.category, SoftMaxHeightWarning)))
     s = plan.soft_max_height
     assert s is not None
@@ -120,7 +129,7 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     assert len(relaxed["nodes"]) < 0.5 * sum(plan.nodes_per_segment)
     near = np.abs(plan.x[relaxed["nodes"], 0])
     assert near.max() < 0.45 + 0.9 + 5.0
-    assert f"h+ relaxed before solving at {len(relaxed['nodes'])} nodes of segment(s) 1" in msg
+    assert f"h+ relaxed at {len(relaxed['nodes'])} nodes of segment(s) 1" in msg
     node = s["worst_node"]
     x, y = plan.x[node, :2]
     # the warning names the node, its segment, x, y and t, and that the window is empty there
