@@ -14,6 +14,7 @@ import math
 import warnings
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 import yaml
@@ -22,8 +23,8 @@ from terrainflight.config import mission_from_dict
 from terrainflight.io.flight_files import read_flight_log
 from terrainflight.io.plan_files import write_plan
 from terrainflight.io.results import read_csv_columns
+from terrainflight.planning.formulation import CEILING_BLEND_M, CEILING_MARGIN_M, ceiling_lift
 from terrainflight.planning.mission import flight_terrain, plan_mission
-from terrainflight.planning.formulation import CEILING_BLEND_M, CEILING_MARGIN_M
 from terrainflight.planning.nlp import FOLLOW_MARGIN_M, SoftMaxHeightWarning, TrajectoryPlanner
 from terrainflight.terrain.synthetic import synthetic_height
 from terrainflight.vehicles.dynamics import PLANNER_STATE
@@ -279,3 +280,26 @@ def test_windowed_plan_carries_the_height_semantics() -> None:
     )
     for k in ("terrain", "time", "accel", "yaw", "total"):
         assert terms[k] == pytest.approx(full.cost[k], rel=1e-9, abs=1e-12), k
+
+
+def test_ceiling_is_h_plus_where_the_window_is_open_and_keeps_it_open_where_not() -> None:
+    """The ceiling ``max(ground + h+, clearance + h- + margin)``, smoothed: exactly h+ (value and
+    derivatives 0) where the window is wider than the margin and the blend, so the row is the plain
+    h+ row there; never below the margin above h-; at most the blend / 6 above the maximum."""
+    ground = np.zeros(7)
+    clear = np.array([0.0, 0.5, 0.75, 0.82, 0.85, 0.9, 3.0])
+    lift = ceiling_lift(ground, clear, 2.5, 3.5)
+    q = clear + 2.5 + CEILING_MARGIN_M - (ground + 3.5)
+    open_ = q <= -CEILING_BLEND_M
+    assert open_[:3].all() and not open_[3:].any()
+    assert np.all(lift[open_] == 0.0)  # exactly: the row is z - ground - 0
+    assert np.all(lift >= np.maximum(q, 0.0)) and np.all(lift <= np.maximum(q, 0.0) + CEILING_BLEND_M / 6)
+    assert np.all(ground + 3.5 + lift >= clear + 2.5 + CEILING_MARGIN_M - 1e-12)
+    hg, hc = ca.SX.sym("hg"), ca.SX.sym("hc")
+    expr = ceiling_lift(hg, hc, 2.5, 3.5, sx=True)
+    d = ca.Function(
+        "d", [hg, hc], [ca.gradient(expr, ca.vertcat(hg, hc)), ca.hessian(expr, ca.vertcat(hg, hc))[0]]
+    )
+    for c in clear[open_]:
+        grad, hess = (np.asarray(v) for v in d(0.0, c))
+        assert np.all(grad == 0.0) and np.all(hess == 0.0)
