@@ -178,6 +178,12 @@ class Formulation:
     evaluators : tuple of TerrainEvaluator
         The clearance surface and, with a footprint, the ground below (one entry without one:
         then the clearance surface is the ground itself and the node has one height row).
+
+    Attributes
+    ----------
+    ceiling : bool
+        The ``height_max`` row is held below the ceiling of :func:`ceiling_lift` (``soft_max_height:
+        auto`` with a footprint and an h+), its lift priced by :data:`CEILING_PENALTY`.
     """
 
     def __init__(

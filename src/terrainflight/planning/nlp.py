@@ -391,9 +391,10 @@ class TrajectoryPlanner:
         raised where the two surfaces empty it -- a hard row, a function of the node's position,
         so the relaxation is exactly where the surfaces say and needs no slack; ``'always'``
         relaxes h+ with a penalized slack at every node, ``'never'`` holds it everywhere. There is
-        no second solve: a solve that fails ends in the plan's diagnosis. ``psi`` overrides the yaw targets, ``free_end`` lifts Eq. 16's final bounds (a
-        window that the next one continues), ``dense_check=False`` skips the dense raw-DEM check (a
-        window of a windowed plan: the stitched plan is checked once). ``start_prefix = (X, Uu,
+        no second solve: a solve that fails ends in the plan's diagnosis. ``psi`` overrides the
+        yaw targets, ``free_end`` lifts Eq. 16's final bounds (a window that the next one
+        continues), ``dense_check=False`` skips the dense raw-DEM check (a window of a windowed
+        plan: the stitched plan is checked once). ``start_prefix = (X, Uu,
         dt)`` replaces the first nodes of the straight-line guess (states of nodes ``0..n``, inputs
         with row 0 unused, steps into nodes ``1..n``): the overlap with the previous window.
         """
