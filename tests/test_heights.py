@@ -14,6 +14,7 @@ import math
 import warnings
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 import yaml
@@ -22,6 +23,7 @@ from terrainflight.config import mission_from_dict
 from terrainflight.io.flight_files import read_flight_log
 from terrainflight.io.plan_files import write_plan
 from terrainflight.io.results import read_csv_columns
+from terrainflight.planning.formulation import CEILING_BLEND_M, CEILING_MARGIN_M, ceiling_lift
 from terrainflight.planning.mission import flight_terrain, plan_mission
 from terrainflight.planning.nlp import FOLLOW_MARGIN_M, SoftMaxHeightWarning, TrajectoryPlanner
 from terrainflight.terrain.synthetic import synthetic_height
@@ -98,7 +100,8 @@ def test_steep_slope_holds_h_plus_above_the_ground_and_h_minus_above_clearance(
 def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where() -> None:
     """Beside the 7 m wall a 0.6 m footprint (0.3 m margin) needs 9.5 m while h+ allows 3.5 m
     above the ground below: no height is in the window there, known before solving. h+ is relaxed
-    up front there and only there, the NLP is solved once, and a warning names where."""
+    there and only there (the ceiling of the height row raised by the two surfaces), the NLP is
+    solved once, and a warning names where."""
     d = yaml.safe_load((EXAMPLES / "wall_high_ktf.yaml").read_text())
     d["terrain"]["footprint"] = dict(FOOTPRINT)
     d["altitude"]["max_m"] = 3.5
@@ -107,10 +110,18 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     with pytest.warns(SoftMaxHeightWarning) as record:
         plan = plan_mission(mission, terrain)
     assert plan.ok
-    # one solve, with h+ relaxed before it (no hard solve that fails first)
-    assert [a["soft"] for a in plan.solver.attempts] == [True]
+    # one solve, h+ relaxed by the ceiling of its row (no slack; no hard solve that fails first)
+    assert [a["soft"] for a in plan.solver.attempts] == [False]
     relaxed = plan.solver.relaxed_h_plus
-    assert relaxed is not None and relaxed.mode == "auto" and relaxed.segments == (1,)
+    assert relaxed is not None and relaxed.mode == "auto" and relaxed.form == "ceiling"
+    assert relaxed.segments == (1,)
+    # the ceiling's lift recorded per relaxed node: max(ground + h+, clearance + h- + margin) - (ground + h+)
+    xr, yr = plan.x[list(relaxed.nodes), 0], plan.x[list(relaxed.nodes), 1]
+    lift = np.maximum(
+        terrain.clearance_height(xr, yr) + 2.5 + CEILING_MARGIN_M - terrain.height(xr, yr) - 3.5, 0.0
+    )
+    np.testing.assert_allclose(relaxed.raised_m, lift, atol=CEILING_BLEND_M / 6 + 1e-9)
+    assert min(relaxed.raised_m) > 0.0
     msg = str(next(w.message for w in record if issubclass(w.category, SoftMaxHeightWarning)))
     s = plan.soft_max_height
     assert s is not None
@@ -120,7 +131,7 @@ def test_wall_beside_the_footprint_empties_the_window_and_the_warning_says_where
     assert len(relaxed.nodes) < 0.5 * sum(plan.nodes_per_segment)
     near = np.abs(plan.x[list(relaxed.nodes), 0])
     assert near.max() < 0.45 + 0.9 + 5.0
-    assert f"h+ relaxed before solving at {len(relaxed.nodes)} nodes of segment(s) 1" in msg
+    assert f"h+ relaxed at {len(relaxed.nodes)} nodes of segment(s) 1" in msg
     node = s.worst_node
     x, y = plan.x[node, :2]
     # the warning names the node, its segment, x, y and t, and that the window is empty there
@@ -270,3 +281,26 @@ def test_windowed_plan_carries_the_height_semantics() -> None:
     )
     for k in ("terrain", "time", "accel", "yaw", "total"):
         assert terms[k] == pytest.approx(getattr(full.cost, k), rel=1e-9, abs=1e-12), k
+
+
+def test_ceiling_is_h_plus_where_the_window_is_open_and_keeps_it_open_where_not() -> None:
+    """The ceiling ``max(ground + h+, clearance + h- + margin)``, smoothed: exactly h+ (value and
+    derivatives 0) where the window is wider than the margin and the blend, so the row is the plain
+    h+ row there; never below the margin above h-; at most the blend / 6 above the maximum."""
+    ground = np.zeros(7)
+    clear = np.array([0.0, 0.5, 0.75, 0.82, 0.85, 0.9, 3.0])
+    lift = ceiling_lift(ground, clear, 2.5, 3.5)
+    q = clear + 2.5 + CEILING_MARGIN_M - (ground + 3.5)
+    open_ = q <= -CEILING_BLEND_M
+    assert open_[:3].all() and not open_[3:].any()
+    assert np.all(lift[open_] == 0.0)  # exactly: the row is z - ground - 0
+    assert np.all(lift >= np.maximum(q, 0.0)) and np.all(lift <= np.maximum(q, 0.0) + CEILING_BLEND_M / 6)
+    assert np.all(ground + 3.5 + lift >= clear + 2.5 + CEILING_MARGIN_M - 1e-12)
+    hg, hc = ca.SX.sym("hg"), ca.SX.sym("hc")
+    expr = ceiling_lift(hg, hc, 2.5, 3.5, sx=True)
+    d = ca.Function(
+        "d", [hg, hc], [ca.gradient(expr, ca.vertcat(hg, hc)), ca.hessian(expr, ca.vertcat(hg, hc))[0]]
+    )
+    for c in clear[open_]:
+        grad, hess = (np.asarray(v) for v in d(0.0, c))
+        assert np.all(grad == 0.0) and np.all(hess == 0.0)

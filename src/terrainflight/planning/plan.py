@@ -38,13 +38,20 @@ class RelaxedHPlus:
     ----------
     mode : str
         ``auto``, ``always`` or ``never``.
+    form : str
+        How h+ was relaxed: ``ceiling`` (its hard row raised where the window is empty),
+        ``slack`` (a priced slack) or ``held`` (nowhere).
     nodes, segments : tuple of int
-        The nodes where h+ was soft and the segments they lie in.
+        The nodes where h+ was relaxed and the segments they lie in.
+    raised_m : tuple of float
+        The ceiling above h+ at those nodes [m] (0 where a slack relaxes h+).
     """
 
     mode: str = "auto"
+    form: str = "held"
     nodes: tuple[int, ...] = ()
     segments: tuple[int, ...] = ()
+    raised_m: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
