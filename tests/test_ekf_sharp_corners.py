@@ -27,25 +27,7 @@ from terrainflight.flight.polynomial import POLYNOMIAL_TEST
 from terrainflight.planning.mission import flight_terrain
 from terrainflight.vehicles.params import resolve_vehicle
 
-QUAD_05 = {
-    "preset": "x500-quad",
-    "name": "quad-0.5kg",
-    "airframe": {
-        "mass_kg": 0.5,
-        "rotors": None,
-        "layout": "quad_x",
-        "arm_length_m": 0.1,
-        "thrust_constant": 2.0e-6,  # hovers at 27 % of the maximum thrust
-        "rotor_speed_max": 1500.0,
-        "inertia_kgm2": [0.0008, 0.0008, 0.0014],
-        "moment_constant_m": 0.016,
-        "motor_time_constant_s": 0.01,
-        "radius_m": 0.2,
-    },
-}
-"""A 0.5 kg quad described on top of the x500 (its drag coefficient, 0.0125, kept)."""
-
-VEHICLES: dict[str, Any] = {"hexa": "friends-hexacopter", "x500": "x500-quad", "quad05": QUAD_05}
+VEHICLES: dict[str, Any] = {"hexa": "friends-hexacopter", "x500": "x500-quad", "quad05": "quad-0.5kg"}
 MISMATCHES: dict[str, dict[str, float]] = {
     "drag3": {"drag_scale": 3.0},
     "drag1/3": {"drag_scale": 1.0 / 3.0},

@@ -331,7 +331,46 @@ X500_QUAD = VehicleParams(
     mpc_attitude=FirstOrderAttitude(K=(1.025, 1.037, 1.0), tau=(0.147, 0.169, 0.388)),
 )
 
-PRESETS: dict[str, VehicleParams] = {p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER, X500_QUAD)}
+QUAD_05KG = VehicleParams(
+    name="quad-0.5kg",
+    # A 0.5 kg quadrotor on 5-inch propellers (a small camera or survey quad): arms of 0.1 m
+    # (adjacent rotors 0.141 m apart, so 5-inch props do not overlap), radius 0.1 m + 2.5 in.
+    # Thrust constant from C_T rho n^2 D^4 with C_T 0.1, D 0.127 m: 7.9e-7 N s^2/rad^2, taken
+    # as 8.0e-7; 2500 rad/s at full throttle on 4S gives 5 N per rotor (thrust/weight 4, hover
+    # at 1238 rad/s and 25 % throttle). Moment constant 0.011 m (small props). Inertia from
+    # four 30 g motors at 0.071 m from each axis plus the body. Lumped rotor drag 0.04 s/m:
+    # the linear drag of about 0.4 1/s measured on small quads (Faessler et al., RA-L 2018)
+    # divided by g. Motor lag 0.02 s.
+    airframe=Airframe(
+        mass_kg=0.5,
+        layout="quad_x",
+        arm_length_m=0.1,
+        thrust_constant=8.0e-7,
+        moment_constant_m=0.011,
+        inertia_kgm2=(0.0010, 0.0010, 0.0018),
+        drag_coefficient=0.04,
+        motor_time_constant_s=0.02,
+        rotor_speed_max=2500.0,
+        radius_m=0.17,
+    ),
+    # identified from the simulated autopilot + plant of this airframe as the x500's were
+    # (60 s of random steps, seed 1; VAF 0.983-0.999); yaw gains 1 for the same reason. The
+    # autopilot's gains are angular accelerations per error (scaled with the inertia), so
+    # the loop is close to the hexacopter's; the small quad's own figures are its motor lag
+    # and torque authority.
+    planner_attitude=SecondOrderAttitude(
+        K=(0.991, 0.997, 1.0),
+        omega=(11.97, 11.52, 5.93),
+        xi=(0.800, 0.893, 0.801),
+    ),
+    mpc_attitude=FirstOrderAttitude(K=(1.029, 1.039, 1.0), tau=(0.148, 0.169, 0.309)),
+    # 4S 1300 mAh (19 Wh), 80 % usable, at about 150 W/kg of hover power: 15 Wh / 75 W = 12 min
+    endurance_s=720.0,
+)
+
+PRESETS: dict[str, VehicleParams] = {
+    p.name: p for p in (FRIENDS_HEXACOPTER, FRIENDS_PAPER, X500_QUAD, QUAD_05KG)
+}
 
 
 def _geometry_replaced(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
