@@ -206,7 +206,7 @@ class TerrainEvaluator:
 
         The same spline as the value (the surface's, which the interpolant
         reproduces to 1e-12 m), evaluated in NumPy by :meth:`Surface.derivatives`:
-        about 5x faster than casadi's derivatives of the interpolant, and one
+        faster than casadi's derivatives of the interpolant, and one
         evaluation serves the Hessian, the Jacobian and the gradient at a point.
 
         Returns

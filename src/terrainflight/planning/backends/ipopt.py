@@ -249,15 +249,15 @@ class IpoptBackend(PlannerBackend):
                 "acceptable_tol": max(cfg.tol * 100, 1e-4),
                 "acceptable_iter": 10,
                 # Fiacco-McCormick from mu = 1e-3: one factorization per iteration (the adaptive
-                # oracle's extra solves cost more than they save here); measured on the paper's
-                # scenarios: wall, low k_TF 42 -> 31 iterations at half the time, the others alike
+                # oracle's extra solves cost more than they save here): on the paper's scenarios
+                # fewer iterations on the low-k_TF wall, the same on the others
                 "mu_strategy": "monotone",
                 "mu_init": 1e-3,
                 "linear_solver": "mumps",
-                "min_refinement_steps": 0,  # measured: -10..15 % solve time, same iterations
-                # no MUMPS row/column scaling before each factorization: 4 % fewer instructions
-                # per solve on scenario 1, 1.5 % on the walls (callgrind), same iterations and
-                # optima (IPOPT's own gradient-based NLP scaling stays on)
+                "min_refinement_steps": 0,  # shorter solves, the same iterations
+                # no MUMPS row/column scaling before each factorization: fewer instructions per
+                # solve (benchmarks/instructions_planner.py), the same iterations and optima
+                # (IPOPT's own gradient-based NLP scaling stays on)
                 "mumps_scaling": 0,
                 "mumps_permuting_scaling": 0,
                 "mumps_pivot_order": _mumps_ordering(n_w, lbg, ubg),
@@ -507,8 +507,8 @@ class IpoptBackend(PlannerBackend):
             opts["iteration_callback"] = callback
         solver = ca.nlpsol("planner", "ipopt", problem, opts)
         # after nlpsol: the plugin loads MUMPS' OpenBLAS (called before it, in a fresh process,
-        # this found no library and cached that, and MUMPS ran on two threads: the 42-waypoint
-        # survey took 16.2 s wall and 27.7 s CPU on an idle machine, against 12.1 s on one)
+        # this found no library and cached that, and MUMPS ran on two threads, slower in wall
+        # time than one and at twice the CPU time)
         _single_threaded_mumps_blas()
 
         index = NlpIndex(
