@@ -237,10 +237,13 @@ class MotorFailureDetector:
             return None
         w = np.asarray(ap._w_prev, float)
         f_cmd = self._k_n * np.asarray(mix.rotor_speeds, float) ** 2
-        jw = self._J * w
-        r = self._J * np.asarray(ap._dw_filt, float) + np.cross(w, jw) - self._A @ f_cmd
+        wx, wy, wz = w
+        jx, jy, jz = self._J * w
+        # w x Jw spelled out: np.cross on 3-vectors costs more than the rest of the update
+        gyro = np.array((wy * jz - wz * jy, wz * jx - wx * jz, wx * jy - wy * jx))
+        r = self._J * np.asarray(ap._dw_filt, float) + gyro - self._A @ f_cmd
         self.residual += self._a * (r - self.residual)
-        if float(np.linalg.norm(self.residual)) <= self.threshold_nm:
+        if math.hypot(*self.residual) <= self.threshold_nm:
             self._above = 0
             return None
         self._above += 1
