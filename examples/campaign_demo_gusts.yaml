@@ -3,7 +3,7 @@
 # gust of up to 8 m/s during the follow phase, mass +-20 % and attitude-loop tau +-30 %
 # unknown to the controller.
 #   terrainflight campaign examples/campaign_demo_gusts.yaml --out out/demo-gusts --workers 2
-# 17 min on 2 idle cores; 200/200 complete, 0 collisions (docs/campaign.md).
+# The outcome and the time it took are in docs/campaign.md.
 name: demo-gusts
 seed: 2026
 samples: 200
