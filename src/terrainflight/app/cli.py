@@ -13,12 +13,15 @@ import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, TextIO, TypeVar
+from typing import TYPE_CHECKING, Annotated, TextIO, TypeVar
 
 import typer
 
 from terrainflight import __version__
 from terrainflight.errors import TerrainflightError
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 app = typer.Typer(
     name="terrainflight",
@@ -170,7 +173,18 @@ def plan(
         )
 
 
-# --- fly and demo command (owned by mission.py) ---
+PIPED_TABLE_WIDTH = 200
+"""Columns of a result table printed to a pipe or file (rich's 80 squeeze the compare table)."""
+
+
+def _table_console() -> Console:
+    """The console result tables print to: the terminal's width, or :data:`PIPED_TABLE_WIDTH` off a terminal."""
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=PIPED_TABLE_WIDTH)
+
+
+# --- fly, demo and compare commands (terrainflight.flight.run, terrainflight.flight.compare) ---
 def _flight_runner(quiet: bool, as_json: bool, run: Callable[..., T]) -> T:
     """Run a plan-and-fly job with a rich progress display on an interactive stderr."""
     show = not quiet and not as_json and sys.stderr.isatty()
@@ -215,7 +229,6 @@ def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None
         return
     if quiet:
         return
-    from rich.console import Console
     from rich.table import Table
 
     def fmt(v: object, unit: str = "", digits: int = 3) -> str:
@@ -246,7 +259,7 @@ def _print_flight(result: object, out: Path, quiet: bool, as_json: bool) -> None
     ]
     for key, val in rows:
         table.add_row(key, val)
-    Console().print(table)
+    _table_console().print(table)
     report = out / "report.html"
     typer.echo(f"results in {out}" + (f"; report: {report}" if report.exists() else ""))
 
@@ -323,7 +336,6 @@ def compare(
     cmp = _flight_runner(quiet, False, lambda **kw: run_compare(m, out, tolerance_m=tolerance, **kw))
     assert isinstance(cmp, Comparison)
     if not quiet:
-        from rich.console import Console
         from rich.table import Table
 
         from terrainflight.io.compare_figures import COLUMNS, compare_rows
@@ -335,7 +347,7 @@ def compare(
             table.add_row(
                 *("-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v) for v in row)
             )
-        Console().print(table)
+        _table_console().print(table)
         typer.echo(f"results in {out}; report: {out / 'report.html'}")
 
 
