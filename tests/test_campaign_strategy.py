@@ -55,6 +55,8 @@ def test_strategy_factor_common_seeds_and_rates(tmp_path: Path) -> None:
     qgc = {r["seed"]: r for r in rows if r["f_strategy"] == "qgc-3"}
     assert all(nmpc[s]["agl_rms_error_m"] != qgc[s]["agl_rms_error_m"] for s in nmpc)
     assert all(r["agl_rms_error_m"] is not None and r["min_clearance_m"] is not None for r in rows)
+    # above the ground below (compare's figure) the plan tracked by the NMPC beats QGC's items
+    assert all(nmpc[s]["ground_rms_error_m"] < qgc[s]["ground_rms_error_m"] for s in nmpc)
 
     st = res.summary["strategies"]
     assert st["common_seeds"] is True
@@ -66,5 +68,7 @@ def test_strategy_factor_common_seeds_and_rates(tmp_path: Path) -> None:
             assert e[key]["count"] == sum(bool(r[col]) for r in group) and e[key]["n"] == 2
             lo, hi = e[key]["ci95"]
             assert 0.0 <= lo <= e[key]["rate"] <= hi <= 1.0 and hi - lo > 0.3  # Wilson, two runs
+        ground = sorted(r["ground_rms_error_m"] for r in group)
+        assert e["ground_rms_error_m"]["n"] == 2 and e["ground_rms_error_m"]["min"] == ground[0]
     assert set(res.summary["factors"]["strategy"]["by_value"]) == set(seeds)
     assert "By strategy" in (tmp_path / "out" / "report.html").read_text()

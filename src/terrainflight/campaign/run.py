@@ -210,6 +210,7 @@ def measure(m: Mission, plan: Any, log: Any, phases: tuple[str, ...] = TERRAIN_F
         # where it landed, not crashed
         "landing_error_m": s.extra.get("landing_error_m") if complete else None,
         "agl_rms_error_m": _rms_error(log["agl"][rows], m.altitude.desired_m),
+        "ground_rms_error_m": _rms_error(height[rows], m.altitude.desired_m),
         "mpc_failures": s.mpc.failures,
         "sim_time_s": float(s.sim.get("sim_time_s") or 0.0),
         "plan_duration_s": float(plan.duration),

@@ -48,6 +48,7 @@ BASE_FIELDS: list[tuple[str, pa.DataType]] = [
     ("tracking_max_m", pa.float64()),
     ("landing_error_m", pa.float64()),
     ("agl_rms_error_m", pa.float64()),
+    ("ground_rms_error_m", pa.float64()),
     ("mpc_failures", pa.int64()),
     ("sim_time_s", pa.float64()),
     ("plan_duration_s", pa.float64()),
@@ -63,7 +64,7 @@ BASE_FIELDS: list[tuple[str, pa.DataType]] = [
     ("ekf_reinits", pa.int64()),
 ]
 """The columns every campaign has (factor and timing columns follow). A part written before the
-fault and tracker columns existed reads back with them null (:meth:`ResultStore.table`)."""
+fault, tracker and ground-height columns existed reads back with them null (:meth:`ResultStore.table`)."""
 TIMING_FIELDS: list[tuple[str, pa.DataType]] = [
     ("wall_time_s", pa.float64()),
     ("setup_time_s", pa.float64()),

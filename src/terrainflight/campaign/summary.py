@@ -266,6 +266,7 @@ def _by_strategy(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 "window_violations": _rate(sum(bool(r["window_violation"]) for r in g), len(g)),
                 "min_clearance_m": _stats([r["min_clearance_m"] for r in g if r["status"] == "ok"]),
                 "agl_rms_error_m": _stats([r["agl_rms_error_m"] for r in g if r["status"] == "ok"]),
+                "ground_rms_error_m": _stats([r.get("ground_rms_error_m") for r in g if r["status"] == "ok"]),
             }
             for name, g in groups.items()
         },
@@ -410,13 +411,15 @@ def _html(doc: dict[str, Any], figs: list[tuple[str, str]]) -> str:
             + ("The same seeds for every strategy (common random numbers)." if st["common_seeds"] else
                "The strategies flew different seeds: compare the rates with care.")
             + "</p><table><tr><th>strategy</th><th>runs</th><th>success</th><th>collisions</th>"
-            "<th>window violations</th><th>min clearance [m]</th><th>height RMS error p50 [m]</th></tr>"
+            "<th>window violations</th><th>min clearance [m]</th><th>height above the ground RMS error p50 [m]</th>"
+            "<th>height above the clearance surface RMS error p50 [m]</th></tr>"
         )  # fmt: skip
         for name, e in st["by_value"].items():
             parts.append(
                 f"<tr><td>{html.escape(name)}</td><td>{e['runs']}</td><td>{_pct(e['success'])}</td>"
                 f"<td>{_pct(e['collisions'])}</td><td>{_pct(e['window_violations'])}</td>"
-                f"<td>{_fmt(e['min_clearance_m'].get('min'))}</td><td>{_fmt(e['agl_rms_error_m'].get('p50'))}</td></tr>"
+                f"<td>{_fmt(e['min_clearance_m'].get('min'))}</td><td>{_fmt(e['ground_rms_error_m'].get('p50'))}</td>"
+                f"<td>{_fmt(e['agl_rms_error_m'].get('p50'))}</td></tr>"
             )
         parts.append("</table>")
     for name, f in doc["factors"].items():
