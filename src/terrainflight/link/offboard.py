@@ -94,6 +94,9 @@ from terrainflight.vehicles.dynamics import PLANNER_STATE
 
 M = mavlink
 FLYING_STATES = (M.MAV_LANDED_STATE_IN_AIR, M.MAV_LANDED_STATE_TAKEOFF, M.MAV_LANDED_STATE_LANDING)
+HEARTBEAT_LOSS_S = 3.0
+"""While the autopilot flies a phase on its own (take-off, landing, hold), no heartbeat for this
+long [s] (wall clock) since the later of the last one and the phase's start is a lost vehicle."""
 CLIMB_TOLERANCE_M = 0.3
 """A fault climb has reached the safe height within this distance [m]."""
 MIN_ROTORS_TO_CLIMB = 6
@@ -445,12 +448,15 @@ class OffboardBridge:
         """Log at 10 Hz while the autopilot flies on its own, until ``done()`` (bounded)."""
         link = self.link
         assert link is not None
-        end = time.monotonic() + timeout_s
+        start = time.monotonic()
+        end = start + timeout_s
         while not done():
             if time.monotonic() > end:
                 raise Abort(f"{what} not done after {timeout_s:g} s")
             link.pump(0.1)
-            if link.age("HEARTBEAT") > 3.0:
+            # a gap counts from the phase's start: a lockstep vehicle sends no heartbeat while the
+            # bridge itself is busy before the phase (building the tracker), and is not lost then
+            if min(link.age("HEARTBEAT"), time.monotonic() - start) > HEARTBEAT_LOSS_S:
                 raise Abort(f"vehicle heartbeat lost during {phase}")
             self._row(phase, self._estimate(), None, {})
 
