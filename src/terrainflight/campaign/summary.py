@@ -266,7 +266,7 @@ def _by_strategy(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 "window_violations": _rate(sum(bool(r["window_violation"]) for r in g), len(g)),
                 "min_clearance_m": _stats([r["min_clearance_m"] for r in g if r["status"] == "ok"]),
                 "agl_rms_error_m": _stats([r["agl_rms_error_m"] for r in g if r["status"] == "ok"]),
-                "ground_rms_error_m": _stats([r.get("ground_rms_error_m") for r in g if r["status"] == "ok"]),
+                "ground_rms_error_m": _stats([r["ground_rms_error_m"] for r in g if r["status"] == "ok"]),
             }
             for name, g in groups.items()
         },

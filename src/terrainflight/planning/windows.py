@@ -42,12 +42,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from terrainflight.planning.plan import RelaxedHPlus, SolverSummary
+from terrainflight.planning.plan import Plan, RelaxedHPlus, SolverSummary
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
 
 if TYPE_CHECKING:  # pragma: no cover
-    from terrainflight.planning.nlp import TrajectoryPlanner
-    from terrainflight.planning.plan import Plan
+    from terrainflight.planning.nlp import TrajectoryPlanner  # nlp imports this module
 
 S = PLANNER_STATE
 U = PLANNER_INPUT
