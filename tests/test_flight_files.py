@@ -9,6 +9,8 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from plotly.offline import get_plotlyjs
 from typer.testing import CliRunner
@@ -21,6 +23,7 @@ from terrainflight.io.export import run_export
 from terrainflight.io.flight_files import (
     FLIGHT_CSV,
     FLIGHT_PARQUET,
+    PARQUET_ZSTD_LEVEL,
     EkfSummary,
     FlightSummary,
     PhaseSummary,
@@ -70,6 +73,11 @@ def test_flight_json_reads_into_typed_summaries_and_writes_back_the_same_keys(
     assert load_results(folder).flight_summary == s
 
 
+def _flat(values: tuple) -> list:
+    """The numbers of a nested tuple (a summary's fields), in order."""
+    return [w for v in values for w in (_flat(v) if isinstance(v, tuple) else [v])]
+
+
 def test_a_flight_summary_round_trips_from_the_log(tmp_path: Path) -> None:
     """The summary computed from a real log (not read from a file) survives write -> read unchanged."""
     made = make_result_folder(tmp_path / "f")
@@ -80,9 +88,17 @@ def test_a_flight_summary_round_trips_from_the_log(tmp_path: Path) -> None:
     back = summary_from_json(json.loads(write_flight_json(tmp_path / "flight.json", s).read_text()))
     assert back == s
     assert summary_to_json(log.summarize(**summary_options(mission))) == summary_to_json(s)
-    # the figures the mission did not change equal those in the folder's flight.json
+    # the figures the mission did not change equal those in the folder's flight.json (computed
+    # in float64 during the flight), to the log's float32: 0.12 mm on the demo's 2 km elevations
     stored = summary_from_json(json.loads((folder / "flight.json").read_text()))
-    assert (s.tracking, s.agl, s.mpc, s.rotors) == (stored.tracking, stored.agl, stored.mpc, stored.rotors)
+    for mine, theirs in zip(
+        (s.tracking, s.agl, s.mpc, s.rotors),
+        (stored.tracking, stored.agl, stored.mpc, stored.rotors),
+        strict=True,
+    ):
+        assert _flat(dataclasses.astuple(mine)) == pytest.approx(
+            _flat(dataclasses.astuple(theirs)), rel=1e-6, abs=2.5e-4
+        ), mine
 
 
 def test_a_malformed_flight_json_names_the_file_and_the_key() -> None:
@@ -116,9 +132,37 @@ def test_parquet_log_has_the_columns_of_the_csv_and_its_values_to_its_digits(tmp
         else:  # the CSV's ten significant digits, NaN as an empty cell
             np.testing.assert_allclose(csv_cols[name], v, rtol=1e-9, atol=0, err_msg=name)
             assert np.array_equal(np.isnan(csv_cols[name]), np.isnan(v)), name
-    # the Parquet file keeps every digit: the log read back is the log written
-    np.testing.assert_array_equal(pq_cols["x"], log["x"])
     assert log.phase == list(pq_cols["phase"])
+
+
+def test_parquet_log_keeps_the_time_exact_and_every_other_number_to_float32(tmp_path: Path) -> None:
+    """Written from a real run's columns in float64: ``t`` comes back bit for bit, every other
+    number as its float32 rounding (NaN kept), in fewer bytes than the float64 table."""
+    folder = make_result_folder(tmp_path / "f").path
+    cols = read_flight_log(folder / FLIGHT_PARQUET)
+    rng = np.random.default_rng(7)
+    # sensor-like low bits on every number, as the simulator's float64 state carries
+    exact = {n: v if v.dtype == object else v + 1e-9 * rng.standard_normal(len(v)) for n, v in cols.items()}
+    path = write_flight_log(tmp_path / "again.parquet", exact)
+    back = read_flight_log(path)
+    assert list(back) == list(exact)
+    np.testing.assert_array_equal(back["t"], exact["t"])
+    for name, v in exact.items():
+        if v.dtype == object:
+            assert list(back[name]) == list(v), name
+        elif name != "t":
+            assert back[name].dtype == np.float64, name
+            np.testing.assert_array_equal(back[name], v.astype(np.float32).astype(np.float64), err_msg=name)
+    wide = pa.table({n: pa.array(list(v)) if v.dtype == object else pa.array(v) for n, v in exact.items()})
+    floats = [n for n, v in exact.items() if v.dtype != object]
+    pq.write_table(
+        wide,
+        tmp_path / "f64.parquet",
+        compression="zstd",
+        compression_level=PARQUET_ZSTD_LEVEL,
+        use_byte_stream_split=floats,
+    )
+    assert path.stat().st_size < 0.6 * (tmp_path / "f64.parquet").stat().st_size
 
 
 def test_the_csv_export_of_an_older_folder_is_its_flight_csv_byte_for_byte(
@@ -139,7 +183,16 @@ def test_the_csv_export_of_an_older_folder_is_its_flight_csv_byte_for_byte(
     log.write(again, summary=summary_from_json(json.loads((legacy / "flight.json").read_text())))
     assert load_results(again).flight == json.loads((legacy / "flight.json").read_text())
     out2 = run_export(again, "csv", source="log", out=tmp_path / "log2.csv").path
-    assert out2.read_text() == old
+    # the Parquet log keeps t exactly and the other numbers to float32 (half a unit in the 24th bit)
+    assert out2.read_text().splitlines()[0] == old.splitlines()[0]
+    cols_old, cols_new = read_csv_columns(legacy / FLIGHT_CSV), read_csv_columns(out2)
+    for name, v in cols_old.items():
+        if v.dtype == object:
+            assert list(cols_new[name]) == list(v), name
+        else:
+            np.testing.assert_allclose(
+                cols_new[name], v, rtol=0 if name == "t" else 2**-24 + 1e-9, atol=0, err_msg=name
+            )
 
 
 def test_a_folder_with_a_log_but_no_flight_json_is_refused(tmp_path: Path) -> None:

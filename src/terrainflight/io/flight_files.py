@@ -7,9 +7,9 @@ One owner for each file a flight leaves (ARCHITECTURE.md, "Contracts"):
   :func:`summary_to_json` and read back by :func:`summary_from_json`; the JSON keys are
   those every earlier version wrote, so an older folder loads.
 * ``flight.parquet`` -- the per-step log, one row per control step, the columns and units of
-  the simulator's ``LOG_COLUMNS`` (``t``, the text columns ``phase`` and ``mode``, then the
-  numbers as float64, NaN where a value is missing), zstd-compressed
-  (:func:`write_flight_log`).
+  the simulator's ``LOG_COLUMNS`` (``t`` as float64, the text columns ``phase`` and ``mode``,
+  then the numbers as float32, NaN where a value is missing), zstd-compressed
+  (:func:`write_flight_log`); read back as float64.
 * ``flight.csv`` -- the same log as text, as older versions wrote it in place of the Parquet
   file: :func:`read_flight_log` reads either, :func:`write_flight_csv` writes the CSV
   (``terrainflight export DIR --format csv --source log``).
@@ -51,6 +51,11 @@ TEXT_COLUMNS = ("phase", "mode")
 CSV_DIGITS = 10
 #: zstd level of the Parquet log (higher levels gain a few per cent for much more time)
 PARQUET_ZSTD_LEVEL = 9
+#: columns the Parquet log keeps in float64: the time, whose steps must stay exact over hours
+#: of flight; every other number is stored in float32 (seven significant digits: 0.25 mm on an
+#: elevation of 4 km, 1 mm at 10 km from the local origin, far below what a column measures,
+#: for half the bytes of float64, whose low bits of sensor noise do not compress)
+FLOAT64_COLUMNS = frozenset({"t"})
 
 
 # --------------------------------------------------------------------------- #
@@ -310,8 +315,10 @@ def _table(columns: Mapping[str, Any], units: Mapping[str, str] | None = None) -
     for name, values in columns.items():
         if _is_text(name, values):
             arr = pa.array([str(v) for v in values], type=pa.string())
-        else:
+        elif name in FLOAT64_COLUMNS:
             arr = pa.array(np.asarray(values, dtype=np.float64), type=pa.float64())
+        else:
+            arr = pa.array(np.asarray(values, dtype=np.float32), type=pa.float32())
         unit = (units or {}).get(name)
         meta = {b"unit": unit.encode()} if unit else None
         arrays.append(arr)
@@ -330,7 +337,8 @@ def write_flight_log(
         Target file (``DIR/flight.parquet``).
     columns : mapping of str to array-like
         Columns in file order, all of one length: :data:`TEXT_COLUMNS` (and object arrays)
-        as strings, every other column as float64 (NaN where a value is missing).
+        as strings, :data:`FLOAT64_COLUMNS` as float64, every other column as float32 (NaN
+        where a value is missing).
     units : mapping of str to str, optional
         Unit of each column, stored in the column's Parquet metadata (``unit``).
 
