@@ -9,7 +9,9 @@
 2. The same campaign of ``RUNS`` seeded demo-short flights (wind 0-8 m/s, mass
    +-20 %) on a LocalCluster of 1 and of 2 worker processes; runs per hour =
    runs / campaign wall time (cluster start and the one plan included), and
-   the ratio 2 workers / 1 (target >= 1.8).
+   the ratio 2 workers / 1 (target >= 1.8); and the steady rate, from the moment
+   every worker has finished its first run (the cluster start, the plan and each
+   worker's one build behind it) to the last run, as a long campaign runs.
 3. The same campaign on a cluster started the way a user starts a real one -- a
    ``dask scheduler`` and a ``dask worker`` process (2 worker processes of one
    thread) on 127.0.0.1, started here -- or on the one at ``--scheduler ADDRESS``,
@@ -47,7 +49,7 @@ from terrainflight.campaign.runner import run_campaign
 from terrainflight.campaign.spec import load_campaign
 
 OUT = Path(__file__).resolve().parents[1] / "bench-results" / "campaign.json"
-RUNS = int(os.environ.get("BENCH_CAMPAIGN_RUNS", "6"))
+RUNS = int(os.environ.get("BENCH_CAMPAIGN_RUNS", "16"))
 
 CAMPAIGN = {
     "name": "bench",
@@ -105,8 +107,21 @@ def campaign(folder: Path, workers: int, scheduler: str | None = None) -> dict[s
     path.write_text(yaml.safe_dump(CAMPAIGN))
     load0 = os.getloadavg()[0]
     out = folder / (f"w{workers}" if scheduler is None else "scheduler")
-    res = run_campaign(path, out, workers=workers, scheduler=scheduler, progress=False, summary=False)
+    finished: list[float] = []  # when each run's row reached the disk [s, perf_counter]
+    res = run_campaign(
+        path,
+        out,
+        workers=workers,
+        scheduler=scheduler,
+        progress=False,
+        summary=False,
+        on_result=lambda row: finished.append(time.perf_counter()),
+    )
     rows = res.table.to_pylist()
+    # steady state: from the moment every worker has finished its first (compiling) run, so the
+    # cluster start, the plan and the per-worker build are behind; what a long campaign runs at
+    k = min(workers, len(finished) - 1)
+    steady = 3600.0 * (len(finished) - k) / (finished[-1] - finished[k - 1]) if k >= 1 else None
     return {
         "workers": workers,
         "scheduler": scheduler or "LocalCluster in this process",
@@ -115,6 +130,7 @@ def campaign(folder: Path, workers: int, scheduler: str | None = None) -> dict[s
         "worker_processes": len({r["worker"] for r in rows}),
         "wall_time_s": res.wall_time_s,
         "runs_per_hour": 3600.0 * res.table.num_rows / res.wall_time_s,
+        "steady_runs_per_hour": steady,
         "load_average_before": load0,
         "load_average_after": os.getloadavg()[0],
     }
@@ -178,6 +194,8 @@ def main() -> None:
         "campaign_scheduler_address": cs,
         "speedup_2_over_1": c2["runs_per_hour"] / c1["runs_per_hour"],
         "speedup_scheduler_over_1": cs["runs_per_hour"] / c1["runs_per_hour"],
+        "steady_speedup_2_over_1": c2["steady_runs_per_hour"] / c1["steady_runs_per_hour"],
+        "steady_speedup_scheduler_over_1": cs["steady_runs_per_hour"] / c1["steady_runs_per_hour"],
         "target_speedup": 1.8,
         "cpus": os.cpu_count(),
         "notes": f"{RUNS} demo-short runs (wind 0-8 m/s, mass +-20 %); runs per hour over the whole campaign "
