@@ -108,7 +108,9 @@ def test_folder_files_and_report_first_section(compared) -> None:
     text = (out / "report.html").read_text()
     # the table and the plot first, then the NMPC flight's own report
     assert text.index('id="compare-section"') < text.index('id="verdict"') < text.index("<details")
-    assert text.index('id="compare-section"') < text.index("data:image/png") < text.index('id="verdict"')
+    assert (
+        text.index('id="compare-section"') < text.index('src="compare_agl.png"') < text.index('id="verdict"')
+    )
     for r in doc["strategies"]:
         assert f"<td>{r['strategy']}</td>" in text
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".out.")]  # no temporary folder left

@@ -202,14 +202,18 @@ def test_a_long_flights_3d_view_and_report_are_no_bigger_than_a_short_ones(tmp_p
     _lengthened(long, times)
     res_s, res_l = load_results(short), load_results(long)
     assert len(res_l.flight_log["t"]) == times * len(res_s.flight_log["t"]) > 300_000
-    bundle = len(get_plotlyjs())  # plotly.js, inlined in every report whatever the flight
-    view_s, view_l = _plotly_view(res_s), _plotly_view(res_l)
-    data_s, data_l = len(view_s) - bundle, len(view_l) - bundle
+    data_s, data_l = len(_plotly_view(res_s)), len(_plotly_view(res_l))  # without plotly.js
     assert 0 < data_l <= 2_000_000, data_l  # the view's own data: paths, terrain, layout
     assert data_l <= data_s + 500_000, (data_s, data_l)
     size_s = build_report(short).stat().st_size
     size_l = build_report(long).stat().st_size
-    assert size_l - size_s <= 1_000_000, (size_s, size_l)  # the figures are PNGs; the view is decimated
+    assert size_l - size_s <= 1_000_000, (size_s, size_l)  # the view is decimated
+    assert size_l <= 2_000_000, size_l  # plotly.js and the PNGs lie beside it
+    # self-contained, the long flight's page weighs plotly.js and its figures more, no more
+    inline_s = build_report(short, self_contained=True).stat().st_size
+    inline_l = build_report(long, self_contained=True).stat().st_size
+    assert inline_l - inline_s <= 1_000_000, (inline_s, inline_l)  # the figures are PNGs
+    assert inline_l - size_l >= len(get_plotlyjs()), (size_l, inline_l)
     # nothing lost in the files: the log keeps every row
     assert len(load_results(long).flight_log["t"]) == times * len(res_s.flight_log["t"])
 

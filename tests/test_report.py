@@ -1,7 +1,12 @@
-"""The report: PNG figures and a self-contained report.html whose numbers are those of the JSON files."""
+"""The report: PNG figures and a report.html whose numbers are those of the JSON files.
+
+By default the page links plotly.min.js and the PNGs beside it; ``--self-contained``
+carries them inside the one file.
+"""
 
 from __future__ import annotations
 
+import base64
 import itertools
 import json
 import math
@@ -12,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from plotly.offline import get_plotlyjs
 from typer.testing import CliRunner
 
 from resultdata import SHORT_RUN, Folder, make_result_folder
@@ -20,6 +26,7 @@ from terrainflight.config import load_mission
 from terrainflight.data import demo_mission_path
 from terrainflight.errors import InputError
 from terrainflight.io.report import build_report, flight_figures, plan_figures
+from terrainflight.io.report.html import PLOTLY_JS, LinkedAssets
 
 # every folder here is a copy of one real short demo run (plan + fly), made once per session
 pytestmark = SHORT_RUN
@@ -36,13 +43,16 @@ FLIGHT_PNGS = {
 
 
 class _Report(HTMLParser):
-    """Collects the summary cells (by table), the embedded images and the script sizes."""
+    """Collects the summary cells (by table), the images' sources, the inline scripts' sizes and
+    every other reference to a file (script src, link href)."""
 
     def __init__(self) -> None:
         super().__init__()
         self.tables: dict[str, dict[str, tuple[str, str]]] = {}
         self.images: list[str] = []
         self.scripts: list[int] = []
+        self.script_srcs: list[str] = []
+        self.links: list[str] = []
         self._table: str | None = None
         self._cell: tuple[str, str] | None = None
         self._text: list[str] = []
@@ -61,6 +71,10 @@ class _Report(HTMLParser):
         elif tag == "script":
             self._in_script = True
             self.scripts.append(0)
+            if "src" in a:
+                self.script_srcs.append(a["src"] or "")
+        elif tag == "link":
+            self.links.append(a.get("href") or "")
 
     def handle_endtag(self, tag: str) -> None:
         if tag == "td" and self._cell is not None and self._table is not None:
@@ -114,14 +128,30 @@ def report(folder: Folder) -> Path:
     return build_report(folder.path)
 
 
+@pytest.fixture(scope="module")
+def self_contained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``terrainflight report --self-contained`` of its own copy of the run (its own report.html)."""
+    f = make_result_folder(tmp_path_factory.mktemp("self-contained"), with_flight=True)
+    r = CliRunner().invoke(app, ["report", "--self-contained", str(f.path)])
+    assert r.exit_code == 0, r.output
+    return f.path / "report.html"
+
+
+def _in_folder(folder: Path, src: str) -> Path:
+    """The file a relative reference of a page in ``folder`` names; fails for a URL or a path outside."""
+    assert src and ":" not in src and not src.startswith(("/", "\\")), src
+    target = (folder / src).resolve()
+    assert target.parent == folder.resolve(), src
+    return target
+
+
 def test_report_files_exist(folder: Folder, report: Path) -> None:
     assert report == folder.path / "report.html"
     for name in PLAN_PNGS | FLIGHT_PNGS:
         w, h = _png_size(folder.path / name)
         assert w >= 600 and h >= 300, name
     parsed = _parse(report)
-    assert len(parsed.images) == len(PLAN_PNGS | FLIGHT_PNGS)
-    assert all(src.startswith("data:image/png;base64,") for src in parsed.images)
+    assert sorted(parsed.images) == sorted(PLAN_PNGS | FLIGHT_PNGS)  # by their names, beside the page
 
 
 def test_report_summary_equals_json(folder: Folder, report: Path) -> None:
@@ -140,15 +170,55 @@ def test_report_summary_equals_json(folder: Folder, report: Path) -> None:
     assert "follow" in parsed.tables["flight-summary"]["phases"][1]
 
 
-def test_report_is_self_contained_with_interactive_view(report: Path) -> None:
+def test_default_report_is_small_and_refers_only_to_files_beside_it(report: Path) -> None:
     text = report.read_text(encoding="utf-8")
     parsed = _parse(report)
-    # plotly.js inlined (several MB), no script or stylesheet fetched from elsewhere
-    assert max(parsed.scripts) > 1_000_000
-    assert "<script src=" not in text and 'rel="stylesheet"' not in text
+    folder = report.parent
+    # every figure and plotly.js are files in the folder, none missing or empty
+    assert parsed.script_srcs == [PLOTLY_JS] and not parsed.links
+    for src in parsed.images + parsed.script_srcs:
+        target = _in_folder(folder, src)
+        assert target.is_file() and target.stat().st_size > 0, src
+    assert (folder / PLOTLY_JS).read_text(encoding="utf-8") == get_plotlyjs()
+    # nothing of plotly.js or the PNGs inside: the page is the view's data, the tables and the text
+    assert "data:" not in text
+    assert max(parsed.scripts) < 500_000
+    assert report.stat().st_size < 1_000_000
     assert 'id="view3d"' in text and "Scatter3d".lower() in text.lower()
+    assert f"works offline from its folder (plotly.js is {PLOTLY_JS} beside this file)" in text
+    assert "inside this file" not in text
     # the mission settings are shown
     assert "desired_m: 3.0" in text and "sagehen-demo" in text
+
+
+def test_self_contained_report_refers_to_no_file(self_contained: Path) -> None:
+    text = self_contained.read_text(encoding="utf-8")
+    parsed = _parse(self_contained)
+    folder = self_contained.parent
+    # plotly.js inlined (several MB), no script, stylesheet or image fetched from elsewhere
+    assert max(parsed.scripts) > 1_000_000
+    assert not parsed.script_srcs and not parsed.links and "<script src=" not in text
+    assert len(parsed.images) == len(PLAN_PNGS | FLIGHT_PNGS)
+    prefix = "data:image/png;base64,"
+    pngs = {(folder / n).read_bytes() for n in PLAN_PNGS | FLIGHT_PNGS}
+    assert all(
+        src.startswith(prefix) and base64.b64decode(src[len(prefix) :]) in pngs for src in parsed.images
+    )
+    assert self_contained.stat().st_size > 4_000_000
+    assert not (folder / PLOTLY_JS).exists()  # nothing written beside it that it would need
+    assert "works offline (plotly.js is inside this file)" in text and "beside this file" not in text
+    assert 'id="view3d"' in text and "desired_m: 3.0" in text
+
+
+def test_plotly_js_beside_the_report_is_rewritten_only_when_it_differs(tmp_path: Path) -> None:
+    target = tmp_path / PLOTLY_JS
+    target.write_text("stale plotly.js of an older plotly")
+    LinkedAssets(tmp_path).prepare()
+    assert target.read_text(encoding="utf-8") == get_plotlyjs()
+    stamp = target.stat().st_mtime_ns
+    LinkedAssets(tmp_path).prepare()
+    assert target.stat().st_mtime_ns == stamp
+    assert [p.name for p in tmp_path.iterdir()] == [PLOTLY_JS]  # no temporary file left
 
 
 def test_plan_only_folder(tmp_path: Path) -> None:
@@ -308,8 +378,15 @@ def test_report_in_headless_chromium(folder: Folder, report: Path) -> None:
             page.on("console", lambda m: problems.append(f"console {m.text}") if m.type == "error" else None)
             page.on("pageerror", lambda e: problems.append(f"page error {e}"))
             page.on("requestfailed", lambda r: problems.append(f"request failed {r.url}"))
+            loaded: list[str] = []
+            page.on("requestfinished", lambda r: loaded.append(r.url.rsplit("/", 1)[-1]))
             page.goto(report.as_uri(), wait_until="load", timeout=240_000)
             page.wait_for_selector("#view3d .gl-container canvas", timeout=120_000)
+            # plotly, loaded from plotly.min.js beside the page, drew its SVG layers and WebGL scene
+            svg = page.eval_on_selector_all("#view3d svg.main-svg", "ss => ss.length")
+            plotted = page.evaluate(
+                "() => typeof Plotly === 'object' && !!document.getElementById('view3d')._fullLayout"
+            )
             assert page.title() == f"terrainflight report: {folder.mission.name}"
             cells = page.eval_on_selector_all(
                 "#headline td",
@@ -331,6 +408,8 @@ def test_report_in_headless_chromium(folder: Folder, report: Path) -> None:
         finally:
             browser.close()
     assert not problems, problems
+    assert PLOTLY_JS in loaded and set(PLAN_PNGS | FLIGHT_PNGS) <= set(loaded), loaded
+    assert svg >= 1 and plotted
     assert "complete" in verdict and "optimal" in verdict
     assert len(cells) == 7
     for key, raw, factor, shown, bottom in cells:

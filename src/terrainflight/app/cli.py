@@ -185,6 +185,16 @@ def _table_console() -> Console:
 
 
 # --- fly, demo and compare commands (terrainflight.flight.run, terrainflight.flight.compare) ---
+SelfContainedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--self-contained",
+        help="One report.html with plotly.js and the figures inside (to mail it); by default it "
+        "links plotly.min.js and the PNGs beside it.",
+    ),
+]
+
+
 def _flight_runner(quiet: bool, as_json: bool, run: Callable[..., T]) -> T:
     """Run a plan-and-fly job with a rich progress display on an interactive stderr."""
     show = not quiet and not as_json and sys.stderr.isatty()
@@ -358,11 +368,11 @@ FolderArg = Annotated[
 
 
 @app.command()
-def report(folder: FolderArg) -> None:
-    """Write the figures (PNG) and the self-contained report.html of a result folder."""
+def report(folder: FolderArg, self_contained: SelfContainedOpt = False) -> None:
+    """Write the figures (PNG) and report.html of a result folder, linking them and plotly.min.js beside it."""
     from terrainflight.io.report import build_report
 
-    path = guarded(lambda: build_report(folder))
+    path = guarded(lambda: build_report(folder, self_contained=self_contained))
     typer.echo(f"report: {path}")
 
 

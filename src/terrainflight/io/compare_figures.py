@@ -10,10 +10,9 @@ calls it when ``compare.json`` is present). The figures themselves are computed 
 
 from __future__ import annotations
 
-import base64
 import html
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -110,8 +109,18 @@ def compare_figure(
     return path
 
 
-def compare_section(folder: Path) -> str:
-    """The report's first section for a compare folder: the table and the plot ('' without ``compare.json``)."""
+def compare_section(folder: Path, image_src: Callable[[Path], str]) -> str:
+    """The report's first section for a compare folder: the table and the plot ('' without ``compare.json``).
+
+    Parameters
+    ----------
+    folder : Path
+        The compare folder.
+    image_src : callable
+        The ``src`` of the plot's ``<img>`` from its path: the report's choice between
+        linking the PNG beside the page and inlining it
+        (:meth:`terrainflight.io.report.html.ReportAssets.image_src`).
+    """
     path = folder / COMPARE_JSON
     if not path.is_file():
         return ""
@@ -125,9 +134,8 @@ def compare_section(folder: Path) -> str:
     ]
     png = folder / COMPARE_PNG
     if png.is_file():
-        data = base64.b64encode(png.read_bytes()).decode("ascii")
         parts.append(
-            f'<figure><img alt="height above the ground, all strategies" src="data:image/png;base64,{data}">'
+            f'<figure><img alt="height above the ground, all strategies" src="{html.escape(image_src(png))}">'
             "<figcaption>Top: altitude of every strategy over the terrain under the mission's line. "
             "Bottom: height above the ground below, against the desired height.</figcaption></figure>"
         )

@@ -1,4 +1,4 @@
-"""Figures and a self-contained HTML report of a result folder.
+"""Figures and an offline HTML report of a result folder.
 
 Everything here only *reads* result files (``plan.json``, ``trajectory.csv``,
 ``terrain.npz``, ``flight.json``, ``flight.parquet`` or an older ``flight.csv``; see
@@ -11,10 +11,11 @@ modules never import this package, so matplotlib stays out of planning and flyin
 * :func:`flight_figures` (:mod:`.flight`) -- 3-D and top-down flown path with
   the plan, height above terrain with the phases shaded, tracking error, MPC solve
   times, estimated against true external force. Returns ``[]`` for a plan-only folder.
-* :func:`build_report` (:mod:`.html`) -- both, plus ``report.html``: the PNGs embedded
-  (base64), the summary figures of ``plan.json`` / ``flight.json``, the mission
-  settings and an interactive plotly 3-D view with plotly.js inlined, so the one
-  file works offline.
+* :func:`build_report` (:mod:`.html`) -- both, plus ``report.html``: the PNGs, the
+  summary figures of ``plan.json`` / ``flight.json``, the mission settings and an
+  interactive plotly 3-D view. By default it links the PNGs and ``plotly.min.js``
+  (written beside it) and works offline from its folder; ``self_contained=True``
+  inlines both, so the one file works anywhere.
 
 What the plan's and the flight's figures share is in :mod:`.figures`.
 """

@@ -1,9 +1,16 @@
-"""The self-contained ``report.html`` of a result folder.
+"""The ``report.html`` of a result folder.
 
 :func:`build_report` writes the plan's and the flight's figures and the page: the
-PNGs embedded (base64), the summary figures of ``plan.json`` / ``flight.json``, the
-mission settings and an interactive plotly 3-D view with plotly.js inlined, so the
-one file works offline.
+figures, the summary figures of ``plan.json`` / ``flight.json``, the mission settings
+and an interactive plotly 3-D view. The page works offline either way; how it reaches
+plotly.js and the PNGs is one of two small strategies (:class:`LinkedAssets`, the
+default, and :class:`InlineAssets`):
+
+* linked: plotly.js is written once beside the page as ``plotly.min.js`` and the
+  figures, which lie in the folder already, are referenced by their file names, so the
+  page stays small whatever the figures weigh and works while it stays in its folder;
+* self-contained: plotly.js and the PNGs (base64) are inside the one file, which can be
+  mailed or moved alone, at the price of plotly.js's megabytes.
 """
 
 from __future__ import annotations
@@ -15,7 +22,8 @@ import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
+from urllib.parse import quote
 
 import numpy as np
 import yaml
@@ -36,6 +44,8 @@ from terrainflight.io.report.plan import _plan_figures
 from terrainflight.io.results import Results, load_results
 
 REPORT_HTML = "report.html"
+PLOTLY_JS = "plotly.min.js"
+"""plotly.js beside a linked report: the name plotly's ``include_plotlyjs="directory"`` refers to."""
 
 
 LABELS: dict[str, str] = {
@@ -176,10 +186,81 @@ def _table(rows: Sequence[tuple[str, Any]], table_id: str) -> str:
     return "\n".join(out)
 
 
-def _img(path: Path, caption: str) -> str:
-    data = base64.b64encode(path.read_bytes()).decode("ascii")
+class ReportAssets(Protocol):
+    """How the page reaches plotly.js and the figures: the one choice between the report's two modes.
+
+    The page is built by one code path; only these answers differ between a page that
+    links the files beside it and one that carries them inside.
+    """
+
+    include_plotlyjs: bool | str
+    """What plotly's ``Figure.to_html`` is given: ``True`` inlines plotly.js, ``"directory"``
+    emits ``<script src="plotly.min.js">``."""
+    offline_note: str
+    """The caption's words on how the page works offline, true of this mode."""
+
+    def image_src(self, path: Path) -> str:
+        """The ``src`` of the ``<img>`` of the PNG ``path`` (a file in the report's folder)."""
+        ...
+
+    def prepare(self) -> None:
+        """Write what the page refers to beside it (before the page itself is written)."""
+        ...
+
+
+class LinkedAssets:
+    """plotly.js as ``plotly.min.js`` beside the page, the figures by their relative file names.
+
+    The figures lie in the result folder already and plotly.js is the same for every
+    report, so the page holds only what is its own: it stays small, and works offline
+    while it stays in its folder.
+
+    Parameters
+    ----------
+    folder : Path
+        The result folder the page is written into.
+    """
+
+    include_plotlyjs: bool | str = "directory"
+    offline_note = f"works offline from its folder (plotly.js is {PLOTLY_JS} beside this file)"
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    def image_src(self, path: Path) -> str:
+        return quote(path.relative_to(self.folder).as_posix())
+
+    def prepare(self) -> None:
+        """Write ``plotly.min.js`` of the installed plotly (atomically; left alone when it is already that)."""
+        from plotly.offline import get_plotlyjs
+
+        data = get_plotlyjs().encode("utf-8")
+        path = self.folder / PLOTLY_JS
+        if not (path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data):
+            atomic_write(path, lambda fh: fh.write(data), binary=True)
+
+
+class InlineAssets:
+    """plotly.js and the figures (base64) inside the page: one self-contained file to mail or move alone."""
+
+    include_plotlyjs: bool | str = True
+    offline_note = "works offline (plotly.js is inside this file)"
+
+    def image_src(self, path: Path) -> str:
+        return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+    def prepare(self) -> None:
+        """Nothing to write: the page carries everything."""
+
+
+def report_assets(folder: Path, self_contained: bool = False) -> ReportAssets:
+    """The strategy of a report in ``folder``: :class:`InlineAssets` if ``self_contained``, else linked."""
+    return InlineAssets() if self_contained else LinkedAssets(folder)
+
+
+def _img(path: Path, caption: str, assets: ReportAssets) -> str:
     return (
-        f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{data}">'
+        f'<figure><img alt="{html.escape(caption)}" src="{html.escape(assets.image_src(path))}">'
         f"<figcaption>{html.escape(caption)}</figcaption></figure>"
     )
 
@@ -214,8 +295,12 @@ def view_indices(n: int, max_points: int = VIEW_MAX_POINTS) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n - 1, max_points)).astype(int))
 
 
-def _plotly_view(res: Results) -> str:
-    """An interactive 3-D view (terrain surface, plan, flight, waypoints) as an HTML fragment."""
+def _plotly_view(res: Results, include_plotlyjs: bool | str = False) -> str:
+    """An interactive 3-D view (terrain surface, plan, flight, waypoints) as an HTML fragment.
+
+    ``include_plotlyjs`` is plotly's: ``False`` gives the view alone (plotly.js loaded
+    elsewhere), ``True`` inlines plotly.js, ``"directory"`` refers to ``plotly.min.js``.
+    """
     import plotly.graph_objects as go
 
     traces: list[Any] = []
@@ -292,7 +377,7 @@ def _plotly_view(res: Results) -> str:
     )
     return fig.to_html(
         full_html=False,
-        include_plotlyjs=True,
+        include_plotlyjs=include_plotlyjs,
         div_id="view3d",
         default_width="100%",
         config={"responsive": True, "displaylogo": False},
@@ -434,14 +519,18 @@ def _events(res: Results, kinds: Sequence[str] | None, div_id: str, title: str) 
     return f'<div id="{div_id}"><b>{html.escape(title)}</b><ul>{lis}</ul></div>'
 
 
-def build_report(out_dir: str | Path) -> Path:
-    """Write all figures and the self-contained ``report.html`` into a result folder.
+def build_report(out_dir: str | Path, self_contained: bool = False) -> Path:
+    """Write all figures and ``report.html`` into a result folder.
 
     Parameters
     ----------
     out_dir : str or Path
         A folder with ``plan.json`` and ``trajectory.csv`` (and optionally the
         flight files).
+    self_contained : bool
+        Inline plotly.js and the figures, so the one file works anywhere (to mail it).
+        By default the page refers to the PNGs beside it and to ``plotly.min.js``,
+        written beside it too: a small page that works offline from its folder.
 
     Returns
     -------
@@ -454,6 +543,7 @@ def build_report(out_dir: str | Path) -> Path:
         The folder holds no results, or a result file is malformed.
     """
     res = load_results(out_dir)
+    assets = report_assets(res.folder, self_contained)
     figures = _plan_figures(res) + _flight_figures(res)
     by_name = {p.name: p for p in figures}
     plan_status = str(res.plan.get("status", "?"))
@@ -466,20 +556,18 @@ def build_report(out_dir: str | Path) -> Path:
         f"<h1>terrainflight report: {html.escape(res.name)}</h1>",
     ]
     # ---- first screen: the answer (a compare folder's table and plot first) --
-    parts.append(compare_section(res.folder))
+    parts.append(compare_section(res.folder, assets.image_src))
     parts.append(_verdict(res, plan_status))
     parts.append(_warnings(res))
     parts.append(_events(res, FAULT_EVENT_KINDS, "fault-events", "Faults and decisions"))
     parts.append(_headline(res))
     agl_png = by_name.get("flight_agl.png") or by_name.get("plan_agl.png")
     parts.append('<div class="first"><div>')
-    parts.append(_plotly_view(res))
-    parts.append(
-        "<small>Drag to rotate, scroll to zoom; works offline (plotly.js is inside this file).</small>"
-    )
+    parts.append(_plotly_view(res, assets.include_plotlyjs))
+    parts.append(f"<small>Drag to rotate, scroll to zoom; {html.escape(assets.offline_note)}.</small>")
     parts.append("</div><div>")
     if agl_png is not None:
-        parts.append(_img(agl_png, CAPTIONS.get(agl_png.name, agl_png.name)))
+        parts.append(_img(agl_png, CAPTIONS.get(agl_png.name, agl_png.name), assets))
     parts.append("</div></div>")
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     parts.append(f"<p><small>folder <code>{html.escape(str(res.folder))}</code>, written {stamp}</small></p>")
@@ -499,7 +587,7 @@ def build_report(out_dir: str | Path) -> Path:
     parts.append('<details id="figures"><summary>Figures</summary>')
     for p in figures:
         if p is not agl_png:
-            parts.append(_img(p, CAPTIONS.get(p.name, p.name)))
+            parts.append(_img(p, CAPTIONS.get(p.name, p.name), assets))
     parts.append("</details>")
 
     parts.append('<details id="mission"><summary>Mission settings</summary>')
@@ -514,5 +602,6 @@ def build_report(out_dir: str | Path) -> Path:
     parts.append("</body></html>")
     text = "\n".join(parts)
     path = res.folder / REPORT_HTML
+    assets.prepare()  # what the page refers to exists before the page does
     atomic_write(path, lambda fh: fh.write(text))
     return path
