@@ -240,6 +240,34 @@ def test_cli_report(folder: Folder, tmp_path: Path) -> None:
     assert r.exit_code == 2 and "folder not found" in r.output
 
 
+def test_self_contained_flag_reaches_every_command_that_writes_a_report(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """fly, demo and compare hand ``--self-contained`` to the run (stopped there: nothing is flown)."""
+    import terrainflight.flight
+    import terrainflight.flight.compare
+
+    seen: list[tuple[str, object]] = []
+
+    def stop(name: str) -> Any:
+        def run(*args: Any, **kwargs: Any) -> Any:
+            seen.append((name, kwargs.get("self_contained")))
+            raise InputError("stopped by the test")
+
+        return run
+
+    monkeypatch.setattr(terrainflight.flight, "run_fly", stop("fly"))
+    monkeypatch.setattr(terrainflight.flight, "run_demo", stop("demo"))
+    monkeypatch.setattr(terrainflight.flight.compare, "run_compare", stop("compare"))
+    out = str(tmp_path / "out")
+    mission = str(demo_mission_path())
+    for args in (["fly", mission, "--out", out], ["demo", "--out", out], ["compare", "--demo", "--out", out]):
+        for flag in ([], ["--self-contained"]):
+            r = CliRunner().invoke(app, [*args, *flag, "--quiet"])
+            assert r.exit_code == 2 and "stopped by the test" in r.output, r.output
+    assert seen == [(n, v) for n in ("fly", "demo", "compare") for v in (False, True)]
+
+
 def test_half_written_flight_is_bad_input(folder: Folder, tmp_path: Path) -> None:
     for name in ("plan.json", "trajectory.csv", "flight.json"):
         (tmp_path / name).write_bytes((folder.path / name).read_bytes())

@@ -283,6 +283,7 @@ def fly(
         typer.Option("--plan", help="Fly this plan.json instead of planning.", show_default=False),
     ] = None,
     no_report: Annotated[bool, typer.Option("--no-report", help="Skip figures and report.html.")] = False,
+    self_contained: SelfContainedOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
 ) -> None:
@@ -294,7 +295,9 @@ def fly(
     result = _flight_runner(
         quiet,
         as_json,
-        lambda **kw: run_fly(m, out, plan_path=plan_file, report=not no_report, **kw),
+        lambda **kw: run_fly(
+            m, out, plan_path=plan_file, report=not no_report, self_contained=self_contained, **kw
+        ),
     )
     _print_flight(result, out, quiet, as_json)
     if not result.ok:
@@ -305,13 +308,16 @@ def fly(
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created).")] = Path("demo-output"),
     short: Annotated[bool, typer.Option("--short", help="Fly only the first 30 m (quick check).")] = False,
+    self_contained: SelfContainedOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no summary.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the flight summary as JSON.")] = False,
 ) -> None:
     """Plan, fly and report the bundled demo mission (USGS Sagehen Creek, 4 m/s wind)."""
     from terrainflight.flight import run_demo
 
-    result = _flight_runner(quiet, as_json, lambda **kw: run_demo(out, short=short, **kw))
+    result = _flight_runner(
+        quiet, as_json, lambda **kw: run_demo(out, short=short, self_contained=self_contained, **kw)
+    )
     _print_flight(result, out, quiet, as_json)
     if not result.ok:
         raise typer.Exit(1)
@@ -331,6 +337,7 @@ def compare(
         typer.Option("--tolerance", help="Thinning tolerance of terrainflight's own mission items [m]."),
     ] = 0.25,
     demo: Annotated[bool, typer.Option("--demo", help="Compare on the bundled demo mission.")] = False,
+    self_contained: SelfContainedOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display, no table.")] = False,
 ) -> None:
     """Fly one mission, wind and seed several ways: QGroundControl's terrain-follow survey in
@@ -343,7 +350,11 @@ def compare(
     if (mission is None) == (not demo):
         fail("compare: give a mission file or --demo (not both)")
     m = guarded(lambda: demo_mission() if mission is None else load_mission(mission))
-    cmp = _flight_runner(quiet, False, lambda **kw: run_compare(m, out, tolerance_m=tolerance, **kw))
+    cmp = _flight_runner(
+        quiet,
+        False,
+        lambda **kw: run_compare(m, out, tolerance_m=tolerance, self_contained=self_contained, **kw),
+    )
     assert isinstance(cmp, Comparison)
     if not quiet:
         from rich.table import Table

@@ -458,6 +458,7 @@ def run_compare(
     *,
     tolerance_m: float = DEFAULT_TOLERANCE_M,
     report: bool = True,
+    self_contained: bool = False,
     progress: Progress | None = None,
     plan_progress: Callable[[int, float, float], None] | None = None,
 ) -> Comparison:
@@ -467,8 +468,10 @@ def run_compare(
     ``compare_agl.png``, terrainflight's plan and its NMPC flight as a result folder
     (``plan.json``, ``trajectory.csv``, ``flight.json``, ``flight.csv``, ...), each other
     strategy's flight under ``flights/NAME/`` and ``report.html`` (the table and the plot
-    first). Everything is written to a temporary folder beside ``out_dir`` first and moved
-    in at the end, so a failure leaves nothing half-written.
+    first; with ``self_contained`` one file with plotly.js and the figures inside, see
+    :func:`terrainflight.io.report.build_report`). Everything is written to a temporary
+    folder beside ``out_dir`` first and moved in at the end, so a failure leaves nothing
+    half-written.
 
     Raises
     ------
@@ -499,7 +502,7 @@ def run_compare(
         shutil.rmtree(tmp, ignore_errors=True)
     cmp.files = [out / n for n in names]
     if report:
-        cmp.files.append(build_report(out))
+        cmp.files.append(build_report(out, self_contained=self_contained))
     return cmp
 
 

@@ -59,10 +59,14 @@ def run_fly(
     *,
     plan_path: str | Path | None = None,
     report: bool = True,
+    self_contained: bool = False,
     progress: Progress | None = None,
     plan_progress: Callable[[int, float, float], None] | None = None,
 ) -> FlightResult:
     """Plan (unless ``plan_path`` is given), fly and report a mission into ``out_dir``.
+
+    ``self_contained`` makes ``report.html`` one file with plotly.js and the figures inside
+    (:func:`terrainflight.io.report.build_report`); by default it links them beside it.
 
     Raises
     ------
@@ -91,20 +95,27 @@ def run_fly(
     summary = summarize_flight(mission, plan, log)
     files.extend(log.write(out, summary=summary))
     if report:
-        files.extend(_report(out))
+        files.extend(_report(out, self_contained))
     return FlightResult(plan=plan, log=log, summary=summary, files=files)
 
 
-def _report(out: Path) -> list[Path]:
-    return [build_report(out)]
+def _report(out: Path, self_contained: bool = False) -> list[Path]:
+    return [build_report(out, self_contained=self_contained)]
 
 
 def run_demo(
     out_dir: str | Path,
     *,
     short: bool = False,
+    self_contained: bool = False,
     progress: Progress | None = None,
     plan_progress: Callable[[int, float, float], None] | None = None,
 ) -> FlightResult:
-    """Plan, fly and report the bundled demo mission into ``out_dir``."""
-    return run_fly(demo_mission(short), out_dir, progress=progress, plan_progress=plan_progress)
+    """Plan, fly and report the bundled demo mission into ``out_dir`` (``self_contained``: as :func:`run_fly`)."""
+    return run_fly(
+        demo_mission(short),
+        out_dir,
+        self_contained=self_contained,
+        progress=progress,
+        plan_progress=plan_progress,
+    )
