@@ -23,9 +23,16 @@ def quat_to_rotation(q: Any) -> Any:
     return np.array(rows, dtype=float)
 
 
+def as_floats(v: Any) -> list[float]:
+    """The entries of a vector as Python floats (an array's ``tolist``: one call, not one per entry)."""
+    if isinstance(v, np.ndarray):
+        return v.tolist() if v.ndim == 1 else v.ravel().tolist()
+    return [float(c) for c in v]
+
+
 def euler_to_quat(eta: np.ndarray) -> np.ndarray:
     """Quaternion ``(w, x, y, z)`` of Z-Y-X Euler angles ``(roll, pitch, yaw)`` [rad]."""
-    r, p, y = (0.5 * float(a) for a in eta)
+    r, p, y = (0.5 * a for a in as_floats(eta))
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
     return np.array(
         [
@@ -39,7 +46,7 @@ def euler_to_quat(eta: np.ndarray) -> np.ndarray:
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Z-Y-X Euler angles ``(roll, pitch, yaw)`` [rad] of a quaternion ``(w, x, y, z)``."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = as_floats(q)
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
@@ -48,8 +55,8 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` of quaternions ``(w, x, y, z)``, shape (4,)."""
-    aw, ax, ay, az = (float(c) for c in a)
-    bw, bx, by, bz = (float(c) for c in b)
+    aw, ax, ay, az = as_floats(a)
+    bw, bx, by, bz = as_floats(b)
     return np.array(
         [
             aw * bw - ax * bx - ay * by - az * bz,

@@ -39,7 +39,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from terrainflight._util.rotations import euler_to_quat, quat_to_euler
+from terrainflight._util.rotations import as_floats, euler_to_quat, quat_to_euler
 from terrainflight.vehicles.airframes import allocation_matrix
 from terrainflight.vehicles.params import GRAVITY, VehicleParams
 
@@ -248,28 +248,38 @@ def _quat_between(a: tuple[float, float, float], b: tuple[float, float, float]) 
     return _qnorm((1.0 + d, cx, cy, cz))
 
 
-def rotation_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix (Shepperd's method)."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
+def _matrix_to_quat(
+    r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float, r21: float, r22: float
+) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)``, ``w >= 0``, of the rotation matrix with these entries
+    (Shepperd's method, in plain floats: the position loop calls it at the estimate rate)."""
+    tr = r00 + r11 + r22
     if tr > 0:
         s = 2.0 * math.sqrt(1.0 + tr)
-        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
     else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
-    out = np.array(q)
-    return out / np.linalg.norm(out) * (1.0 if out[0] >= 0 else -1.0)
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[0] < 0:
+        n = -n
+    return np.array([q[0] / n, q[1] / n, q[2] / n, q[3] / n])
+
+
+def rotation_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix (Shepperd's method)."""
+    return _matrix_to_quat(*np.asarray(R, float).ravel().tolist())
 
 
 def body_z_to_quat(z_b: Sequence[float], yaw: float) -> np.ndarray:
     """Attitude with body z axis ``z_b`` (ENU, unit) and heading ``yaw`` [rad] (PX4 bodyzToAttitude)."""
-    zx, zy, zz = (float(c) for c in z_b)
+    zx, zy, zz = as_floats(z_b)
     cy, sy = math.cos(yaw), math.sin(yaw)
     # x_b = y_c x z_b with y_c = (-sin yaw, cos yaw, 0)
     xx, xy, xz = cy * zz, sy * zz, -sy * zy - cy * zx
@@ -278,10 +288,9 @@ def body_z_to_quat(z_b: Sequence[float], yaw: float) -> np.ndarray:
         xx, xy, xz = xx / n, xy / n, xz / n
     else:
         xx, xy, xz = cy, sy, 0.0
-    # y_b = z_b x x_b
+    # y_b = z_b x x_b; the matrix's columns are x_b, y_b, z_b
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    R = np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
-    return rotation_to_quat(R)
+    return _matrix_to_quat(xx, yx, zx, xy, yy, zy, xz, yz, zz)
 
 
 # --------------------------------------------------------------------------- #
@@ -504,6 +513,7 @@ class PositionController:
         self._kp = np.asarray(gains.pos_p, float)
         self._kv = np.asarray(gains.vel_p, float)
         self._ki = np.asarray(gains.vel_i, float)
+        self._gains_f = (self._kp.tolist(), self._kv.tolist(), self._ki.tolist())
         self._tan_tilt = math.tan(math.radians(gains.tilt_max_deg))
         self.integral = np.zeros(3)
         """velocity integrator [m/s^2]."""
@@ -551,39 +561,52 @@ class PositionController:
         thrust : float
             Collective thrust per unit mass [m/s^2].
         """
+        # plain floats: the loop runs at the estimate rate on 3-vectors, where numpy's per-call
+        # cost is most of the work; the operations are those of the vector form, in order
         g = self.gains
-        v_sp = self._kp * (p_sp - p) + v_ff
+        kp, kv, ki = self._gains_f
+        px, py, pz = as_floats(p_sp)
+        ex, ey, ez = as_floats(p)
+        fx, fy, fz = as_floats(v_ff)
+        vx, vy, vz = as_floats(v)
+        sx, sy, sz = kp[0] * (px - ex) + fx, kp[1] * (py - ey) + fy, kp[2] * (pz - ez) + fz
         if vz_override is not None:
-            v_sp[2] = vz_override
-        nxy = math.hypot(v_sp[0], v_sp[1])
+            sz = float(vz_override)
+        nxy = math.hypot(sx, sy)
         if nxy > g.vel_max_xy:
-            v_sp[:2] *= g.vel_max_xy / nxy
-        v_sp[2] = min(max(v_sp[2], -g.vel_max_down), g.vel_max_up)
-        e_v = v_sp - v
-        t_vec = self._kv * e_v + self.integral
+            f = g.vel_max_xy / nxy
+            sx, sy = sx * f, sy * f
+        sz = min(max(sz, -g.vel_max_down), g.vel_max_up)
+        evx, evy, evz = sx - vx, sy - vy, sz - vz
+        ix, iy, iz = self.integral.tolist()
+        tx, ty, tz = kv[0] * evx + ix, kv[1] * evy + iy, kv[2] * evz + iz
         if a_ff is not None:
-            t_vec = t_vec + a_ff
-        t_vec[2] += GRAVITY
+            ax, ay, az = as_floats(a_ff)
+            tx, ty, tz = tx + ax, ty + ay, tz + az
+        tz += GRAVITY
         # tilt limit: keep the vertical part, shrink the horizontal part
-        t_vec[2] = max(t_vec[2], g.thrust_min_mps2)
-        h = math.hypot(t_vec[0], t_vec[1])
-        tilted = h > t_vec[2] * self._tan_tilt
+        tz = max(tz, g.thrust_min_mps2)
+        h = math.hypot(tx, ty)
+        tilted = h > tz * self._tan_tilt
         if tilted:
-            t_vec[:2] *= t_vec[2] * self._tan_tilt / h
-        mag = math.sqrt(t_vec[0] ** 2 + t_vec[1] ** 2 + t_vec[2] ** 2)
+            f = tz * self._tan_tilt / h
+            tx, ty = tx * f, ty * f
+        mag = math.sqrt(tx**2 + ty**2 + tz**2)
         saturated = mag > self.thrust_max_mps2 or mag < g.thrust_min_mps2
         if dt > 0:
             # anti-windup: integrate only while the output is not limited
-            grow = self._ki * e_v * dt
+            gx, gy, gz = ki[0] * evx * dt, ki[1] * evy * dt, ki[2] * evz * dt
             if saturated or not integrate_z:
-                grow[2] = 0.0
+                gz = 0.0
             if saturated or tilted:
-                grow[:2] = 0.0
-            self.integral += grow
-            n = math.sqrt(float(self.integral @ self.integral))
+                gx = gy = 0.0
+            ix, iy, iz = ix + gx, iy + gy, iz + gz
+            n = math.sqrt(ix * ix + iy * iy + iz * iz)
             if n > g.vel_i_limit:
-                self.integral *= g.vel_i_limit / n
-        z_b = t_vec / mag
+                f = g.vel_i_limit / n
+                ix, iy, iz = ix * f, iy * f, iz * f
+            self.integral[:] = (ix, iy, iz)
+        z_b = (tx / mag, ty / mag, tz / mag)
         mag = min(max(mag, g.thrust_min_mps2), self.thrust_max_mps2)
         return body_z_to_quat(z_b, yaw_sp), mag
 

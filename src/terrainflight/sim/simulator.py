@@ -378,6 +378,12 @@ class Simulator:
         self._vel_bias = np.asarray(cfg.velocity_bias_mps, float)
         self._att_bias = np.asarray(cfg.attitude_bias_rad, float)
         self._q_bias = euler_to_quat(self._att_bias)
+        # the estimate's biases and noise scales in the order of its twelve numbers (p, v, eta, w)
+        self._est_bias = np.r_[self._pos_bias, self._vel_bias, self._att_bias, np.zeros(3)]
+        self._est_sigma = np.repeat(
+            [cfg.position_noise_m, cfg.velocity_noise_mps, cfg.attitude_noise_rad, cfg.gyro_noise_rps], 3
+        )
+        self._est_true = np.zeros(12)
         # initial state
         if start_state is not None:
             self.plant.x[:] = np.asarray(start_state, float)
@@ -527,16 +533,19 @@ class Simulator:
     def _estimate_from(self, t: float, x: np.ndarray, noise: np.ndarray) -> StateEstimate:
         """The estimate at ``t`` [s] of true state ``x`` with standard normal ``noise`` (position,
         velocity, attitude, rates; 3 each)."""
-        cfg = self.config
-        p = x[_P] + self._pos_bias + cfg.position_noise_m * noise[0:3]
+        # the twelve numbers at once (two array operations, not twelve): p, v, eta, w
+        true = self._est_true
+        true[0:3] = x[_P]
+        true[3:6] = x[_V]
+        true[6:9] = quat_to_euler(x[_Q])
+        true[9:12] = x[_W]
+        e = true + self._est_bias + self._est_sigma * noise
+        p = e[0:3]
         if self.faults is not None:
             offset = self.faults.position_offset(round(t / self.dt))
             if offset is not None:
                 p = p + offset
-        v = x[_V] + self._vel_bias + cfg.velocity_noise_mps * noise[3:6]
-        eta = quat_to_euler(x[_Q]) + self._att_bias + cfg.attitude_noise_rad * noise[6:9]
-        w = x[_W] + cfg.gyro_noise_rps * noise[9:12]
-        return StateEstimate(t, p, v, euler_to_quat(eta), w)
+        return StateEstimate(t, p, e[3:6], euler_to_quat(e[6:9]), e[9:12])
 
     # -- phases --------------------------------------------------------------------- #
     def run(self, phases: Sequence[tuple[str, Phase]]) -> FlightLog:
