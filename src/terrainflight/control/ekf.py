@@ -62,7 +62,7 @@ import casadi as ca
 import numpy as np
 
 from terrainflight._util.angles import wrap_angles
-from terrainflight._util.jit import jit_failure_reason, jit_options
+from terrainflight._util.jit import compiled, jit_failure_reason
 from terrainflight.config import EkfConfig
 from terrainflight.layout import Layout
 from terrainflight.vehicles.dynamics import EKF_INPUT, EKF_STATE, ekf_model, rk4_step
@@ -267,10 +267,7 @@ def _build_filter_functions(model: _ModelKey, jit: bool) -> _FilterFunctions:
         try:
             # -O0 compiles in ~1.5 s and runs in ~15-40 us (interpreted: ~70-100 us);
             # -O1 is faster by a third but takes ~6 s to compile
-            with jit_options(["-O0"]) as opts:
-                step_jit = ca.Function("ekf_step", args, outs, *names, {"cse": True, **opts})
-                step_jit(np.zeros(step.nnz_in(0)), np.zeros(step.nnz_in(1)))
-            return _FilterFunctions(predict, step_jit, True)
+            return _FilterFunctions(predict, compiled(step, ["-O0"]), True)
         except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
             reason = jit_failure_reason(exc)
             log.warning("EKF: JIT compilation unavailable (%s); using the interpreted step function", reason)

@@ -10,7 +10,7 @@ laws are those of :class:`~terrainflight.sim.autopilot.Autopilot` written with
 CasADi operations in the same order, so that the two routes perform the same
 floating-point operations (the Python route is the reference; ``tests/test_inner_loop.py``
 compares them). The sub-steps are a ``mapaccum`` of one step, JIT-compiled by
-the system C compiler (:func:`~terrainflight._util.jit.jit_options`); without a
+the system C compiler (:func:`~terrainflight._util.jit.compiled`); without a
 compiler the same function is evaluated by CasADi's interpreter.
 
 What the call holds fixed over its steps: the attitude and thrust setpoints,
@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from terrainflight._util.jit import jit_failure_reason, jit_options
+from terrainflight._util.jit import compiled, jit_failure_reason
 from terrainflight.sim.autopilot import Autopilot, MixerResult
 from terrainflight.sim.log import ExitStatus
 
@@ -254,10 +254,7 @@ def period_function(step: ca.Function, n_steps: int, jit: bool) -> ca.Function:
     )
     if not jit:
         return ca.Function("inner_loop", *args)
-    with jit_options(JIT_FLAGS) as opts:
-        f = ca.Function("inner_loop", *args, opts)
-        f(*[ca.DM.zeros(f.sparsity_in(i)) for i in range(f.n_in())])  # load the library inside the block
-    return f
+    return compiled(ca.Function("inner_loop", *args), JIT_FLAGS)
 
 
 @dataclass
