@@ -303,7 +303,8 @@ def main() -> None:
         "loop": {"rate_hz": 1 / DT, "duration_s": args.duration, "force_n": F_TRUE.tolist()},
     }
     for name, cfg in (
-        ("rti_hpipm", ControllerConfig()),  # default: stage linearization JIT-compiled
+        ("rti_hpipm", ControllerConfig()),  # default: JIT-compiled, the Riccati recursion first
+        ("rti_hpipm_only", ControllerConfig(riccati_first=False)),  # HPIPM solves every QP
         ("rti_hpipm_nojit", ControllerConfig(jit=False)),
     ):
         runs = []
@@ -331,6 +332,9 @@ def main() -> None:
             prep_p99_ms=float(np.percentile(figs["prep_ms"], 99)),
             feedback_p50_ms=float(np.percentile(figs["feedback_ms"], 50)),
             feedback_p99_ms=float(np.percentile(figs["feedback_ms"], 99)),
+            # hpipm-riccati: the QPs the recursion solved (no bound binding) and those HPIPM solved
+            riccati_steps=mpc.stats.riccati_steps,
+            steps=mpc.stats.steps,
         )
         results[name] = res
         print(

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from terrainflight import vehicles as V
+from terrainflight._util.jit import CACHE_ENV
 from terrainflight.config import ControllerConfig
 from terrainflight.control import ekf as ekf_module
 from terrainflight.control import nmpc as nmpc_module
@@ -28,6 +29,7 @@ from terrainflight.control.ekf import EKF_MEASUREMENT, DisturbanceEKF
 from terrainflight.control.nmpc import NMPC, Command, HoverReference, StepStatus
 from terrainflight.control.qp import QP_BACKENDS, QpBackendUnavailable
 from terrainflight.control.qp import hpipm as qp_hpipm
+from terrainflight.control.qp.riccati import RiccatiFirstQp
 from terrainflight.vehicles.dynamics import MPC_MODEL, mpc_model_numbers
 from terrainflight.vehicles.mismatch import mismatched_vehicles
 from terrainflight.vehicles.params import VehicleParams
@@ -233,7 +235,8 @@ def test_nan_force_falls_back_then_recovers(mpc: NMPC, caplog: pytest.LogCapture
 def test_forced_qp_failure_reinitializes_and_run_continues(caplog: pytest.LogCaptureFixture) -> None:
     """One IPM iteration cannot converge: every QP fails, the fallback chain keeps the loop alive."""
     cfg = ControllerConfig(qp_max_iter=1, max_consecutive_failures=4)
-    ctrl = NMPC(P, cfg, HoverReference((0.0, 0.0, 1.0)))
+    # HPIPM on every step (the Riccati recursion would solve these QPs exactly, without iterations)
+    ctrl = NMPC(P, cfg, HoverReference((0.0, 0.0, 1.0)), qp_backend="hpipm")
     x = V.hover_state(V.MPC_STATE, [0.2, 0.0, 1.0])
     statuses = []
     with caplog.at_level(logging.WARNING, logger="terrainflight.control.nmpc"):
@@ -314,7 +317,10 @@ _OTHER_BACKENDS = [name for name in QP_BACKENDS if name != "hpipm"]
 
 
 def _nmpc_with(backend: str, config: ControllerConfig, ref: HoverReference) -> NMPC:
-    """An NMPC on exactly the QP back-end ``backend`` (skipped where it cannot run)."""
+    """An NMPC on exactly the QP back-end ``backend`` (skipped where it cannot run; the Riccati
+    recursion runs only compiled)."""
+    if backend == "hpipm-riccati":
+        config = config.model_copy(update={"jit": True})
     try:
         ctrl = NMPC(P, config, ref, qp_backend=backend)
     except QpBackendUnavailable as exc:
@@ -692,6 +698,7 @@ def test_without_a_c_compiler_both_fall_back_with_one_line_warnings(
     """No compiler on PATH: the EKF step and the NMPC linearization run interpreted, each says so in
     one line (not CasADi's multi-line trace), and no scratch file is left behind."""
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.setenv(CACHE_ENV, "")  # and no library compiled before
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     params = P.model_copy(update={"name": "no-compiler-test"})
     # the EKF shares its compiled functions per filter model within a process: start from none
@@ -804,3 +811,33 @@ def test_commands_are_those_of_the_model_with_its_numbers_built_in(
     # through the interior-point QP (solved to qp_tol) that grows to 1e-11 .. 1e-9 here, so
     # the bound is the one the JIT-compiled and the interpreted linearization are held to
     np.testing.assert_allclose(as_parameters, constants, rtol=0, atol=1e-8)
+
+
+def test_the_riccati_back_end_solves_the_unbounded_steps_itself_and_the_bounded_ones_with_hpipm() -> None:
+    """From far outside the soft bounds the first steps bind (HPIPM solves them); once in
+    steady tracking no bound binds and the recursion's solution is the one kept -- the same
+    solution as direct HPIPM's at every step (converged far below the compared 1e-6)."""
+    ref = HoverReference((0.2, -0.1, 0.1), yaw=0.3)
+    tight = _TIGHT.model_copy(update={"jit": True})
+    direct, ric = _nmpc_with("hpipm", tight, ref), _nmpc_with("hpipm-riccati", tight, ref)
+    assert isinstance(ric._qp, RiccatiFirstQp)
+    x = _SOFT_ACTIVE.copy()
+    paths = []
+    for i in range(80):
+        before = ric.stats.riccati_steps
+        a = direct.step(i * DT, x, np.array([0.5, -0.3, 0.0]))
+        b = ric.step(i * DT, x, np.array([0.5, -0.3, 0.0]))
+        assert a.status is StepStatus.OK and b.status is StepStatus.OK
+        paths.append(ric.stats.riccati_steps > before)
+        np.testing.assert_allclose(ric.predicted_inputs(), direct.predicted_inputs(), rtol=0, atol=1e-6)
+        x = _step_plant(x, a, np.zeros(3))
+    assert not paths[0]  # the soft bounds bind at the start: HPIPM
+    assert all(paths[-30:])  # steady tracking: every QP solved by the recursion
+    assert ric.stats.riccati_steps == sum(paths) and direct.stats.riccati_steps == 0
+
+
+def test_the_default_qp_back_end_is_the_riccati_recursion_with_hpipm_when_compiled() -> None:
+    ref = HoverReference((0.0, 0.0, 1.0))
+    assert NMPC(P, ControllerConfig(), ref).qp_backend == "hpipm-riccati"
+    assert NMPC(P, ControllerConfig(jit=False), ref).qp_backend == "hpipm"
+    assert NMPC(P, ControllerConfig(riccati_first=False), ref).qp_backend == "hpipm"

@@ -451,6 +451,11 @@ class ControllerConfig(_Section):
         True, description="compile NMPC linearization and EKF step with the C compiler (falls back if none)"
     )
     qp_warm_start: bool = Field(True, description="start HPIPM from the shifted previous solution")
+    riccati_first: bool = Field(
+        True,
+        description="solve each QP by the Riccati recursion (backward pass in the preparation) and keep "
+        "that exact solution when no input or soft state bound binds; HPIPM solves the others (needs jit)",
+    )
     qp_tol: float = Field(
         1e-5, gt=0, description="HPIPM residual tolerance (stationarity, equality, complementarity)"
     )

@@ -60,11 +60,12 @@ import numpy as np
 import scipy.linalg
 
 from terrainflight._util.angles import wrap_angle
-from terrainflight._util.jit import jit_failure_reason, jit_options
+from terrainflight._util.jit import compiled, jit_failure_reason
 from terrainflight._util.rotations import euler_to_quat
 from terrainflight.config import ControllerConfig
 from terrainflight.control.qp.base import QP_STAGE_INPUT, SOFT_ROWS, QpData, QpStructure
 from terrainflight.control.qp.factory import qp_backend_for
+from terrainflight.control.qp.riccati import UNCONSTRAINED
 from terrainflight.vehicles.dynamics import (
     EKF_INPUT,
     EKF_STATE,
@@ -213,6 +214,8 @@ class MpcStats:
     fallbacks: int = 0
     reinits: int = 0
     consecutive_failures: int = 0
+    riccati_steps: int = 0
+    """Steps whose QP the Riccati recursion solved, no bound binding (back-end ``hpipm-riccati``)."""
     solve_times_s: list[float] = field(default_factory=list)
 
     def solve_time_ms(self) -> dict[str, float]:
@@ -424,10 +427,7 @@ def _build_core(cfg: ControllerConfig) -> _NmpcCore:
     jit_active = False
     if cfg.jit:
         try:
-            with jit_options(["-O2"]) as opts:
-                stage_jit = ca.Function("mpc_stage_lin", stage_in, stage_outs, {"cse": True, **opts})
-                stage_jit(MPC_STATE.pack(), MPC_INPUT.pack(thrust=GRAVITY), MPC_PARAM.pack(), np.ones(nm))
-            stage, jit_active = stage_jit, True
+            stage, jit_active = compiled(stage, ["-O2"]), True
         except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
             log.warning(
                 "NMPC: JIT compilation unavailable (%s); using the interpreted stage function",
@@ -882,6 +882,8 @@ class NMPC:
         else:
             sol = self._qp.solve(x)
             sol_w, iters, reason = sol.primal, sol.iterations, sol.message
+            if sol.status == UNCONSTRAINED:
+                self.stats.riccati_steps += 1
         t = float(prep["t"])  # type: ignore[arg-type]
         if sol_w is not None:
             status = StepStatus.OK

@@ -200,6 +200,9 @@ class TrackerCounters:
         Times it inflated its covariance to take a measurement that stayed outside the gate.
     ekf_reinits : int
         Times it re-initialized (only for what even the inflated covariance cannot explain).
+    riccati_steps : int
+        Of the steps, those whose QP the Riccati recursion solved exactly (no input or soft
+        state bound binding); HPIPM solved the others (``ControllerConfig.riccati_first``).
     jit_active : bool
         Whether both the EKF's step and the NMPC's linearization run compiled (a C compiler
         was found); False means interpreted: the same results, slower.
@@ -212,6 +215,7 @@ class TrackerCounters:
     ekf_rejections: int
     ekf_inflations: int
     ekf_reinits: int
+    riccati_steps: int
     jit_active: bool
 
 
@@ -274,6 +278,7 @@ class Tracker:
             ekf_rejections=e.n_rejected,
             ekf_inflations=e.n_inflated,
             ekf_reinits=e.n_reinit,
+            riccati_steps=st.riccati_steps,
             jit_active=bool(e.jit_active and self.nmpc.jit_active),
         )
 

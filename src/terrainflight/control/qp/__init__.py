@@ -1,4 +1,4 @@
-"""The NMPC's QP back-ends: HPIPM called directly, and casadi's conic interface (HPIPM, qpOASES).
+"""The NMPC's QP back-ends: the Riccati recursion first, HPIPM called directly, casadi's conic interface.
 
 Each back-end follows :class:`QpBackend` (build once from a :class:`QpStructure`, then
 ``prepare`` and ``solve`` per control step, giving a :class:`QpSolution`);
@@ -16,6 +16,7 @@ from terrainflight.control.qp.base import (
 from terrainflight.control.qp.conic import ConicQp
 from terrainflight.control.qp.factory import QP_BACKENDS, qp_backend_for
 from terrainflight.control.qp.hpipm import HpipmDirectQp, HpipmOcpQp
+from terrainflight.control.qp.riccati import RiccatiFirstQp, RiccatiUnavailable
 
 __all__ = [
     "QP_BACKENDS",
@@ -28,5 +29,7 @@ __all__ = [
     "QpData",
     "QpSolution",
     "QpStructure",
+    "RiccatiFirstQp",
+    "RiccatiUnavailable",
     "qp_backend_for",
 ]

@@ -11,15 +11,18 @@ from terrainflight.config import ControllerConfig
 from terrainflight.control.qp.base import QpBackend, QpBackendUnavailable, QpData, QpStructure
 from terrainflight.control.qp.conic import ConicQp
 from terrainflight.control.qp.hpipm import HpipmDirectQp
+from terrainflight.control.qp.riccati import RiccatiFirstQp, RiccatiUnavailable
 
 log = logging.getLogger(__name__)
 
 QP_BACKENDS: dict[str, Callable[[ControllerConfig], QpBackend]] = {
+    "hpipm-riccati": RiccatiFirstQp,
     "hpipm": HpipmDirectQp,
     "hpipm-casadi": functools.partial(ConicQp, plugin="hpipm"),
     "qpoases": functools.partial(ConicQp, plugin="qpoases"),
 }
-"""Every QP back-end by name: HPIPM called directly, HPIPM through ``casadi.conic``, qpOASES."""
+"""Every QP back-end by name: the Riccati recursion with HPIPM for the steps where a bound binds,
+HPIPM called directly, HPIPM through ``casadi.conic``, qpOASES."""
 
 
 def _built(backend: QpBackend, structure: QpStructure, data: QpData) -> QpBackend:
@@ -33,7 +36,9 @@ def qp_backend_for(
     """The QP back-end for ``config`` (or the one called ``name``), built for ``structure`` and ``data``.
 
     ``qp_solver = "qpoases"`` is qpOASES through ``casadi.conic``. ``qp_solver = "hpipm"`` is
-    HPIPM called directly; when its library cannot be called (missing, untested casadi
+    the Riccati recursion first, HPIPM called directly for the steps where a bound binds
+    (``hpipm-riccati``; with ``riccati_first`` and a C compiler), else HPIPM called directly
+    for every step; when HPIPM's library cannot be called (missing, untested casadi
     release) or its set-up fails (an entry point lacking), HPIPM through ``casadi.conic``
     instead, with a one-line warning: the same QP, slower.
 
@@ -53,6 +58,11 @@ def qp_backend_for(
     if config.qp_solver == "qpoases":
         return _built(QP_BACKENDS["qpoases"](config), structure, data)
     try:
+        if config.riccati_first:
+            try:
+                return _built(QP_BACKENDS["hpipm-riccati"](config), structure, data)
+            except RiccatiUnavailable:
+                pass  # HPIPM alone (the reason is logged once where the passes are built)
         return _built(QP_BACKENDS["hpipm"](config), structure, data)
     except QpBackendUnavailable:
         log.warning("NMPC: HPIPM cannot be called directly; using casadi's HPIPM interface (slower)")

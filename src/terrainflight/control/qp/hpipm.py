@@ -414,6 +414,20 @@ class HpipmDirectQp:
         self._prep_eval()
         self._hpipm.load()
 
+    def evaluate(self) -> None:
+        """The first half of :meth:`prepare`: the QP data into the arrays, not into HPIPM."""
+        self._prep_eval()
+
+    def load(self) -> None:
+        """The second half of :meth:`prepare`: the arrays into HPIPM's structures."""
+        self._hpipm.load()
+
+    def stage_data(self) -> tuple[np.ndarray, dict[str, tuple[int, int]]]:
+        """The array the preparation writes (HPIPM reads it through pointers) and its layout:
+        each part's ``(offset, size)``, blocks column-major stage after stage (see
+        :func:`_preparation`). The array itself, not a copy."""
+        return self._qpd, dict(self._qp_layout)
+
     def solve(self, x0: np.ndarray) -> QpSolution:
         """Embed ``x0`` into the first stage's offset and solve, warm-started.
 
