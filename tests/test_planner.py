@@ -15,6 +15,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 import yaml
@@ -33,6 +34,7 @@ from terrainflight.errors import InputError
 from terrainflight.io.plan_files import TRAJECTORY_COLUMNS, read_plan, write_plan
 from terrainflight.planning.backends import FatropBackend, IpoptBackend
 from terrainflight.planning.clearance import dense_clearance
+from terrainflight.planning.formulation import CORRIDOR_BLEND_M, corridor_excess
 from terrainflight.planning.iterate import PlanIterate
 from terrainflight.planning.mission import flight_terrain, plan_mission
 from terrainflight.planning.nlp import SoftMaxHeightWarning, TrajectoryPlanner
@@ -150,7 +152,7 @@ def test_waypoints_window_and_bounds_on_hills(hills_plan: Plan) -> None:
 
 def test_costs_by_term_add_up(hills_plan: Plan) -> None:
     c = hills_plan.cost
-    parts = c.terrain + c.time + c.accel + c.yaw + c.soft_max_height
+    parts = c.terrain + c.time + c.accel + c.yaw + c.soft_max_height + c.leg_corridor
     assert math.isclose(parts, c.total, rel_tol=1e-12)
     assert math.isclose(c.time, hills_plan.duration * 1.0, rel_tol=1e-9)  # k_time = 1
 
@@ -758,3 +760,63 @@ def test_warm_start_with_a_progress_callback() -> None:
     assert cold.ok and warm.ok
     assert n_cold > 0
     assert warm.cost.total == pytest.approx(cold.cost.total, rel=1e-6)
+
+
+def _leg_distance(plan: Plan) -> np.ndarray:
+    """Distance of nodes 1..M from the line of their segment [m]."""
+    wp = plan.waypoints
+    seg = np.repeat(np.arange(len(plan.nodes_per_segment)), plan.nodes_per_segment)
+    d = np.diff(wp, axis=0)[seg]
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    r = plan.x[1:, :2] - wp[1:][seg]
+    return np.abs(r[:, 1] * d[:, 0] - r[:, 0] * d[:, 1])
+
+
+def test_corridor_excess_is_zero_inside_the_corridor_and_the_distance_beyond() -> None:
+    """The leg corridor's excess: exactly 0 (value and derivatives) inside the corridor less the
+    blend, ``|e| - c`` beyond the blend, the same in NumPy and CasADi, on either side of the leg."""
+    c, psi = 1.0, 0.3  # the leg through (2, 1) heading 0.3 rad
+    e = np.array([-3.0, -1.2, -c + 2 * CORRIDOR_BLEND_M, 0.0, 0.5, c - 2 * CORRIDOR_BLEND_M, 1.07, 2.5])
+    x, y = 2.0 - e * math.sin(psi) + 4.0 * math.cos(psi), 1.0 + e * math.cos(psi) + 4.0 * math.sin(psi)
+    ex = corridor_excess(x, y, 2.0, 1.0, psi, c)
+    inside = np.abs(e) < c - CORRIDOR_BLEND_M
+    assert np.all(ex[inside] == 0.0)
+    beyond = np.abs(e) > c + CORRIDOR_BLEND_M
+    np.testing.assert_allclose(ex[beyond], np.abs(e[beyond]) - c, atol=1e-12)
+    assert np.all(ex[~inside & ~beyond] > 0.0) and np.all(
+        ex <= np.maximum(np.abs(e) - c, 0) + CORRIDOR_BLEND_M / 6
+    )
+    xs, ys = ca.SX.sym("x"), ca.SX.sym("y")
+    expr = corridor_excess(xs, ys, 2.0, 1.0, psi, c, sx=True)
+    f = ca.Function(
+        "f", [xs, ys], [expr, ca.gradient(expr, ca.vertcat(xs, ys)), ca.hessian(expr, ca.vertcat(xs, ys))[0]]
+    )
+    for xi, yi, ei, inn in zip(x, y, ex, inside, strict=True):
+        val, grad, hess = (np.asarray(v) for v in f(xi, yi))
+        assert val.item() == pytest.approx(ei, abs=1e-12)
+        if inn:
+            assert np.all(grad == 0.0) and np.all(hess == 0.0)
+
+
+def test_leg_corridor_term_is_off_on_the_legs_and_priced_as_the_numpy_cost_off_them(hills_plan: Plan) -> None:
+    """The hills plan keeps within the default corridor (its term is 0); with a corridor narrower
+    than its path's distance from the legs the term is paid, less of the path lies outside, and
+    the NumPy cost terms (windowed plans) price it as the NLP does."""
+    assert hills_plan.cost.leg_corridor == 0.0
+    far = _leg_distance(hills_plan)
+    m = _mission(HILLS, planner__leg_corridor_m=0.1, planner__weights__leg_corridor=1000.0)
+    plan = plan_mission(m)
+    assert plan.ok and plan.cost.leg_corridor is not None and plan.cost.leg_corridor > 0.0
+    assert np.sum(_leg_distance(plan) > 0.15) < np.sum(far > 0.15)
+    planner = TrajectoryPlanner(flight_terrain(m), m.vehicle_params(), m.altitude, m.planner)
+    terms = planner.assessment.cost_terms(
+        plan.t,
+        plan.x,
+        plan.u,
+        plan.nodes_per_segment,
+        planner.headings(plan.waypoints),
+        False,
+        plan.waypoints,
+    )
+    assert terms["leg_corridor"] == pytest.approx(plan.cost.leg_corridor, rel=1e-9)
+    assert terms["total"] == pytest.approx(plan.cost.total, rel=1e-9)

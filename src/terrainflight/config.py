@@ -272,6 +272,11 @@ class PlannerWeights(_Section):
     time: float = Field(1.0, ge=0, description="k_time on total time [1/s]")
     accel: float = Field(1.0, ge=0, description="k_a on |a|^2 [s^3/m^2]")
     yaw: float = Field(1.0, ge=0, description="k_psi on (yaw - yaw_des)^2 [1/(rad^2 s)]")
+    leg_corridor: float = Field(
+        10.0,
+        ge=0,
+        description="on the squared distance outside planner.leg_corridor_m of its leg [1/(m^2 s)]",
+    )
 
 
 class PlannerConfig(_Section):
@@ -286,6 +291,12 @@ class PlannerConfig(_Section):
     waypoint_tolerance_m: float = Field(0.5, gt=0, description="sigma_w of Eq. 10 [m]")
     cruise_speed_mps: float | None = Field(
         None, gt=0, description="initial-guess speed; default 80 % of the limit [m/s]"
+    )
+    leg_corridor_m: float | None = Field(
+        1.0,
+        ge=0.1,
+        description="half-width of the free corridor along each leg: beyond it the distance from the leg's "
+        "line is priced by weights.leg_corridor; null: no corridor term (the paper's cost) [m]",
     )
     weights: PlannerWeights = Field(PlannerWeights(), description="cost weights")
     solver: Literal["ipopt", "fatrop"] = Field("ipopt", description="NLP solver")

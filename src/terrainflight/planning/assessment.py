@@ -23,6 +23,7 @@ from terrainflight.planning.formulation import (
     S,
     U,
     ceiling_lift,
+    corridor_excess,
     follow_height,
 )
 from terrainflight.planning.plan import (
@@ -156,14 +157,16 @@ class TrajectoryAssessment:
         nodes: tuple[int, ...] | list[int],
         psi: np.ndarray,
         soft: bool,
+        waypoints: np.ndarray | None = None,
     ) -> dict[str, float]:
-        """The cost terms (Eq. 11, 14, 15 and the h+ penalty) of a trajectory, in NumPy.
+        """The cost terms (Eq. 11, 14, 15, the h+ penalty and the leg corridor) of a trajectory, in NumPy.
 
         The same right-end rectangle rule as the NLP: node ``i`` of segment ``k`` weighs
         its step ``t_i - t_(i-1)``; the soft-h+ slack is taken as the excess over h+ (its
         value at a solution of the exact penalty); with the ceiling the penalty is on its lift above
-        h+ at the node's position. Used for stitched windowed plans, whose
-        cost no single NLP holds; checked against the NLP's own terms in the tests.
+        h+ at the node's position. The leg corridor's term needs the ``waypoints`` (K+1, 2) (0
+        without them). Used for stitched windowed plans, whose cost no single NLP holds; checked
+        against the NLP's own terms in the tests.
         """
         wts = self.config.weights
         b = np.concatenate([[0], np.cumsum(nodes)]).astype(int)
@@ -178,7 +181,20 @@ class TrajectoryAssessment:
             "accel": float(np.sum(dt * wts.accel * np.sum(a * a, axis=1))),
             "yaw": float(np.sum(dt * wts.yaw * (x1[:, S.idx("yaw")] - np.asarray(psi)[seg]) ** 2)),
             "soft_max_height": 0.0,
+            "leg_corridor": 0.0,
         }
+        cfg = self.config
+        if waypoints is not None and cfg.leg_corridor_m is not None and wts.leg_corridor > 0:
+            end = np.asarray(waypoints, float)[1:][seg]
+            excess = corridor_excess(
+                x1[:, S.idx("x")],
+                x1[:, S.idx("y")],
+                end[:, 0],
+                end[:, 1],
+                np.asarray(psi)[seg],
+                cfg.leg_corridor_m,
+            )
+            terms["leg_corridor"] = float(np.sum(dt * wts.leg_corridor * excess**2))
         if self.ceiling:  # the penalty on the ceiling's lift above h+, as the NLP's
             terms["soft_max_height"] = float(CEILING_PENALTY * np.sum(dt * self.ceiling_lift(x1)))
         elif soft and self.altitude.max_m is not None:

@@ -10,7 +10,9 @@ collocated with backward Euler (Eq. 9)::
 and every integral cost is the matching right-end rectangle rule, so each
 cost term depends on one node only: terrain following (Eq. 11) and the
 acceleration and yaw costs (Eq. 15) with the yaw target the heading of the
-segment (unwrapped), and the time cost (Eq. 14) ``k_time sum_i dt_i``. The
+segment (unwrapped), the time cost (Eq. 14) ``k_time sum_i dt_i``, and, beyond the paper,
+the leg corridor's cost on the distance from the segment's line beyond ``leg_corridor_m``
+(:func:`corridor_excess`; zero for a path that keeps to its legs). The
 height window (Eq. 12) holds at every node: ``z - h_c(x, y) >= h-`` above the
 footprint clearance surface ``h_c`` and ``z - h_g(x, y) <= h+`` above the ground
 below ``h_g`` (the DEM's B-spline under the vehicle); the terrain cost pulls to
@@ -61,7 +63,7 @@ X_POS = np.searchsorted(X_VARS, _X_SRC)
 """For each state entry, its position among the state variables (``v_int`` entries read ``v``'s)."""
 NXV = X_VARS.size
 
-COST_TERMS = ("terrain", "time", "accel", "yaw", "soft_max_height")
+COST_TERMS = ("terrain", "time", "accel", "yaw", "soft_max_height", "leg_corridor")
 """Names of the cost terms, in the order of the node function's ``terms`` output."""
 
 TERRAIN_ROWS = 6
@@ -83,6 +85,8 @@ CEILING_PENALTY = 10.0
 of the node's position only, it steers the path round an empty window where that costs little and
 lets it cross where it must; of the order of the terrain weight's default (``k_TF`` of a 1 m error),
 far below an exact penalty, whose steep valley IPOPT crosses in many short steps."""
+CORRIDOR_BLEND_M = 0.05
+"""Width of the smooth maximum at the edge of the leg corridor (:func:`corridor_excess`) [m]."""
 
 
 def follow_height(ground: Any, clearance: Any, h_des: Any, h_min: float, sx: bool = False) -> Any:
@@ -143,6 +147,25 @@ def ceiling_lift(ground: Any, clearance: Any, h_min: float, h_max: float, sx: bo
     return smooth_max(0.0, q, CEILING_BLEND_M, sx)
 
 
+def corridor_excess(x: Any, y: Any, wx: Any, wy: Any, psi: Any, half_width: float, sx: bool = False) -> Any:
+    """How far a node lies outside the corridor of half-width ``half_width`` along its leg [m].
+
+    The leg is the line through its end waypoint ``(wx, wy)`` with heading ``psi``; the node's
+    distance ``e`` from it enters as ``max(0, |e| - half_width)`` smoothed within
+    :data:`CORRIDOR_BLEND_M` (:func:`smooth_max`): exactly 0, with zero derivatives, inside the
+    corridor less the blend, so a path that keeps to its legs there meets the plain cost bit for
+    bit. The paper's cost is blind to the distance from the leg; where every position costs time
+    or ceiling lift (a line climbing a steep, rough slope at the vertical speed limit, an empty
+    window on most of it) nodes then wander sideways in search of a cheaper climb -- a rough
+    landscape IPOPT explores in hundreds of short steps, leaving the survey line.
+
+    ``sx`` takes CasADi expressions instead of NumPy; ``half_width`` must exceed the blend.
+    """
+    sin, cos, fabs = (ca.sin, ca.cos, ca.fabs) if sx else (np.sin, np.cos, np.abs)
+    e = (y - wy) * cos(psi) - (x - wx) * sin(psi)
+    return smooth_max(0.0, fabs(e) - half_width, CORRIDOR_BLEND_M, sx)
+
+
 @dataclass(frozen=True)
 class NodeFunctions:
     """One node of Eq. 5-18 as CasADi functions of ``(z, xp, hd, pn, pg)``.
@@ -184,6 +207,9 @@ class Formulation:
     ceiling : bool
         The ``height_max`` row is held below the ceiling of :func:`ceiling_lift` (``soft_max_height:
         auto`` with a footprint and an h+), its lift priced by :data:`CEILING_PENALTY`.
+    has_corridor : bool
+        The ``leg_corridor`` cost term is on (``planner.leg_corridor_m`` set and a positive
+        ``weights.leg_corridor``; :meth:`corridor`).
     """
 
     def __init__(
@@ -203,6 +229,8 @@ class Formulation:
         # h+ below the ceiling of :func:`ceiling_lift` ('auto'): with two surfaces the window can be
         # empty (with one, h- and h+ are over the same surface)
         self.ceiling = self.has_max and self.n_surfaces == 2 and config.soft_max_height == "auto"
+        # the leg corridor's cost (a constant of the node function, like the ceiling's price)
+        self.has_corridor = config.leg_corridor_m is not None and config.weights.leg_corridor > 0
         self._nodes: dict[bool, NodeFunctions] = {}
 
     def height_rows(
@@ -237,6 +265,14 @@ class Formulation:
         """The ceiling above h+ (:func:`ceiling_lift`) over the clearance surface ``hc`` and the
         ground below ``hg`` [m]."""
         return ceiling_lift(hg, hc, self.altitude.min_m, self.altitude.max_m, sx=True)  # type: ignore[arg-type]
+
+    def corridor(self, x: ca.SX, y: ca.SX, pn: ca.SX) -> ca.SX:
+        """The leg-corridor cost rate at ``(x, y)`` of a node with segment data ``pn`` (its end
+        waypoint and heading): ``weights.leg_corridor`` times the squared :func:`corridor_excess`
+        [1/s]."""
+        half = self.config.leg_corridor_m
+        excess = corridor_excess(x, y, pn[0], pn[1], pn[2], half, sx=True)  # type: ignore[arg-type]
+        return self.config.weights.leg_corridor * excess**2
 
     def height_bounds(self) -> tuple[list[float], list[float], list[str]]:
         """Lower and upper bounds and names of :meth:`height_rows`' rows [m]."""
@@ -344,6 +380,7 @@ class Formulation:
             dt * rho * s
             if soft
             else (dt * CEILING_PENALTY * self.lift(heights[0], heights[1]) if self.ceiling else ca.SX(0)),
+            dt * self.corridor(xf[S.idx("x")], xf[S.idx("y")], pn) if self.has_corridor else ca.SX(0),
         )
         ins, names = [z, xp, hd, pn, pg], ["z", "xp", "hd", "pn", "pg"]
         # one function per output as well: a map call evaluates all of its outputs, and IPOPT asks

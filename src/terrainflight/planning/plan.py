@@ -185,6 +185,9 @@ class PlanCost:
         The terms of the objective (None in a file without them).
     soft_max_height : float
         The soft-h+ penalty (0 where h+ was held).
+    leg_corridor : float or None
+        The cost of the distance from the legs beyond ``planner.leg_corridor_m`` (None in a file
+        written before the term existed: left out of it while None).
     total : float or None
         Their sum.
     """
@@ -194,6 +197,7 @@ class PlanCost:
     accel: float | None = None
     yaw: float | None = None
     soft_max_height: float = 0.0
+    leg_corridor: float | None = field(default=None, metadata={"omit_none": True})
     total: float | None = None
 
 

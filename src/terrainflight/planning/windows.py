@@ -207,7 +207,7 @@ def solve_windowed(
     X = np.concatenate(chunks_x)
     Uu = np.concatenate([chunks_u[0][:1], *chunks_u])  # u[0] = u[1], as in a full plan
     assert tuple(kept_nodes) == tuple(nodes)  # every segment kept once, in order
-    cost = planner.assessment.cost_terms(t, X, Uu, kept_nodes, psi_all, soft)
+    cost = planner.assessment.cost_terms(t, X, Uu, kept_nodes, psi_all, soft, waypoints=wp)
     solver = SolverSummary(
         name=cfg.solver,
         iterations=int(sum(w["iterations"] for w in info)),
