@@ -259,27 +259,39 @@ class Surface:
     def height_at(self, x: float, y: float) -> float:
         """Surface height [m] at one point ``(x, y)`` [m], clamped to the grid.
 
-        The same value as :meth:`height`, evaluated in plain Python (de Boor's
-        basis recursion on the fitted knots and coefficients): about four times
-        faster for a single point, which is what a simulation loop asks for.
+        The same value as :meth:`height` (to rounding), evaluated in plain Python: the
+        cell's bicubic in its own power basis (the span polynomials of :meth:`derivatives`
+        contracted with the cell's 4 x 4 coefficients, made once per cell the point visits),
+        by Horner's rule -- a few microseconds, which is what a simulation loop asks for.
         """
         if self._scalar is None:
-            self._scalar = (
-                self._tx.tolist(),
-                self._ty.tolist(),
-                self._coeffs.tolist(),
-                self.grid.bounds,
-            )
-        tx, ty, c, (x0, y0, x1, y1) = self._scalar
+            if self._poly is None:
+                self._poly = (_span_polynomials(self._tx), _span_polynomials(self._ty))
+            (lox, wx, _), (loy, wy, _) = self._poly
+            self._scalar = (lox.tolist(), wx.tolist(), loy.tolist(), wy.tolist(), self.grid.bounds, {})
+        lox, wx, loy, wy, (x0, y0, x1, y1), cells = self._scalar
         x = x0 if x < x0 else (x1 if x > x1 else x)
         y = y0 if y < y0 else (y1 if y > y1 else y)
-        i, bx = _cubic_basis(tx, x)
-        j, by = _cubic_basis(ty, y)
-        h = 0.0
-        for a in range(4):
-            row = c[i - 3 + a]
-            h += bx[a] * (by[0] * row[j - 3] + by[1] * row[j - 2] + by[2] * row[j - 1] + by[3] * row[j])
-        return h
+        i = bisect.bisect_right(lox, x) - 1
+        i = 0 if i < 0 else (len(lox) - 1 if i >= len(lox) else i)
+        j = bisect.bisect_right(loy, y) - 1
+        j = 0 if j < 0 else (len(loy) - 1 if j >= len(loy) else j)
+        c = cells.get((i, j))
+        if c is None:
+            c = cells[(i, j)] = self._cell_polynomial(i, j)
+        sx = (x - lox[i]) / wx[i]
+        sy = (y - loy[j]) / wy[j]
+        r0, r1, r2, r3 = (((r[3] * sy + r[2]) * sy + r[1]) * sy + r[0] for r in c)
+        return ((r3 * sx + r2) * sx + r1) * sx + r0
+
+    def _cell_polynomial(self, i: int, j: int) -> tuple[tuple[float, ...], ...]:
+        """Power-basis coefficients ``c[k][l]`` of the surface on spans ``i`` (x) and ``j`` (y):
+        ``h = sum c[k][l] sx**k sy**l`` with the spans' local coordinates in [0, 1]."""
+        assert self._poly is not None
+        px, py = self._poly[0][2][i], self._poly[1][2][j]  # (4 basis, 4 powers)
+        patch = self._coeffs[i : i + 4, j : j + 4]
+        c = px.T @ patch @ py
+        return tuple(tuple(row) for row in c.tolist())
 
     def derivatives(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Height and its first and second derivatives at many points at once.
