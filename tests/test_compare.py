@@ -27,6 +27,9 @@ HILLS = hills_mission("hills-compare", [[-30, -12], [0, 4], [30, 10]], nodes_per
 
 CSV_M = 1e-6
 """flight.csv holds 10 significant digits: positions of a few metres to 1e-9 m, sums of them to this [m]."""
+LOG_REL = 1e-6
+"""flight.parquet keeps positions in float32 (2**-24 of each): a length summed over a thousand
+steps of them agrees with the flight's own float64 figure to about this share of itself."""
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +87,8 @@ def test_table_recomputed_from_the_logs(compared) -> None:
         below = log["agl"][w[:-1]] < 2.5  # each row counts for its step to the next one
         assert row["below_h_min_s"] == pytest.approx(float(np.sum(np.diff(t[w])[below])), abs=1e-9)
         step = np.hypot(np.diff(log["x"][w]), np.diff(log["y"][w]))
-        assert row["distance_m"] == pytest.approx(float(step.sum()), abs=CSV_M)
-        assert row["below_h_min_m"] == pytest.approx(float(step[below].sum()), abs=CSV_M)
+        assert row["distance_m"] == pytest.approx(float(step.sum()), rel=LOG_REL, abs=CSV_M)
+        assert row["below_h_min_m"] == pytest.approx(float(step[below].sum()), rel=LOG_REL, abs=CSV_M)
         assert row["clearance_violations"] == int(np.count_nonzero(log["agl"][w] < 0.0))
         assert row["collision"] is bool(np.any(h < 0) or log.exit_status.value == "crashed")
         assert row["flight_s"] == pytest.approx(float(t[-1] - t[0]), abs=1e-9)
