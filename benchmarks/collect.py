@@ -78,11 +78,16 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def render(results: dict[str, Any], missing: list[str] | None = None) -> str:
+def render(
+    results: dict[str, Any], missing: list[str] | None = None, written: dict[str, str] | None = None
+) -> str:
     """The page for the benchmark documents ``results`` (name -> parsed JSON).
 
-    ``missing`` names the benchmarks whose results were not there (said on the page).
+    ``missing`` names the benchmarks whose results were not there (said on the page);
+    ``written`` gives when each result file was written (said above its table: a rendering
+    may hold results of earlier runs, made from an earlier commit).
     """
+    written = written or {}
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     lines = [
         "# Measured figures",
@@ -101,6 +106,8 @@ def render(results: dict[str, Any], missing: list[str] | None = None) -> str:
     for name in sorted(results):
         doc = results[name]
         lines += [f"## {name}", ""]
+        if name in written:
+            lines += [f"Result file written {written[name]}.", ""]
         if isinstance(doc, dict):
             for key in TEXT_KEYS:
                 if isinstance(doc.get(key), str):
@@ -122,17 +129,19 @@ def _result_name(script: Path) -> str:
 
 def main() -> None:
     """Render ``docs/benchmarks.md`` from every ``bench-results/*.json``."""
-    results = {}
+    results, written = {}, {}
     for path in sorted(RESULTS.glob("*.json")):
+        stamp = dt.datetime.fromtimestamp(path.stat().st_mtime, dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
         try:
             results[path.stem] = json.loads(path.read_text())
+            written[path.stem] = stamp
         except json.JSONDecodeError as exc:
             print(f"skipped {path.name}: {exc}")
     if not results:
         raise SystemExit(f"no benchmark results in {RESULTS}; run `make bench` first")
     names = {_result_name(b) for b in sorted((REPO / "benchmarks").glob("bench_*.py"))}
     missing = sorted(f"bench_{n}" for n in names if n not in results)
-    PAGE.write_text(render(results, missing))
+    PAGE.write_text(render(results, missing, written))
     print(f"wrote {PAGE.relative_to(REPO)} ({len(results)} benchmarks)")
 
 
