@@ -59,13 +59,16 @@ def subprocess_env() -> dict[str, str]:
     return env
 
 
-def start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+def start(args: list[str], log: Path, ignore_sigint: bool = False) -> subprocess.Popen[bytes]:
+    """``terrainflight ARGS`` in a child process; ``ignore_sigint`` starts it as a shell starts a
+    background job, with SIGINT ignored (the child inherits that)."""
     fh = log.open("wb")
     return subprocess.Popen(
         [sys.executable, "-m", "terrainflight", *args],
         stdout=fh,
         stderr=subprocess.STDOUT,
         env=subprocess_env(),
+        preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None,
     )
 
 
@@ -486,3 +489,34 @@ def test_bad_input_is_one_line_and_exit_2(flat_files: tuple[Path, Path], tmp_pat
         lines = [line for line in res.output.strip().splitlines() if line]
         assert len(lines) == 1 and lines[0].startswith("terrainflight: error:") and needle in lines[0], lines
         assert not any(tmp_path.glob("o*/flight.json"))
+
+
+def test_sigint_ends_a_sitl_started_as_a_background_job_and_its_log_is_written(
+    flat_files: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A shell's background job ignores SIGINT; the SITL takes it anyway: it ends and writes its log."""
+    mission_path, _ = flat_files
+    port = free_port()
+    args = [
+        "sitl",
+        str(mission_path),
+        "--listen",
+        f"udpout:127.0.0.1:{port}",
+        "--out",
+        str(tmp_path / "sitl"),
+    ]
+    sitl = start([*args, "--timeout", "60"], tmp_path / "sitl.log", ignore_sigint=True)
+    try:
+        deadline = time.monotonic() + 60
+        while "vehicle ready" not in (tmp_path / "sitl.log").read_text() and time.monotonic() < deadline:
+            assert sitl.poll() is None, (tmp_path / "sitl.log").read_text()
+            time.sleep(0.2)
+        time.sleep(1.0)
+        sitl.send_signal(signal.SIGINT)
+        code = sitl.wait(30)
+    finally:
+        if sitl.poll() is None:
+            sitl.kill()
+    assert code == 1, (tmp_path / "sitl.log").read_text()  # stopped before a landing: aborted
+    truth = read_json(tmp_path / "sitl" / "flight.json")
+    assert truth["exit_status"] == "aborted" and "interrupted" in truth["reason"]

@@ -861,9 +861,11 @@ def run_offboard(
     """
     plan, mission, terrain, geo, folder = load_flight_plan(source)
     bridge = OffboardBridge(plan, mission, terrain, geo, config)
-    old_term = None
+    old_term = old_int = None
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the flight as Ctrl-C does
+        # Ctrl-C also when started as a background job of a script, which ignores SIGINT
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         bridge.connect()  # a failed pre-flight check writes nothing
         try:
@@ -873,6 +875,8 @@ def run_offboard(
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
         bridge.close()
     return log, files
 

@@ -284,9 +284,11 @@ class SitlVehicle:
             + f" (speed {'max' if cfg.speed <= 0 else f'{cfg.speed:g}x'}{', lockstep' if cfg.lockstep else ''})"
         )
         end_reason = f"timeout after {cfg.timeout_s:g} s"
-        old_term = None
+        old_term = old_int = None
         if threading.current_thread() is threading.main_thread():
             old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+            # Ctrl-C also when started as a background job of a script, which ignores SIGINT
+            old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
         try:
             while sim.t < cfg.timeout_s - 1e-9:
                 self.endpoint.poll()
@@ -321,6 +323,8 @@ class SitlVehicle:
         finally:
             if old_term is not None:
                 signal.signal(signal.SIGTERM, old_term)
+            if old_int is not None:
+                signal.signal(signal.SIGINT, old_int)
             try:
                 self.telemetry.heartbeat()
             except Exception:
