@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from terrainflight._util.jit import JIT_PREFIX, jit_options, sweep_stale_jit_folders
+from terrainflight._util.jit import JIT_PREFIX, scratch_folder, sweep_stale_jit_folders
 from terrainflight.campaign.spec import load_campaign
 
 REPO = Path(__file__).resolve().parent.parent
@@ -113,8 +113,8 @@ def test_the_catch_all_turns_an_unexpected_exception_into_one_line(tmp_path: Pat
 
 def test_a_jit_folder_of_a_killed_process_is_swept_by_the_next_build() -> None:
     code = (
-        "import time\nfrom terrainflight._util.jit import jit_options\n"
-        "with jit_options([]) as o:\n    print(o['jit_options']['directory'], flush=True)\n    time.sleep(60)\n"
+        "import time\nfrom terrainflight._util.jit import scratch_folder\n"
+        "with scratch_folder() as folder:\n    print(folder, flush=True)\n    time.sleep(60)\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
@@ -124,8 +124,7 @@ def test_a_jit_folder_of_a_killed_process_is_swept_by_the_next_build() -> None:
         proc.send_signal(signal.SIGKILL)  # killed mid-build: no finally block runs there
         proc.wait(timeout=30)
     assert folder.is_dir()  # left behind by the kill
-    with jit_options([]) as mine:
-        own = Path(str(mine["jit_options"]["directory"]))  # type: ignore[index]
+    with scratch_folder() as own:
         assert not folder.exists()  # swept when the next build started
         assert own.is_dir() and own not in sweep_stale_jit_folders()  # a live process keeps its own
     assert not own.exists()

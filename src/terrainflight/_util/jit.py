@@ -53,39 +53,24 @@ def sweep_stale_jit_folders() -> list[Path]:
 
 
 @contextlib.contextmanager
-def jit_options(flags: list[str]) -> Iterator[dict[str, object]]:
-    """Options of a CasADi ``Function`` JIT-compiled by the system C compiler with ``flags``.
-
-    Build (and call once) the function inside the ``with`` block: CasADi writes its
-    scratch files (``jit_tmp*.c``, ``tmp_casadi_compiler_shell*``) into a private
-    temporary folder instead of the current directory, and the folder is removed when
-    the block ends -- the compiled library is loaded by then, so nothing is left
-    behind, even by a process that is killed later. A process killed during the build
-    cannot remove its folder; the folder's name carries the process id, and the next
-    build in any process removes the folders of processes that no longer run
-    (:func:`sweep_stale_jit_folders`). Used by the EKF and the NMPC.
+def scratch_folder() -> Iterator[Path]:
+    """A private temporary folder for one build's scratch files (C source, objects), removed
+    when the block ends -- the compiled library is loaded by then, so nothing is left behind,
+    even by a process that is killed later. A process killed during the build cannot remove
+    its folder; the folder's name carries the process id, and the next build in any process
+    removes the folders of processes that no longer run (:func:`sweep_stale_jit_folders`).
     """
     sweep_stale_jit_folders()
     folder = tempfile.mkdtemp(prefix=f"{JIT_PREFIX}{os.getpid()}-")
     try:
-        yield {
-            "jit": True,
-            "compiler": "shell",
-            "jit_cleanup": False,  # the folder goes as a whole (CasADi would warn on exit)
-            "jit_options": {
-                "flags": list(flags),
-                "verbose": False,
-                "directory": folder + os.sep,
-                "cleanup": False,
-            },
-        }
+        yield Path(folder)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 
 
 def jit_failure_reason(exc: Exception) -> str:
-    """One line saying why a CasADi JIT build failed: the innermost line of CasADi's trace,
-    without its source-location prefix (e.g. ``Compilation failed. Tried "gcc ..."``)."""
+    """One line saying why a build failed: the innermost line of the error (CasADi's trace or
+    :func:`compiled`'s), without a source-location prefix (e.g. ``Compilation failed. Tried "gcc ..."``)."""
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
     if not lines:
         return type(exc).__name__
@@ -110,7 +95,7 @@ def compiled(f: ca.Function, flags: Sequence[str]) -> ca.Function:
 
     The generated source, the flags, the compiler and the machine make the cache key; a cached
     library is loaded without compiling. The scratch files (source, objects) go to a private
-    temporary folder (as for :func:`jit_options`), removed before returning; a library is
+    temporary folder (:func:`scratch_folder`), removed before returning; a library is
     written into the cache atomically, so concurrent processes compiling the same function
     each leave a whole one.
 
@@ -121,8 +106,7 @@ def compiled(f: ca.Function, flags: Sequence[str]) -> ca.Function:
         :func:`jit_failure_reason`).
     """
     name = f.name()
-    with jit_options(flags) as opts:
-        folder = Path(str(opts["jit_options"]["directory"]))  # type: ignore[index]
+    with scratch_folder() as folder:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(f)
         source = Path(gen.generate(str(folder) + os.sep))
@@ -133,8 +117,9 @@ def compiled(f: ca.Function, flags: Sequence[str]) -> ca.Function:
             )
         ).hexdigest()[:24]
         cache = jit_cache_dir()
-        lib = cache / f"{name}-{key}.so" if cache is not None else None
-        if lib is None or not lib.is_file():
+        cached = cache / f"{name}-{key}.so" if cache is not None else None
+        lib = cached
+        if cached is None or not cached.is_file():
             built = folder / f"{name}.so"
             cmd = [cc, "-shared", "-fPIC", *flags, str(source), "-o", str(built), "-lm"]
             try:
@@ -147,13 +132,13 @@ def compiled(f: ca.Function, flags: Sequence[str]) -> ca.Function:
                     f'Compilation failed. Tried "{" ".join(cmd)}": {err[0] if err else exc.returncode}'
                 ) from None
             lib = built  # loaded before the scratch folder goes
-            if cache is not None:
+            if cached is not None:
                 try:
-                    cache.mkdir(parents=True, exist_ok=True)
-                    tmp = cache / f".{built.name}.{os.getpid()}.tmp"
+                    cached.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = cached.parent / f".{built.name}.{os.getpid()}.tmp"
                     shutil.copyfile(built, tmp)
-                    os.replace(tmp, cache / f"{name}-{key}.so")
-                    lib = cache / f"{name}-{key}.so"
+                    os.replace(tmp, cached)
+                    lib = cached
                 except OSError:
                     pass  # a read-only cache: this process's library only
         return ca.external(name, str(lib))
