@@ -374,12 +374,12 @@ class Simulator:
         spike = 0 if self.faults is None else self.faults.spike_steps
         self._keep_history = self._delay_steps + spike > 0
         self._history: deque[np.ndarray] = deque(maxlen=self._delay_steps + spike + 1)
-        self._pos_bias = np.asarray(cfg.position_bias_m, float)
-        self._vel_bias = np.asarray(cfg.velocity_bias_mps, float)
         self._att_bias = np.asarray(cfg.attitude_bias_rad, float)
         self._q_bias = euler_to_quat(self._att_bias)
         # the estimate's biases and noise scales in the order of its twelve numbers (p, v, eta, w)
-        self._est_bias = np.r_[self._pos_bias, self._vel_bias, self._att_bias, np.zeros(3)]
+        self._est_bias = np.r_[
+            cfg.position_bias_m, cfg.velocity_bias_mps, self._att_bias, np.zeros(3)
+        ].astype(float)
         self._est_sigma = np.repeat(
             [cfg.position_noise_m, cfg.velocity_noise_mps, cfg.attitude_noise_rad, cfg.gyro_noise_rps], 3
         )
