@@ -61,9 +61,7 @@ than the telemetry timeout.
 from __future__ import annotations
 
 import math
-import signal
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -75,6 +73,7 @@ import numpy as np
 
 from terrainflight._util.files import atomic_write
 from terrainflight._util.geo import Georeference
+from terrainflight._util.signals import interrupts_end_the_run
 from terrainflight.config import Mission, mission_from_dict
 from terrainflight.control.nmpc import HoverReference, Reference
 from terrainflight.control.tracker import Measurement, Setpoint, Tracker
@@ -861,28 +860,16 @@ def run_offboard(
     """
     plan, mission, terrain, geo, folder = load_flight_plan(source)
     bridge = OffboardBridge(plan, mission, terrain, geo, config)
-    old_term = old_int = None
-    if threading.current_thread() is threading.main_thread():
-        old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the flight as Ctrl-C does
-        # Ctrl-C also when started as a background job of a script, which ignores SIGINT
-        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        bridge.connect()  # a failed pre-flight check writes nothing
-        try:
-            bridge.fly()
-        finally:  # whatever ended the flight, its log is written
-            log, files = _write_flight(bridge, folder, out_dir)
+        with interrupts_end_the_run():  # SIGTERM and SIGINT end the flight as Ctrl-C does
+            bridge.connect()  # a failed pre-flight check writes nothing
+            try:
+                bridge.fly()
+            finally:  # whatever ended the flight, its log is written
+                log, files = _write_flight(bridge, folder, out_dir)
     finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-        if old_int is not None:
-            signal.signal(signal.SIGINT, old_int)
         bridge.close()
     return log, files
-
-
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 def _write_flight(bridge: OffboardBridge, folder: Path, out_dir: str | Path) -> tuple[FlightLog, list[Path]]:

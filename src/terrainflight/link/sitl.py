@@ -66,9 +66,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -78,6 +76,7 @@ from typing import Any
 
 import numpy as np
 
+from terrainflight._util.signals import interrupts_end_the_run
 from terrainflight.config import Mission
 from terrainflight.flight import mismatched_params
 from terrainflight.io.export import mav_vehicle_type
@@ -284,51 +283,43 @@ class SitlVehicle:
             + f" (speed {'max' if cfg.speed <= 0 else f'{cfg.speed:g}x'}{', lockstep' if cfg.lockstep else ''})"
         )
         end_reason = f"timeout after {cfg.timeout_s:g} s"
-        old_term = old_int = None
-        if threading.current_thread() is threading.main_thread():
-            old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
-            # Ctrl-C also when started as a background job of a script, which ignores SIGINT
-            old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-        try:
-            while sim.t < cfg.timeout_s - 1e-9:
-                self.endpoint.poll()
-                self.telemetry.send_due()
-                self._lockstep_wait(time.monotonic() + cfg.lockstep_wait_s)
-                self.modes.drive()
-                sim.run_phase(self.modes.phase, Idle(dt))
-                self.battery.step(dt, self.sim.autopilot.thrust_sp, self.modes.is_armed)
-                self.modes.follow_autopilot()
-                self.failures.step()
-                if sim.finished:
-                    end_reason = sim.reason
-                    break
-                if self.modes.flew and sim.autopilot.mode is Mode.LANDED:
-                    if self._landed_at is None:
-                        self._landed_at = sim.t
-                        self.event("landed and disarmed")
-                    elif cfg.exit_on_land and sim.t - self._landed_at >= LINGER_S:
-                        end_reason = "landed and disarmed"
-                        break
-                elif self._landed_at is not None and self.modes.in_air:
-                    self._landed_at = None
-                if cfg.speed > 0:
-                    lag = wall0 + sim.t / cfg.speed - time.monotonic()
-                    if lag > 0:
-                        time.sleep(lag)
-        except KeyboardInterrupt:
-            end_reason = "interrupted"
-        except Exception as exc:
-            end_reason = f"error: {type(exc).__name__}: {exc}"
-            self.say(traceback.format_exc().rstrip())
-        finally:
-            if old_term is not None:
-                signal.signal(signal.SIGTERM, old_term)
-            if old_int is not None:
-                signal.signal(signal.SIGINT, old_int)
+        with interrupts_end_the_run():
             try:
-                self.telemetry.heartbeat()
-            except Exception:
-                pass
+                while sim.t < cfg.timeout_s - 1e-9:
+                    self.endpoint.poll()
+                    self.telemetry.send_due()
+                    self._lockstep_wait(time.monotonic() + cfg.lockstep_wait_s)
+                    self.modes.drive()
+                    sim.run_phase(self.modes.phase, Idle(dt))
+                    self.battery.step(dt, self.sim.autopilot.thrust_sp, self.modes.is_armed)
+                    self.modes.follow_autopilot()
+                    self.failures.step()
+                    if sim.finished:
+                        end_reason = sim.reason
+                        break
+                    if self.modes.flew and sim.autopilot.mode is Mode.LANDED:
+                        if self._landed_at is None:
+                            self._landed_at = sim.t
+                            self.event("landed and disarmed")
+                        elif cfg.exit_on_land and sim.t - self._landed_at >= LINGER_S:
+                            end_reason = "landed and disarmed"
+                            break
+                    elif self._landed_at is not None and self.modes.in_air:
+                        self._landed_at = None
+                    if cfg.speed > 0:
+                        lag = wall0 + sim.t / cfg.speed - time.monotonic()
+                        if lag > 0:
+                            time.sleep(lag)
+            except KeyboardInterrupt:
+                end_reason = "interrupted"
+            except Exception as exc:
+                end_reason = f"error: {type(exc).__name__}: {exc}"
+                self.say(traceback.format_exc().rstrip())
+            finally:
+                try:
+                    self.telemetry.heartbeat()
+                except Exception:
+                    pass
         return self._finish(end_reason)
 
     def _finish(self, reason: str) -> FlightLog:
@@ -363,10 +354,6 @@ class SitlVehicle:
     def close(self) -> None:
         """Close the links."""
         self.endpoint.close()
-
-
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 def _coalesce(phases: list[PhaseRecord]) -> list[PhaseRecord]:
