@@ -22,12 +22,39 @@ torque ``-c_m f``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover - typing only
-    from terrainflight.vehicles.params import Airframe
+
+class RotorPlace(Protocol):
+    """Where a rotor sits and which way it spins (what :class:`~terrainflight.vehicles.params.Rotor` holds)."""
+
+    @property
+    def x_m(self) -> float: ...
+    @property
+    def y_m(self) -> float: ...
+    @property
+    def spin(self) -> int: ...
+
+
+class AirframeGeometry(Protocol):
+    """What the functions here read of an airframe: its geometry and rotor constants (the fields
+    of :class:`~terrainflight.vehicles.params.Airframe`, which this module's callers pass; a
+    protocol here, so that this lower module does not import the parameters that use it)."""
+
+    @property
+    def rotors(self) -> Sequence[RotorPlace] | None: ...
+    @property
+    def layout(self) -> str | None: ...
+    @property
+    def arm_length_m(self) -> float | None: ...
+    @property
+    def thrust_constant(self) -> float: ...
+    @property
+    def moment_constant_m(self) -> float: ...
+
 
 LAYOUTS: dict[str, tuple[int, float]] = {
     "quad_x": (4, 45.0),
@@ -54,22 +81,23 @@ def layout_geometry(layout: str, arm_length_m: float) -> tuple[np.ndarray, np.nd
     return positions, spins
 
 
-def rotor_geometry(airframe: Airframe) -> tuple[np.ndarray, np.ndarray]:
+def rotor_geometry(airframe: AirframeGeometry) -> tuple[np.ndarray, np.ndarray]:
     """Rotor positions (n, 2) [m, body x-y] and spins (n,) of an airframe."""
     if airframe.rotors is not None:
         positions = np.array([(r.x_m, r.y_m) for r in airframe.rotors], dtype=float)
         spins = np.array([float(r.spin) for r in airframe.rotors])
         return positions, spins
-    assert airframe.arm_length_m is not None  # the airframe's validator makes sure
+    # the airframe's validator makes sure
+    assert airframe.layout is not None and airframe.arm_length_m is not None
     return layout_geometry(airframe.layout, airframe.arm_length_m)
 
 
-def allocation_matrix(airframe: Airframe) -> np.ndarray:
+def allocation_matrix(airframe: AirframeGeometry) -> np.ndarray:
     """Map rotor thrusts to the body wrench.
 
     Parameters
     ----------
-    airframe : Airframe
+    airframe : AirframeGeometry
 
     Returns
     -------
@@ -90,7 +118,7 @@ def allocation_matrix(airframe: Airframe) -> np.ndarray:
     )
 
 
-def wrench_to_rotor_speeds(airframe: Airframe, wrench: np.ndarray) -> np.ndarray:
+def wrench_to_rotor_speeds(airframe: AirframeGeometry, wrench: np.ndarray) -> np.ndarray:
     """Rotor speeds [rad/s] that produce ``wrench = [T, Mx, My, Mz]`` (N, N m).
 
     The minimum-norm thrust distribution (pseudo-inverse of
@@ -102,7 +130,7 @@ def wrench_to_rotor_speeds(airframe: Airframe, wrench: np.ndarray) -> np.ndarray
     return np.sqrt(np.clip(f, 0.0, None) / airframe.thrust_constant)
 
 
-def rotor_speeds_to_wrench(airframe: Airframe, speeds: np.ndarray) -> np.ndarray:
+def rotor_speeds_to_wrench(airframe: AirframeGeometry, speeds: np.ndarray) -> np.ndarray:
     """Body wrench ``[T, Mx, My, Mz]`` (N, N m) of rotor speeds [rad/s]."""
     f = airframe.thrust_constant * np.asarray(speeds, dtype=float) ** 2
     return allocation_matrix(airframe) @ f
