@@ -12,7 +12,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -23,8 +23,26 @@ from terrainflight.vehicles.params import PRESETS, VehicleParams, resolve_vehicl
 from terrainflight.vehicles.sysid.logs import AXES, AttitudeLog
 from terrainflight.vehicles.sysid.models import FIRST_ORDER_PARAMS, SECOND_ORDER_PARAMS
 
-if TYPE_CHECKING:  # drag imports window, which imports this module
-    from terrainflight.vehicles.sysid.drag import DragFit
+
+class DragEstimate(Protocol):
+    """What the identification's result reads of the rotor-drag estimate (the fields and methods
+    of :class:`~terrainflight.vehicles.sysid.drag.DragFit`; a protocol here, since ``drag``
+    builds on the windows of the log that in turn use this module)."""
+
+    @property
+    def accepted(self) -> bool: ...
+    @property
+    def reason(self) -> str: ...
+    @property
+    def drag_coefficient(self) -> float: ...
+    @property
+    def ci95(self) -> tuple[float, float]: ...
+    @property
+    def wind_mps(self) -> Any: ...
+    @property
+    def wind_fitted(self) -> bool: ...
+    def summary(self) -> dict[str, Any]: ...
+    def summary_line(self) -> str: ...
 
 
 @dataclass(frozen=True)
@@ -204,7 +222,7 @@ class Identification:
     options : IdentifyOptions
     base_params : VehicleParams
         The base vehicle, resolved.
-    drag : DragFit or None
+    drag : DragEstimate or None
         The rotor-drag estimate (:func:`~terrainflight.vehicles.sysid.drag.fit_drag`); None
         when the log holds no data for it (a CSV log).
     """
@@ -216,7 +234,7 @@ class Identification:
     preset: str
     options: IdentifyOptions
     base_params: VehicleParams
-    drag: DragFit | None = None
+    drag: DragEstimate | None = None
 
     def to_json(self, detail: bool = False) -> dict[str, Any]:
         """``{"roll": {"first_order": {...}, "second_order": {...}}, ..., "window_s": [a, b]}``.
@@ -227,7 +245,8 @@ class Identification:
         file) every entry also carries the quality figures and standard deviations
         of :meth:`ModelFit.summary`, whether it was ``used`` and why not, plus
         ``status``, ``log``, ``grid_hz``, ``preset``, ``options`` and ``drag`` (the
-        rotor-drag estimate, :meth:`DragFit.summary`, or null) at the top.
+        rotor-drag estimate, :meth:`~terrainflight.vehicles.sysid.drag.DragFit.summary`,
+        or null) at the top.
         """
         out: dict[str, Any] = {}
         for name in AXES:
