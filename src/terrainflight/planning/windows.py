@@ -38,15 +38,39 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from terrainflight.config import PlannerConfig
+from terrainflight.planning.assessment import TrajectoryAssessment
+from terrainflight.planning.iterate import ProblemShape
 from terrainflight.planning.plan import Plan, RelaxedHPlus, SolverSummary
 from terrainflight.vehicles.dynamics import PLANNER_INPUT, PLANNER_STATE
 
-if TYPE_CHECKING:  # pragma: no cover
-    from terrainflight.planning.nlp import TrajectoryPlanner  # nlp imports this module
+
+class WindowPlanner(Protocol):
+    """What the windowed solve uses of the planner (:class:`~terrainflight.planning.nlp.TrajectoryPlanner`,
+    which calls it: a protocol here, so that this module does not import the one that imports it)."""
+
+    config: PlannerConfig
+    assessment: TrajectoryAssessment
+
+    def headings(self, waypoints: np.ndarray) -> np.ndarray: ...
+    def cached_shapes(self) -> list[ProblemShape]: ...
+    def release(self, shape: ProblemShape) -> None: ...
+    def solve_fixed(
+        self,
+        wp: np.ndarray,
+        x0: np.ndarray,
+        nodes: tuple[int, ...],
+        warm_start: Plan | None = None,
+        psi: np.ndarray | None = None,
+        free_end: bool = False,
+        dense_check: bool = True,
+        start_prefix: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> Plan: ...
+
 
 S = PLANNER_STATE
 U = PLANNER_INPUT
@@ -69,7 +93,7 @@ def window_starts(segments: int, window: int, commit: int) -> list[tuple[int, in
 
 
 def solve_windowed(
-    planner: TrajectoryPlanner,
+    planner: WindowPlanner,
     wp: np.ndarray,
     x0: np.ndarray,
     nodes: tuple[int, ...],
@@ -79,7 +103,7 @@ def solve_windowed(
 
     Parameters
     ----------
-    planner : TrajectoryPlanner
+    planner : WindowPlanner
         The planner; its config gives ``window_segments`` and ``window_commit``.
     wp : numpy.ndarray, shape (K+1, 2)
         Local waypoints [m].
