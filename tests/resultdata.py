@@ -86,7 +86,14 @@ def short_run() -> Path:
         result = run_fly(demo_mission(short=True), out, report=False)
         assert result.ok, f"the short demo did not complete: {result.log.reason}"
         _cache["short"] = out
+        _cache["short_result"] = result  # type: ignore[assignment]
     return _cache["short"]
+
+
+def short_run_result() -> object:
+    """The FlightResult of :func:`short_run` (its log in memory, in float64, before writing)."""
+    short_run()
+    return _cache["short_result"]
 
 
 def demo_run() -> tuple[Path, object]:

@@ -15,7 +15,7 @@ import pytest
 from plotly.offline import get_plotlyjs
 from typer.testing import CliRunner
 
-from resultdata import SHORT_RUN, make_result_folder, short_run
+from resultdata import SHORT_RUN, make_result_folder, short_run, short_run_result
 from terrainflight.app.cli import app
 from terrainflight.errors import InputError
 from terrainflight.flight.summary import summary_options
@@ -23,12 +23,15 @@ from terrainflight.io.export import run_export
 from terrainflight.io.flight_files import (
     FLIGHT_CSV,
     FLIGHT_PARQUET,
+    LENGTH_UNIT,
     PARQUET_ZSTD_LEVEL,
+    SHORT_SIGNIFICAND_BITS,
     EkfSummary,
     FlightSummary,
     PhaseSummary,
     TrackingSummary,
     read_flight_log,
+    round_significand,
     summary_from_json,
     summary_to_json,
     write_flight_json,
@@ -37,7 +40,7 @@ from terrainflight.io.flight_files import (
 from terrainflight.io.report import build_report
 from terrainflight.io.report.html import VIEW_MAX_POINTS, _plotly_view, view_indices
 from terrainflight.io.results import load_results, read_csv_columns
-from terrainflight.sim.log import FlightLog
+from terrainflight.sim.log import LOG_COLUMNS, FlightLog
 
 LEGACY = Path(__file__).resolve().parent / "data" / "legacy_result"
 
@@ -183,16 +186,60 @@ def test_the_csv_export_of_an_older_folder_is_its_flight_csv_byte_for_byte(
     log.write(again, summary=summary_from_json(json.loads((legacy / "flight.json").read_text())))
     assert load_results(again).flight == json.loads((legacy / "flight.json").read_text())
     out2 = run_export(again, "csv", source="log", out=tmp_path / "log2.csv").path
-    # the Parquet log keeps t exactly and the other numbers to float32 (half a unit in the 24th bit)
+    # the Parquet log keeps t exactly, lengths to float32 (half a unit in the 24th bit), the
+    # other numbers to 19 significant bits
     assert out2.read_text().splitlines()[0] == old.splitlines()[0]
     cols_old, cols_new = read_csv_columns(legacy / FLIGHT_CSV), read_csv_columns(out2)
+    units = {name: unit for name, unit, _ in LOG_COLUMNS}
     for name, v in cols_old.items():
         if v.dtype == object:
             assert list(cols_new[name]) == list(v), name
         else:
-            np.testing.assert_allclose(
-                cols_new[name], v, rtol=0 if name == "t" else 2**-24 + 1e-9, atol=0, err_msg=name
-            )
+            bits = 24 if units.get(name, LENGTH_UNIT) == LENGTH_UNIT else SHORT_SIGNIFICAND_BITS
+            rtol = 0 if name == "t" else 2.0**-bits + 2.0**-24 + 1e-9  # float32, then the bits
+            np.testing.assert_allclose(cols_new[name], v, rtol=rtol, atol=0, err_msg=name)
+
+
+def test_round_significand_keeps_the_stated_bits_and_every_special_value() -> None:
+    rng = np.random.default_rng(11)
+    v = (rng.standard_normal(100_000) * 10.0 ** rng.uniform(-30, 30, 100_000)).astype(np.float32)
+    r = round_significand(v, SHORT_SIGNIFICAND_BITS)
+    err = np.abs(r.astype(np.float64) - v) / np.abs(v.astype(np.float64))
+    assert err.max() <= 2.0**-SHORT_SIGNIFICAND_BITS
+    assert err.max() > 0.9 * 2.0**-SHORT_SIGNIFICAND_BITS  # the bits are really dropped
+    assert np.array_equal(np.sign(r), np.sign(v))
+    low = r.view(np.uint32) & np.uint32((1 << (24 - SHORT_SIGNIFICAND_BITS)) - 1)
+    assert not low.any()  # zero low bits: what zstd then compresses
+    big = np.float32(np.finfo(np.float32).max)
+    special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, big, -big, 1.5], dtype=np.float32)
+    out = round_significand(special, SHORT_SIGNIFICAND_BITS)
+    assert np.isnan(out[0]) and list(out[1:]) == list(special[1:])
+    assert np.array_equal(round_significand(v, 24), v)
+
+
+def test_parquet_log_rounds_what_is_not_a_length_and_gets_smaller(tmp_path: Path) -> None:
+    """A real run's log (in memory, float64) written with its units: lengths and ``t`` as
+    before, the other numbers to 19 significant bits, the file at least 5 % smaller than with
+    all 24 bits."""
+    log = short_run_result().log  # type: ignore[attr-defined]
+    noisy = {n: np.asarray(v) for n, v in log.log_columns.items()}
+    units = {name: unit for name, unit, _ in LOG_COLUMNS}
+    rounded = read_flight_log(write_flight_log(tmp_path / "r.parquet", noisy, units))
+    full = write_flight_log(tmp_path / "full.parquet", noisy)  # no units: nothing rounded
+    shortened = 0
+    for name, v in noisy.items():
+        if v.dtype.kind not in "fiub":  # phase, mode
+            continue
+        single = v.astype(np.float32).astype(np.float64)
+        if name == "t":
+            np.testing.assert_array_equal(rounded[name], v)
+        elif units.get(name, LENGTH_UNIT) == LENGTH_UNIT:
+            np.testing.assert_array_equal(rounded[name], single, err_msg=name)
+        else:
+            np.testing.assert_allclose(rounded[name], single, rtol=2.0**-SHORT_SIGNIFICAND_BITS, atol=0)
+            shortened += int(not np.array_equal(rounded[name], single))
+    assert shortened >= 20
+    assert (tmp_path / "r.parquet").stat().st_size < 0.95 * full.stat().st_size
 
 
 def test_a_folder_with_a_log_but_no_flight_json_is_refused(tmp_path: Path) -> None:

@@ -8,7 +8,8 @@ One owner for each file a flight leaves (ARCHITECTURE.md, "Contracts"):
   those every earlier version wrote, so an older folder loads.
 * ``flight.parquet`` -- the per-step log, one row per control step, the columns and units of
   the simulator's ``LOG_COLUMNS`` (``t`` as float64, the text columns ``phase`` and ``mode``,
-  then the numbers as float32, NaN where a value is missing), zstd-compressed
+  then the numbers as float32, those with a unit other than a length to 19 significant bits,
+  NaN where a value is missing), zstd-compressed
   (:func:`write_flight_log`); read back as float64.
 * ``flight.csv`` -- the same log as text, as older versions wrote it in place of the Parquet
   file: :func:`read_flight_log` reads either, :func:`write_flight_csv` writes the CSV
@@ -56,6 +57,14 @@ PARQUET_ZSTD_LEVEL = 9
 #: elevation of 4 km, 1 mm at 10 km from the local origin, far below what a column measures,
 #: for half the bytes of float64, whose low bits of sensor noise do not compress)
 FLOAT64_COLUMNS = frozenset({"t"})
+#: significant bits the Parquet log keeps of a float32 column whose unit is known and is not a
+#: length (speeds, angles, rates, forces, thrust, computation times): 19 of float32's 24, a
+#: relative error of at most 2**-19 (2e-6), far below the noise of any such column, whose
+#: dropped low bits are that noise and do not compress. Lengths (unit ``m``: positions,
+#: heights) keep all 24 bits, since their size is set by the local origin and the terrain's
+#: elevation rather than by the signal; so does a column without a stated unit.
+SHORT_SIGNIFICAND_BITS = 19
+LENGTH_UNIT = "m"
 
 
 # --------------------------------------------------------------------------- #
@@ -310,16 +319,43 @@ def _is_text(name: str, values: Any) -> bool:
     return name in TEXT_COLUMNS or (isinstance(values, np.ndarray) and values.dtype == object)
 
 
+def round_significand(values: np.ndarray, bits: int) -> np.ndarray:
+    """float32 ``values`` rounded to ``bits`` significant bits (of 24), to nearest, ties away
+    from zero; NaN, infinities and a number that would round past the largest float32 are kept.
+
+    Parameters
+    ----------
+    values : numpy.ndarray of float32
+    bits : int
+        Significant bits kept, 1 to 24.
+
+    Returns
+    -------
+    numpy.ndarray of float32
+        Same shape; ``|rounded - values| <= 2**-bits * |values|``.
+    """
+    drop = 24 - bits
+    if drop <= 0:
+        return values
+    raw = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
+    keep = np.uint32((0xFFFFFFFF << drop) & 0xFFFFFFFF)
+    rounded = ((raw + np.uint32(1 << (drop - 1))) & keep).view(np.float32)  # carries into the exponent
+    return np.where(np.isfinite(values) & np.isfinite(rounded), rounded, values)
+
+
 def _table(columns: Mapping[str, Any], units: Mapping[str, str] | None = None) -> pa.Table:
     arrays, schema_fields = [], []
     for name, values in columns.items():
+        unit = (units or {}).get(name)
         if _is_text(name, values):
             arr = pa.array([str(v) for v in values], type=pa.string())
         elif name in FLOAT64_COLUMNS:
             arr = pa.array(np.asarray(values, dtype=np.float64), type=pa.float64())
         else:
-            arr = pa.array(np.asarray(values, dtype=np.float32), type=pa.float32())
-        unit = (units or {}).get(name)
+            numbers = np.asarray(values, dtype=np.float32)
+            if unit and unit != LENGTH_UNIT:
+                numbers = round_significand(numbers, SHORT_SIGNIFICAND_BITS)
+            arr = pa.array(numbers, type=pa.float32())
         meta = {b"unit": unit.encode()} if unit else None
         arrays.append(arr)
         schema_fields.append(pa.field(name, arr.type, metadata=meta))
