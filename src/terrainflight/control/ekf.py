@@ -265,9 +265,9 @@ def _build_filter_functions(model: _ModelKey, jit: bool) -> _FilterFunctions:
     step = ca.Function("ekf_step", args, outs, *names, {"cse": True})
     if jit:
         try:
-            # -O0 compiles in ~1.5 s and runs in ~15-40 us (interpreted: ~70-100 us);
-            # -O1 is faster by a third but takes ~6 s to compile
-            return _FilterFunctions(predict, compiled(step, ["-O0"]), True)
+            # -O1: the step's generated code is long, -O2 compiles it for twice as long and runs
+            # it no faster; the compiled library is cached on disk (_util.jit), built once per machine
+            return _FilterFunctions(predict, compiled(step, ["-O1"]), True)
         except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
             reason = jit_failure_reason(exc)
             log.warning("EKF: JIT compilation unavailable (%s); using the interpreted step function", reason)
