@@ -36,8 +36,10 @@ The vehicle is put together from parts with one concern each:
 :class:`~terrainflight.link.mission_protocol.MissionServer` and
 :class:`~terrainflight.link.params.ParamServer` (microservices), and
 :class:`~terrainflight.link.sitl_modes.FlightModes` (the mode state machine
-driving the simulator). :class:`SitlVehicle` owns the simulator, the shared
-state (parameters, home, battery, the event log) and the step loop.
+driving the simulator). The state they share (the simulator, parameters, home,
+battery, the event log) is a :class:`~terrainflight.link.sitl_context.SitlContext`;
+each part takes it and the few other parts it works with. :class:`SitlVehicle` puts
+them together, relays the notifications between them, and runs the step loop.
 
 Every received message is handled inside a guard: a malformed or nonsensical
 one is refused with PX4's code and a log line, never a crash; and the flight
@@ -72,7 +74,6 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -83,7 +84,8 @@ from terrainflight.io.export import mav_vehicle_type
 from terrainflight.link.mission_protocol import MissionServer
 from terrainflight.link.params import Param, ParamServer, px4_params
 from terrainflight.link.sitl_commands import CommandHandler
-from terrainflight.link.sitl_endpoint import Endpoint
+from terrainflight.link.sitl_context import SitlContext
+from terrainflight.link.sitl_endpoint import Endpoint, open_links
 from terrainflight.link.sitl_faults import FailureInjection
 from terrainflight.link.sitl_modes import DISARM_PREFLIGHT_S, FlightModes
 from terrainflight.link.sitl_offboard import OffboardIntake
@@ -163,8 +165,6 @@ class SitlVehicle:
         self.say = log or (lambda line: print(f"sitl: {line}", file=sys.stderr, flush=True))
 
         params = mismatched_params(mission)[0]  # the plant: with simulation.mismatch applied
-        self.vehicle_params = params
-        self.mav_type = mav_vehicle_type(params.airframe.rotor_count)
         wp = terrain.waypoints_local
         if config.start_xy is not None:
             start = (float(config.start_xy[0]), float(config.start_xy[1]))
@@ -175,18 +175,17 @@ class SitlVehicle:
         yaw0 = 0.0
         if wp is not None and len(wp) >= 2:
             yaw0 = math.atan2(wp[1][1] - wp[0][1], wp[1][0] - wp[0][0])
-        self.params: dict[str, Param] = px4_params(GRAVITY / params.max_thrust_mps2, DISARM_PREFLIGHT_S)
+        px4: dict[str, Param] = px4_params(GRAVITY / params.max_thrust_mps2, DISARM_PREFLIGHT_S)
         gains = dataclasses.replace(
             AutopilotGains(),
-            offboard_timeout_s=self.params["COM_OF_LOSS_T"].value,
-            hover_thrust=self.params["MPC_THR_HOVER"].value,
+            offboard_timeout_s=px4["COM_OF_LOSS_T"].value,
+            hover_thrust=px4["MPC_THR_HOVER"].value,
         )
         sim_cfg = mission.simulation.model_copy(update={"max_duration_s": config.timeout_s + 60.0})
-        self.sim_config = sim_cfg
         wind = Wind.from_config(
             mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
         )
-        self.sim = Simulator(
+        sim = Simulator(
             params,
             terrain,
             wind,
@@ -196,68 +195,66 @@ class SitlVehicle:
             start_yaw=yaw0,
             gains=gains,
         )
-        self.mission = mission
-        self.terrain = terrain
-        self.geo = terrain.geo
-        self.home = np.array([start[0], start[1], float(self.sim.state[2])])
-        """Home = local NED origin, in the local ENU frame [m]."""
-        self.home_lonlat = self.geo.to_wgs84(start[0], start[1])
-        self.battery = Battery(params, cells=int(self.params["BAT1_N_CELLS"].value))
-        self.refused: dict[str, int] = {}
-        """Refused or failed inputs by kind (malformed, non-finite, out of range, handler errors)."""
-        self.events: list[dict[str, Any]] = []
+        self.sim = sim
+        home = np.array([start[0], start[1], float(sim.state[2])])  # local NED origin, in ENU [m]
+        self.ctx = SitlContext(
+            sim=sim,
+            vehicle_params=params,
+            sim_config=sim_cfg,
+            params=px4,
+            terrain=terrain,
+            home=home,
+            home_lonlat=terrain.geo.to_wgs84(start[0], start[1]),
+            mav_type=mav_vehicle_type(params.airframe.rotor_count),
+            battery=Battery(params, cells=int(px4["BAT1_N_CELLS"].value)),
+            say=self.say,
+        )
         self._landed_at: float | None = None
-        # the parts, each with one concern
-        self.modes = FlightModes(self)
-        self.setpoints = OffboardIntake(self, 1.0 / CONTROL_RATE_HZ)
-        self.endpoint = Endpoint(self, config.urls)
-        self.telemetry = Telemetry(self, self.endpoint.links, config.link_mode)
-        self.commands = CommandHandler(self)
-        self.failures = FailureInjection(self)
-        self.missions = MissionServer(self.modes.mission_changed, self.modes.mission_set_current, self.event)
-        self.param_server = ParamServer(self.params, self._apply_params, self.refuse)
+        # the parts, each with one concern and the few others it works with
+        ctx = self.ctx
+        links = open_links(config.urls)
+        self.missions = MissionServer(self._mission_changed, self._mission_set_current, ctx.event)
+        self.failures = FailureInjection(ctx, self._statustext)
+        self.setpoints = OffboardIntake(ctx, 1.0 / CONTROL_RATE_HZ)
+        self.modes = FlightModes(ctx, self.setpoints, self.missions, self._item_reached)
+        self.telemetry = Telemetry(ctx, links, config.link_mode, self.modes, self.failures, self.missions)
+        self.commands = CommandHandler(ctx, self.modes, self.telemetry, self.missions, self.failures)
+        self.param_server = ParamServer(px4, self._apply_params, ctx.refuse)
+        self.endpoint = Endpoint(ctx, links, self.missions, self.param_server, self.commands, self.setpoints)
 
-    # ------------------------------------------------------------------ shared views and services
-    @property
-    def t(self) -> float:
-        """Simulated time [s]."""
-        return self.sim.t
+    # ------------------------------------------------------------------ wiring between the parts
+    def _mission_changed(self, mission_type: int) -> None:
+        self.modes.mission_changed(mission_type)
+        self.telemetry.mission_changed(mission_type)
+
+    def _mission_set_current(self, seq: int) -> None:
+        self.modes.mission_set_current(seq)
+
+    def _item_reached(self, seq: int) -> None:
+        self.telemetry.item_reached(seq)
+
+    def _statustext(self, severity: int, text: str) -> None:
+        self.telemetry.statustext(severity, text)
+
+    def _apply_params(self) -> None:
+        ap = self.sim.autopilot
+        px4 = self.ctx.params
+        ap.gains = dataclasses.replace(
+            ap.gains,
+            offboard_timeout_s=float(px4["COM_OF_LOSS_T"].value),
+            hover_thrust=float(px4["MPC_THR_HOVER"].value),
+        )
+        ap.hover_thrust = float(px4["MPC_THR_HOVER"].value)
 
     @property
     def time_boot_ms(self) -> int:
         """``time_boot_ms`` of the current step."""
-        return round(self.sim.t * 1000.0)
-
-    def ground_z(self) -> float:
-        """Height of the clearance surface under the estimated position [m]."""
-        est = self.sim.estimate
-        return float(self.terrain.clearance.height_at(float(est.p[0]), float(est.p[1])))
-
-    def refuse(self, kind: str, detail: str) -> None:
-        """Count a refused input of ``kind``; log the first five and every thousandth."""
-        n = self.refused.get(kind, 0) + 1
-        self.refused[kind] = n
-        if n <= 5 or n % 1000 == 0:
-            self.event(f"refused ({kind}, {n}x): {detail}")
-
-    def event(self, detail: str) -> None:
-        """An event of the truth log, also said on the status line."""
-        self.events.append({"t": self.t, "kind": "mavlink", "detail": detail})
-        self.say(f"t={self.t:7.2f} s  {detail}")
-
-    def _apply_params(self) -> None:
-        ap = self.sim.autopilot
-        ap.gains = dataclasses.replace(
-            ap.gains,
-            offboard_timeout_s=float(self.params["COM_OF_LOSS_T"].value),
-            hover_thrust=float(self.params["MPC_THR_HOVER"].value),
-        )
-        ap.hover_thrust = float(self.params["MPC_THR_HOVER"].value)
+        return self.ctx.time_boot_ms
 
     # ------------------------------------------------------------------ the step loop
     def _lockstep_wait(self, deadline_wall: float) -> None:
         """Block until the setpoint answering this step's telemetry has arrived (bounded)."""
-        if not self.config.lockstep or self.setpoints.lock_stalled or self.t - self.setpoints.t > 0.5:
+        if not self.config.lockstep or self.setpoints.lock_stalled or self.ctx.t - self.setpoints.t > 0.5:
             return
         want = self.time_boot_ms
         while self.setpoints.stamp_ms < want and time.monotonic() < deadline_wall:
@@ -291,7 +288,7 @@ class SitlVehicle:
                     self._lockstep_wait(time.monotonic() + cfg.lockstep_wait_s)
                     self.modes.drive()
                     sim.run_phase(self.modes.phase, Idle(dt))
-                    self.battery.step(dt, self.sim.autopilot.thrust_sp, self.modes.is_armed)
+                    self.ctx.battery.step(dt, self.sim.autopilot.thrust_sp, self.modes.is_armed)
                     self.modes.follow_autopilot()
                     self.failures.step()
                     if sim.finished:
@@ -300,7 +297,7 @@ class SitlVehicle:
                     if self.modes.flew and sim.autopilot.mode is Mode.LANDED:
                         if self._landed_at is None:
                             self._landed_at = sim.t
-                            self.event("landed and disarmed")
+                            self.ctx.event("landed and disarmed")
                         elif cfg.exit_on_land and sim.t - self._landed_at >= LINGER_S:
                             end_reason = "landed and disarmed"
                             break
@@ -335,7 +332,7 @@ class SitlVehicle:
                 sim.status, sim.reason = ExitStatus.TIMEOUT, reason
         log = sim.finish()
         log.phases = _coalesce(log.phases)
-        log.events = sorted([*log.events, *self.events], key=lambda e: e["t"])
+        log.events = sorted([*log.events, *self.ctx.events], key=lambda e: e["t"])
         log.meta["sitl"] = {
             "speed": self.config.speed,
             "lockstep": self.config.lockstep,
@@ -343,11 +340,11 @@ class SitlVehicle:
             "offboard_rejections": self.modes.offboard_rejections,
             "offboard_losses": self.modes.offboard_losses,
             "failures_injected": self.failures.injected,
-            "refused": dict(self.refused),
+            "refused": dict(self.ctx.refused),
             "mission_items_reached": self.modes.reached_log,
-            "battery": dataclasses.asdict(self.battery.state),
-            "home_local_m": self.home.tolist(),
-            "home_lonlat": list(self.home_lonlat),
+            "battery": dataclasses.asdict(self.ctx.battery.state),
+            "home_local_m": self.ctx.home.tolist(),
+            "home_lonlat": list(self.ctx.home_lonlat),
         }
         return log
 

@@ -14,18 +14,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from terrainflight.link.mission_protocol import MISSION
+from terrainflight.link.mission_protocol import MISSION, MissionServer
 from terrainflight.link.params import auto_limits
 from terrainflight.link.px4 import LOITER, MISSION_AUTO, RTL, Px4Mode, finite, for_autopilot, mavlink
+from terrainflight.link.sitl_context import SitlContext
+from terrainflight.link.sitl_faults import FailureInjection
+from terrainflight.link.sitl_modes import FlightModes
 from terrainflight.link.sitl_offboard import MAX_LOCAL_M
+from terrainflight.link.sitl_telemetry import Telemetry
 from terrainflight.sim.mission_mode import NavItem, NavKind
-
-if TYPE_CHECKING:
-    from terrainflight.link.sitl import SitlVehicle
 
 M = mavlink
 GOTO_ACCEPTANCE_M = 0.3
@@ -37,12 +38,31 @@ class CommandHandler:
 
     Parameters
     ----------
-    vehicle : SitlVehicle
-        The vehicle whose modes, telemetry and parameters the commands act on.
+    ctx : SitlContext
+        The vehicle's shared state: parameters, home, the estimate.
+    modes : FlightModes
+        The mode state machine the commands change.
+    telemetry : Telemetry
+        The streams the interval and request commands set.
+    missions : MissionServer
+        The stored mission (its length bounds a start or current item).
+    failures : FailureInjection
+        What ``MAV_CMD_INJECT_FAILURE`` is handed to.
     """
 
-    def __init__(self, vehicle: SitlVehicle) -> None:
-        self.v = vehicle
+    def __init__(
+        self,
+        ctx: SitlContext,
+        modes: FlightModes,
+        telemetry: Telemetry,
+        missions: MissionServer,
+        failures: FailureInjection,
+    ) -> None:
+        self.ctx = ctx
+        self.modes = modes
+        self.telemetry = telemetry
+        self.missions = missions
+        self.failures = failures
 
     def handle(self, link: Any, msg: Any) -> None:
         """One ``COMMAND_LONG`` or ``COMMAND_INT`` addressed to the autopilot, acknowledged."""
@@ -63,20 +83,20 @@ class CommandHandler:
         self, link: Any, cmd: int, p: Sequence[float], p567: Sequence[float], frame: int | None
     ) -> int:
         """The ``MAV_RESULT`` of one command; ``frame`` is None for ``COMMAND_LONG``."""
-        v = self.v
-        modes = v.modes
+        ctx = self.ctx
+        modes = self.modes
         ok, denied = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED
         p7 = p567[2]
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             if not finite(p[0]):
-                v.refuse("command", "arm/disarm with a non-finite param1")
+                ctx.refuse("command", "arm/disarm with a non-finite param1")
                 return denied
             return modes.arm() if p[0] >= 0.5 else modes.disarm()
         if cmd == M.MAV_CMD_NAV_TAKEOFF:
             if math.isnan(p7):
-                height = v.params["MIS_TAKEOFF_ALT"].value
+                height = ctx.params["MIS_TAKEOFF_ALT"].value
             elif finite(p7):
-                height = p7 - v.home[2]
+                height = p7 - ctx.home[2]
             else:
                 return denied
             return modes.takeoff(height)
@@ -88,20 +108,20 @@ class CommandHandler:
         if cmd == M.MAV_CMD_MISSION_START:
             return modes.set_mode(MISSION_AUTO)
         if cmd == M.MAV_CMD_DO_SET_MISSION_CURRENT:
-            if not finite(p[0]) or not 0 <= p[0] < len(v.missions.lists[MISSION]):
+            if not finite(p[0]) or not 0 <= p[0] < len(self.missions.lists[MISSION]):
                 return denied
             modes.mission_set_current(int(p[0]))
             return ok
         if cmd == M.MAV_CMD_DO_REPOSITION:
             return self._reposition(p, p567, frame)
         if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
-            if not finite(p[1]) or not 0 < p[1] <= v.params["MPC_XY_VEL_MAX"].value:
+            if not finite(p[1]) or not 0 < p[1] <= ctx.params["MPC_XY_VEL_MAX"].value:
                 return denied
             modes.change_speed(float(p[1]))
             return ok
         if cmd == M.MAV_CMD_DO_SET_MODE:
             if not finite(p[0], p[1]) or (not math.isnan(p[2]) and not finite(p[2])):
-                v.refuse("command", f"DO_SET_MODE with non-finite parameters {list(p[:3])}")
+                ctx.refuse("command", f"DO_SET_MODE with non-finite parameters {list(p[:3])}")
                 return denied
             if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return denied
@@ -110,7 +130,7 @@ class CommandHandler:
             return modes.set_mode(Px4Mode(int(p[1]), int(p[2]) if finite(p[2]) else 0))
         if cmd == M.MAV_CMD_REQUEST_MESSAGE:
             which = int(p[0]) if finite(p[0]) and 0 <= p[0] < 2**24 else -1
-            tel = v.telemetry
+            tel = self.telemetry
             sender: Callable[[], None] | None = {
                 M.MAVLINK_MSG_ID_HOME_POSITION: lambda: tel.home(link),
                 M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: lambda: tel.autopilot_version(link),
@@ -123,10 +143,10 @@ class CommandHandler:
             sender()
             return ok
         if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            v.telemetry.autopilot_version(link)
+            self.telemetry.autopilot_version(link)
             return ok
         if cmd == M.MAV_CMD_INJECT_FAILURE:
-            return v.failures.inject(p[0], p[1], p[2])
+            return self.failures.inject(p[0], p[1], p[2])
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(link, p[0], p[1])
         if cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -135,15 +155,15 @@ class CommandHandler:
         return M.MAV_RESULT_UNSUPPORTED
 
     def _set_interval(self, link: Any, msg_id: float, interval_us: float) -> int:
-        v = self.v
+        ctx = self.ctx
         if not finite(msg_id, interval_us) or not 0 <= msg_id < 2**24:
-            v.refuse("command", "SET_MESSAGE_INTERVAL with non-finite or out-of-range parameters")
+            ctx.refuse("command", "SET_MESSAGE_INTERVAL with non-finite or out-of-range parameters")
             return M.MAV_RESULT_DENIED
         entry = M.mavlink_map.get(int(msg_id))
         name = entry.msgname if entry is not None else ""
-        if not v.telemetry.schedule(link).set_interval(name, interval_us, v.t):
+        if not self.telemetry.schedule(link).set_interval(name, interval_us, ctx.t):
             return M.MAV_RESULT_DENIED
-        v.event(f"{name} interval {interval_us:g} us on this link")
+        ctx.event(f"{name} interval {interval_us:g} us on this link")
         return M.MAV_RESULT_ACCEPTED
 
     def _message_interval(self, link: Any, msg_id: float) -> None:
@@ -151,34 +171,34 @@ class CommandHandler:
             return
         entry = M.mavlink_map.get(int(msg_id))
         name = entry.msgname if entry is not None else ""
-        link.mav.message_interval_send(int(msg_id), self.v.telemetry.schedule(link).interval_us(name))
+        link.mav.message_interval_send(int(msg_id), self.telemetry.schedule(link).interval_us(name))
 
     def _reposition(self, p: Sequence[float], p567: Sequence[float], frame: int | None) -> int:
         """DO_REPOSITION (goto): fly there in a straight leg and hold (PX4 reports AUTO.LOITER)."""
-        v = self.v
-        if not v.modes.in_air:
+        ctx = self.ctx
+        if not self.modes.in_air:
             return M.MAV_RESULT_DENIED
         lat, lon, alt = p567
         if frame is not None:  # COMMAND_INT: degrees * 1e7
             lat, lon = lat * 1e-7, lon * 1e-7
         if not finite(lat, lon) or not (-90 <= lat <= 90 and -180 <= lon <= 180):
-            v.refuse("command", "DO_REPOSITION without a valid latitude/longitude")
+            ctx.refuse("command", "DO_REPOSITION without a valid latitude/longitude")
             return M.MAV_RESULT_DENIED
-        est = v.sim.estimate
-        x, y = v.geo.from_wgs84(lon, lat)
+        est = ctx.sim.estimate
+        x, y = ctx.geo.from_wgs84(lon, lat)
         if math.isnan(alt):
             z = float(est.p[2])
         elif finite(alt):
-            z = alt + (v.home[2] if frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT else 0.0)
+            z = alt + (ctx.home[2] if frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT else 0.0)
         else:
             return M.MAV_RESULT_DENIED
-        if math.hypot(x - v.home[0], y - v.home[1]) > MAX_LOCAL_M:
+        if math.hypot(x - ctx.home[0], y - ctx.home[1]) > MAX_LOCAL_M:
             return M.MAV_RESULT_DENIED
         yaw = math.pi / 2 - math.radians(p[3]) if finite(p[3]) else None
         item = NavItem(0, NavKind.LOITER_UNLIM, np.array([x, y, z]), acceptance_m=GOTO_ACCEPTANCE_M, yaw=yaw)
-        limits = auto_limits(v.params)
+        limits = auto_limits(ctx.params)
         if finite(p[0]) and p[0] > 0:
             limits = dataclasses.replace(limits, cruise_mps=min(float(p[0]), limits.vel_max_xy))
-        v.modes.begin_auto(LOITER, [item], limits)
-        v.event(f"goto ({x:.1f}, {y:.1f}, {z:.1f}) m")
+        self.modes.begin_auto(LOITER, [item], limits)
+        ctx.event(f"goto ({x:.1f}, {y:.1f}, {z:.1f}) m")
         return M.MAV_RESULT_ACCEPTED

@@ -32,12 +32,10 @@ GPS is rejected, ``ESTIMATOR_STATUS`` sets ``ESTIMATOR_GPS_GLITCH`` (and drops
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 from terrainflight.link.px4 import finite, mavlink
-
-if TYPE_CHECKING:
-    from terrainflight.link.sitl import SitlVehicle
+from terrainflight.link.sitl_context import SitlContext
 
 M = mavlink
 ESTIMATOR_OK = (
@@ -60,13 +58,16 @@ class FailureInjection:
 
     Parameters
     ----------
-    vehicle : SitlVehicle
-        The vehicle whose simulator takes the faults and whose links hear of them.
+    ctx : SitlContext
+        The vehicle's shared state; its simulator takes the faults.
+    statustext : callable
+        ``statustext(severity, text)`` sends a ``STATUSTEXT`` on every link (the telemetry's).
     """
 
-    def __init__(self, vehicle: SitlVehicle) -> None:
-        self.v = vehicle
-        self.faults = vehicle.sim_config.faults
+    def __init__(self, ctx: SitlContext, statustext: Callable[[int, str], None]) -> None:
+        self.ctx = ctx
+        self._statustext = statustext
+        self.faults = ctx.sim_config.faults
         """The simulator's faults: the mission's, then with each injection."""
         self.injected: list[dict[str, float]] = []
         """Accepted injections: time [s], unit, type, instance."""
@@ -80,16 +81,16 @@ class FailureInjection:
     # ------------------------------------------------------------------ the command
     def inject(self, unit: float, kind: float, instance: float) -> int:
         """The ``MAV_RESULT`` of one ``MAV_CMD_INJECT_FAILURE`` (and its effect when accepted)."""
-        v = self.v
-        if int(v.params["SYS_FAILURE_EN"].value) != 1:
-            v.event("INJECT_FAILURE denied: SYS_FAILURE_EN is 0")
+        ctx = self.ctx
+        if int(ctx.params["SYS_FAILURE_EN"].value) != 1:
+            ctx.event("INJECT_FAILURE denied: SYS_FAILURE_EN is 0")
             return M.MAV_RESULT_DENIED
         if not finite(unit, kind, instance):
-            v.refuse("command", "INJECT_FAILURE with non-finite parameters")
+            ctx.refuse("command", "INJECT_FAILURE with non-finite parameters")
             return M.MAV_RESULT_DENIED
         u, k, i = round(unit), round(kind), round(instance)
-        n = v.vehicle_params.airframe.rotor_count
-        t = v.t
+        n = ctx.vehicle_params.airframe.rotor_count
+        t = ctx.t
         if u == M.FAILURE_UNIT_SYSTEM_MOTOR and k == M.FAILURE_TYPE_OFF and 1 <= i <= n:
             if self.faults.rotor_time_s is not None:
                 return M.MAV_RESULT_UNSUPPORTED  # one rotor fault per flight in the simulator
@@ -109,15 +110,15 @@ class FailureInjection:
                 self._apply(gps_jump_duration_s=max(t - start, 1e-3))
             detail = "GPS ok"
         else:
-            v.event(f"INJECT_FAILURE unit {u} type {k} instance {i}: unsupported")
+            ctx.event(f"INJECT_FAILURE unit {u} type {k} instance {i}: unsupported")
             return M.MAV_RESULT_UNSUPPORTED
         self.injected.append({"t": t, "unit": u, "type": k, "instance": i})
-        v.event(f"INJECT_FAILURE: {detail}")
+        ctx.event(f"INJECT_FAILURE: {detail}")
         return M.MAV_RESULT_ACCEPTED
 
     def _apply(self, **update: float) -> None:
         self.faults = self.faults.model_copy(update=update)
-        self.v.sim.inject_faults(self.faults)
+        self.ctx.sim.inject_faults(self.faults)
 
     def _gps_active(self, t: float) -> bool:
         c = self.faults
@@ -129,27 +130,25 @@ class FailureInjection:
     # ------------------------------------------------------------------ each step
     def step(self) -> None:
         """After a simulator step: report new detections (``STATUSTEXT``) and the GPS rejection."""
-        v = self.v
-        sim = v.sim
+        ctx = self.ctx
+        sim = ctx.sim
         failure = sim.motor_failure
         if failure is not None and not self._motor_reported:
             self._motor_reported = True
-            v.telemetry.statustext(
-                M.MAV_SEVERITY_CRITICAL, f"Motor failure detected: motor {failure.rotor + 1}"
-            )
-        gps = self._gps_active(v.t)
+            self._statustext(M.MAV_SEVERITY_CRITICAL, f"Motor failure detected: motor {failure.rotor + 1}")
+        gps = self._gps_active(ctx.t)
         if gps and self._gps_since is None:
-            self._gps_since = v.t
-            v.telemetry.statustext(M.MAV_SEVERITY_CRITICAL, "GPS glitch: position estimate rejected GPS")
+            self._gps_since = ctx.t
+            self._statustext(M.MAV_SEVERITY_CRITICAL, "GPS glitch: position estimate rejected GPS")
         elif not gps and self._gps_since is not None:
             self._gps_since = None
-            v.telemetry.statustext(M.MAV_SEVERITY_INFO, "GPS glitch cleared")
+            self._statustext(M.MAV_SEVERITY_INFO, "GPS glitch cleared")
 
     # ------------------------------------------------------------------ what telemetry reports
     @property
     def motor_failed(self) -> bool:
         """Whether the simulator's failure detector has declared a rotor failure."""
-        return self.v.sim.motor_failure is not None
+        return self.ctx.sim.motor_failure is not None
 
     @property
     def gps_rejected(self) -> bool:

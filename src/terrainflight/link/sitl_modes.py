@@ -20,11 +20,11 @@ vehicle in the air; POSCTL/ALTCTL/AUTO.LOITER in the air hold.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import numpy as np
 
-from terrainflight.link.mission_protocol import MISSION, MissionItem
+from terrainflight.link.mission_protocol import MISSION, MissionItem, MissionServer
 from terrainflight.link.params import auto_limits
 from terrainflight.link.px4 import (
     LAND,
@@ -40,12 +40,10 @@ from terrainflight.link.px4 import (
     finite,
     mavlink,
 )
-from terrainflight.link.sitl_offboard import LIFTOFF_M
+from terrainflight.link.sitl_context import SitlContext
+from terrainflight.link.sitl_offboard import LIFTOFF_M, OffboardIntake
 from terrainflight.sim.autopilot import Mode
 from terrainflight.sim.mission_mode import AutoLimits, AutoNav, AutoStatus, NavItem, NavKind, rtl_items
-
-if TYPE_CHECKING:
-    from terrainflight.link.sitl import SitlVehicle
 
 M = mavlink
 DISARM_PREFLIGHT_S = 10.0
@@ -70,12 +68,27 @@ class FlightModes:
 
     Parameters
     ----------
-    vehicle : SitlVehicle
-        The vehicle whose simulator, telemetry and setpoint intake the modes use.
+    ctx : SitlContext
+        The vehicle's shared state: the simulator the modes drive.
+    setpoints : OffboardIntake
+        The offboard setpoints (and the offboard kind flown) the modes start, fly and end.
+    missions : MissionServer
+        The stored mission the automatic mode flies.
+    item_reached : callable
+        ``item_reached(seq)`` announces a reached mission item (``MISSION_ITEM_REACHED``).
     """
 
-    def __init__(self, vehicle: SitlVehicle) -> None:
-        self.v = vehicle
+    def __init__(
+        self,
+        ctx: SitlContext,
+        setpoints: OffboardIntake,
+        missions: MissionServer,
+        item_reached: Callable[[int], None],
+    ) -> None:
+        self.ctx = ctx
+        self.setpoints = setpoints
+        self.missions = missions
+        self._item_reached = item_reached
         self.armed = False
         """Armed on the ground (in the air the autopilot's own state counts)."""
         self.armed_at = 0.0
@@ -83,8 +96,6 @@ class FlightModes:
         """The mode reported on the ground (and started by arming)."""
         self.phase = "ground"
         """Phase name of the truth log."""
-        self.offboard: str | None = None
-        """Offboard flown by the SITL: None, ``attitude`` or ``position``."""
         self.liftoff = False
         """Offboard engaged on the ground: the lift-off waits for a climbing setpoint."""
         self.auto: AutoNav | None = None
@@ -102,9 +113,19 @@ class FlightModes:
 
     # ------------------------------------------------------------------ views
     @property
+    def offboard(self) -> str | None:
+        """Offboard flown by the SITL: None, ``attitude`` or ``position`` (kept by the intake,
+        which follows the kind of setpoint that arrives)."""
+        return self.setpoints.flying
+
+    @offboard.setter
+    def offboard(self, kind: str | None) -> None:
+        self.setpoints.flying = kind
+
+    @property
     def in_air(self) -> bool:
         """Whether the autopilot flies (take-off, hold, offboard, land)."""
-        return self.v.sim.autopilot.mode not in (Mode.IDLE, Mode.LANDED)
+        return self.ctx.sim.autopilot.mode not in (Mode.IDLE, Mode.LANDED)
 
     @property
     def is_armed(self) -> bool:
@@ -118,7 +139,7 @@ class FlightModes:
             return self.auto_mode
         if self.offboard is not None:
             return OFFBOARD
-        m = self.v.sim.autopilot.mode
+        m = self.ctx.sim.autopilot.mode
         if m is Mode.TAKEOFF:
             return TAKEOFF
         if m is Mode.OFFBOARD:
@@ -131,7 +152,7 @@ class FlightModes:
 
     def landed_state(self) -> int:
         """``EXTENDED_SYS_STATE.landed_state`` from the autopilot's mode."""
-        m = self.v.sim.autopilot.mode
+        m = self.ctx.sim.autopilot.mode
         if m in (Mode.IDLE, Mode.LANDED):
             return M.MAV_LANDED_STATE_ON_GROUND
         if m is Mode.TAKEOFF:
@@ -143,15 +164,15 @@ class FlightModes:
     # ------------------------------------------------------------------ arming, take-off, land
     def arm(self) -> int:
         """Arm on the ground (PX4 answers ACCEPTED when already armed); start what the mode does."""
-        v = self.v
+        ctx = self.ctx
         if not self.in_air and not self.armed:
-            self.armed, self.armed_at = True, v.t
-            v.event("armed")
-            off = v.setpoints
+            self.armed, self.armed_at = True, ctx.t
+            ctx.event("armed")
+            off = self.setpoints
             if (self.ground_mode == OFFBOARD and off.sp is not None) or off.target is not None:
                 if self.ground_mode == OFFBOARD and off.fresh():
                     self.engage_offboard()
-            elif self.ground_mode == MISSION_AUTO and v.missions.lists[MISSION]:
+            elif self.ground_mode == MISSION_AUTO and self.missions.lists[MISSION]:
                 self.start_mission()
         return M.MAV_RESULT_ACCEPTED
 
@@ -160,51 +181,51 @@ class FlightModes:
         if self.in_air:
             return M.MAV_RESULT_DENIED
         if self.armed:
-            self.v.event("disarmed (commanded)")
+            self.ctx.event("disarmed (commanded)")
         self.armed = False
         return M.MAV_RESULT_ACCEPTED
 
     def takeoff(self, height: float) -> int:
         """Take off to ``height`` above the ground [m] (armed, on the ground, 0.5..500 m)."""
-        v = self.v
+        ctx = self.ctx
         if self.in_air or not self.armed or not math.isfinite(height) or not 0.5 <= height <= 500.0:
             return M.MAV_RESULT_DENIED
-        v.sim.autopilot.takeoff(v.t, v.sim.estimate, v.ground_z() + height)
+        ctx.sim.autopilot.takeoff(ctx.t, ctx.sim.estimate, ctx.ground_z() + height)
         self.armed = False  # the autopilot's own armed state takes over in the air
         self.flew = True
         self.phase = "takeoff"
-        v.event(f"take-off to {height:.2f} m")
+        ctx.event(f"take-off to {height:.2f} m")
         return M.MAV_RESULT_ACCEPTED
 
     def land(self) -> None:
         """Land where the vehicle is (ends an automatic mode or offboard)."""
-        v = self.v
+        ctx = self.ctx
         if self.in_air:
             self.end_auto()
-            v.sim.autopilot.land(v.t, v.sim.estimate)
+            ctx.sim.autopilot.land(ctx.t, ctx.sim.estimate)
             self.phase = "land"
 
     # ------------------------------------------------------------------ mode changes
     def set_mode(self, want: Px4Mode) -> int:
         """A commanded mode change; the ``MAV_RESULT`` PX4's commander gives it."""
-        v = self.v
-        ap, est, t = v.sim.autopilot, v.sim.estimate, v.t
+        ctx = self.ctx
+        ap, est, t = ctx.sim.autopilot, ctx.sim.estimate, ctx.t
         if want.main == MainMode.OFFBOARD:
             if self.offboard is not None:
                 return M.MAV_RESULT_ACCEPTED
-            off = v.setpoints
+            off = self.setpoints
             if off.kind is None:
                 why = "no offboard setpoint has arrived"
             elif not off.fresh():
                 why = (
                     f"the last offboard setpoint is {t - off.t:.2f} s old "
-                    f"(COM_OF_LOSS_T {v.params['COM_OF_LOSS_T'].value:g} s)"
+                    f"(COM_OF_LOSS_T {ctx.params['COM_OF_LOSS_T'].value:g} s)"
                 )
             else:
                 why = ""
             if why:
                 self.offboard_rejections += 1
-                v.event(f"OFFBOARD rejected: {why}")
+                ctx.event(f"OFFBOARD rejected: {why}")
                 return M.MAV_RESULT_TEMPORARILY_REJECTED
             if not self.in_air and not self.armed:
                 self.ground_mode = OFFBOARD  # disarmed: the mode is set, arming starts it
@@ -225,10 +246,10 @@ class FlightModes:
             self.land()
             return M.MAV_RESULT_ACCEPTED
         if want.main == MainMode.AUTO and want.sub == AutoMode.TAKEOFF:
-            return self.takeoff(v.params["MIS_TAKEOFF_ALT"].value)
+            return self.takeoff(ctx.params["MIS_TAKEOFF_ALT"].value)
         if want.main == MainMode.AUTO and want.sub == AutoMode.MISSION:
-            if not v.missions.lists[MISSION]:
-                v.event("AUTO.MISSION rejected: no mission")
+            if not self.missions.lists[MISSION]:
+                ctx.event("AUTO.MISSION rejected: no mission")
                 return M.MAV_RESULT_DENIED
             if not self.in_air and not self.armed:
                 self.ground_mode = MISSION_AUTO  # arming starts it
@@ -238,19 +259,19 @@ class FlightModes:
         if want.main == MainMode.AUTO and want.sub == AutoMode.RTL:
             if not self.in_air:
                 return M.MAV_RESULT_DENIED
-            p = v.params
+            p = ctx.params
             items = rtl_items(
-                est.p, v.home, float(p["RTL_RETURN_ALT"].value), float(p["RTL_DESCEND_ALT"].value)
+                est.p, ctx.home, float(p["RTL_RETURN_ALT"].value), float(p["RTL_DESCEND_ALT"].value)
             )
             self.begin_auto(RTL, items, auto_limits(p))
-            v.event("RTL")
+            ctx.event("RTL")
             return M.MAV_RESULT_ACCEPTED
         return M.MAV_RESULT_UNSUPPORTED
 
     def engage_offboard(self) -> None:
         """Start offboard on the last setpoint's kind; from the ground through a short lift-off."""
-        v = self.v
-        ap, t, off = v.sim.autopilot, v.t, v.setpoints
+        ctx = self.ctx
+        ap, t, off = ctx.sim.autopilot, ctx.t, self.setpoints
         self.end_auto()
         if (off.kind or "attitude") == "position":
             off.start_position()
@@ -268,27 +289,27 @@ class FlightModes:
 
     def start_mission(self) -> None:
         """Fly the stored mission from the current item (from the first after a completed one)."""
-        lst = self.v.missions.lists[MISSION]
+        lst = self.missions.lists[MISSION]
         items = [self.nav_item(it) for it in lst]
         start = min(self.mission_current, len(items) - 1) if items else 0
         if self.mission_done:
             start = 0
         self.mission_done = False
-        self.begin_auto(MISSION_AUTO, items, auto_limits(self.v.params), start)
-        self.v.event(f"AUTO.MISSION from item {start} of {len(items)}")
+        self.begin_auto(MISSION_AUTO, items, auto_limits(self.ctx.params), start)
+        self.ctx.event(f"AUTO.MISSION from item {start} of {len(items)}")
 
     def begin_auto(self, mode: Px4Mode, items: list[NavItem], limits: AutoLimits, start: int = 0) -> None:
         """Fly ``items`` in the automatic mode ``mode`` (a take-off first from the ground)."""
-        v = self.v
+        ctx = self.ctx
         self.offboard = None
         self.liftoff = False
         self.auto = AutoNav(
-            v.sim.autopilot,
-            v.vehicle_params,
+            ctx.sim.autopilot,
+            ctx.vehicle_params,
             limits,
             items,
             start=start,
-            takeoff_height_m=float(v.params["MIS_TAKEOFF_ALT"].value),
+            takeoff_height_m=float(ctx.params["MIS_TAKEOFF_ALT"].value),
         )
         self.auto_mode = mode
         if not self.in_air:
@@ -305,18 +326,18 @@ class FlightModes:
 
     def nav_item(self, it: MissionItem) -> NavItem:
         """A stored mission item in the local ENU frame."""
-        v = self.v
+        ctx = self.ctx
         kind = NAV_KINDS.get(it.command, NavKind.OTHER)
         pos = None
         if kind not in (NavKind.RTL, NavKind.SPEED, NavKind.OTHER):
             lat, lon = it.lat_lon
             if kind in (NavKind.TAKEOFF, NavKind.LAND) and it.x == 0 and it.y == 0:
-                x, y = float(v.sim.estimate.p[0]), float(v.sim.estimate.p[1])  # "here"
+                x, y = float(ctx.sim.estimate.p[0]), float(ctx.sim.estimate.p[1])  # "here"
             else:
-                x, y = v.geo.from_wgs84(lon, lat)
-            z = it.z + (v.home[2] if it.relative_alt else 0.0)
+                x, y = ctx.geo.from_wgs84(lon, lat)
+            z = it.z + (ctx.home[2] if it.relative_alt else 0.0)
             if kind is NavKind.LAND:
-                z = float(v.terrain.clearance.height_at(x, y))
+                z = float(ctx.terrain.clearance.height_at(x, y))
             pos = np.array([x, y, z])
         hold = 0.0
         if kind in (NavKind.WAYPOINT, NavKind.LOITER_TIME) and finite(it.param1):
@@ -330,7 +351,7 @@ class FlightModes:
 
     def change_speed(self, speed: float) -> None:
         """``DO_CHANGE_SPEED``: the cruise speed of the automatic modes [m/s]."""
-        self.v.params["MPC_XY_CRUISE"].value = speed
+        self.ctx.params["MPC_XY_CRUISE"].value = speed
         if self.auto is not None:
             self.auto.cruise = speed
 
@@ -339,15 +360,14 @@ class FlightModes:
         """A mission list was replaced or cleared: restart at item 0 (PX4 holds if it flew it)."""
         if mission_type != MISSION:
             return
-        v = self.v
+        ctx = self.ctx
         self.mission_current = 0
-        v.telemetry.reached = -1
         self.mission_done = False
-        v.event(f"mission: {len(v.missions.lists[MISSION])} items")
+        ctx.event(f"mission: {len(self.missions.lists[MISSION])} items")
         if self.auto is not None and self.auto_mode == MISSION_AUTO:
             self.end_auto()  # PX4 holds when the mission it flies is replaced
             if self.in_air:
-                v.sim.autopilot.hold(v.t, v.sim.estimate, reason="mission changed")
+                ctx.sim.autopilot.hold(ctx.t, ctx.sim.estimate, reason="mission changed")
                 self.phase = "hold"
 
     def mission_set_current(self, seq: int) -> None:
@@ -360,8 +380,8 @@ class FlightModes:
     # ------------------------------------------------------------------ each step
     def drive(self) -> None:
         """The SITL's own setpoints for this step: automatic modes, position offboard, lift-off."""
-        v = self.v
-        ap, est, t, off = v.sim.autopilot, v.sim.estimate, v.t, v.setpoints
+        ctx = self.ctx
+        ap, est, t, off = ctx.sim.autopilot, ctx.sim.estimate, ctx.t, self.setpoints
         if self.auto is not None:
             if (
                 ap.mode is Mode.HOLD
@@ -370,7 +390,7 @@ class FlightModes:
             ):
                 self.end_auto()
                 return
-            status = self.auto.step(t, est, v.ground_z())
+            status = self.auto.step(t, est, ctx.ground_z())
             if self.auto_mode == MISSION_AUTO:
                 self._mission_progress(status)
             elif status.finished and self.auto_mode == RTL and ap.mode is Mode.LANDED:
@@ -383,13 +403,13 @@ class FlightModes:
             if not fresh:
                 self.liftoff = False
                 self.offboard = None
-                v.event("offboard setpoints lost on the ground")
+                ctx.event("offboard setpoints lost on the ground")
                 return
             if ap.mode in (Mode.IDLE, Mode.LANDED):
                 if off.wants_climb():
-                    ap.takeoff(t, est, v.ground_z() + LIFTOFF_M + 0.2)
+                    ap.takeoff(t, est, ctx.ground_z() + LIFTOFF_M + 0.2)
                 return
-            if ap.mode is Mode.TAKEOFF and est.p[2] - v.ground_z() < LIFTOFF_M:
+            if ap.mode is Mode.TAKEOFF and est.p[2] - ctx.ground_z() < LIFTOFF_M:
                 return
             self.liftoff = False
             if self.offboard == "attitude":
@@ -401,7 +421,8 @@ class FlightModes:
             if ap.mode in (Mode.LANDED, Mode.IDLE):
                 return
             sp = off.position_step()
-            if sp is None:
+            if sp is None:  # at the ground: the autopilot lands
+                self.phase = "land"
                 return
             ap.set_offboard_setpoint(off.t, sp)  # stamped with the last setpoint: the loss timeout holds
             if ap.mode is not Mode.OFFBOARD and fresh:
@@ -409,37 +430,37 @@ class FlightModes:
 
     def _mission_progress(self, status: AutoStatus) -> None:
         """Items reached, the current item and the mission's end, as the navigator reports them."""
-        v = self.v
+        ctx = self.ctx
         for seq in status.reached:
-            self.reached_log.append({"seq": seq, "t": v.t})
-            v.telemetry.item_reached(seq)
+            self.reached_log.append({"seq": seq, "t": ctx.t})
+            self._item_reached(seq)
         if status.current != self.mission_current:
             self.mission_current = status.current
         if status.finished and not self.mission_done:
             self.mission_done = True
-            v.event("mission complete")
+            ctx.event("mission complete")
         if status.rtl:
             self.set_mode(RTL)
 
     def follow_autopilot(self) -> None:
         """Phase names and loss actions from the autopilot's own mode changes."""
-        v = self.v
-        ap = v.sim.autopilot
+        ctx = self.ctx
+        ap = ctx.sim.autopilot
         while self._events_seen < len(ap.events):
             _, mode, reason = ap.events[self._events_seen]
             self._events_seen += 1
             if reason == "offboard setpoint timeout":
-                last = v.setpoints.t
-                self.offboard_losses.append({"t": v.t, "last_setpoint_t": last})
-                v.event(f"offboard setpoints lost: hold ({v.t - last:.2f} s after the last setpoint)")
+                last = self.setpoints.t
+                self.offboard_losses.append({"t": ctx.t, "last_setpoint_t": last})
+                ctx.event(f"offboard setpoints lost: hold ({ctx.t - last:.2f} s after the last setpoint)")
                 self.end_auto()
-                if int(v.params["COM_OBL_RC_ACT"].value) == 4:
-                    ap.land(v.t, v.sim.estimate)
+                if int(ctx.params["COM_OBL_RC_ACT"].value) == 4:
+                    ap.land(ctx.t, ctx.sim.estimate)
                     mode = Mode.LAND.value
             elif mode == Mode.HOLD.value and reason.startswith(FAULT_HOLD_REASON):
                 # the simulator's own reaction to a jumped estimate: the vehicle holds (AUTO.LOITER)
                 if self.auto is not None or self.offboard is not None:
-                    v.event(f"failsafe: AUTO.LOITER ({reason})")
+                    ctx.event(f"failsafe: AUTO.LOITER ({reason})")
                 self.end_auto()
             if mode == Mode.LANDED.value:
                 if self.offboard is not None:
@@ -447,7 +468,7 @@ class FlightModes:
                 if self.auto is not None and self.auto_mode == MISSION_AUTO:
                     # a NAV_LAND item is reached on the land detector, as PX4's MissionBlock has it
                     if self.auto.state == "landing":
-                        self._mission_progress(self.auto.step(v.t, v.sim.estimate, v.ground_z()))
+                        self._mission_progress(self.auto.step(ctx.t, ctx.sim.estimate, ctx.ground_z()))
                     self.ground_mode = MISSION_AUTO
                 self.end_auto()
             if self.auto is not None or self.offboard is not None:
@@ -459,6 +480,6 @@ class FlightModes:
                 Mode.OFFBOARD.value: "offboard",
                 Mode.TAKEOFF.value: "takeoff",
             }.get(mode, self.phase)
-        if self.armed and not self.in_air and v.t - self.armed_at > DISARM_PREFLIGHT_S:
+        if self.armed and not self.in_air and ctx.t - self.armed_at > DISARM_PREFLIGHT_S:
             self.armed = False
-            v.event("disarmed: no take-off within COM_DISARM_PRFLT")
+            ctx.event("disarmed: no take-off within COM_DISARM_PRFLT")

@@ -19,18 +19,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from terrainflight.link.frames import attitude_setpoint_euler, euler_enu_flu_to_ned_frd, ned_to_enu
 from terrainflight.link.params import auto_limits
 from terrainflight.link.px4 import finite, mavlink
+from terrainflight.link.sitl_context import SitlContext
 from terrainflight.sim.autopilot import Mode, OffboardSetpoint
 from terrainflight.sim.mission_mode import SetpointTracker
-
-if TYPE_CHECKING:
-    from terrainflight.link.sitl import SitlVehicle
 
 M = mavlink
 LIFTOFF_M = 0.3
@@ -61,19 +59,23 @@ class Target:
 
 
 class OffboardIntake:
-    """The last offboard setpoint, its freshness, and the position target flown from it.
+    """The last offboard setpoint, its freshness, the offboard kind flown, and the position
+    target flown from it.
 
     Parameters
     ----------
-    vehicle : SitlVehicle
-        The vehicle whose autopilot, estimate and flight modes the setpoints act on.
+    ctx : SitlContext
+        The vehicle's shared state: the autopilot and estimate the setpoints act on.
     step_s : float
         Control step of the SITL [s].
     """
 
-    def __init__(self, vehicle: SitlVehicle, step_s: float) -> None:
-        self.v = vehicle
+    def __init__(self, ctx: SitlContext, step_s: float) -> None:
+        self.ctx = ctx
         self.step_s = step_s
+        self.flying: str | None = None
+        """Offboard flown by the SITL: None, ``attitude`` or ``position`` (the flight modes start
+        and end it; PX4 follows the kind of setpoint that arrives)."""
         self.sp: OffboardSetpoint | None = None
         """The last attitude setpoint."""
         self.target: Target | None = None
@@ -93,10 +95,10 @@ class OffboardIntake:
 
     def fresh(self) -> bool:
         """Whether the last setpoint is younger than ``COM_OF_LOSS_T`` (PX4's offboard check)."""
-        return self.v.t - self.t <= float(self.v.params["COM_OF_LOSS_T"].value)
+        return self.ctx.t - self.t <= float(self.ctx.params["COM_OF_LOSS_T"].value)
 
     def _note(self, stamp_ms: int, kind: str) -> None:
-        self.t = self.v.t
+        self.t = self.ctx.t
         self.stamp_ms = int(stamp_ms)
         self.kind = kind
         self.lock_stalled = False
@@ -105,38 +107,39 @@ class OffboardIntake:
     # ------------------------------------------------------------------ intake
     def attitude(self, msg: Any) -> None:
         """``SET_ATTITUDE_TARGET``: checked, kept, and flown at once when attitude offboard runs."""
-        v = self.v
+        ctx = self.ctx
         q = np.asarray(msg.q, float)
         mask = int(msg.type_mask)
         if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-3 or not finite(msg.thrust):
-            v.refuse("setpoint", "SET_ATTITUDE_TARGET with a non-finite or zero quaternion or thrust")
+            ctx.refuse("setpoint", "SET_ATTITUDE_TARGET with a non-finite or zero quaternion or thrust")
             return  # PX4 ignores a quaternion of (near) zero norm: it does not count
         if mask & (M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE | M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE):
-            v.refuse("setpoint", "SET_ATTITUDE_TARGET without attitude or thrust (rates only are not flown)")
+            ctx.refuse(
+                "setpoint", "SET_ATTITUDE_TARGET without attitude or thrust (rates only are not flown)"
+            )
             return
         thrust = float(msg.thrust)
         if not -1.0 <= thrust <= 1.0:
-            v.refuse("setpoint", f"SET_ATTITUDE_TARGET thrust {thrust:g} outside -1..1")
+            ctx.refuse("setpoint", f"SET_ATTITUDE_TARGET thrust {thrust:g} outside -1..1")
             return
         roll, pitch, yaw = attitude_setpoint_euler(q / np.linalg.norm(q))
         self._note(int(msg.time_boot_ms), "attitude")
         self.sp = OffboardSetpoint(
             roll=float(roll), pitch=float(pitch), yaw=float(yaw), thrust_normalized=max(thrust, 0.0)
         )
-        modes = v.modes
-        if modes.offboard == "position":
-            modes.offboard = "attitude"  # PX4 follows the setpoint type that arrives
-        if modes.offboard == "attitude" and v.sim.autopilot.mode is Mode.OFFBOARD:
-            v.sim.autopilot.set_offboard_setpoint(v.t, self.sp)
+        if self.flying == "position":
+            self.flying = "attitude"  # PX4 follows the setpoint type that arrives
+        if self.flying == "attitude" and ctx.sim.autopilot.mode is Mode.OFFBOARD:
+            ctx.sim.autopilot.set_offboard_setpoint(ctx.t, self.sp)
 
     def position(self, msg: Any, global_frame: bool) -> None:
         """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT -> a target in the local ENU frame."""
-        v = self.v
+        ctx = self.ctx
         mask = int(msg.type_mask)
         frame = int(msg.coordinate_frame)
-        est = v.sim.estimate
+        est = ctx.sim.estimate
         if mask & FORCE_SET:
-            v.refuse("setpoint", "position target with the force flag (not supported, as on PX4)")
+            ctx.refuse("setpoint", "position target with the force flag (not supported, as on PX4)")
             return
         use_p, use_v, use_a = (mask & POS_IGNORE) == 0, (mask & VEL_IGNORE) == 0, (mask & ACC_IGNORE) == 0
         use_yaw, use_rate = not mask & YAW_IGNORE, not mask & YAW_RATE_IGNORE
@@ -145,21 +148,21 @@ class OffboardIntake:
         fields += [msg.yaw] if use_yaw else []
         fields += [msg.yaw_rate] if use_rate else []
         if not finite(*(float(f) for f in fields)):
-            v.refuse("setpoint", "position target with a non-finite field it uses")
+            ctx.refuse("setpoint", "position target with a non-finite field it uses")
             return
         yaw_now_ned = float(euler_enu_flu_to_ned_frd(est.eta)[2])
         p = vel = a = None
         if global_frame:
             if frame not in (M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL):
-                v.refuse("setpoint", f"SET_POSITION_TARGET_GLOBAL_INT frame {frame} not supported")
+                ctx.refuse("setpoint", f"SET_POSITION_TARGET_GLOBAL_INT frame {frame} not supported")
                 return
             if use_p:
                 lat, lon, alt = msg.lat_int * 1e-7, msg.lon_int * 1e-7, float(msg.alt)
                 if not (-90 <= lat <= 90 and -180 <= lon <= 180 and finite(alt)):
-                    v.refuse("setpoint", "global position target off the globe or not finite")
+                    ctx.refuse("setpoint", "global position target off the globe or not finite")
                     return
-                x, y = v.geo.from_wgs84(lon, lat)
-                z = alt + (v.home[2] if frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT else 0.0)
+                x, y = ctx.geo.from_wgs84(lon, lat)
+                z = alt + (ctx.home[2] if frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT else 0.0)
                 p = np.array([x, y, z])
             rot = 0.0
         else:
@@ -170,16 +173,16 @@ class OffboardIntake:
             elif frame == M.MAV_FRAME_LOCAL_OFFSET_NED:
                 rot = 0.0
             else:
-                v.refuse("setpoint", f"SET_POSITION_TARGET_LOCAL_NED frame {frame} not supported")
+                ctx.refuse("setpoint", f"SET_POSITION_TARGET_LOCAL_NED frame {frame} not supported")
                 return
             if use_p:
                 pos = np.array([float(msg.x), float(msg.y), float(msg.z)])
                 if not np.all(np.isfinite(pos)):
-                    v.refuse("setpoint", "position target with a non-finite position")
+                    ctx.refuse("setpoint", "position target with a non-finite position")
                     return
                 pos = _turn(pos, rot)
                 if frame == M.MAV_FRAME_LOCAL_NED:
-                    p = v.home + ned_to_enu(pos)
+                    p = ctx.home + ned_to_enu(pos)
                 else:
                     p = est.p + ned_to_enu(pos)
         if use_v:
@@ -187,50 +190,52 @@ class OffboardIntake:
         if use_a:
             a = ned_to_enu(_turn(np.array([float(msg.afx), float(msg.afy), float(msg.afz)]), rot))
         if p is None and vel is None and a is None:
-            v.refuse("setpoint", "position target without position, velocity or acceleration")
+            ctx.refuse("setpoint", "position target without position, velocity or acceleration")
             return
         if (
-            (p is not None and float(np.linalg.norm(p - v.home)) > MAX_LOCAL_M)
+            (p is not None and float(np.linalg.norm(p - ctx.home)) > MAX_LOCAL_M)
             or (vel is not None and float(np.linalg.norm(vel)) > MAX_SPEED_MPS)
             or (a is not None and float(np.linalg.norm(a)) > MAX_ACC_MPS2)
         ):
-            v.refuse("setpoint", "position target out of range")
+            ctx.refuse("setpoint", "position target out of range")
             return
         yaw = math.pi / 2 - float(msg.yaw) if use_yaw else None
         rate = -float(msg.yaw_rate) if use_rate else None
         self.target = Target(p, vel, a, yaw, rate)
         self._note(int(msg.time_boot_ms), "position")
-        if v.modes.offboard == "attitude":
+        if self.flying == "attitude":
             self.start_position()
 
     # ------------------------------------------------------------------ flying the target
     def start_position(self) -> None:
         """Start position offboard: a fresh tracker seeded from the autopilot's state."""
-        v = self.v
-        ap = v.sim.autopilot
-        v.modes.offboard = "position"
-        self._tracker = SetpointTracker(v.vehicle_params, ap.gains, auto_limits(v.params))
+        ctx = self.ctx
+        ap = ctx.sim.autopilot
+        self.flying = "position"
+        self._tracker = SetpointTracker(ctx.vehicle_params, ap.gains, auto_limits(ctx.params))
         self._tracker.seed(ap)
-        self._ext_p = v.sim.estimate.p.copy()
-        self._ext_yaw = float(v.sim.estimate.eta[2])
+        self._ext_p = ctx.sim.estimate.p.copy()
+        self._ext_yaw = float(ctx.sim.estimate.eta[2])
 
     def wants_climb(self) -> bool:
         """Whether the last setpoint asks a vehicle on the ground to climb (offboard lift-off)."""
         if self.kind == "attitude":
             return (
                 self.sp is not None
-                and (self.sp.thrust_normalized or 0.0) > 1.05 * self.v.sim.autopilot.hover_thrust
+                and (self.sp.thrust_normalized or 0.0) > 1.05 * self.ctx.sim.autopilot.hover_thrust
             )
         tg = self.target
         if tg is None:
             return False
-        gz = self.v.ground_z()
+        gz = self.ctx.ground_z()
         return (tg.p is not None and tg.p[2] > gz + LIFTOFF_M) or (tg.v is not None and tg.v[2] > 0.1)
 
     def position_step(self) -> OffboardSetpoint | None:
-        """The attitude setpoint that flies the position target this step (None: landing)."""
-        v = self.v
-        tg, est, t = self.target, v.sim.estimate, v.t
+        """The attitude setpoint that flies the position target this step; None when the target
+        is at the ground under a vehicle near it: the autopilot then lands (PX4's land detector
+        takes over)."""
+        ctx = self.ctx
+        tg, est, t = self.target, ctx.sim.estimate, ctx.t
         assert tg is not None and self._tracker is not None
         dt = self.step_s
         if self._ext_p is None:
@@ -254,13 +259,12 @@ class OffboardIntake:
             self._ext_yaw = tg.yaw
         elif tg.yaw_rate is not None:
             self._ext_yaw = (self._ext_yaw + tg.yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
-        gz = v.ground_z()
+        gz = ctx.ground_z()
         if est.p[2] - gz < LIFTOFF_M and (
             (tg.p is not None and tg.p[2] < gz + 0.2)
             or (tg.p is None and tg.v is not None and tg.v[2] < -0.05)
         ):
-            v.sim.autopilot.land(t, est)  # down at the ground: PX4's land detector takes over
-            v.modes.phase = "land"
+            ctx.sim.autopilot.land(t, est)  # down at the ground: PX4's land detector takes over
             return None
         return self._tracker(t, est, p_ref, v_ref, self._ext_yaw, tg.a)
 

@@ -22,7 +22,7 @@ capabilities); ``STATUSTEXT`` carries the failure detections.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -34,12 +34,12 @@ from terrainflight.link.frames import (
     flu_to_frd,
     quat_enu_flu_to_ned_frd,
 )
-from terrainflight.link.mission_protocol import MISSION
+from terrainflight.link.mission_protocol import MISSION, MissionServer
 from terrainflight.link.px4 import MISSION_AUTO, MainMode, mavlink
+from terrainflight.link.sitl_context import SitlContext
+from terrainflight.link.sitl_faults import FailureInjection
+from terrainflight.link.sitl_modes import FlightModes
 from terrainflight.link.streams import StreamSchedule
-
-if TYPE_CHECKING:
-    from terrainflight.link.sitl import SitlVehicle
 
 M = mavlink
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
@@ -59,16 +59,33 @@ class Telemetry:
 
     Parameters
     ----------
-    vehicle : SitlVehicle
-        The vehicle whose estimate, modes, battery and mission are reported.
+    ctx : SitlContext
+        The vehicle's shared state: the estimate, truth, battery and home reported.
     links : list
         The pymavlink connections, one schedule each.
     link_mode : str
         PX4's link mode of every link (``onboard`` or ``normal``): the default rates.
+    modes : FlightModes
+        The mode, armed and landed state reported.
+    failures : FailureInjection
+        The injected failures the health bits and ESC telemetry report.
+    missions : MissionServer
+        The stored mission ``MISSION_CURRENT`` counts.
     """
 
-    def __init__(self, vehicle: SitlVehicle, links: list[Any], link_mode: str) -> None:
-        self.v = vehicle
+    def __init__(
+        self,
+        ctx: SitlContext,
+        links: list[Any],
+        link_mode: str,
+        modes: FlightModes,
+        failures: FailureInjection,
+        missions: MissionServer,
+    ) -> None:
+        self.ctx = ctx
+        self.modes = modes
+        self.failures = failures
+        self.missions = missions
         self.links = links
         self.schedules = [StreamSchedule(link_mode) for _ in links]
         self.reached = -1
@@ -81,6 +98,11 @@ class Telemetry:
         """The stream schedule of one link."""
         return self.schedules[next(i for i, ln in enumerate(self.links) if ln is link)]
 
+    def mission_changed(self, mission_type: int) -> None:
+        """A mission list was replaced or cleared: no item reached of the new one yet."""
+        if mission_type == MISSION:
+            self.reached = -1
+
     def item_reached(self, seq: int) -> None:
         """``MISSION_ITEM_REACHED`` on every link now, and again with the next ``MISSION_CURRENT`` messages."""
         self.reached, self._reached_repeats = seq, 0
@@ -90,7 +112,7 @@ class Telemetry:
     # ------------------------------------------------------------------ single messages
     def heartbeat(self, link: Any | None = None) -> None:
         """``HEARTBEAT`` on one link (default: all)."""
-        modes = self.v.modes
+        modes = self.modes
         mode = modes.mode
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if modes.is_armed:
@@ -100,22 +122,22 @@ class Telemetry:
         if mode.main in (MainMode.AUTO, MainMode.OFFBOARD):
             base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_AUTO_ENABLED
         status = M.MAV_STATE_ACTIVE if modes.is_armed else M.MAV_STATE_STANDBY
-        args = (self.v.mav_type, M.MAV_AUTOPILOT_PX4, base, mode.custom_mode, status)
+        args = (self.ctx.mav_type, M.MAV_AUTOPILOT_PX4, base, mode.custom_mode, status)
         for ln in [link] if link is not None else self.links:
             ln.mav.heartbeat_send(*args)
 
     def home(self, link: Any) -> None:
         """``HOME_POSITION``: where the vehicle started (the local NED origin)."""
-        v = self.v
-        lon, lat = v.home_lonlat
+        ctx = self.ctx
+        lon, lat = ctx.home_lonlat
         link.mav.home_position_send(
-            round(lat * 1e7), round(lon * 1e7), round(v.home[2] * 1000),
+            round(lat * 1e7), round(lon * 1e7), round(ctx.home[2] * 1000),
             0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
         )  # fmt: skip
 
     def extended_sys_state(self, link: Any) -> None:
         """``EXTENDED_SYS_STATE``: the landed state."""
-        link.mav.extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, self.v.modes.landed_state())
+        link.mav.extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, self.modes.landed_state())
 
     def sys_status(self, link: Any) -> None:
         """``SYS_STATUS``: sensors present and healthy, the battery's voltage, current and charge."""
@@ -130,16 +152,16 @@ class Telemetry:
             | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             | M.MAV_SYS_STATUS_AHRS
         )
-        b = self.v.battery.state
+        b = self.ctx.battery.state
         link.mav.sys_status_send(
-            s, s, s & ~self.v.failures.unhealthy(), 100, round(b.voltage_v * 1000), min(round(b.current_a * 100), 32767),
+            s, s, s & ~self.failures.unhealthy(), 100, round(b.voltage_v * 1000), min(round(b.current_a * 100), 32767),
             round(b.remaining * 100), 0, 0, 0, 0, 0, 0,
         )  # fmt: skip
 
     def estimator_status(self, link: Any, ms: int) -> None:
         """``ESTIMATOR_STATUS``: solution flags, test ratios and accuracies of the estimate."""
-        f = self.v.failures
-        cfg = self.v.sim_config
+        f = self.failures
+        cfg = self.ctx.sim_config
         link.mav.estimator_status_send(
             ms * 1000, f.estimator_flags(), 0.1, f.position_test_ratio(), 0.1, 0.1, 0.0, 0.0,
             max(cfg.position_noise_m, 0.01), max(cfg.position_noise_m, 0.01),
@@ -147,13 +169,13 @@ class Telemetry:
 
     def escs(self, link: Any, name: str, ms: int) -> None:
         """``ESC_INFO`` or ``ESC_STATUS``, one message per four ESCs (one ESC per rotor, in airframe order)."""
-        v = self.v
-        n = v.vehicle_params.airframe.rotor_count
-        off = v.failures.esc_offline
-        w = np.asarray(v.sim.state[-n:], float)  # the plant's rotor speeds [rad/s]
+        ctx = self.ctx
+        n = ctx.vehicle_params.airframe.rotor_count
+        off = self.failures.esc_offline
+        w = np.asarray(ctx.sim.state[-n:], float)  # the plant's rotor speeds [rad/s]
         rpm = np.where([(off >> i) & 1 for i in range(n)], 0.0, w * 60.0 / (2.0 * math.pi))
         share = rpm**2 / max(float(np.sum(rpm**2)), 1e-9)
-        b = v.battery.state
+        b = ctx.battery.state
         self._esc_counter += 1
         for first in range(0, n, ESC_BATCH):
             idx = range(first, first + ESC_BATCH)
@@ -171,13 +193,13 @@ class Telemetry:
 
     def statustext(self, severity: int, text: str) -> None:
         """``STATUSTEXT`` on every link (and an event of the truth log)."""
-        self.v.event(f"STATUSTEXT: {text}")
+        self.ctx.event(f"STATUSTEXT: {text}")
         for link in self.links:
             link.mav.statustext_send(severity, text.encode()[:50])
 
     def battery_status(self, link: Any) -> None:
         """``BATTERY_STATUS``: cell voltages, current, charge drawn and remaining."""
-        b = self.v.battery
+        b = self.ctx.battery
         st = b.state
         cell_mv = min(round(st.voltage_v / b.cells * 1000), 65534)
         cells = [cell_mv] * min(b.cells, 10) + [65535] * (10 - min(b.cells, 10))
@@ -209,8 +231,8 @@ class Telemetry:
 
     def mission_current(self, link: Any) -> None:
         """``MISSION_CURRENT`` (item, total, mission state), and a repeated ``MISSION_ITEM_REACHED``."""
-        modes = self.v.modes
-        items = self.v.missions.lists[MISSION]
+        modes = self.modes
+        items = self.missions.lists[MISSION]
         if modes.mission_done:
             state = M.MISSION_STATE_COMPLETE
         elif modes.auto is not None and modes.auto_mode == MISSION_AUTO:
@@ -227,9 +249,9 @@ class Telemetry:
 
     def gps(self, link: Any, ms: int) -> None:
         """``GPS_RAW_INT``: 3-D fix from the true position plus the estimate's position noise."""
-        x = self.v.sim.state
-        cfg = self.v.sim_config
-        lon, lat = self.v.geo.to_wgs84(float(x[0]), float(x[1]))
+        x = self.ctx.sim.state
+        cfg = self.ctx.sim_config
+        lon, lat = self.ctx.geo.to_wgs84(float(x[0]), float(x[1]))
         rng = self._gps_rng
         sig = cfg.position_noise_m
         lat += rng.normal(0.0, sig) / 111_320.0
@@ -247,10 +269,10 @@ class Telemetry:
     # ------------------------------------------------------------------ the streams
     def send_due(self) -> None:
         """Every stream due at this step, on every link."""
-        v = self.v
-        t, ms = v.t, v.time_boot_ms
-        est = v.sim.estimate
-        p_ned = enu_to_ned(est.p - v.home)
+        ctx = self.ctx
+        t, ms = ctx.t, ctx.time_boot_ms
+        est = ctx.sim.estimate
+        p_ned = enu_to_ned(est.p - ctx.home)
         v_ned = enu_to_ned(est.v)
         q_ned = quat_enu_flu_to_ned_frd(est.q)
         w_frd = flu_to_frd(est.w_b)
@@ -305,14 +327,14 @@ class Telemetry:
                 nan21, nan21, 0, M.MAV_ESTIMATOR_TYPE_VIO, 100,
             )  # fmt: skip
         elif name == "GLOBAL_POSITION_INT":
-            lon, lat = self.v.geo.to_wgs84(float(est.p[0]), float(est.p[1]))
+            lon, lat = self.ctx.geo.to_wgs84(float(est.p[0]), float(est.p[1]))
             yaw_ned = euler_enu_flu_to_ned_frd(est.eta)[2]
             mav.global_position_int_send(
                 ms,
                 round(lat * 1e7),
                 round(lon * 1e7),
                 round(est.p[2] * 1000),
-                round((est.p[2] - self.v.home[2]) * 1000),
+                round((est.p[2] - self.ctx.home[2]) * 1000),
                 *(int(np.clip(round(c * 100), -32767, 32767)) for c in v_ned),
                 round(math.degrees(yaw_ned) * 100) % 36000,
             )
