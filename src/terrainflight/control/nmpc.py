@@ -321,7 +321,8 @@ class _NmpcCore:
 
     stage: ca.Function
     """``(x, u, p, m) -> (A, B, c)``: one RK4 interval linearized, ``m`` in :data:`MPC_MODEL`
-    (JIT-compiled if asked and possible)."""
+    (JIT-compiled if asked and possible; the back-ends' preparations are compiled whole from
+    the symbolic stage, ``structure.jit``)."""
     hover_lin: ca.Function
     """``(x, u, m) -> (A, B)`` at zero external force and yaw command (the Riccati terminal weight)."""
     jit_active: bool
@@ -423,17 +424,18 @@ def _build_core(cfg: ControllerConfig) -> _NmpcCore:
     c_k = ca.mtimes(a_k, xs_) + ca.mtimes(b_k, us_) - xn
     stage_outs = [ca.densify(a_k), ca.densify(b_k), c_k]
     stage_in = [xs_, us_, ps_, ms_]
-    stage = ca.Function("mpc_stage_lin", stage_in, stage_outs, {"cse": True})
-    jit_active = False
+    stage_sx = ca.Function("mpc_stage_lin", stage_in, stage_outs, {"cse": True})
+    stage, jit_active = stage_sx, False
     if cfg.jit:
         try:
-            stage, jit_active = compiled(stage, ["-O2"]), True
+            stage, jit_active = compiled(stage_sx, ["-O2"]), True
         except RuntimeError as exc:  # no C compiler: stay with CasADi's virtual machine
             log.warning(
                 "NMPC: JIT compilation unavailable (%s); using the interpreted stage function",
                 jit_failure_reason(exc),
             )
-    stage_map = stage.map(N)
+    # the preparation maps the symbolic stage: a back-end compiles it whole (QpStructure.jit)
+    stage_map = stage_sx.map(N)
     xn_h = F(xs_, us_, ca.DM(MPC_PARAM.pack()), ms_)
     hover_lin = ca.Function(
         "mpc_hover_lin", [xs_, us_, ms_], [ca.jacobian(xn_h, xs_), ca.jacobian(xn_h, us_)]
@@ -515,6 +517,7 @@ def _build_core(cfg: ControllerConfig) -> _NmpcCore:
         u_ref=u_ref,
         x_idx=lay.x_idx,
         u_idx=lay.u_idx,
+        jit=jit_active,
     )
     return _NmpcCore(stage, hover_lin, jit_active, structure, lay)
 

@@ -16,6 +16,7 @@ from typing import Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
+from terrainflight._util.jit import compiled
 from terrainflight.layout import Group, Layout
 from terrainflight.vehicles.dynamics import MPC_INPUT, MPC_STATE
 
@@ -109,6 +110,10 @@ class QpStructure:
         The reference states and inputs on the nodes.
     x_idx, u_idx : numpy.ndarray
         Where the states (N + 1 times 9) and the :data:`MPC_INPUT` entries (N times 3) sit in ``w``.
+    jit : bool
+        Whether a back-end compiles its preparation, as one C function
+        (:func:`compiled_preparation`); the symbolic expressions above hold no compiled
+        function, so the whole preparation, every stage's linearization included, can be.
     """
 
     horizon: int
@@ -131,6 +136,7 @@ class QpStructure:
     u_ref: ca.MX
     x_idx: np.ndarray
     u_idx: np.ndarray
+    jit: bool = False
 
     @property
     def nx(self) -> int:
@@ -154,6 +160,26 @@ class QpStructure:
     def uo(self, k: int) -> int:
         """Offset of the stage input of node ``k`` in ``w``."""
         return k * (self.nx + self.nu) + self.nx
+
+
+PREPARATION_FLAGS = ("-O2",)
+"""C compiler flags of a compiled preparation."""
+
+
+def compiled_preparation(prep: ca.Function, structure: QpStructure) -> ca.Function:
+    """A back-end's preparation, compiled to C as one function if ``structure.jit``, else as given.
+
+    One compiled function (the shift, every stage's RK4 linearization, the back-end's own
+    arrangement of the QP data) runs without CasADi's virtual machine between its parts,
+    which a preparation calling a separately compiled stage function pays on every step.
+
+    Raises
+    ------
+    RuntimeError
+        The compiler failed (the NMPC only sets ``jit`` once its stage function compiled, so
+        a compiler is there).
+    """
+    return compiled(prep, PREPARATION_FLAGS) if structure.jit else prep
 
 
 @dataclass(frozen=True)

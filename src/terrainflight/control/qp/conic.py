@@ -10,7 +10,15 @@ import casadi as ca
 import numpy as np
 
 from terrainflight.config import ControllerConfig
-from terrainflight.control.qp.base import QP_STAGE_INPUT, SLACKS, SOFT_ROWS, QpData, QpSolution, QpStructure
+from terrainflight.control.qp.base import (
+    QP_STAGE_INPUT,
+    SLACKS,
+    SOFT_ROWS,
+    QpData,
+    QpSolution,
+    QpStructure,
+    compiled_preparation,
+)
 from terrainflight.vehicles.dynamics import MPC_INPUT, MPC_STATE
 
 
@@ -75,7 +83,7 @@ def _preparation(structure: QpStructure) -> tuple[ca.Function, ca.Sparsity, ca.S
         ["w_prev", "step_data", "vehicle"],
         ["a", "h", "g", "lba", "uba", "w_bar"],
     )
-    return prep, hess.sparsity(), jac.sparsity()
+    return compiled_preparation(prep, s), hess.sparsity(), jac.sparsity()
 
 
 class ConicQp:

@@ -16,7 +16,14 @@ import casadi as ca
 import numpy as np
 
 from terrainflight.config import ControllerConfig
-from terrainflight.control.qp.base import SOFT_ROWS, QpBackendUnavailable, QpData, QpSolution, QpStructure
+from terrainflight.control.qp.base import (
+    SOFT_ROWS,
+    QpBackendUnavailable,
+    QpData,
+    QpSolution,
+    QpStructure,
+    compiled_preparation,
+)
 from terrainflight.vehicles.dynamics import MPC_INPUT, MPC_STATE
 
 log = logging.getLogger(__name__)
@@ -270,7 +277,7 @@ def _preparation(structure: QpStructure) -> tuple[ca.Function, dict[str, tuple[i
         [s.w_prev, s.step_data, s.vehicle],
         [ca.vertcat(*(ca.vec(part) for part in parts.values()))],
     )
-    return prep, layout
+    return compiled_preparation(prep, s), layout
 
 
 class HpipmDirectQp:
