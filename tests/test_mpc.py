@@ -393,7 +393,10 @@ def test_jit_and_interpreted_linearization_agree(mpc: NMPC) -> None:
     if shutil.which("gcc") is None and shutil.which("cc") is None:
         pytest.skip("no C compiler: there is no JIT build to compare with the interpreted one")
     assert mpc.jit_active  # with a compiler the fixture's NMPC is compiled: the comparison is real
+    # the back-end's whole preparation is one compiled function, the plain one interpreted
+    assert qp_hpipm._preparation(mpc._core.structure)[0].class_name() == "External"
     plain = NMPC(P, ControllerConfig(jit=False), HoverReference((1.0, 2.0, 3.0), yaw=0.5))
+    assert qp_hpipm._preparation(plain._core.structure)[0].class_name() == "MXFunction"
     mpc.reset()
     mpc.set_reference(HoverReference((1.0, 2.0, 3.0), yaw=0.5))
     x = V.MPC_STATE.pack(v=[0.3, -0.2, 0.1], eta=[0.05, -0.02, 0.4])
