@@ -20,7 +20,10 @@ noise [rad/s] and a factor on each rotor's speed command between the mixer and
 the plant (1 unless a rotor fault is injected, :mod:`~terrainflight.sim.faults`). What stays in Python, at the simulator's step boundaries: the
 state estimate, the position loop and mode logic, ground contact and the log.
 :class:`CompiledAdvance` is the simulator's compiled route: it sizes each call and replays the
-per-step checks and estimates of the Python route on the states the call returns.
+per-step checks and estimates of the Python route on the states the call returns. It is handed
+what it works on (:class:`AdvanceSetup`: the plant's arrays, the wind table, the random stream,
+the rates; per call the step, the fault schedule and the contact check) and returns a
+:class:`Segment`, so that it needs no simulator.
 
 The mixer is the equal-share branch of :class:`~terrainflight.sim.autopilot.Mixer`
 (symmetric layouts); airframes with unequal thrust shares use the Python route.
@@ -30,18 +33,17 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
 from terrainflight._util.jit import compiled, jit_failure_reason
 from terrainflight.sim.autopilot import Autopilot, MixerResult
+from terrainflight.sim.faults import FaultSchedule
 from terrainflight.sim.log import ExitStatus
-
-if TYPE_CHECKING:  # pragma: no cover
-    from terrainflight.sim.simulator import Simulator
 
 JIT_FLAGS = ["-O2", "-ffp-contract=off"]
 """C compiler flags: no fused multiply-add, so the compiled route rounds as the interpreter does."""
@@ -331,7 +333,8 @@ class CompiledInnerLoop:
         """Why the C build failed ('' when it did not)."""
         self.n_steps = n_steps
         self.dt_s = dt_s
-        self._ap = autopilot
+        self.autopilot = autopilot
+        """Whose laws are compiled and whose inner-loop memory :meth:`run` reads and :meth:`store` writes."""
         self._f = Buffered(built.function)
         nx = plant_step.size1_in(0)
         self._nu = plant_step.size1_in(1)
@@ -351,7 +354,7 @@ class CompiledInnerLoop:
     def run(self, x: np.ndarray, n: int, q_bias: np.ndarray) -> None:
         """Run ``n`` steps from state ``x`` with the autopilot's current setpoints and memory
         and the per-step inputs in :attr:`inp` (rows ``0..n-1``); results in :attr:`X`."""
-        ap = self._ap
+        ap = self.autopilot
         self.x0[:] = x
         m = self.mem0
         m[0:3] = ap._rate_int
@@ -379,7 +382,7 @@ class CompiledInnerLoop:
         ``last_mix`` gets the step's rotor speeds, scales and shift flag; its ``thrusts`` are
         ``k_n w^2`` of those speeds (a diagnostic nothing in the loops reads).
         """
-        ap = self._ap
+        ap = self.autopilot
         m = self.MEM[j].tolist()
         ap._rate_int = m[0:3]
         ap._w_prev = (m[3], m[4], m[5]) if m[6] > 0 else None
@@ -390,6 +393,87 @@ class CompiledInnerLoop:
         u = self.U[j].copy()
         ap.last_mix = MixerResult(u, ap.mixer.k_n * u**2, m[10], m[11], m[12] > 0)
         ap.last_rate_sp = (m[13], m[14], m[15])
+
+
+Contact = Callable[[int, np.ndarray], str | None]
+"""``contact(k, x)``: ground contact after plant step ``k`` on that step's state ``x`` (the
+simulator's check, which knows the terrain, the contact rules and when a check is due). None:
+the flight goes on as it is (no check due, or clear of the ground); otherwise the segment stops
+at ``k``: ``''`` when the vehicle was put onto the ground (the plant state moved), else the
+crash's description."""
+
+
+@dataclass(frozen=True)
+class AdvanceSetup:
+    """What the compiled route reads and writes of the simulated vehicle, fixed for a flight.
+
+    The arrays are the simulator's own, shared (not copied): the route writes the plant's
+    state and parameters in place and reads the wind table as the faults leave it.
+
+    Parameters
+    ----------
+    x : numpy.ndarray, shape (13 + n,)
+        The plant state (``multirotor_state`` of the airframe), written in place.
+    p : numpy.ndarray, shape (6,)
+        The plant parameters: wind [m/s] and extra force [N], written in place.
+    wind : numpy.ndarray, shape (m, 3)
+        Air velocity at each plant step, ENU [m/s] (steps past its end take its last row).
+    rng : numpy.random.Generator
+        The simulator's random stream (gyroscope noise, estimate noise).
+    q_bias : numpy.ndarray, shape (4,)
+        Attitude bias of the autopilot's attitude measurement, quaternion ``(w, x, y, z)``.
+    gyro_noise_rps : float
+        Gyroscope noise standard deviation [rad/s].
+    extra_force : callable or None
+        ``f(t) -> (3,)`` additional external force, ENU [N].
+    dt_s : float
+        Plant step [s].
+    estimate_div, control_div : int
+        Plant steps per estimate and per control period.
+    estimate_draws : int
+        Standard normal numbers one estimate draws.
+    history : collections.deque or None
+        The simulator's state history for delayed estimates (None when estimates are not delayed).
+    estimate_source : callable
+        ``source(k) -> x``: the state an estimate at step ``k`` is made from.
+    """
+
+    x: np.ndarray
+    p: np.ndarray
+    wind: np.ndarray
+    rng: np.random.Generator
+    q_bias: np.ndarray
+    gyro_noise_rps: float
+    extra_force: Callable[[float], np.ndarray] | None
+    dt_s: float
+    estimate_div: int
+    control_div: int
+    estimate_draws: int
+    history: deque[np.ndarray] | None
+    estimate_source: Callable[[int], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Segment:
+    """How a compiled segment ended.
+
+    Parameters
+    ----------
+    k : int
+        The plant step the vehicle is at.
+    end : (ExitStatus, str) or None
+        How the flight ends (unstable or crashed, with the reason); None when it goes on.
+    last_estimate_k : int or None
+        The last estimate step inside the segment (skipped by the autopilot), None without one.
+    estimate : (float, numpy.ndarray, numpy.ndarray) or None
+        When the segment ended early after a skipped estimate: its time [s], source state and
+        standard normal noise, for the simulator to make it; None otherwise.
+    """
+
+    k: int
+    end: tuple[ExitStatus, str] | None = None
+    last_estimate_k: int | None = None
+    estimate: tuple[float, np.ndarray, np.ndarray] | None = None
 
 
 class CompiledAdvance:
@@ -408,13 +492,15 @@ class CompiledAdvance:
     ----------
     inner : CompiledInnerLoop
         Built for the simulator's plant and autopilot over one control period.
+    setup : AdvanceSetup
+        The simulator's arrays, random stream, rates and estimate source.
     """
 
-    def __init__(self, inner: CompiledInnerLoop) -> None:
+    def __init__(self, inner: CompiledInnerLoop, setup: AdvanceSetup) -> None:
         self.inner = inner
+        self.setup = setup
 
-    @staticmethod
-    def segment_steps(sim: Simulator, k0: int) -> int:
+    def segment_steps(self, k0: int, on_ground: bool) -> int:
         """Plant steps the compiled route may run from ``k0`` in one call.
 
         Up to the next control step; up to the next estimate step unless that
@@ -423,49 +509,65 @@ class CompiledAdvance:
         noise is drawn between (its draws would change places with the
         estimate's); one step standing on the ground (contact every step).
         """
-        if sim.on_ground:
+        if on_ground:
             return 1
-        n = sim._ctrl_div - k0 % sim._ctrl_div
-        to_est = sim._est_div - k0 % sim._est_div
+        s = self.setup
+        ctrl_div, est_div = s.control_div, s.estimate_div
+        n = ctrl_div - k0 % ctrl_div
+        to_est = est_div - k0 % est_div
         if to_est >= n:
             return n
-        if sim.config.gyro_noise_rps > 0:
+        if s.gyro_noise_rps > 0:
             return to_est
-        k_last = k0 + n - 1 - (k0 + n - 1) % sim._est_div  # the last estimate step before the end
-        return n if sim.autopilot.ignores_estimate(k_last * sim.dt) else to_est
+        k_last = k0 + n - 1 - (k0 + n - 1) % est_div  # the last estimate step before the end
+        return n if self.inner.autopilot.ignores_estimate(k_last * s.dt_s) else to_est
 
-    def advance(self, sim: Simulator) -> tuple[ExitStatus, str] | None:
-        """Advance ``sim`` from ``sim.k`` to the end of a segment.
+    def advance(
+        self, k0: int, on_ground: bool, faults: FaultSchedule | None, contact: Contact | None
+    ) -> Segment:
+        """Advance the vehicle from plant step ``k0`` to the end of a segment.
 
-        Returns None when the flight goes on, else how it ends: unstable (at the first
-        estimate step with a non-finite or upside-down state) or crashed (with the
-        contact's description); ``sim`` is then at that step.
+        Parameters
+        ----------
+        k0 : int
+            The plant step the vehicle is at.
+        on_ground : bool
+            Whether it stands on the ground (contact is checked every step).
+        faults : FaultSchedule or None
+            The injected faults (the rotor factors are read).
+        contact : Contact or None
+            The ground contact check; None without terrain.
+
+        Returns
+        -------
+        Segment
+            Where the vehicle is and how the segment ended: unstable (at the first
+            estimate step with a non-finite or upside-down state) or crashed (with the
+            contact's description) end the flight at that step.
         """
-        inner = self.inner
-        ap, plant, dt = sim.autopilot, sim.plant, sim.dt
-        x = plant.x
-        k0 = sim.k
-        n = self.segment_steps(sim, k0)
-        est_div, terrain, delayed = sim._est_div, sim.terrain, sim._keep_history
-        rng = sim._rng
+        inner, s = self.inner, self.setup
+        ap, dt, x, p = inner.autopilot, s.dt_s, s.x, s.p
+        n = self.segment_steps(k0, on_ground)
+        est_div, history = s.estimate_div, s.history
+        rng = s.rng
         inp = inner.inp  # extra force and gyro noise stay zero unless given
-        wind = sim._wind_table
+        wind = s.wind
         if k0 + n <= wind.shape[0]:
             inp[:n, 0:3] = wind[k0 : k0 + n]
         else:
             inp[:n, 0:3] = wind[np.minimum(np.arange(k0, k0 + n), wind.shape[0] - 1)]
-        if sim.extra_force is not None:
+        if s.extra_force is not None:
             for j in range(n):
-                inp[j, 3:6] = sim.extra_force((k0 + j) * dt)
-        if sim.faults is not None:
-            sim.faults.rotor_scales(k0, n, inner.rotor_factor)
-        sigma = sim.config.gyro_noise_rps
+                inp[j, 3:6] = s.extra_force((k0 + j) * dt)
+        if faults is not None:
+            faults.rotor_scales(k0, n, inner.rotor_factor)
+        sigma = s.gyro_noise_rps
         rng_state = None
         if sigma > 0:
             rng_state = rng.bit_generator.state
             for j in range(n):
                 inp[j, 6:9] = sigma * rng.standard_normal(3)
-        inner.run(x, n, sim._q_bias)
+        inner.run(x, n, s.q_bias)
         rows = inner.X[:n]
         # the stability check after the steps that start at an estimate step
         j_bad = n
@@ -474,43 +576,36 @@ class CompiledAdvance:
             if not np.isfinite(r).all() or 1 - 2 * (r[7] ** 2 + r[8] ** 2) < -0.5:
                 j_bad = j
                 break
-        z = rows[:, 2].tolist()
         pending: tuple[float, np.ndarray, np.ndarray] | None = None  # a skipped estimate: t, source, noise
+        last_est_k: int | None = None
         for j in range(n):
             k1 = k0 + j + 1
             if j == j_bad:
-                sim.k = k1
                 x[:] = rows[j]
-                plant.p[:] = inp[j, 0:6]
+                p[:] = inp[j, 0:6]
                 inner.store(j)
-                if pending is not None:
-                    sim.estimate = sim._estimate_from(*pending)
-                return ExitStatus.UNSTABLE, UNSTABLE_REASON
-            if terrain is not None and sim._contact_due(z[j], k1):
-                x[:] = rows[j]
-                failure = sim._contact()
-                if failure or sim.on_ground:  # the state moved (or the flight ends): stop here
-                    sim.k = k1
-                    plant.p[:] = inp[j, 0:6]
+                return Segment(k1, (ExitStatus.UNSTABLE, UNSTABLE_REASON), last_est_k, pending)
+            if contact is not None:
+                failure = contact(k1, rows[j])
+                if failure is not None:  # the state moved (or the flight ends): stop here
+                    p[:] = inp[j, 0:6]
                     inner.store(j)
                     if rng_state is not None and j < n - 1:  # draw only the gyro noise of the steps taken
                         rng.bit_generator.state = rng_state
                         rng.standard_normal(3 * (j + 1))
-                    if pending is not None:
-                        sim.estimate = sim._estimate_from(*pending)
-                    return (ExitStatus.CRASHED, failure) if failure else None
+                    end = (ExitStatus.CRASHED, failure) if failure else None
+                    return Segment(k1, end, last_est_k, pending)
             if j == n - 1:
                 break
-            if delayed:
-                sim._history.append(rows[j].copy())
+            if history is not None:
+                history.append(rows[j].copy())
             if k1 % est_div == 0:
                 t = k1 * dt
-                sim._last_est_k = k1
-                src = sim._delayed(k1) if delayed else rows[j]
-                pending = (t, src.copy(), sim._estimate_noise())
+                last_est_k = k1
+                src = s.estimate_source(k1) if history is not None else rows[j]
+                pending = (t, src.copy(), rng.standard_normal(s.estimate_draws))
                 ap.skip_estimate(t)
-        sim.k = k0 + n
         x[:] = rows[n - 1]
-        plant.p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
+        p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
         inner.store(n - 1)
-        return None
+        return Segment(k0 + n, None, last_est_k)

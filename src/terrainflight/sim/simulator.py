@@ -72,6 +72,7 @@ from terrainflight.sim.autopilot import (
 from terrainflight.sim.faults import FaultMonitor, FaultSchedule, MotorFailure
 from terrainflight.sim.inner_loop import (
     UNSTABLE_REASON,
+    AdvanceSetup,
     Buffered,
     CompiledAdvance,
     CompiledInnerLoop,
@@ -336,6 +337,7 @@ class Simulator:
         self.plant = Plant(plant_params or params, self.dt)
         self.autopilot = Autopilot(params, gains)
         self._compiled: CompiledAdvance | None = None
+        inner: CompiledInnerLoop | None = None
         self.inner_loop = "python"
         """The route of the inner loop: ``python`` (the reference), ``compiled`` (C) or ``interpreted``
         (the compiled route's function without a C compiler) (:mod:`~terrainflight.sim.inner_loop`)."""
@@ -353,7 +355,6 @@ class Simulator:
                     self._ctrl_div,
                     key=(plant_params or params, params, self.autopilot.gains),
                 )
-                self._compiled = CompiledAdvance(inner)
                 self.inner_loop = "compiled" if inner.compiled else "interpreted"
                 self.inner_loop_note = inner.note
                 self.inner_loop_build_s = inner.build_time_s
@@ -384,6 +385,25 @@ class Simulator:
             [cfg.position_noise_m, cfg.velocity_noise_mps, cfg.attitude_noise_rad, cfg.gyro_noise_rps], 3
         )
         self._est_true = np.zeros(12)
+        if inner is not None:
+            self._compiled = CompiledAdvance(
+                inner,
+                AdvanceSetup(
+                    x=self.plant.x,
+                    p=self.plant.p,
+                    wind=self._wind_table,
+                    rng=self._rng,
+                    q_bias=self._q_bias,
+                    gyro_noise_rps=cfg.gyro_noise_rps,
+                    extra_force=extra_force,
+                    dt_s=self.dt,
+                    estimate_div=self._est_div,
+                    control_div=self._ctrl_div,
+                    estimate_draws=_ESTIMATE_DRAWS,
+                    history=self._history if self._keep_history else None,
+                    estimate_source=self._delayed,
+                ),
+            )
         # initial state
         if start_state is not None:
             self.plant.x[:] = np.asarray(start_state, float)
@@ -659,6 +679,7 @@ class Simulator:
         q_bias = self._q_bias
         biased = bool(np.any(self._att_bias != 0))
         delayed = self._keep_history
+        touch = None if terrain is None else self._touch
         first = True
         while True:
             k = self.k
@@ -716,9 +737,14 @@ class Simulator:
                     )
             # inner loops at the plant rate
             if self._compiled is not None:
-                end = self._compiled.advance(self)
-                if end is not None:
-                    return self._stop(rec, *end)
+                seg = self._compiled.advance(k, self.on_ground, self.faults, touch)
+                self.k = seg.k
+                if seg.last_estimate_k is not None:
+                    self._last_est_k = seg.last_estimate_k
+                if seg.estimate is not None:
+                    self.estimate = self._estimate_from(*seg.estimate)
+                if seg.end is not None:
+                    return self._stop(rec, *seg.end)
                 continue
             if biased:
                 q_meas = quat_multiply(x[_Q], q_bias)
@@ -753,6 +779,16 @@ class Simulator:
         """Whether contact is checked at height ``z`` [m] after step ``k``: every step near the
         ground, at the estimate rate higher up."""
         return z - self._last_gz < NEAR_GROUND_M or k % self._est_div == 0
+
+    def _touch(self, k: int, x: np.ndarray) -> str | None:
+        """The compiled route's contact check (:data:`~terrainflight.sim.inner_loop.Contact`) after
+        step ``k`` on its state ``x``: None when the flight goes on as it is, else the crash
+        description or '' (the vehicle now rests on the ground, ``plant.x`` moved)."""
+        if not self._contact_due(x[2], k):
+            return None
+        self.plant.x[:] = x
+        failure = self._contact()
+        return failure if failure or self.on_ground else None
 
     def _contact(self) -> str:
         """Ground contact after a plant step; returns a crash description or ''."""
