@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from terrainflight._util.rotations import as_floats
 from terrainflight.config import FaultsConfig
 from terrainflight.sim.autopilot import Autopilot, Mode, StateEstimate
 from terrainflight.vehicles.airframes import allocation_matrix
@@ -215,40 +216,55 @@ class MotorFailureDetector:
         af = autopilot.params.airframe
         self._ap = autopilot
         self._A = allocation_matrix(af)[1:4]
-        self._J = np.asarray(af.inertia_kgm2, float)
+        self._J = tuple(float(j) for j in af.inertia_kgm2)
         self._k_n = af.thrust_constant
         self._a = dt_s / (dt_s + RESIDUAL_TAU_S)
         arm = float(np.min(np.hypot(self._A[0], self._A[1])))
         self.threshold_nm = RESIDUAL_SHARE * arm * af.mass_kg * GRAVITY / af.rotor_count
         """Residual above which a rotor is suspected [N m]."""
         self._n_persist = max(1, math.ceil(PERSIST_S / dt_s - 1e-9))
-        self.residual = np.zeros(3)
-        """The filtered torque residual [N m]."""
+        self._residual = [0.0, 0.0, 0.0]
         self._above = 0
         self.failure: MotorFailure | None = None
         """The detection, once made (the detector then stops)."""
+
+    @property
+    def residual(self) -> np.ndarray:
+        """The filtered torque residual [N m], shape (3,)."""
+        return np.array(self._residual)
 
     def update(self, t: float) -> MotorFailure | None:
         """Update the residual at time ``t`` [s]; returns the failure when it is first detected."""
         ap = self._ap
         mix = ap.last_mix
-        if self.failure is not None or mix is None or ap._w_prev is None:
+        w = ap._w_prev
+        if self.failure is not None or mix is None or w is None:
             self._above = 0
             return None
-        w = np.asarray(ap._w_prev, float)
-        f_cmd = self._k_n * np.asarray(mix.rotor_speeds, float) ** 2
+        # plain floats (this runs every control step), the operations of the vector form in order;
+        # the allocated torque stays NumPy's product, whose summation order plain floats do not repeat
+        f_cmd = self._k_n * mix.rotor_speeds**2
+        ax, ay, az = (self._A @ f_cmd).tolist()
         wx, wy, wz = w
-        jx, jy, jz = self._J * w
-        # w x Jw spelled out: np.cross on 3-vectors costs more than the rest of the update
-        gyro = np.array((wy * jz - wz * jy, wz * jx - wx * jz, wx * jy - wy * jx))
-        r = self._J * np.asarray(ap._dw_filt, float) + gyro - self._A @ f_cmd
-        self.residual += self._a * (r - self.residual)
-        if math.hypot(*self.residual) <= self.threshold_nm:
+        j0, j1, j2 = self._J
+        jx, jy, jz = j0 * wx, j1 * wy, j2 * wz
+        dx, dy, dz = ap._dw_filt
+        # J dw/dt + w x Jw - A f_cmd (w x Jw spelled out)
+        r = (
+            j0 * dx + (wy * jz - wz * jy) - ax,
+            j1 * dy + (wz * jx - wx * jz) - ay,
+            j2 * dz + (wx * jy - wy * jx) - az,
+        )
+        a, res = self._a, self._residual
+        for i in range(3):
+            res[i] += a * (r[i] - res[i])
+        if math.hypot(res[0], res[1], res[2]) <= self.threshold_nm:
             self._above = 0
             return None
         self._above += 1
         if self._above < self._n_persist:
             return None
+        residual = self.residual
         cols = self._A * f_cmd  # each rotor's commanded torque, one column per rotor
         best, best_err, best_loss = -1, math.inf, 0.0
         for i in range(cols.shape[1]):
@@ -256,13 +272,13 @@ class MotorFailureDetector:
             cc = float(c @ c)
             if cc <= 0.0:
                 continue
-            loss = -float(self.residual @ c) / cc
-            err = float(np.linalg.norm(self.residual + loss * c))
+            loss = -float(residual @ c) / cc
+            err = float(np.linalg.norm(residual + loss * c))
             if loss >= LOSS_MIN and err < best_err:
                 best, best_err, best_loss = i, err, loss
         if best < 0:
             return None
-        self.failure = MotorFailure(t, best, min(best_loss, 1.0), float(np.linalg.norm(self.residual)))
+        self.failure = MotorFailure(t, best, min(best_loss, 1.0), float(np.linalg.norm(residual)))
         return self.failure
 
 
@@ -278,17 +294,21 @@ class PositionJumpDetector:
 
     def __init__(self, limit_m: float) -> None:
         self.limit_m = limit_m
-        self._last: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
 
     def update(self, t: float, p: np.ndarray, v: np.ndarray) -> np.ndarray | None:
         """The horizontal jump [m], shape (3,), when the estimate ``p`` [m] at ``t`` [s] jumped, else None."""
-        last, self._last = self._last, (t, p.copy(), v.copy())
+        # plain floats: it runs every control step on two horizontal components
+        px, py = as_floats(p)[:2]
+        vx, vy = as_floats(v)[:2]
+        last, self._last = self._last, (t, px, py, vx, vy)
         if last is None:
             return None
-        t0, p0, v0 = last
-        d = np.zeros(3)
-        d[:2] = p[:2] - p0[:2] - 0.5 * (v[:2] + v0[:2]) * (t - t0)
-        return d if float(np.hypot(d[0], d[1])) > self.limit_m else None
+        t0, p0x, p0y, v0x, v0y = last
+        dt = t - t0
+        dx = px - p0x - 0.5 * (vx + v0x) * dt
+        dy = py - p0y - 0.5 * (vy + v0y) * dt
+        return np.array([dx, dy, 0.0]) if math.hypot(dx, dy) > self.limit_m else None
 
 
 class FaultMonitor:
