@@ -83,11 +83,16 @@ class StateEstimate:
     v: np.ndarray
     q: np.ndarray
     w_b: np.ndarray
+    _eta: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def eta(self) -> np.ndarray:
-        """Z-Y-X Euler angles ``(roll, pitch, yaw)`` [rad], shape (3,)."""
-        return quat_to_euler(self.q)
+        """Z-Y-X Euler angles ``(roll, pitch, yaw)`` [rad], shape (3,) (a fresh array each call)."""
+        eta = self._eta
+        if eta is None:  # made once: the log, the autopilot and the controller ask for the same angles
+            eta = quat_to_euler(self.q)
+            object.__setattr__(self, "_eta", eta)
+        return eta.copy()
 
 
 @dataclass(frozen=True)
@@ -670,6 +675,8 @@ class Autopilot:
         # offboard
         self.offboard_sp: OffboardSetpoint | None = None
         self.offboard_t = -math.inf
+        self._applied_sp: OffboardSetpoint | None = None  # the setpoint _applied was worked out for
+        self._applied: tuple[float, np.ndarray, tuple[float, ...]] = (0.0, np.zeros(3), (1.0, 0.0, 0.0, 0.0))
         self.rejected_setpoints = 0
         """Offboard setpoints refused for non-finite values."""
         # rate loop state
@@ -767,7 +774,13 @@ class Autopilot:
             Whether the setpoint was accepted.
         """
         thrust = sp.thrust_mps2 if sp.thrust_mps2 is not None else sp.thrust_normalized
-        if not all(math.isfinite(float(v)) for v in (sp.roll, sp.pitch, sp.yaw, thrust)):  # type: ignore[arg-type]
+        isfinite = math.isfinite
+        if not (
+            isfinite(float(sp.roll))
+            and isfinite(float(sp.pitch))
+            and isfinite(float(sp.yaw))
+            and isfinite(float(thrust))  # type: ignore[arg-type]
+        ):
             self.rejected_setpoints += 1
             return False
         self.offboard_sp = sp
@@ -777,16 +790,20 @@ class Autopilot:
         return True
 
     def _apply_offboard(self) -> None:
+        """Track the offboard setpoint; its thrust and attitude are worked out once per setpoint
+        (the estimate rate applies the same one again until the next arrives)."""
         sp = self.offboard_sp
         assert sp is not None
-        if sp.thrust_mps2 is not None:
-            acc = sp.thrust_mps2
-        else:
-            acc = float(sp.thrust_normalized) / self.hover_thrust * GRAVITY  # type: ignore[arg-type]
-        acc = min(max(acc, 0.0), self.thrust_max_mps2)
-        self.thrust_sp = self.mass * acc
-        self.att_sp_euler = np.array([sp.roll, sp.pitch, sp.yaw])
-        self.q_sp = tuple(euler_to_quat(self.att_sp_euler))
+        if sp is not self._applied_sp:
+            if sp.thrust_mps2 is not None:
+                acc = sp.thrust_mps2
+            else:
+                acc = float(sp.thrust_normalized) / self.hover_thrust * GRAVITY  # type: ignore[arg-type]
+            acc = min(max(acc, 0.0), self.thrust_max_mps2)
+            eta = np.array([sp.roll, sp.pitch, sp.yaw])
+            self._applied = (self.mass * acc, eta, tuple(euler_to_quat(eta).tolist()))
+            self._applied_sp = sp
+        self.thrust_sp, self.att_sp_euler, self.q_sp = self._applied
 
     def _reset_loops(self) -> None:
         self.position.reset()
@@ -889,7 +906,7 @@ class Autopilot:
             # run, or a vehicle heavier than its parameters say never settles (mass mismatch)
             integrate_z=self.mode is not Mode.TAKEOFF or self.p_sp[2] >= self._z_target,
         )
-        self.q_sp = tuple(q)
+        self.q_sp = tuple(q.tolist())
         self.att_sp_euler = quat_to_euler(q)
         self.thrust_sp = self.mass * acc
 
