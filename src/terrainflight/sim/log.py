@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from terrainflight._util.jsonio import jsonable
-from terrainflight._util.rotations import quat_to_euler
+from terrainflight._util.rotations import as_floats, quat_to_euler
 from terrainflight.errors import InputError
 from terrainflight.io.flight_files import (
     FLIGHT_JSON,
@@ -435,12 +435,16 @@ class LogRecorder:
             ref = info.reference if ref is None else ref
             f_est = info.force_estimate if f_est is None else f_est
         nan3 = (math.nan, math.nan, math.nan)
-        ref3 = nan3 if ref is None else tuple(float(a) for a in ref)
-        f3 = nan3 if f_est is None else tuple(float(a) for a in f_est)
+        ref3 = nan3 if ref is None else as_floats(ref)
+        f3 = nan3 if f_est is None else as_floats(f_est)
         f_true, wind = external
         tz, cz = heights
-        rotors = x[_R]
-        xl = x[: _W.stop].tolist()  # plain floats: the row is built from lists, not array elements
+        xa = x.tolist()  # plain floats: the row is built from lists, not array elements
+        xl = xa[: _W.stop]
+        rotors = xa[_R]
+        lo, hi = min(rotors), max(rotors)
+        if math.isnan(lo + hi + sum(rotors)):  # NumPy's NaN rules (Python's min and max skip a NaN)
+            lo, hi = float(x[_R].min()), float(x[_R].max())
         row = [
             t,
             *xl[_P],
@@ -462,8 +466,8 @@ class LogRecorder:
             1.0 if airborne else 0.0,
             math.nan if sp is None or sp.solve_time_s is None else 1e3 * sp.solve_time_s,
             math.nan if sp is None else (1.0 if sp.ok and not sp_rejected else 0.0),
-            float(rotors.min()),
-            float(rotors.max()),
+            lo,
+            hi,
         ]
         self._rows.append(row)
         self._phase.append(phase)

@@ -57,6 +57,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import casadi as ca
 import numpy as np
 
 from terrainflight._util.rotations import euler_to_quat, quat_multiply, quat_to_euler
@@ -229,7 +230,7 @@ class Plant:
         self.step_function = rk4_step(ode, dt_s)
         """The RK4 step ``(x, u, p) -> x_next`` (:func:`~terrainflight.vehicles.dynamics.rk4_step`)."""
         self._step = Buffered(self.step_function)
-        self._ode = Buffered(ode)
+        self._force = Buffered(_external_force_function(ode, params.airframe.mass_kg))
         self.x = self._step.args[0]
         """The state (:attr:`layout`), updated in place; shape (13 + n,)."""
         self.u = self._step.args[1]
@@ -243,14 +244,22 @@ class Plant:
 
     def external_force(self) -> np.ndarray:
         """Force [N] the wind and the extra force add at the current state, against still air; shape (3,)."""
-        a = self._ode.args
+        a = self._force.args
         a[0][:] = self.x
         a[1][:] = self.u
         a[2][:] = self.p
-        with_wind = self._ode()[_V].copy()
-        a[2][:] = 0.0
-        still = self._ode()[_V]
-        return self.params.airframe.mass_kg * (with_wind - still)
+        return self._force().copy()
+
+
+def _external_force_function(ode: ca.Function, mass_kg: float) -> ca.Function:
+    """``(x, u, p) -> m (a(x, u, p) - a(x, u, 0))`` [N]: the plant model evaluated twice in one call,
+    with the parameters and in still air (``a`` the acceleration part of ``ode``)."""
+    x = ca.MX.sym("x", ode.size1_in(0))
+    u = ca.MX.sym("u", ode.size1_in(1))
+    p = ca.MX.sym("p", ode.size1_in(2))
+    with_wind = ode(x, u, p)[_V.start : _V.stop]
+    still = ode(x, u, ca.DM.zeros(ode.size1_in(2)))[_V.start : _V.stop]
+    return ca.Function("external_force", [x, u, p], [mass_kg * (with_wind - still)], ["x", "u", "p"], ["f"])
 
 
 def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
@@ -862,8 +871,7 @@ class Simulator:
 
     def _log_row(self, t: float) -> None:
         self._last_row_k = self.k
-        x, p = self.plant.x, self.plant.p
-        cmd = self.command
+        x, p, ap = self.plant.x, self.plant.p, self.autopilot
         p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
         f_true = self.plant.external_force()
         if self.terrain is not None:
@@ -874,7 +882,7 @@ class Simulator:
             t,
             x,
             self.estimate,
-            (cmd.thrust_mps2, cmd.eta),
+            (ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float)),  # what self.command says
             self._last_sp if self._last_sp_k == self.k else None,
             self._last_sp_rejected,
             self._info if self._info_k == self.k else None,
@@ -882,7 +890,7 @@ class Simulator:
             heights,
             not self.on_ground,
             self._current_phase,
-            self.autopilot.mode.value,
+            ap.mode.value,
         )
 
     # -- end -------------------------------------------------------------------------- #
