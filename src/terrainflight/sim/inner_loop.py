@@ -36,11 +36,13 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
 from terrainflight._util.jit import compiled, jit_failure_reason
+from terrainflight._util.rotations import as_floats
 from terrainflight.sim.autopilot import Autopilot, MixerResult
 from terrainflight.sim.faults import FaultSchedule
 from terrainflight.sim.log import ExitStatus
@@ -339,6 +341,7 @@ class CompiledInnerLoop:
         nx = plant_step.size1_in(0)
         self._nu = plant_step.size1_in(1)
         self.x0, self.mem0, self.hold, inp, self._active, factor = self._f.args
+        self._n_active = 0  # the steps self._active marks
         self.inp = inp.reshape(n_steps, N_STEP_IN)
         """Per-step inputs, one row per step: wind (0:3), extra force (3:6), gyro noise (6:9); zero
         until written."""
@@ -356,24 +359,19 @@ class CompiledInnerLoop:
         and the per-step inputs in :attr:`inp` (rows ``0..n-1``); results in :attr:`X`."""
         ap = self.autopilot
         self.x0[:] = x
-        m = self.mem0
-        m[0:3] = ap._rate_int
-        if ap._w_prev is None:
-            m[3:7] = 0.0
-        else:
-            m[3:6] = ap._w_prev
-            m[6] = 1.0
-        m[7:10] = ap._dw_filt
-        mix = ap.last_mix
-        m[10:12] = (1.0, 1.0) if mix is None else (mix.rp_scale, mix.yaw_scale)
-        h = self.hold
-        h[0:4] = ap.q_sp
-        h[4] = ap.thrust_sp
-        h[5] = 1.0 if ap.armed else 0.0
-        h[6:10] = q_bias
-        h[10] = self.dt_s
-        self._active[:n] = 1.0
-        self._active[n:] = 0.0
+        # one assignment per input vector (the loop's memory, the held inputs): this runs every segment
+        w_prev, mix = ap._w_prev, ap.last_mix
+        self.mem0[0:12] = (
+            *ap._rate_int,
+            *((0.0, 0.0, 0.0, 0.0) if w_prev is None else (*w_prev, 1.0)),
+            *ap._dw_filt,
+            *((1.0, 1.0) if mix is None else (mix.rp_scale, mix.yaw_scale)),
+        )
+        self.hold[:] = (*ap.q_sp, ap.thrust_sp, 1.0 if ap.armed else 0.0, *as_floats(q_bias), self.dt_s)
+        if n != self._n_active:
+            self._active[:n] = 1.0
+            self._active[n:] = 0.0
+            self._n_active = n
         self._f()
 
     def store(self, j: int) -> None:
@@ -395,12 +393,23 @@ class CompiledInnerLoop:
         ap.last_rate_sp = (m[13], m[14], m[15])
 
 
-Contact = Callable[[int, np.ndarray], str | None]
-"""``contact(k, x)``: ground contact after plant step ``k`` on that step's state ``x`` (the
-simulator's check, which knows the terrain, the contact rules and when a check is due). None:
-the flight goes on as it is (no check due, or clear of the ground); otherwise the segment stops
-at ``k``: ``''`` when the vehicle was put onto the ground (the plant state moved), else the
-crash's description."""
+@dataclass(frozen=True)
+class ContactCheck:
+    """The simulator's ground contact, as the compiled route asks for it after each plant step.
+
+    Parameters
+    ----------
+    due : callable
+        ``due(z, k) -> bool``: whether contact is checked at height ``z`` [m] after plant step
+        ``k`` (the simulator knows the ground below and the check's rate).
+    touch : callable
+        ``touch(x) -> str | None``: the check on the step's state ``x``. None: the flight goes on
+        as it is (clear of the ground); otherwise the segment stops at this step: ``''`` when the
+        vehicle was put onto the ground (the plant state moved), else the crash's description.
+    """
+
+    due: Callable[[float, int], bool]
+    touch: Callable[[np.ndarray], str | None]
 
 
 @dataclass(frozen=True)
@@ -430,12 +439,14 @@ class AdvanceSetup:
         Plant step [s].
     estimate_div, control_div : int
         Plant steps per estimate and per control period.
-    estimate_draws : int
-        Standard normal numbers one estimate draws.
     history : collections.deque or None
         The simulator's state history for delayed estimates (None when estimates are not delayed).
     estimate_source : callable
         ``source(k) -> x``: the state an estimate at step ``k`` is made from.
+    estimate_noise : callable
+        ``noise() -> e``: the noise of the next estimate, drawn from ``rng`` (the simulator's).
+    contact : ContactCheck or None
+        The ground contact; None without terrain.
     """
 
     x: np.ndarray
@@ -448,14 +459,14 @@ class AdvanceSetup:
     dt_s: float
     estimate_div: int
     control_div: int
-    estimate_draws: int
     history: deque[np.ndarray] | None
     estimate_source: Callable[[int], np.ndarray]
+    estimate_noise: Callable[[], np.ndarray]
+    contact: ContactCheck | None
 
 
-@dataclass(frozen=True)
-class Segment:
-    """How a compiled segment ended.
+class Segment(NamedTuple):
+    """How a compiled segment ended (a tuple: one is made per segment).
 
     Parameters
     ----------
@@ -467,7 +478,7 @@ class Segment:
         The last estimate step inside the segment (skipped by the autopilot), None without one.
     estimate : (float, numpy.ndarray, numpy.ndarray) or None
         When the segment ended early after a skipped estimate: its time [s], source state and
-        standard normal noise, for the simulator to make it; None otherwise.
+        noise (valid until the next segment), for the simulator to make it; None otherwise.
     """
 
     k: int
@@ -522,9 +533,7 @@ class CompiledAdvance:
         k_last = k0 + n - 1 - (k0 + n - 1) % est_div  # the last estimate step before the end
         return n if self.inner.autopilot.ignores_estimate(k_last * s.dt_s) else to_est
 
-    def advance(
-        self, k0: int, on_ground: bool, faults: FaultSchedule | None, contact: Contact | None
-    ) -> Segment:
+    def advance(self, k0: int, on_ground: bool, faults: FaultSchedule | None) -> Segment:
         """Advance the vehicle from plant step ``k0`` to the end of a segment.
 
         Parameters
@@ -535,8 +544,6 @@ class CompiledAdvance:
             Whether it stands on the ground (contact is checked every step).
         faults : FaultSchedule or None
             The injected faults (the rotor factors are read).
-        contact : Contact or None
-            The ground contact check; None without terrain.
 
         Returns
         -------
@@ -548,7 +555,7 @@ class CompiledAdvance:
         inner, s = self.inner, self.setup
         ap, dt, x, p = inner.autopilot, s.dt_s, s.x, s.p
         n = self.segment_steps(k0, on_ground)
-        est_div, history = s.estimate_div, s.history
+        est_div, history, contact = s.estimate_div, s.history, s.contact
         rng = s.rng
         inp = inner.inp  # extra force and gyro noise stay zero unless given
         wind = s.wind
@@ -569,43 +576,60 @@ class CompiledAdvance:
                 inp[j, 6:9] = sigma * rng.standard_normal(3)
         inner.run(x, n, s.q_bias)
         rows = inner.X[:n]
-        # the stability check after the steps that start at an estimate step
-        j_bad = n
-        for j in range((-k0) % est_div, n, est_div):
-            r = rows[j]
-            if not np.isfinite(r).all() or 1 - 2 * (r[7] ** 2 + r[8] ** 2) < -0.5:
-                j_bad = j
-                break
-        pending: tuple[float, np.ndarray, np.ndarray] | None = None  # a skipped estimate: t, source, noise
+        j_bad = self._first_unstable(rows, (-k0) % est_div, est_div)
+        z = rows[:, 2].tolist() if contact is not None else None
+        # the last skipped estimate: its time, step in the segment, delayed source and noise
+        pending_t, pending_j, pending_src, pending_noise = -1.0, -1, None, None
         last_est_k: int | None = None
         for j in range(n):
             k1 = k0 + j + 1
-            if j == j_bad:
+            stop, end = j == j_bad, None
+            if stop:
                 x[:] = rows[j]
-                p[:] = inp[j, 0:6]
-                inner.store(j)
-                return Segment(k1, (ExitStatus.UNSTABLE, UNSTABLE_REASON), last_est_k, pending)
-            if contact is not None:
-                failure = contact(k1, rows[j])
+                end = (ExitStatus.UNSTABLE, UNSTABLE_REASON)
+            elif contact is not None and contact.due(z[j], k1):  # type: ignore[index]
+                failure = contact.touch(rows[j])
                 if failure is not None:  # the state moved (or the flight ends): stop here
-                    p[:] = inp[j, 0:6]
-                    inner.store(j)
+                    stop = True
+                    end = (ExitStatus.CRASHED, failure) if failure else None
                     if rng_state is not None and j < n - 1:  # draw only the gyro noise of the steps taken
                         rng.bit_generator.state = rng_state
                         rng.standard_normal(3 * (j + 1))
-                    end = (ExitStatus.CRASHED, failure) if failure else None
-                    return Segment(k1, end, last_est_k, pending)
+            if stop:
+                p[:] = inp[j, 0:6]
+                inner.store(j)
+                estimate = None
+                if pending_noise is not None:
+                    src = rows[pending_j] if pending_src is None else pending_src
+                    estimate = (pending_t, src.copy(), pending_noise)
+                return Segment(k1, end, last_est_k, estimate)
             if j == n - 1:
                 break
             if history is not None:
                 history.append(rows[j].copy())
             if k1 % est_div == 0:
-                t = k1 * dt
-                last_est_k = k1
-                src = s.estimate_source(k1) if history is not None else rows[j]
-                pending = (t, src.copy(), rng.standard_normal(s.estimate_draws))
-                ap.skip_estimate(t)
+                pending_t, pending_j, last_est_k = k1 * dt, j, k1
+                pending_src = s.estimate_source(k1) if history is not None else None
+                pending_noise = s.estimate_noise()
+                ap.skip_estimate(pending_t)
         x[:] = rows[n - 1]
         p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
         inner.store(n - 1)
         return Segment(k0 + n, None, last_est_k)
+
+    @staticmethod
+    def _first_unstable(rows: np.ndarray, j0: int, est_div: int) -> int:
+        """The first of the steps ``j0, j0 + est_div, ..`` (those that start at an estimate step) whose
+        state ``rows[j]`` is not finite or upside down; ``len(rows)`` when there is none."""
+        n = len(rows)
+        # plain floats first (a finite sum means finite entries); the step is looked for only if needed
+        for r in rows[j0:n:est_div].tolist():
+            if not math.isfinite(sum(r)) or 1 - 2 * (r[7] * r[7] + r[8] * r[8]) < -0.5:
+                break
+        else:
+            return n
+        for j in range(j0, n, est_div):
+            r = rows[j]
+            if not np.isfinite(r).all() or 1 - 2 * (r[7] ** 2 + r[8] ** 2) < -0.5:
+                return j
+        return n  # a sum that overflowed: finite entries after all

@@ -77,6 +77,7 @@ from terrainflight.sim.inner_loop import (
     Buffered,
     CompiledAdvance,
     CompiledInnerLoop,
+    ContactCheck,
     compiled_route_unavailable,
 )
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo, LogRecorder, PhaseRecord, timing_meta
@@ -94,6 +95,8 @@ from terrainflight.vehicles.params import VehicleParams
 S = RIGID_BODY_STATE
 _P, _V, _Q, _W = (S.sl(n) for n in ("p", "v", "q", "w_b"))
 """Slices of the rigid-body part of the plant state, the same for any rotor count."""
+_PV = slice(_P.start, _V.stop)
+"""Position and velocity, adjacent in the layout."""
 _R = slice(S.size, None)
 """The rotor speeds: everything after the rigid body (their number is the airframe's)."""
 
@@ -103,6 +106,8 @@ NEAR_GROUND_M = 1.0
 higher up it is checked at the estimate rate (at most one estimate period late, ~2 cm at 2 m/s)."""
 _ESTIMATE_DRAWS = 12
 """Standard normal numbers one estimate draws: position, velocity, attitude, rates (3 each)."""
+_NOISE_BLOCK = 256
+"""Estimates whose noise is drawn in one call when the estimates are the stream's only draws."""
 TAKEOFF_BAND = 0.25
 """A take-off that reached its height completes once the estimate stays within this share of
 the take-off height of it for ``TAKEOFF_HOLD_S`` (turbulence may keep it from settling within
@@ -394,6 +399,11 @@ class Simulator:
             [cfg.position_noise_m, cfg.velocity_noise_mps, cfg.attitude_noise_rad, cfg.gyro_noise_rps], 3
         )
         self._est_true = np.zeros(12)
+        # estimate noise drawn in blocks of estimates where nothing else draws from the stream between
+        # (no gyroscope noise): the same numbers in the same order, fewer calls
+        self._noise_rows = _NOISE_BLOCK if cfg.gyro_noise_rps == 0 else 1
+        self._noise = np.empty((0, _ESTIMATE_DRAWS))
+        self._noise_i = 0
         if inner is not None:
             self._compiled = CompiledAdvance(
                 inner,
@@ -408,9 +418,10 @@ class Simulator:
                     dt_s=self.dt,
                     estimate_div=self._est_div,
                     control_div=self._ctrl_div,
-                    estimate_draws=_ESTIMATE_DRAWS,
                     history=self._history if self._keep_history else None,
                     estimate_source=self._delayed,
+                    estimate_noise=self._estimate_noise,
+                    contact=None if terrain is None else ContactCheck(self._contact_due, self._touch),
                 ),
             )
         # initial state
@@ -556,19 +567,28 @@ class Simulator:
         return self._estimate_from(t, x, self._estimate_noise())
 
     def _estimate_noise(self) -> np.ndarray:
-        """The standard normal numbers of one estimate (:data:`_ESTIMATE_DRAWS`)."""
-        return self._rng.standard_normal(_ESTIMATE_DRAWS)
+        """The noise of the next estimate: its standard normal numbers (:data:`_ESTIMATE_DRAWS`) times
+        the noise scales, shape (12,) (a row of the current block, valid until the block is used up).
+
+        Without gyroscope noise the estimates are the only draws from the simulator's stream, so
+        :data:`_NOISE_BLOCK` estimates are drawn at once: the same numbers as one draw each.
+        """
+        i = self._noise_i
+        if i == self._noise.shape[0]:
+            self._noise = self._est_sigma * self._rng.standard_normal((self._noise_rows, _ESTIMATE_DRAWS))
+            i = 0
+        self._noise_i = i + 1
+        return self._noise[i]
 
     def _estimate_from(self, t: float, x: np.ndarray, noise: np.ndarray) -> StateEstimate:
-        """The estimate at ``t`` [s] of true state ``x`` with standard normal ``noise`` (position,
-        velocity, attitude, rates; 3 each)."""
+        """The estimate at ``t`` [s] of true state ``x`` with ``noise`` (:meth:`_estimate_noise`:
+        position, velocity, attitude, rates; 3 each)."""
         # the twelve numbers at once (two array operations, not twelve): p, v, eta, w
         true = self._est_true
-        true[0:3] = x[_P]
-        true[3:6] = x[_V]
+        true[0:6] = x[_PV]
         true[6:9] = quat_to_euler(x[_Q])
         true[9:12] = x[_W]
-        e = true + self._est_bias + self._est_sigma * noise
+        e = true + self._est_bias + noise
         p = e[0:3]
         if self.faults is not None:
             offset = self.faults.position_offset(round(t / self.dt))
@@ -688,7 +708,6 @@ class Simulator:
         q_bias = self._q_bias
         biased = bool(np.any(self._att_bias != 0))
         delayed = self._keep_history
-        touch = None if terrain is None else self._touch
         first = True
         while True:
             k = self.k
@@ -746,7 +765,7 @@ class Simulator:
                     )
             # inner loops at the plant rate
             if self._compiled is not None:
-                seg = self._compiled.advance(k, self.on_ground, self.faults, touch)
+                seg = self._compiled.advance(k, self.on_ground, self.faults)
                 self.k = seg.k
                 if seg.last_estimate_k is not None:
                     self._last_est_k = seg.last_estimate_k
@@ -789,12 +808,10 @@ class Simulator:
         ground, at the estimate rate higher up."""
         return z - self._last_gz < NEAR_GROUND_M or k % self._est_div == 0
 
-    def _touch(self, k: int, x: np.ndarray) -> str | None:
-        """The compiled route's contact check (:data:`~terrainflight.sim.inner_loop.Contact`) after
-        step ``k`` on its state ``x``: None when the flight goes on as it is, else the crash
+    def _touch(self, x: np.ndarray) -> str | None:
+        """The compiled route's contact check (:class:`~terrainflight.sim.inner_loop.ContactCheck`) on
+        the state ``x`` of a plant step: None when the flight goes on as it is, else the crash
         description or '' (the vehicle now rests on the ground, ``plant.x`` moved)."""
-        if not self._contact_due(x[2], k):
-            return None
         self.plant.x[:] = x
         failure = self._contact()
         return failure if failure or self.on_ground else None
