@@ -258,10 +258,14 @@ class Plant:
 
 def _external_force_function(ode: ca.Function, mass_kg: float) -> ca.Function:
     """``(x, u, p) -> m (a(x, u, p) - a(x, u, 0))`` [N]: the plant model evaluated twice in one call,
-    with the parameters and in still air (``a`` the acceleration part of ``ode``)."""
-    x = ca.MX.sym("x", ode.size1_in(0))
-    u = ca.MX.sym("u", ode.size1_in(1))
-    p = ca.MX.sym("p", ode.size1_in(2))
+    with the parameters and in still air (``a`` the acceleration part of ``ode``).
+
+    Built in SX: the two evaluations share what does not depend on ``p`` and the still-air one
+    folds its zeros, with the same floating-point result as two calls of ``ode``.
+    """
+    x = ca.SX.sym("x", ode.size1_in(0))
+    u = ca.SX.sym("u", ode.size1_in(1))
+    p = ca.SX.sym("p", ode.size1_in(2))
     with_wind = ode(x, u, p)[_V.start : _V.stop]
     still = ode(x, u, ca.DM.zeros(ode.size1_in(2)))[_V.start : _V.stop]
     return ca.Function("external_force", [x, u, p], [mass_kg * (with_wind - still)], ["x", "u", "p"], ["f"])
