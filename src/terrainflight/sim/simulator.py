@@ -816,6 +816,12 @@ class Simulator:
         """The compiled route's contact check (:class:`~terrainflight.sim.inner_loop.ContactCheck`) on
         the state ``x`` of a plant step: None when the flight goes on as it is, else the crash
         description or '' (the vehicle now rests on the ground, ``plant.x`` moved)."""
+        px, py, pz = x[_P].tolist()
+        gz = self._clearance(px, py)
+        if pz >= gz:  # clear of the ground: what _contact finds, without copying the state first
+            self._last_gz = gz
+            self.on_ground = False
+            return None
         self.plant.x[:] = x
         failure = self._contact()
         return failure if failure or self.on_ground else None
