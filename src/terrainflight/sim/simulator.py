@@ -57,6 +57,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import casadi as ca
 import numpy as np
 
 from terrainflight._util.rotations import euler_to_quat, quat_multiply, quat_to_euler
@@ -72,9 +73,11 @@ from terrainflight.sim.autopilot import (
 from terrainflight.sim.faults import FaultMonitor, FaultSchedule, MotorFailure
 from terrainflight.sim.inner_loop import (
     UNSTABLE_REASON,
+    AdvanceSetup,
     Buffered,
     CompiledAdvance,
     CompiledInnerLoop,
+    ContactCheck,
     compiled_route_unavailable,
 )
 from terrainflight.sim.log import ExitStatus, FlightLog, LogInfo, LogRecorder, PhaseRecord, timing_meta
@@ -92,6 +95,8 @@ from terrainflight.vehicles.params import VehicleParams
 S = RIGID_BODY_STATE
 _P, _V, _Q, _W = (S.sl(n) for n in ("p", "v", "q", "w_b"))
 """Slices of the rigid-body part of the plant state, the same for any rotor count."""
+_PV = slice(_P.start, _V.stop)
+"""Position and velocity, adjacent in the layout."""
 _R = slice(S.size, None)
 """The rotor speeds: everything after the rigid body (their number is the airframe's)."""
 
@@ -101,6 +106,8 @@ NEAR_GROUND_M = 1.0
 higher up it is checked at the estimate rate (at most one estimate period late, ~2 cm at 2 m/s)."""
 _ESTIMATE_DRAWS = 12
 """Standard normal numbers one estimate draws: position, velocity, attitude, rates (3 each)."""
+_NOISE_BLOCK = 256
+"""Estimates whose noise is drawn in one call when the estimates are the stream's only draws."""
 TAKEOFF_BAND = 0.25
 """A take-off that reached its height completes once the estimate stays within this share of
 the take-off height of it for ``TAKEOFF_HOLD_S`` (turbulence may keep it from settling within
@@ -228,7 +235,7 @@ class Plant:
         self.step_function = rk4_step(ode, dt_s)
         """The RK4 step ``(x, u, p) -> x_next`` (:func:`~terrainflight.vehicles.dynamics.rk4_step`)."""
         self._step = Buffered(self.step_function)
-        self._ode = Buffered(ode)
+        self._force = Buffered(_external_force_function(ode, params.airframe.mass_kg))
         self.x = self._step.args[0]
         """The state (:attr:`layout`), updated in place; shape (13 + n,)."""
         self.u = self._step.args[1]
@@ -242,14 +249,26 @@ class Plant:
 
     def external_force(self) -> np.ndarray:
         """Force [N] the wind and the extra force add at the current state, against still air; shape (3,)."""
-        a = self._ode.args
+        a = self._force.args
         a[0][:] = self.x
         a[1][:] = self.u
         a[2][:] = self.p
-        with_wind = self._ode()[_V].copy()
-        a[2][:] = 0.0
-        still = self._ode()[_V]
-        return self.params.airframe.mass_kg * (with_wind - still)
+        return self._force().copy()
+
+
+def _external_force_function(ode: ca.Function, mass_kg: float) -> ca.Function:
+    """``(x, u, p) -> m (a(x, u, p) - a(x, u, 0))`` [N]: the plant model evaluated twice in one call,
+    with the parameters and in still air (``a`` the acceleration part of ``ode``).
+
+    Built in SX: the two evaluations share what does not depend on ``p`` and the still-air one
+    folds its zeros, with the same floating-point result as two calls of ``ode``.
+    """
+    x = ca.SX.sym("x", ode.size1_in(0))
+    u = ca.SX.sym("u", ode.size1_in(1))
+    p = ca.SX.sym("p", ode.size1_in(2))
+    with_wind = ode(x, u, p)[_V.start : _V.stop]
+    still = ode(x, u, ca.DM.zeros(ode.size1_in(2)))[_V.start : _V.stop]
+    return ca.Function("external_force", [x, u, p], [mass_kg * (with_wind - still)], ["x", "u", "p"], ["f"])
 
 
 def _divider(plant_hz: float, rate_hz: float, name: str) -> int:
@@ -336,6 +355,7 @@ class Simulator:
         self.plant = Plant(plant_params or params, self.dt)
         self.autopilot = Autopilot(params, gains)
         self._compiled: CompiledAdvance | None = None
+        inner: CompiledInnerLoop | None = None
         self.inner_loop = "python"
         """The route of the inner loop: ``python`` (the reference), ``compiled`` (C) or ``interpreted``
         (the compiled route's function without a C compiler) (:mod:`~terrainflight.sim.inner_loop`)."""
@@ -353,7 +373,6 @@ class Simulator:
                     self._ctrl_div,
                     key=(plant_params or params, params, self.autopilot.gains),
                 )
-                self._compiled = CompiledAdvance(inner)
                 self.inner_loop = "compiled" if inner.compiled else "interpreted"
                 self.inner_loop_note = inner.note
                 self.inner_loop_build_s = inner.build_time_s
@@ -384,6 +403,31 @@ class Simulator:
             [cfg.position_noise_m, cfg.velocity_noise_mps, cfg.attitude_noise_rad, cfg.gyro_noise_rps], 3
         )
         self._est_true = np.zeros(12)
+        # estimate noise drawn in blocks of estimates where nothing else draws from the stream between
+        # (no gyroscope noise): the same numbers in the same order, fewer calls
+        self._noise_rows = _NOISE_BLOCK if cfg.gyro_noise_rps == 0 else 1
+        self._noise = np.empty((0, _ESTIMATE_DRAWS))
+        self._noise_i = 0
+        if inner is not None:
+            self._compiled = CompiledAdvance(
+                inner,
+                AdvanceSetup(
+                    x=self.plant.x,
+                    p=self.plant.p,
+                    wind=self._wind_table,
+                    rng=self._rng,
+                    q_bias=self._q_bias,
+                    gyro_noise_rps=cfg.gyro_noise_rps,
+                    extra_force=extra_force,
+                    dt_s=self.dt,
+                    estimate_div=self._est_div,
+                    control_div=self._ctrl_div,
+                    history=self._history if self._keep_history else None,
+                    estimate_source=self._delayed,
+                    estimate_noise=self._estimate_noise,
+                    contact=None if terrain is None else ContactCheck(self._contact_due, self._touch),
+                ),
+            )
         # initial state
         if start_state is not None:
             self.plant.x[:] = np.asarray(start_state, float)
@@ -527,19 +571,28 @@ class Simulator:
         return self._estimate_from(t, x, self._estimate_noise())
 
     def _estimate_noise(self) -> np.ndarray:
-        """The standard normal numbers of one estimate (:data:`_ESTIMATE_DRAWS`)."""
-        return self._rng.standard_normal(_ESTIMATE_DRAWS)
+        """The noise of the next estimate: its standard normal numbers (:data:`_ESTIMATE_DRAWS`) times
+        the noise scales, shape (12,) (a row of the current block, valid until the block is used up).
+
+        Without gyroscope noise the estimates are the only draws from the simulator's stream, so
+        :data:`_NOISE_BLOCK` estimates are drawn at once: the same numbers as one draw each.
+        """
+        i = self._noise_i
+        if i == self._noise.shape[0]:
+            self._noise = self._est_sigma * self._rng.standard_normal((self._noise_rows, _ESTIMATE_DRAWS))
+            i = 0
+        self._noise_i = i + 1
+        return self._noise[i]
 
     def _estimate_from(self, t: float, x: np.ndarray, noise: np.ndarray) -> StateEstimate:
-        """The estimate at ``t`` [s] of true state ``x`` with standard normal ``noise`` (position,
-        velocity, attitude, rates; 3 each)."""
+        """The estimate at ``t`` [s] of true state ``x`` with ``noise`` (:meth:`_estimate_noise`:
+        position, velocity, attitude, rates; 3 each)."""
         # the twelve numbers at once (two array operations, not twelve): p, v, eta, w
         true = self._est_true
-        true[0:3] = x[_P]
-        true[3:6] = x[_V]
+        true[0:6] = x[_PV]
         true[6:9] = quat_to_euler(x[_Q])
         true[9:12] = x[_W]
-        e = true + self._est_bias + self._est_sigma * noise
+        e = true + self._est_bias + noise
         p = e[0:3]
         if self.faults is not None:
             offset = self.faults.position_offset(round(t / self.dt))
@@ -716,9 +769,14 @@ class Simulator:
                     )
             # inner loops at the plant rate
             if self._compiled is not None:
-                end = self._compiled.advance(self)
-                if end is not None:
-                    return self._stop(rec, *end)
+                seg = self._compiled.advance(k, self.on_ground, self.faults)
+                self.k = seg.k
+                if seg.last_estimate_k is not None:
+                    self._last_est_k = seg.last_estimate_k
+                if seg.estimate is not None:
+                    self.estimate = self._estimate_from(*seg.estimate)
+                if seg.end is not None:
+                    return self._stop(rec, *seg.end)
                 continue
             if biased:
                 q_meas = quat_multiply(x[_Q], q_bias)
@@ -753,6 +811,20 @@ class Simulator:
         """Whether contact is checked at height ``z`` [m] after step ``k``: every step near the
         ground, at the estimate rate higher up."""
         return z - self._last_gz < NEAR_GROUND_M or k % self._est_div == 0
+
+    def _touch(self, x: np.ndarray) -> str | None:
+        """The compiled route's contact check (:class:`~terrainflight.sim.inner_loop.ContactCheck`) on
+        the state ``x`` of a plant step: None when the flight goes on as it is, else the crash
+        description or '' (the vehicle now rests on the ground, ``plant.x`` moved)."""
+        px, py, pz = x[_P].tolist()
+        gz = self._clearance(px, py)
+        if pz >= gz:  # clear of the ground: what _contact finds, without copying the state first
+            self._last_gz = gz
+            self.on_ground = False
+            return None
+        self.plant.x[:] = x
+        failure = self._contact()
+        return failure if failure or self.on_ground else None
 
     def _contact(self) -> str:
         """Ground contact after a plant step; returns a crash description or ''."""
@@ -826,8 +898,7 @@ class Simulator:
 
     def _log_row(self, t: float) -> None:
         self._last_row_k = self.k
-        x, p = self.plant.x, self.plant.p
-        cmd = self.command
+        x, p, ap = self.plant.x, self.plant.p, self.autopilot
         p[0:3] = self._wind_table[min(self.k, self._wind_table.shape[0] - 1)]
         f_true = self.plant.external_force()
         if self.terrain is not None:
@@ -838,7 +909,7 @@ class Simulator:
             t,
             x,
             self.estimate,
-            (cmd.thrust_mps2, cmd.eta),
+            (ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float)),  # what self.command says
             self._last_sp if self._last_sp_k == self.k else None,
             self._last_sp_rejected,
             self._info if self._info_k == self.k else None,
@@ -846,7 +917,7 @@ class Simulator:
             heights,
             not self.on_ground,
             self._current_phase,
-            self.autopilot.mode.value,
+            ap.mode.value,
         )
 
     # -- end -------------------------------------------------------------------------- #
