@@ -40,7 +40,7 @@ def _terrain() -> Terrain:
 
 
 def _fly(
-    route: str, terrain: Terrain | None, push: bool = False, **cfg: object
+    route: str, terrain: Terrain | None, push: bool = False, control_rate_hz: float = 50.0, **cfg: object
 ) -> tuple[FlightLog, Simulator]:
     """Take off, a 2 m step and a turn on the PID offboard controller, hold, land."""
     sim_cfg = SimulationConfig(max_duration_s=60.0, seed=4, inner_loop=route, **cfg)
@@ -50,7 +50,9 @@ def _fly(
         sim_cfg.duration_limit_s(),
     )
     extra = (lambda t: np.array([0.5 * np.sin(t), 0.0, -1.0])) if push else None
-    sim = Simulator(P, terrain, wind, sim_cfg, start_xy=(10.0, 10.0), extra_force=extra)
+    sim = Simulator(
+        P, terrain, wind, sim_cfg, control_rate_hz=control_rate_hz, start_xy=(10.0, 10.0), extra_force=extra
+    )
     sim.run_phase("takeoff", Takeoff(3.0))
     start = sim.estimate.p.copy()
     t0 = sim.t
@@ -115,6 +117,15 @@ def test_estimate_delay_bias_gyro_noise_and_a_push_are_the_same_flight(hills: Te
     _assert_same(_fly("compiled", hills, True, **errors)[0], _fly("python", hills, True, **errors)[0])
     delayed = {"estimate_delay_s": 0.0125, "position_bias_m": (0.1, 0.0, -0.05)}  # no gyro noise: long calls
     _assert_same(_fly("compiled", hills, **delayed)[0], _fly("python", hills, **delayed)[0])
+
+
+def test_a_control_rate_that_is_no_multiple_of_the_estimate_rate_is_the_same_flight(hills: Terrain) -> None:
+    """40 Hz control on 100 Hz estimates: a control step falls between estimate steps and reads
+    the estimate made two plant steps before it, which the compiled route skipped inside its call."""
+    compiled, _ = _fly("compiled", hills, control_rate_hz=40.0)
+    python, _ = _fly("python", hills, control_rate_hz=40.0)
+    assert np.allclose(np.diff(python["t"][:5]), 0.025)
+    _assert_same(compiled, python)
 
 
 def test_a_crash_and_an_offboard_timeout_are_the_same_flight() -> None:

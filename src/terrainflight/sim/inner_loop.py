@@ -477,8 +477,10 @@ class Segment(NamedTuple):
     last_estimate_k : int or None
         The last estimate step inside the segment (skipped by the autopilot), None without one.
     estimate : (float, numpy.ndarray, numpy.ndarray) or None
-        When the segment ended early after a skipped estimate: its time [s], source state and
-        noise (valid until the next segment), for the simulator to make it; None otherwise.
+        When the segment ended after a skipped estimate but not at an estimate step (early, or
+        at a control step between estimate steps): the skipped estimate's time [s], source
+        state and noise (valid until the next segment), for the simulator to make it (what the
+        next control step reads); None otherwise.
     """
 
     k: int
@@ -615,7 +617,13 @@ class CompiledAdvance:
         x[:] = rows[n - 1]
         p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
         inner.store(n - 1)
-        return Segment(k0 + n, None, last_est_k)
+        estimate = None
+        if pending_noise is not None and (k0 + n) % est_div != 0:
+            # the segment ends between estimate steps (a control rate that is no multiple of the
+            # estimate rate): the control step there reads the last estimate, the skipped one
+            src = rows[pending_j] if pending_src is None else pending_src
+            estimate = (pending_t, src.copy(), pending_noise)
+        return Segment(k0 + n, None, last_est_k, estimate)
 
     @staticmethod
     def _first_unstable(rows: np.ndarray, j0: int, est_div: int) -> int:
