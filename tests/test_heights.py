@@ -277,9 +277,15 @@ def test_windowed_plan_carries_the_height_semantics() -> None:
     # the NumPy cost terms (used for stitched plans) equal the NLP's own with two surfaces
     planner = TrajectoryPlanner(terrain, mission.vehicle_params(), mission.altitude, mission.planner)
     terms = planner.assessment.cost_terms(
-        full.t, full.x, full.u, full.nodes_per_segment, planner.headings(full.waypoints), False
+        full.t,
+        full.x,
+        full.u,
+        full.nodes_per_segment,
+        planner.headings(full.waypoints),
+        False,
+        full.waypoints,
     )
-    for k in ("terrain", "time", "accel", "yaw", "total"):
+    for k in ("terrain", "time", "accel", "yaw", "leg_corridor", "total"):
         assert terms[k] == pytest.approx(getattr(full.cost, k), rel=1e-9, abs=1e-12), k
 
 

@@ -261,8 +261,10 @@ def test_cost_terms_in_numpy_equal_the_nlp_terms():
     wp = mission_waypoints(m, terrain)
     pl = TrajectoryPlanner(terrain, m.vehicle_params(), m.altitude, m.planner)
     plan = pl.solve(wp)
-    terms = pl.assessment.cost_terms(plan.t, plan.x, plan.u, plan.nodes_per_segment, pl.headings(wp), False)
-    for k in ("terrain", "time", "accel", "yaw", "total"):
+    terms = pl.assessment.cost_terms(
+        plan.t, plan.x, plan.u, plan.nodes_per_segment, pl.headings(wp), False, wp
+    )
+    for k in ("terrain", "time", "accel", "yaw", "leg_corridor", "total"):
         assert terms[k] == pytest.approx(getattr(plan.cost, k), rel=1e-9, abs=1e-12), k
 
 

@@ -277,6 +277,13 @@ class PlannerWeights(_Section):
         ge=0,
         description="on the squared distance outside planner.leg_corridor_m of its leg [1/(m^2 s)]",
     )
+    leg_offset: float = Field(
+        1.0,
+        ge=0,
+        description="on the squared distance of a node from its leg's line beyond waypoint_tolerance_m, "
+        "inside the corridor too; part of the leg-corridor term, off with planner.leg_corridor_m null "
+        "[1/(m^2 s)]",
+    )
 
 
 class PlannerConfig(_Section):

@@ -23,7 +23,7 @@ from terrainflight.planning.formulation import (
     S,
     U,
     ceiling_lift,
-    corridor_excess,
+    corridor_rate,
     follow_height,
 )
 from terrainflight.planning.plan import (
@@ -184,17 +184,24 @@ class TrajectoryAssessment:
             "leg_corridor": 0.0,
         }
         cfg = self.config
-        if waypoints is not None and cfg.leg_corridor_m is not None and wts.leg_corridor > 0:
+        if (
+            waypoints is not None
+            and cfg.leg_corridor_m is not None
+            and (wts.leg_corridor > 0 or wts.leg_offset > 0)
+        ):
             end = np.asarray(waypoints, float)[1:][seg]
-            excess = corridor_excess(
+            rate = corridor_rate(
                 x1[:, S.idx("x")],
                 x1[:, S.idx("y")],
                 end[:, 0],
                 end[:, 1],
                 np.asarray(psi)[seg],
+                cfg.waypoint_tolerance_m,
                 cfg.leg_corridor_m,
+                wts.leg_offset,
+                wts.leg_corridor,
             )
-            terms["leg_corridor"] = float(np.sum(dt * wts.leg_corridor * excess**2))
+            terms["leg_corridor"] = float(np.sum(dt * rate))
         if self.ceiling:  # the penalty on the ceiling's lift above h+, as the NLP's
             terms["soft_max_height"] = float(CEILING_PENALTY * np.sum(dt * self.ceiling_lift(x1)))
         elif soft and self.altitude.max_m is not None:

@@ -11,8 +11,8 @@ and every integral cost is the matching right-end rectangle rule, so each
 cost term depends on one node only: terrain following (Eq. 11) and the
 acceleration and yaw costs (Eq. 15) with the yaw target the heading of the
 segment (unwrapped), the time cost (Eq. 14) ``k_time sum_i dt_i``, and, beyond the paper,
-the leg corridor's cost on the distance from the segment's line beyond ``leg_corridor_m``
-(:func:`corridor_excess`; zero for a path that keeps to its legs). The
+the leg corridor's cost on the distance from the segment's line: free within the waypoint
+tolerance, a weak spring beyond and a steep wall beyond ``leg_corridor_m`` (:func:`corridor_rate`). The
 height window (Eq. 12) holds at every node: ``z - h_c(x, y) >= h-`` above the
 footprint clearance surface ``h_c`` and ``z - h_g(x, y) <= h+`` above the ground
 below ``h_g`` (the DEM's B-spline under the vehicle); the terrain cost pulls to
@@ -147,23 +147,69 @@ def ceiling_lift(ground: Any, clearance: Any, h_min: float, h_max: float, sx: bo
     return smooth_max(0.0, q, CEILING_BLEND_M, sx)
 
 
+def leg_offset(x: Any, y: Any, wx: Any, wy: Any, psi: Any, sx: bool = False) -> Any:
+    """Signed distance [m] of ``(x, y)`` from the line through ``(wx, wy)`` with heading ``psi``
+    [rad] (positive to the left of the heading).
+
+    ``sx`` takes CasADi expressions instead of NumPy.
+    """
+    sin, cos = (ca.sin, ca.cos) if sx else (np.sin, np.cos)
+    return (y - wy) * cos(psi) - (x - wx) * sin(psi)
+
+
 def corridor_excess(x: Any, y: Any, wx: Any, wy: Any, psi: Any, half_width: float, sx: bool = False) -> Any:
     """How far a node lies outside the corridor of half-width ``half_width`` along its leg [m].
 
     The leg is the line through its end waypoint ``(wx, wy)`` with heading ``psi``; the node's
-    distance ``e`` from it enters as ``max(0, |e| - half_width)`` smoothed within
-    :data:`CORRIDOR_BLEND_M` (:func:`smooth_max`): exactly 0, with zero derivatives, inside the
-    corridor less the blend, so a path that keeps to its legs there meets the plain cost bit for
-    bit. The paper's cost is blind to the distance from the leg; where every position costs time
-    or ceiling lift (a line climbing a steep, rough slope at the vertical speed limit, an empty
-    window on most of it) nodes then wander sideways in search of a cheaper climb -- a rough
-    landscape IPOPT explores in hundreds of short steps, leaving the survey line.
+    distance ``e`` from it (:func:`leg_offset`) enters as ``max(0, |e| - half_width)`` smoothed
+    within :data:`CORRIDOR_BLEND_M` (:func:`smooth_max`): exactly 0, with zero derivatives, inside
+    the corridor less the blend. The paper's cost is blind to the distance from the leg; where
+    every position costs time or ceiling lift (a line climbing a steep, rough slope at the vertical
+    speed limit, an empty window on most of it) nodes then wander sideways in search of a cheaper
+    climb -- a rough landscape IPOPT explores in hundreds of short steps, leaving the survey line.
 
     ``sx`` takes CasADi expressions instead of NumPy; ``half_width`` must exceed the blend.
     """
-    sin, cos, fabs = (ca.sin, ca.cos, ca.fabs) if sx else (np.sin, np.cos, np.abs)
-    e = (y - wy) * cos(psi) - (x - wx) * sin(psi)
+    fabs = ca.fabs if sx else np.abs
+    e = leg_offset(x, y, wx, wy, psi, sx)
     return smooth_max(0.0, fabs(e) - half_width, CORRIDOR_BLEND_M, sx)
+
+
+def corridor_rate(
+    x: Any,
+    y: Any,
+    wx: Any,
+    wy: Any,
+    psi: Any,
+    free_width: float,
+    half_width: float,
+    k_offset: float,
+    k_corridor: float,
+    sx: bool = False,
+) -> Any:
+    """The leg corridor's cost rate at ``(x, y)`` on the leg through ``(wx, wy)`` with heading ``psi`` [1/s].
+
+    ``k_offset excess(free_width)^2 + k_corridor excess(half_width)^2`` with ``excess`` the
+    :func:`corridor_excess` of the node's distance from the leg: free within ``free_width`` [m]
+    of it (less the blend: a plan that keeps that close to its legs is the plan without the term,
+    bit for bit), a weak spring ``k_offset`` [1/(m^2 s)] beyond, and the steep wall ``k_corridor``
+    [1/(m^2 s)] beyond ``half_width`` [m].
+
+    The spring keeps the lateral cost from being flat across the corridor. Where the other
+    position costs (the ceiling's lift over a ridge of the clearance surface) have a lateral hump
+    on the leg, a flat corridor has a minimum at each of its edges; a line then splits between the
+    two, and the boundary between its halves moves along the line by about a node per IPOPT
+    iteration (docs/planner.md, "Leg corridor"). The narrower the free band, the shallower its two
+    minima; beyond it the spring's curvature ``2 k_offset`` offsets the hump's.
+
+    ``sx`` takes CasADi expressions instead of NumPy.
+    """
+    rate: Any = 0.0
+    if k_offset > 0:
+        rate = k_offset * corridor_excess(x, y, wx, wy, psi, free_width, sx) ** 2
+    if k_corridor > 0:
+        rate = rate + k_corridor * corridor_excess(x, y, wx, wy, psi, half_width, sx) ** 2
+    return rate
 
 
 @dataclass(frozen=True)
@@ -209,7 +255,7 @@ class Formulation:
         auto`` with a footprint and an h+), its lift priced by :data:`CEILING_PENALTY`.
     has_corridor : bool
         The ``leg_corridor`` cost term is on (``planner.leg_corridor_m`` set and a positive
-        ``weights.leg_corridor``; :meth:`corridor`).
+        ``weights.leg_corridor`` or ``weights.leg_offset``; :meth:`corridor`).
     """
 
     def __init__(
@@ -230,7 +276,8 @@ class Formulation:
         # empty (with one, h- and h+ are over the same surface)
         self.ceiling = self.has_max and self.n_surfaces == 2 and config.soft_max_height == "auto"
         # the leg corridor's cost (a constant of the node function, like the ceiling's price)
-        self.has_corridor = config.leg_corridor_m is not None and config.weights.leg_corridor > 0
+        wts = config.weights
+        self.has_corridor = config.leg_corridor_m is not None and (wts.leg_corridor > 0 or wts.leg_offset > 0)
         self._nodes: dict[bool, NodeFunctions] = {}
 
     def height_rows(
@@ -268,11 +315,15 @@ class Formulation:
 
     def corridor(self, x: ca.SX, y: ca.SX, pn: ca.SX) -> ca.SX:
         """The leg-corridor cost rate at ``(x, y)`` of a node with segment data ``pn`` (its end
-        waypoint and heading): ``weights.leg_corridor`` times the squared :func:`corridor_excess`
-        [1/s]."""
-        half = self.config.leg_corridor_m
-        excess = corridor_excess(x, y, pn[0], pn[1], pn[2], half, sx=True)  # type: ignore[arg-type]
-        return self.config.weights.leg_corridor * excess**2
+        waypoint and heading) [1/s]: :func:`corridor_rate`, free within the waypoint tolerance of
+        the leg, ``weights.leg_offset`` beyond it, ``weights.leg_corridor`` beyond
+        ``planner.leg_corridor_m``."""
+        cfg = self.config
+        half = cfg.leg_corridor_m
+        assert half is not None  # has_corridor
+        w = cfg.weights
+        free = cfg.waypoint_tolerance_m
+        return corridor_rate(x, y, pn[0], pn[1], pn[2], free, half, w.leg_offset, w.leg_corridor, sx=True)
 
     def height_bounds(self) -> tuple[list[float], list[float], list[str]]:
         """Lower and upper bounds and names of :meth:`height_rows`' rows [m]."""
