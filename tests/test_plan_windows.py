@@ -9,6 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
+from conftest import DEM_DIR
 from terrainflight.config import mission_from_dict
 from terrainflight.io.plan_files import plan_summary
 from terrainflight.planning.mission import flight_terrain
@@ -31,7 +32,16 @@ def _zigzag(segments: int = 6) -> dict:
             "points": [[-36.0 + 12.0 * k, (-10.0, 10.0)[k % 2]] for k in range(segments + 1)],
         },
         "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 3.5},
-        "planner": {"nodes_per_segment": 25, "windows": "always", "window_segments": 3, "window_commit": 2},
+        # the paper's cost inside the corridor (no spring beyond the waypoint tolerance): on this
+        # zigzag the overlap's head start over the straight line is one iteration, which the
+        # spring's pull at the corners takes away
+        "planner": {
+            "nodes_per_segment": 25,
+            "windows": "always",
+            "window_segments": 3,
+            "window_commit": 2,
+            "weights": {"leg_offset": 0.0},
+        },
     }
 
 
@@ -82,3 +92,44 @@ def test_every_window_is_solved_once_and_plan_json_says_so(windowed: tuple[Traje
     for w in solver["windows"]:
         assert isinstance(w["relaxed_h_plus_nodes"], list)
     assert solver["relaxed_h_plus"]["mode"] == "auto"
+
+
+ST_HELENS = DEM_DIR / "mount_st_helens_wa_30m.dem"
+
+
+def _st_helens_lines(**planner: object) -> dict:
+    """Seven 240 m lines of bench_long's St Helens survey (the steepest box of the DEM), 13 segments
+    in windows of 6 keeping 5: the second window holds a line whose straight path runs along a
+    lateral ridge of the ceiling's lift."""
+    x0, y0 = 562590.0, 5115455.75
+    poly = [[x0, y0], [x0 + 240.0, y0], [x0 + 240.0, y0 + 72.5], [x0, y0 + 72.5]]
+    return {
+        "name": "st-helens-lines",
+        "terrain": {"dem": str(ST_HELENS)},
+        "survey": {
+            "crs": "EPSG:26710",
+            "polygon": poly,
+            "spacing_m": 12.0,
+            "heading_deg": 90,
+            "start": "south-west",
+        },
+        "altitude": {"desired_m": 3.0, "min_m": 2.5, "max_m": 4.0},
+        "planner": {"nodes_per_segment": "auto", "windows": "always", **planner},
+        "vehicle": "friends-hexacopter",
+    }
+
+
+def test_a_line_on_a_lateral_ridge_is_not_split_across_the_corridor() -> None:
+    """Where the lift has a lateral ridge along a line, a cost-free corridor splits the line between
+    its two edges and IPOPT moves the split along the line by about a node per iteration (hundreds
+    of iterations in one window); the spring beyond the waypoint tolerance keeps every window
+    within the iterations of an ordinary one (the others take 20-60)."""
+    if not ST_HELENS.is_file():
+        pytest.skip(f"{ST_HELENS.name} not found in {DEM_DIR}")
+    from terrainflight.planning.mission import plan_mission
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = plan_mission(mission_from_dict(_st_helens_lines()))
+    assert plan.ok and len(plan.solver.windows) == 3
+    assert max(w["iterations"] for w in plan.solver.windows) <= 100
