@@ -186,8 +186,9 @@ class PlanCost:
     soft_max_height : float
         The soft-h+ penalty (0 where h+ was held).
     leg_corridor : float or None
-        The cost of the distance from the legs beyond ``planner.leg_corridor_m`` (None in a file
-        written before the term existed: left out of it while None).
+        The cost of the distance from the legs beyond the waypoint tolerance and beyond
+        ``planner.leg_corridor_m`` (None in a file written before the term existed: left out of it
+        while None).
     total : float or None
         Their sum.
     """
