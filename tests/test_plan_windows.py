@@ -12,7 +12,7 @@ import pytest
 from conftest import DEM_DIR
 from terrainflight.config import mission_from_dict
 from terrainflight.io.plan_files import plan_summary
-from terrainflight.planning.mission import flight_terrain
+from terrainflight.planning.mission import flight_terrain, plan_mission
 from terrainflight.planning.nlp import TrajectoryPlanner
 from terrainflight.planning.windows import solve_windowed
 
@@ -126,8 +126,6 @@ def test_a_line_on_a_lateral_ridge_is_not_split_across_the_corridor() -> None:
     within the iterations of an ordinary one (the others take 20-60)."""
     if not ST_HELENS.is_file():
         pytest.skip(f"{ST_HELENS.name} not found in {DEM_DIR}")
-    from terrainflight.planning.mission import plan_mission
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         plan = plan_mission(mission_from_dict(_st_helens_lines()))
