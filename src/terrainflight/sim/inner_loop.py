@@ -477,10 +477,10 @@ class Segment(NamedTuple):
     last_estimate_k : int or None
         The last estimate step inside the segment (skipped by the autopilot), None without one.
     estimate : (float, numpy.ndarray, numpy.ndarray) or None
-        When the segment ended after a skipped estimate but not at an estimate step (early, or
-        at a control step between estimate steps): the skipped estimate's time [s], source
-        state and noise (valid until the next segment), for the simulator to make it (what the
-        next control step reads); None otherwise.
+        When the segment ended after a skipped estimate and what follows reads it (the flight
+        ends here, or a control step falls between estimate steps): the skipped estimate's
+        time [s], source state and noise (valid until the next segment), for the simulator to
+        make it; None otherwise (at an estimate step the simulator makes a fresh one).
     """
 
     k: int
@@ -583,6 +583,17 @@ class CompiledAdvance:
         # the last skipped estimate: its time, step in the segment, delayed source and noise
         pending_t, pending_j, pending_src, pending_noise = -1.0, -1, None, None
         last_est_k: int | None = None
+
+        def segment(k_end: int, end: tuple[ExitStatus, str] | None) -> Segment:
+            # the skipped estimate goes back when what follows reads it: the log row of a flight
+            # that ends here, or a control step between estimate steps (a control rate that is no
+            # multiple of the estimate rate); at an estimate step the simulator makes a fresh one
+            estimate = None
+            if pending_noise is not None and (end is not None or k_end % est_div != 0):
+                src = rows[pending_j] if pending_src is None else pending_src
+                estimate = (pending_t, src.copy(), pending_noise)
+            return Segment(k_end, end, last_est_k, estimate)
+
         for j in range(n):
             k1 = k0 + j + 1
             stop, end = j == j_bad, None
@@ -600,11 +611,7 @@ class CompiledAdvance:
             if stop:
                 p[:] = inp[j, 0:6]
                 inner.store(j)
-                estimate = None
-                if pending_noise is not None:
-                    src = rows[pending_j] if pending_src is None else pending_src
-                    estimate = (pending_t, src.copy(), pending_noise)
-                return Segment(k1, end, last_est_k, estimate)
+                return segment(k1, end)
             if j == n - 1:
                 break
             if history is not None:
@@ -617,13 +624,7 @@ class CompiledAdvance:
         x[:] = rows[n - 1]
         p[:] = inp[n - 1, 0:6]  # as the Python route leaves them (the log's true force)
         inner.store(n - 1)
-        estimate = None
-        if pending_noise is not None and (k0 + n) % est_div != 0:
-            # the segment ends between estimate steps (a control rate that is no multiple of the
-            # estimate rate): the control step there reads the last estimate, the skipped one
-            src = rows[pending_j] if pending_src is None else pending_src
-            estimate = (pending_t, src.copy(), pending_noise)
-        return Segment(k0 + n, None, last_est_k, estimate)
+        return segment(k0 + n, None)
 
     @staticmethod
     def _first_unstable(rows: np.ndarray, j0: int, est_div: int) -> int:
