@@ -816,24 +816,28 @@ class Simulator:
         """The compiled route's contact check (:class:`~terrainflight.sim.inner_loop.ContactCheck`) on
         the state ``x`` of a plant step: None when the flight goes on as it is, else the crash
         description or '' (the vehicle now rests on the ground, ``plant.x`` moved)."""
-        px, py, pz = x[_P].tolist()
-        gz = self._clearance(px, py)
-        if pz >= gz:  # clear of the ground: what _contact finds, without copying the state first
-            self._last_gz = gz
-            self.on_ground = False
+        if self._clear_of_ground(*x[_P].tolist()):  # without copying the state into the plant first
             return None
         self.plant.x[:] = x
         failure = self._contact()
         return failure if failure or self.on_ground else None
 
+    def _clear_of_ground(self, px: float, py: float, pz: float) -> bool:
+        """Whether a vehicle at ``(px, py, pz)`` [m] is at or above the clearance surface (then it is
+        off the ground); the surface's height below it is kept for the next contact checks."""
+        gz = self._clearance(px, py)
+        self._last_gz = gz
+        if pz >= gz:
+            self.on_ground = False
+            return True
+        return False
+
     def _contact(self) -> str:
         """Ground contact after a plant step; returns a crash description or ''."""
         x = self.plant.x
-        gz = self._clearance(x[0], x[1])
-        self._last_gz = gz
-        if x[2] >= gz:
-            self.on_ground = False
+        if self._clear_of_ground(x[0], x[1], x[2]):
             return ""
+        gz = self._last_gz
         mode = self.autopilot.mode
         gentle_mode = mode in (Mode.IDLE, Mode.LANDED, Mode.LAND, Mode.TAKEOFF)
         vz, vxy = float(x[5]), math.hypot(x[3], x[4])
@@ -854,8 +858,14 @@ class Simulator:
     @property
     def command(self) -> AttitudeCommand:
         """What the autopilot's inner loops track now (thrust [m/s^2], attitude [rad], mode)."""
+        thrust, eta = self._command_numbers()
+        return AttitudeCommand(thrust, eta, self.autopilot.mode)
+
+    def _command_numbers(self) -> tuple[float, np.ndarray]:
+        """The thrust [m/s^2] and attitude [rad] of :attr:`command` (the log row takes them without
+        making the command)."""
         ap = self.autopilot
-        return AttitudeCommand(ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float), ap.mode)
+        return ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float)
 
     def _observe(self, t: float) -> None:
         assert self.observer is not None
@@ -909,7 +919,7 @@ class Simulator:
             t,
             x,
             self.estimate,
-            (ap.thrust_sp / ap.mass, np.asarray(ap.att_sp_euler, float)),  # what self.command says
+            self._command_numbers(),
             self._last_sp if self._last_sp_k == self.k else None,
             self._last_sp_rejected,
             self._info if self._info_k == self.k else None,
