@@ -176,11 +176,7 @@ class SitlVehicle:
         if wp is not None and len(wp) >= 2:
             yaw0 = math.atan2(wp[1][1] - wp[0][1], wp[1][0] - wp[0][0])
         px4: dict[str, Param] = px4_params(GRAVITY / params.max_thrust_mps2, DISARM_PREFLIGHT_S)
-        gains = dataclasses.replace(
-            AutopilotGains(),
-            offboard_timeout_s=px4["COM_OF_LOSS_T"].value,
-            hover_thrust=px4["MPC_THR_HOVER"].value,
-        )
+        gains = _px4_gains(AutopilotGains(), px4)
         sim_cfg = mission.simulation.model_copy(update={"max_duration_s": config.timeout_s + 60.0})
         wind = Wind.from_config(
             mission.wind, 1.0 / sim_cfg.plant_rate_hz, sim_cfg.max_duration_s, mission.altitude.desired_m
@@ -238,25 +234,15 @@ class SitlVehicle:
 
     def _apply_params(self) -> None:
         ap = self.sim.autopilot
-        px4 = self.ctx.params
-        ap.gains = dataclasses.replace(
-            ap.gains,
-            offboard_timeout_s=float(px4["COM_OF_LOSS_T"].value),
-            hover_thrust=float(px4["MPC_THR_HOVER"].value),
-        )
-        ap.hover_thrust = float(px4["MPC_THR_HOVER"].value)
-
-    @property
-    def time_boot_ms(self) -> int:
-        """``time_boot_ms`` of the current step."""
-        return self.ctx.time_boot_ms
+        ap.gains = _px4_gains(ap.gains, self.ctx.params)
+        ap.hover_thrust = ap.gains.hover_thrust
 
     # ------------------------------------------------------------------ the step loop
     def _lockstep_wait(self, deadline_wall: float) -> None:
         """Block until the setpoint answering this step's telemetry has arrived (bounded)."""
         if not self.config.lockstep or self.setpoints.lock_stalled or self.ctx.t - self.setpoints.t > 0.5:
             return
-        want = self.time_boot_ms
+        want = self.ctx.time_boot_ms
         while self.setpoints.stamp_ms < want and time.monotonic() < deadline_wall:
             if not self.endpoint.poll():
                 time.sleep(0.0002)
@@ -351,6 +337,16 @@ class SitlVehicle:
     def close(self) -> None:
         """Close the links."""
         self.endpoint.close()
+
+
+def _px4_gains(gains: AutopilotGains, px4: dict[str, Param]) -> AutopilotGains:
+    """``gains`` with what PX4's parameters set: the offboard loss timeout (``COM_OF_LOSS_T``) and
+    the hover thrust (``MPC_THR_HOVER``)."""
+    return dataclasses.replace(
+        gains,
+        offboard_timeout_s=float(px4["COM_OF_LOSS_T"].value),
+        hover_thrust=float(px4["MPC_THR_HOVER"].value),
+    )
 
 
 def _coalesce(phases: list[PhaseRecord]) -> list[PhaseRecord]:
