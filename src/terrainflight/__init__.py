@@ -1,10 +1,9 @@
 """terrainflight: terrain-following trajectory optimization, NMPC tracking and
 closed-loop simulation for multirotor UAVs.
 
-The names a user needs first are importable from the package itself and load
-lazily (the command line starts without importing CasADi)::
-
-    from terrainflight import load_mission, flight_terrain, plan_mission, fly_mission
+The names a user needs first (``load_mission``, ``flight_terrain``, ``plan_mission``,
+``fly_mission``, ...) are importable from the package itself (``terrainflight.plan_mission``)
+and load lazily: the command line starts without importing CasADi.
 
 (``flight_terrain(mission)`` loads a mission's terrain; ``load_terrain`` loads one from a
 ``terrain:`` section and a corridor, without a mission.)
