@@ -170,9 +170,17 @@ def corridor_excess(x: Any, y: Any, wx: Any, wy: Any, psi: Any, half_width: floa
 
     ``sx`` takes CasADi expressions instead of NumPy; ``half_width`` must exceed the blend.
     """
-    fabs = ca.fabs if sx else np.abs
-    e = leg_offset(x, y, wx, wy, psi, sx)
-    return smooth_max(0.0, fabs(e) - half_width, CORRIDOR_BLEND_M, sx)
+    return _beyond(_distance(x, y, wx, wy, psi, sx), half_width, sx)
+
+
+def _distance(x: Any, y: Any, wx: Any, wy: Any, psi: Any, sx: bool) -> Any:
+    """``|leg_offset|`` [m]."""
+    return (ca.fabs if sx else np.abs)(leg_offset(x, y, wx, wy, psi, sx))
+
+
+def _beyond(distance: Any, width: float, sx: bool) -> Any:
+    """``max(0, distance - width)`` smoothed within :data:`CORRIDOR_BLEND_M` [m]."""
+    return smooth_max(0.0, distance - width, CORRIDOR_BLEND_M, sx)
 
 
 def corridor_rate(
@@ -204,11 +212,12 @@ def corridor_rate(
 
     ``sx`` takes CasADi expressions instead of NumPy.
     """
+    d = _distance(x, y, wx, wy, psi, sx)  # once for both terms
     rate: Any = 0.0
     if k_offset > 0:
-        rate = k_offset * corridor_excess(x, y, wx, wy, psi, free_width, sx) ** 2
+        rate = k_offset * _beyond(d, free_width, sx) ** 2
     if k_corridor > 0:
-        rate = rate + k_corridor * corridor_excess(x, y, wx, wy, psi, half_width, sx) ** 2
+        rate = rate + k_corridor * _beyond(d, half_width, sx) ** 2
     return rate
 
 
